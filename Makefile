@@ -18,7 +18,7 @@ VENV_NEW := $(VENV_DIR)/blender-$(BLENDER_NEW)
 PY_OLD := $(VENV_OLD)/bin/python
 PY_NEW := $(VENV_NEW)/bin/python
 
-.PHONY: env test test-old test-new demo bench bench-quick clean
+.PHONY: env test test-old test-new demo bench bench-quick build clean
 
 env: $(VENV_OLD)/.ready $(VENV_NEW)/.ready
 
@@ -52,3 +52,6 @@ bench-quick: $(VENV_NEW)/.ready
 
 clean:
 	rm -rf $(VENV_DIR) out build dist
+
+build: $(VENV_NEW)/.ready
+	$(PY_NEW) tools/build.py
