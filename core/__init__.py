@@ -1,2 +1,9 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The solver: plain numpy/scipy plus mathutils' BVHTree. Never imports bpy."""
+
+from . import errors, mesh, parts, volume, inside
+from .errors import TransferError
+from .mesh import triangulate, unique_edges, uniform_laplacian, vertex_normals, local_frames
+from .parts import PartLayout, part_layout, closed_surface, joints
+from .volume import part_volumes
+from .inside import inside_mask

@@ -1,0 +1,46 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Typed errors raised by the solver's validation (before any work is done)."""
+
+
+class TransferError(ValueError):
+    """Base class: the inputs cannot be transferred as given."""
+
+
+class VertexCountMismatch(TransferError):
+    """Source rest, source posed and target rest have different vertex counts."""
+
+
+class PolygonMismatch(TransferError):
+    """The polygon lists differ, or index vertices that do not exist."""
+
+
+class PartAssignmentError(TransferError):
+    """A vertex is in no part, in two parts, or a part index is out of range."""
+
+
+class EmptyPartError(TransferError):
+    """A part has no vertices."""
+
+
+class PartTreeError(TransferError):
+    """The parts are not connected into one tree, or the root is unknown."""
+
+
+class OpenPartSurfaceError(TransferError):
+    """A part's surface is not watertight after closing its seams."""
+
+
+class NonFiniteError(TransferError):
+    """NaN or infinite coordinates."""
+
+
+class DegenerateFaceError(TransferError):
+    """A face repeats a vertex or has (near) zero area."""
+
+
+class ContactError(TransferError):
+    """Contact groups reference vertices or parts that do not exist."""
+
+
+class DependencyError(TransferError):
+    """mathutils.bvhtree is not importable (import bpy before calling the solver)."""

@@ -1,0 +1,68 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Inside tests by ray parity against a closed triangle surface (mathutils BVHTree).
+
+mathutils is importable only once Blender's ``bpy`` module has been imported by
+the caller (the add-on, the tests, the benchmark); this package never imports bpy.
+"""
+
+import numpy as np
+
+from . import errors
+
+# A skewed ray direction: never parallel to axis-aligned faces or edges of
+# typical meshes, so grazing hits along edges are rare.
+RAY_DIRECTION = np.array([0.5390, 0.3176, 0.7801]) / np.linalg.norm([0.5390, 0.3176, 0.7801])
+MAX_HITS = 64
+
+
+def bvh_class():
+    """mathutils.bvhtree.BVHTree, or DependencyError if bpy has not been imported."""
+    try:
+        from mathutils.bvhtree import BVHTree
+    except ImportError as exc:
+        raise errors.DependencyError(
+            "mathutils.bvhtree is unavailable: import bpy (Blender's Python module) before "
+            "calling the solver") from exc
+    return BVHTree
+
+
+def build_tree(surf_vertices, surf_tris):
+    """BVHTree over a triangle surface (lists are 3-5x faster to pass than arrays)."""
+    BVHTree = bvh_class()
+    v = np.asarray(surf_vertices, dtype=np.float64)
+    t = np.asarray(surf_tris, dtype=np.int64)
+    return BVHTree.FromPolygons(v.tolist(), t.tolist(), all_triangles=True)
+
+
+def inside_mask_tree(tree, points, extent, direction=RAY_DIRECTION):
+    """Ray parity against a prebuilt tree. extent: the surface's size in metres (sets the re-cast step)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(pts), dtype=bool)
+    d = tuple(float(x) for x in direction)
+    # BVHTree works in float32: step well past the hit (10 um on a 1 m surface)
+    step = max(float(extent), 1e-9) * 1e-5
+    dx, dy, dz = d[0] * step, d[1] * step, d[2] * step
+    cast = tree.ray_cast
+    for i, (x, y, z) in enumerate(pts.tolist()):
+        hits = 0
+        origin = (x, y, z)
+        while hits < MAX_HITS:
+            loc = cast(origin, d)[0]
+            if loc is None:
+                break
+            hits += 1
+            # re-cast from just past the hit, so each crossing counts once
+            origin = (loc[0] + dx, loc[1] + dy, loc[2] + dz)
+        out[i] = hits & 1
+    return out
+
+
+def inside_mask(points, surf_vertices, surf_tris, direction=RAY_DIRECTION):
+    """(k,) bool: points strictly inside a closed, consistently oriented triangle surface
+    (coordinates in metres), by the parity of a ray's crossings along a skewed direction."""
+    v = np.asarray(surf_vertices, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0 or len(surf_tris) == 0:
+        return np.zeros(len(pts), dtype=bool)
+    extent = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    return inside_mask_tree(build_tree(v, surf_tris), pts, extent, direction)

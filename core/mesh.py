@@ -1,0 +1,147 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Mesh primitives: triangulation, edges, uniform Laplacian, normals, local frames.
+
+Coordinates are metres. Polygons are either an (m, k) int array or a list of int
+sequences (n-gons). Triangles are fan-triangulated from each polygon's first corner.
+"""
+
+import numpy as np
+import scipy.sparse as sp
+
+
+def _polygon_arrays(polygons):
+    """Flatten polygons into (corners (c,) int64, starts (m,) int64, sizes (m,) int64)."""
+    if isinstance(polygons, np.ndarray) and polygons.ndim == 2:
+        arr = np.asarray(polygons, dtype=np.int64)
+        m, k = arr.shape
+        return arr.reshape(-1), np.arange(m, dtype=np.int64) * k, np.full(m, k, dtype=np.int64)
+    polys = [np.asarray(p, dtype=np.int64).reshape(-1) for p in polygons]
+    sizes = np.array([len(p) for p in polys], dtype=np.int64)
+    corners = np.concatenate(polys) if polys else np.zeros(0, dtype=np.int64)
+    starts = np.zeros(len(polys), dtype=np.int64)
+    if len(polys):
+        starts[1:] = np.cumsum(sizes)[:-1]
+    return corners, starts, sizes
+
+
+def triangulate(polygons, return_index=False):
+    """Fan-triangulate polygons: (t, 3) int64; with return_index also (t,) polygon index."""
+    corners, starts, sizes = _polygon_arrays(polygons)
+    ntri = np.maximum(sizes - 2, 0)
+    poly = np.repeat(np.arange(len(sizes), dtype=np.int64), ntri)
+    # position of the triangle within its polygon: 0 .. size-3
+    first = np.zeros(len(sizes), dtype=np.int64)
+    if len(sizes):
+        first[1:] = np.cumsum(ntri)[:-1]
+    local = np.arange(len(poly), dtype=np.int64) - first[poly]
+    base = starts[poly]
+    tris = np.stack([corners[base], corners[base + local + 1], corners[base + local + 2]], axis=1)
+    if return_index:
+        return tris, poly
+    return tris
+
+
+def polygon_half_edges(polygons):
+    """Directed polygon edges (a -> b) in corner order, (c, 2) int64 (no triangulation diagonals)."""
+    corners, starts, sizes = _polygon_arrays(polygons)
+    poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
+    pos = np.arange(len(corners), dtype=np.int64) - starts[poly]
+    nxt = starts[poly] + (pos + 1) % sizes[poly]
+    return np.stack([corners, corners[nxt]], axis=1)
+
+
+def unique_edges(polygons):
+    """Undirected polygon edges, (e, 2) int64 with e[:, 0] < e[:, 1], sorted, unique."""
+    he = polygon_half_edges(polygons)
+    e = np.sort(he, axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    return np.unique(e, axis=0)
+
+
+def uniform_laplacian(n, polygons):
+    """Uniform Laplacian over polygon edges: (L @ V)[i] = mean(neighbours of i) - V[i].
+
+    Returns an (n, n) scipy.sparse.csr_matrix. Isolated vertices get a zero row.
+    """
+    e = unique_edges(polygons)
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 0]])
+    deg = np.bincount(rows, minlength=n).astype(np.float64)
+    inv = np.zeros(n)
+    inv[deg > 0] = 1.0 / deg[deg > 0]
+    A = sp.csr_matrix((inv[rows], (rows, cols)), shape=(n, n))
+    diag = -(deg > 0).astype(np.float64)
+    return (A + sp.diags(diag)).tocsr()
+
+
+def face_normals(vertices, triangles, normalize=True):
+    """Per-triangle normals; unnormalized they are 2 * area * unit normal."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    if normalize:
+        ln = np.linalg.norm(fn, axis=1, keepdims=True)
+        fn = fn / np.where(ln > 0, ln, 1.0)
+    return fn
+
+
+def vertex_normals(vertices, triangles, return_area=False):
+    """Area-weighted unit vertex normals (n, 3); outward for a consistently
+    oriented (counter-clockwise seen from outside) closed mesh.
+
+    With return_area also the (n,) vertex area in m^2 (a third of the adjacent
+    triangle areas), used to turn a volume change into a normal displacement.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    n = len(v)
+    fn = face_normals(v, t, normalize=False)
+    acc = np.zeros((n, 3))
+    # bincount per coordinate is much faster than np.add.at
+    idx = t.reshape(-1)
+    for c in range(3):
+        acc[:, c] = np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=n)
+    ln = np.linalg.norm(acc, axis=1, keepdims=True)
+    normals = acc / np.where(ln > 0, ln, 1.0)
+    if return_area:
+        area = np.bincount(idx, weights=np.repeat(0.5 * np.linalg.norm(fn, axis=1), 3), minlength=n) / 3.0
+        return normals, area
+    return normals
+
+
+def frame_anchors(n, polygons):
+    """For each vertex, a fixed neighbour (the smallest-index polygon neighbour); -1 if isolated."""
+    e = unique_edges(polygons)
+    anchors = np.full(n, -1, dtype=np.int64)
+    # the edges are sorted by (a, b): for each a, its first b is its smallest neighbour > a;
+    # use the smallest neighbour overall, taken from both directions
+    both = np.concatenate([e, e[:, ::-1]])
+    order = np.lexsort((both[:, 1], both[:, 0]))
+    both = both[order]
+    first = np.ones(len(both), dtype=bool)
+    first[1:] = both[1:, 0] != both[:-1, 0]
+    anchors[both[first, 0]] = both[first, 1]
+    return anchors
+
+
+def local_frames(vertices, triangles, anchors, normals=None):
+    """Per-vertex orthonormal frames (n, 3, 3); rows are f1 = unit normal, f2 = the
+    projection of the fixed neighbour anchors[i] on the tangent plane (normalized),
+    f3 = f1 x f2. Where the projection vanishes, f2 falls back to a fixed tangent.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f1 = vertex_normals(v, triangles) if normals is None else normals
+    anchors = np.asarray(anchors, dtype=np.int64)
+    d = v[np.where(anchors >= 0, anchors, np.arange(len(v)))] - v
+    f2 = d - np.sum(d * f1, axis=1, keepdims=True) * f1
+    ln = np.linalg.norm(f2, axis=1)
+    bad = ln < 1e-12
+    if np.any(bad):
+        # fixed fallback tangent: the world axis least aligned with the normal
+        axis = np.eye(3)[np.argmin(np.abs(f1[bad]), axis=1)]
+        alt = axis - np.sum(axis * f1[bad], axis=1, keepdims=True) * f1[bad]
+        f2[bad] = alt
+        ln[bad] = np.linalg.norm(alt, axis=1)
+    f2 = f2 / np.where(ln > 0, ln, 1.0)[:, None]
+    f3 = np.cross(f1, f2)
+    return np.stack([f1, f2, f3], axis=1)

@@ -1,0 +1,340 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Body parts: face assignment, seams, closing fans, the part tree and joints.
+
+Segmentation is per vertex, so faces on a seam have corners in two (or more)
+parts. Each polygon is given to exactly one part: the part that owns most of its
+corners; a tie goes to the part listed first in the ``parts`` mapping. Every
+triangle of the (closed) mesh then belongs to exactly one part's patch, so the
+boundary of a part's patch consists of half-edges whose twin lies in another
+part's patch: the seams. They are chained into closed loops (at a vertex where
+several seams meet, the chain prefers to continue along the same neighbour
+part) and each loop is closed by a fan of triangles to the loop's centroid.
+A fan triangle (b, a, c) for the boundary half-edge a -> b pairs that edge with
+the opposite orientation, and consecutive fan triangles share their spokes, so
+each closed part surface is watertight and consistently oriented whenever the
+mesh is. Both sides of a seam use the same loop vertices and centroid, so the
+fans cancel and the part volumes sum to the whole body's volume.
+
+Mesh-boundary edges (no twin) and non-manifold edges are not closed: they are
+counted per part in ``PartLayout.open_edges`` and rejected by validation.
+"""
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import errors
+from .mesh import triangulate
+
+
+@dataclass
+class PartLayout:
+    """Part structure of one topology (independent of vertex positions).
+
+    names: part names, in the order of the ``parts`` mapping; index = part id.
+    root: index of the root part. label: (n,) part id per vertex.
+    parent: (p,) parent part id, -1 for the root. order: part ids, root first,
+    parents before children. depth: (p,) tree depth. children: per part, tuple of ids.
+    members: per part, sorted vertex indices labelled with it.
+    triangles: (t, 3) fan triangulation of the polygons; tri_part: (t,) owner part.
+    loop_part, loop_neighbor: (l,) part closed by each seam loop and the part on
+    the other side (majority over the loop's edges; -1 if none). loops: per loop
+    the (k,) vertex cycle. fan: (f, 3) int, rows (b, a, loop) for each seam
+    half-edge a -> b; the closing triangle is (b, a, centroid of loop).
+    centroid_matrix: (l, n) sparse; rows average each loop's vertices.
+    joint_matrix: (p, n) sparse; rows give each part's joint (centroid of the seam
+    with its parent; the root: centroid of its own vertices).
+    adjacent: (p, p) bool, parts sharing a seam. subtree: (p, p) bool,
+    subtree[q, r] = r is q or a descendant of q.
+    open_edges: (p,) count of a part's boundary edges that no seam closes.
+    n_vertices: vertex count.
+    """
+
+    names: tuple
+    root: int
+    label: np.ndarray
+    parent: np.ndarray
+    order: np.ndarray
+    depth: np.ndarray
+    children: tuple
+    members: tuple
+    triangles: np.ndarray
+    tri_part: np.ndarray
+    loop_part: np.ndarray
+    loop_neighbor: np.ndarray
+    loops: tuple
+    fan: np.ndarray
+    centroid_matrix: object
+    joint_matrix: object
+    adjacent: np.ndarray
+    subtree: np.ndarray
+    open_edges: np.ndarray
+    n_vertices: int
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def n_parts(self):
+        return len(self.names)
+
+    def index(self, name):
+        """Part id of a part name (PartTreeError if unknown)."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise errors.PartTreeError(
+                f"unknown part {name!r}; the {len(self.names)} parts are {', '.join(self.names)}") from None
+
+
+def labels_from_parts(n, parts):
+    """(names tuple, (n,) label) from a mapping part name -> vertex indices.
+
+    Raises PartAssignmentError for a vertex in no part or in two, or an index out
+    of range; EmptyPartError for a part without vertices.
+    """
+    names = tuple(parts.keys())
+    label = np.full(n, -1, dtype=np.int64)
+    count = np.zeros(n, dtype=np.int64)
+    for k, name in enumerate(names):
+        idx = np.asarray(parts[name], dtype=np.int64).reshape(-1)
+        if idx.size == 0:
+            raise errors.EmptyPartError(f"part {name!r} has no vertices")
+        if idx.min() < 0 or idx.max() >= n:
+            raise errors.PartAssignmentError(
+                f"part {name!r} has vertex indices outside 0..{n - 1} (min {idx.min()}, max {idx.max()})")
+        idx = np.unique(idx)
+        count[idx] += 1
+        label[idx] = k
+    none = np.flatnonzero(count == 0)
+    if none.size:
+        raise errors.PartAssignmentError(
+            f"{none.size} of {n} vertices are in no part (first: {none[:5].tolist()})")
+    many = np.flatnonzero(count > 1)
+    if many.size:
+        raise errors.PartAssignmentError(
+            f"{many.size} of {n} vertices are in more than one part (first: {many[:5].tolist()})")
+    return names, label
+
+
+def _assign_faces(polygons, label, n_parts):
+    """Owner part per triangle: majority of the polygon's corners, ties to the lower part id."""
+    tris, poly = triangulate(polygons, return_index=True)
+    from .mesh import _polygon_arrays
+    corners, starts, sizes = _polygon_arrays(polygons)
+    pidx = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
+    votes = sp.csr_matrix((np.ones(len(corners)), (pidx, label[corners])),
+                          shape=(len(sizes), n_parts)).toarray()
+    owner = np.argmax(votes, axis=1)  # argmax takes the first maximum: lower id wins ties
+    return tris, owner[poly]
+
+
+def _seam_loops(tris, tri_part, n, n_parts):
+    """Chain seam half-edges into closed loops per part; count unclosed edges."""
+    he = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    he_part = np.tile(tri_part, 3)
+    key = he[:, 0] * n + he[:, 1]
+    twin = he[:, 1] * n + he[:, 0]
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+    dup = np.zeros(len(key), dtype=bool)
+    same = skey[1:] == skey[:-1]
+    dup[order[1:][same]] = True
+    dup[order[:-1][same]] = True
+    pos = np.searchsorted(skey, twin)
+    pos = np.minimum(pos, len(skey) - 1)
+    has_twin = skey[pos] == twin
+    twin_idx = np.where(has_twin, order[pos], -1)
+    # twin also must be unique (manifold)
+    twin_dup = np.zeros(len(key), dtype=bool)
+    twin_dup[has_twin] = dup[twin_idx[has_twin]]
+    good = has_twin & ~dup & ~twin_dup
+    open_edges = np.bincount(he_part[~good], minlength=n_parts)
+    nb = np.where(good, he_part[np.maximum(twin_idx, 0)], -1)
+    seam = good & (nb != he_part)
+
+    loops, loop_part, loop_nb, fan = [], [], [], []
+    for p in range(n_parts):
+        sel = np.flatnonzero(seam & (he_part == p))
+        if sel.size == 0:
+            continue
+        out = defaultdict(list)
+        for h in sel:
+            out[int(he[h, 0])].append((int(he[h, 1]), int(nb[h])))
+        remaining = len(sel)
+        while remaining:
+            start = next(v for v, lst in out.items() if lst)
+            cycle, nbs = [start], []
+            cur, cur_nb = start, None
+            while True:
+                lst = out[cur]
+                if not lst:
+                    break
+                pick = 0
+                if cur_nb is not None:
+                    for k, (_, q) in enumerate(lst):
+                        if q == cur_nb:
+                            pick = k
+                            break
+                b, q = lst.pop(pick)
+                remaining -= 1
+                nbs.append(q)
+                fan.append((b, cur, len(loops)))
+                cur, cur_nb = b, q
+                if cur == start:
+                    break
+                cycle.append(cur)
+            if cur != start:
+                # the chain did not close (non-manifold or inconsistently oriented):
+                # its edges stay open
+                open_edges[p] += len(nbs)
+                del fan[len(fan) - len(nbs):]
+                continue
+            vals, cnt = np.unique(nbs, return_counts=True)
+            loops.append(np.asarray(cycle, dtype=np.int64))
+            loop_part.append(p)
+            loop_nb.append(int(vals[np.argmax(cnt)]))
+    return (tuple(loops), np.asarray(loop_part, dtype=np.int64), np.asarray(loop_nb, dtype=np.int64),
+            np.asarray(fan, dtype=np.int64).reshape(-1, 3), open_edges)
+
+
+def _average_matrix(groups, n):
+    rows, cols, vals = [], [], []
+    for r, g in enumerate(groups):
+        g = np.unique(np.asarray(g, dtype=np.int64))
+        rows.append(np.full(len(g), r))
+        cols.append(g)
+        vals.append(np.full(len(g), 1.0 / max(len(g), 1)))
+    if not groups:
+        return sp.csr_matrix((0, n))
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(len(groups), n))
+
+
+def part_layout(polygons, parts, root):
+    """Build the PartLayout of a topology.
+
+    polygons: (m, k) int array or list of int sequences; parts: mapping part name
+    -> vertex indices (each vertex in exactly one part); root: root part name.
+    The tree is a breadth-first spanning tree of the part adjacency graph from the
+    root (a part's parent is, among the adjacent parts one level up, the one with
+    the longest shared seam). Raises PartAssignmentError, EmptyPartError,
+    PartTreeError (unknown root, parts not connected).
+    """
+    tris = triangulate(polygons)
+    n = int(tris.max()) + 1 if tris.size else 0
+    for name in parts:
+        idx = np.asarray(parts[name]).reshape(-1)
+        if idx.size:
+            n = max(n, int(idx.max()) + 1)
+    names, label = labels_from_parts(n, parts)
+    if root not in names:
+        raise errors.PartTreeError(f"root part {root!r} is not one of the {len(names)} parts: {', '.join(names)}")
+    p = len(names)
+    r = names.index(root)
+    tris, tri_part = _assign_faces(polygons, label, p)
+    loops, loop_part, loop_nb, fan, open_edges = _seam_loops(tris, tri_part, n, p)
+
+    # seam length (edge count) between parts
+    seam_len = np.zeros((p, p))
+    fan_part = loop_part[fan[:, 2]] if len(fan) else np.zeros(0, dtype=np.int64)
+    # the neighbour of each fan edge is recomputed from the loop majority (good enough for weights)
+    np.add.at(seam_len, (fan_part, loop_nb[fan[:, 2]] if len(fan) else fan_part), 1.0)
+    valid = loop_nb >= 0
+    adjacent = np.zeros((p, p), dtype=bool)
+    adjacent[loop_part[valid], loop_nb[valid]] = True
+    adjacent |= adjacent.T
+    seam_len = seam_len + seam_len.T
+
+    parent = np.full(p, -2, dtype=np.int64)
+    depth = np.zeros(p, dtype=np.int64)
+    parent[r] = -1
+    order = [r]
+    frontier = [r]
+    while frontier:
+        nxt = []
+        for q in range(p):
+            if parent[q] != -2:
+                continue
+            cand = [f for f in frontier if adjacent[f, q]]
+            if cand:
+                best = max(cand, key=lambda f: (seam_len[f, q], -f))
+                parent[q] = best
+                depth[q] = depth[best] + 1
+                nxt.append(q)
+        order.extend(nxt)
+        frontier = nxt
+    missing = [names[q] for q in range(p) if parent[q] == -2]
+    if missing:
+        raise errors.PartTreeError(
+            f"{len(missing)} of {p} parts are not connected to the root {root!r} through seams: "
+            f"{', '.join(missing)}")
+    children = tuple(tuple(int(c) for c in order if parent[c] == q) for q in range(p))
+    subtree = np.eye(p, dtype=bool)
+    for q in reversed(order):
+        if parent[q] >= 0:
+            subtree[parent[q]] |= subtree[q]
+    members = tuple(np.flatnonzero(label == q) for q in range(p))
+
+    centroid_matrix = _average_matrix(list(loops), n)
+    joint_groups = []
+    for q in range(p):
+        if q == r:
+            joint_groups.append(members[q])
+            continue
+        sel = [loops[k] for k in range(len(loops))
+               if (loop_part[k] == q and loop_nb[k] == parent[q]) or (loop_part[k] == parent[q] and loop_nb[k] == q)]
+        joint_groups.append(np.concatenate(sel) if sel else members[q])
+    joint_matrix = _average_matrix(joint_groups, n)
+    return PartLayout(names=names, root=r, label=label, parent=parent, order=np.asarray(order, dtype=np.int64),
+                      depth=depth, children=children, members=members, triangles=tris, tri_part=tri_part,
+                      loop_part=loop_part, loop_neighbor=loop_nb, loops=loops, fan=fan,
+                      centroid_matrix=centroid_matrix, joint_matrix=joint_matrix, adjacent=adjacent,
+                      subtree=subtree, open_edges=open_edges, n_vertices=n)
+
+
+def closing_triangles(layout, vertices):
+    """All closed-part triangles at once over an augmented vertex array.
+
+    Returns (aug (n + l, 3) vertices followed by the loop centroids, tris (t + f, 3)
+    indices into aug, part (t + f,) owner part per triangle).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    n = len(v)
+    cent = layout.centroid_matrix @ v
+    aug = np.vstack([v, cent]) if len(cent) else v
+    fan = layout.fan
+    fan_tris = np.stack([fan[:, 0], fan[:, 1], n + fan[:, 2]], axis=1)
+    tris = np.vstack([layout.triangles, fan_tris])
+    part = np.concatenate([layout.tri_part, layout.loop_part[fan[:, 2]]])
+    return aug, tris, part
+
+
+def closed_surface(layout, vertices, part):
+    """The part's closed surface: (verts (k, 3) float, tris (t, 3) int64) with local indices.
+
+    part: id or name. The part's own triangles plus a fan from each seam loop to
+    the loop's centroid (the centroids are the last vertices).
+    """
+    if isinstance(part, str):
+        part = layout.index(part)
+    v = np.asarray(vertices, dtype=np.float64)
+    n = len(v)
+    own = layout.triangles[layout.tri_part == part]
+    lsel = np.flatnonzero(layout.loop_part == part)
+    fsel = np.isin(layout.fan[:, 2], lsel)
+    fan = layout.fan[fsel]
+    cent = layout.centroid_matrix[lsel] @ v if lsel.size else np.zeros((0, 3))
+    used = np.unique(np.concatenate([own.reshape(-1), fan[:, :2].reshape(-1)]))
+    remap = np.full(n, -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    lremap = np.full(len(layout.loops), -1, dtype=np.int64)
+    lremap[lsel] = len(used) + np.arange(len(lsel))
+    tris = np.vstack([remap[own], np.stack([remap[fan[:, 0]], remap[fan[:, 1]], lremap[fan[:, 2]]], axis=1)])
+    verts = np.vstack([v[used], cent])
+    return verts, tris.astype(np.int64)
+
+
+def joints(layout, vertices):
+    """(p, 3) joint per part in metres: centroid of the seam with its parent; root: its vertices' centroid."""
+    return layout.joint_matrix @ np.asarray(vertices, dtype=np.float64)

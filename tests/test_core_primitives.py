@@ -1,0 +1,118 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Geometry primitives on hand-made meshes with known answers."""
+
+import numpy as np
+import pytest
+
+from bl_ext.user_default.contact_shape_transfer import core
+from bl_ext.user_default.contact_shape_transfer.core import mesh, parts, tube
+
+
+def test_triangulate_mixed_ngons():
+    tris, poly = mesh.triangulate([[0, 1, 2, 3], [3, 2, 4], [0, 3, 4, 5, 6]], return_index=True)
+    assert tris.dtype == np.int64
+    assert tris.tolist() == [[0, 1, 2], [0, 2, 3], [3, 2, 4], [0, 3, 4], [0, 4, 5], [0, 5, 6]]
+    assert poly.tolist() == [0, 0, 1, 2, 2, 2]
+    assert core.triangulate(np.array([[0, 1, 2, 3]])).shape == (2, 3)
+
+
+def test_edges_and_laplacian_on_a_quad_strip():
+    polys = np.array([[0, 1, 4, 3], [1, 2, 5, 4]])
+    e = core.unique_edges(polys)
+    assert np.all(e[:, 0] < e[:, 1])
+    assert len(e) == 7  # the quad diagonals are not edges
+    rng = np.random.default_rng(1)
+    V = rng.normal(size=(6, 3))
+    L = core.uniform_laplacian(6, polys)
+    # vertex 1 has neighbours 0, 2, 4
+    assert np.allclose((L @ V)[1], (V[0] + V[2] + V[4]) / 3 - V[1])
+    assert np.allclose(L @ np.ones(6), 0)
+
+
+def _box():
+    v = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)], dtype=float)
+    # outward-oriented quads of the unit cube
+    polys = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]]
+    return v, polys
+
+
+def test_normals_point_outward_and_frames_are_orthonormal():
+    v, polys = _box()
+    tris = core.triangulate(polys)
+    n = core.vertex_normals(v, tris)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1)
+    assert np.all(np.sum(n * (v - 0.5), axis=1) > 0)
+    anchors = mesh.frame_anchors(len(v), polys)
+    F = core.local_frames(v, tris, anchors)
+    assert np.allclose(np.einsum("nij,nkj->nik", F, F), np.eye(3))
+    assert np.allclose(F[:, 0], n)
+    # f2 lies in the plane spanned by the normal and the anchor direction
+    d = v[anchors] - v
+    assert np.allclose(np.einsum("ni,ni->n", np.cross(F[:, 0], F[:, 1]), d), np.einsum("ni,ni->n", F[:, 2], d))
+    assert np.allclose(np.einsum("ni,ni->n", F[:, 2], d), 0, atol=1e-12)
+
+
+def test_tube_parts_are_a_chain_with_watertight_closed_surfaces():
+    v, polys, pts = tube.tube([0.3, 0.2, 0.25], radius=0.05, ring_vertices=24, rings_per_part=8)
+    lay = core.part_layout(polys, pts, "p0")
+    assert lay.names == ("p0", "p1", "p2")
+    assert lay.parent.tolist() == [-1, 0, 1]
+    assert lay.order.tolist() == [0, 1, 2]
+    assert lay.open_edges.tolist() == [0, 0, 0]
+    vols = core.part_volumes(lay, v)
+    whole = core.part_volumes(core.part_layout(polys, {"all": np.arange(len(v))}, "all"), v)[0]
+    assert np.isclose(vols.sum(), whole)
+    # a polygonal tube: volume ~ area of the 24-gon times length, minus the cone-like caps
+    assert np.all(vols > 0)
+    for p in range(3):
+        sv, st = core.closed_surface(lay, v, p)
+        und = np.sort(np.concatenate([st[:, [0, 1]], st[:, [1, 2]], st[:, [2, 0]]]), axis=1)
+        _, cnt = np.unique(und, axis=0, return_counts=True)
+        assert np.all(cnt == 2)  # every edge in exactly two triangles
+    J = core.joints(lay, v)
+    assert np.allclose(J[1, 1:], 0, atol=1e-12)
+    # the seam between p0 and p1 lies between their rings
+    assert 0.26 < J[1, 0] < 0.32
+
+
+def test_part_volumes_of_a_cut_box_add_up_to_one():
+    # a 2x1x1 box made of two unit cubes split per vertex; exact volume 2
+    xs = [0, 1, 2]
+    v = np.array([[x, y, z] for z in (0, 1) for y in (0, 1) for x in xs], dtype=float)
+    idx = {tuple(p): i for i, p in enumerate(v.astype(int).tolist())}
+    q = lambda *c: [idx[t] for t in c]
+    polys = [q((0, 0, 0), (0, 1, 0), (1, 1, 0), (1, 0, 0)), q((1, 0, 0), (1, 1, 0), (2, 1, 0), (2, 0, 0)),
+             q((0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)), q((1, 0, 1), (2, 0, 1), (2, 1, 1), (1, 1, 1)),
+             q((0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1)), q((1, 0, 0), (2, 0, 0), (2, 0, 1), (1, 0, 1)),
+             q((0, 1, 0), (0, 1, 1), (1, 1, 1), (1, 1, 0)), q((1, 1, 0), (1, 1, 1), (2, 1, 1), (2, 1, 0)),
+             q((0, 0, 0), (0, 0, 1), (0, 1, 1), (0, 1, 0)), q((2, 0, 0), (2, 1, 0), (2, 1, 1), (2, 0, 1))]
+    left = np.flatnonzero(v[:, 0] < 0.5)
+    right = np.flatnonzero(v[:, 0] >= 0.5)
+    lay = core.part_layout(polys, {"a": left, "b": right}, "a")
+    vols = core.part_volumes(lay, v)
+    assert np.isclose(vols.sum(), 2.0)
+    # the side quads of the first cube have two corners in each part: the tie goes to "a",
+    # so "a" is exactly the first cube, closed by the seam square at x = 1
+    assert np.allclose(vols, [1.0, 1.0])
+    assert lay.open_edges.tolist() == [0, 0]
+
+
+def test_inside_mask_matches_an_analytic_box():
+    v, polys = _box()
+    tris = core.triangulate(polys)
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.5, 1.5, size=(4000, 3))
+    inside = core.inside_mask(pts, v, tris)
+    truth = np.all((pts > 0) & (pts < 1), axis=1)
+    assert np.array_equal(inside, truth)
+    # points on a grid aligned with the box's edges and diagonals (grazing rays)
+    g = np.array([[x, y, z] for x in (0.25, 0.5, 0.75) for y in (0.5, 1.5) for z in (0.5, -0.5)])
+    assert np.array_equal(core.inside_mask(g, v, tris), np.all((g > 0) & (g < 1), axis=1))
+
+
+def test_inside_mask_on_a_tube_part():
+    v, polys, pts = tube.tube([0.3, 0.3], radius=0.05, ring_vertices=32, rings_per_part=8)
+    lay = core.part_layout(polys, pts, "p0")
+    sv, st = core.closed_surface(lay, v, "p1")
+    q = np.array([[0.45, 0.0, 0.0], [0.45, 0.03, 0.03], [0.45, 0.05, 0.05], [0.1, 0, 0], [0.59, 0, 0.0]])
+    assert core.inside_mask(q, sv, st).tolist() == [True, True, False, False, True]
