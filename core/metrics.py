@@ -1,0 +1,368 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Quality metrics for a retargeted mesh (the benchmark and the report box).
+
+Inputs are (n, 3) float arrays in metres, Z up, one shared topology; parts are
+a mapping part name -> vertex indices. Outputs are in millimetres (distances),
+percent (shares, volume errors) or mm per frame (sequences).
+
+Definitions (kept in line with ``shared/notes/peers-and-metrics.md``):
+
+- PVE: mean per-vertex distance to the ground truth after removing the mean
+  translation of each mesh.
+- Penetration: share of vertices inside another part's closed surface (each
+  part closed over its seams by fans to the seam centroids), and the largest
+  depth: distance from a penetrating vertex to that closed surface. Parts that
+  share a seam (parent and child in the part tree) always overlap a little
+  around their joint after skinning, so between them a vertex counts only
+  *away from the joint*: farther from the joint (the centroid of their seam)
+  than ``JOINT_RADIUS_FACTOR`` times the seam's radius (the largest distance
+  of a seam vertex from the joint), measured on the evaluated mesh. A vertex
+  inside several parts counts once, with its largest depth. Separately, the
+  largest depth below the ground plane.
+- Contacts: share of the given contact vertex pairs (i, j) whose distance in
+  the result is within the threshold (kept), and the minimum gap (distance)
+  of the pairs, overall and per group.
+- Volume error: per part, signed volume of the closed part vs the target's
+  rest, in percent of the target's.
+- Shape error: mean distance between the local-frame Laplacian offsets of the
+  result and of the target's rest (the shape representation of the paper).
+- Foot skating: mean horizontal motion per frame of vertices that are within
+  ``GROUND_CONTACT_HEIGHT`` of the ground in two consecutive frames.
+- Jitter: mean norm of the second difference of vertex positions over time.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .errors import TransferError
+
+MM = 1000.0
+# Adjacent parts are judged only farther than this many seam radii from their
+# joint (skinning collapses the armpit by 1-2.5 cm, about 0.5 seam radii).
+JOINT_RADIUS_FACTOR = 1.5
+# A vertex this close to the ground (metres) is in ground contact.
+GROUND_CONTACT_HEIGHT = 0.005
+# Default contact threshold as a fraction of the target's height.
+DEFAULT_THRESHOLD_FRACTION = 0.01
+
+
+class MetricError(TransferError):
+    """Inputs a metric cannot be computed on (shapes or indices wrong)."""
+
+
+def _points(name: str, a, n: int | None = None) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise MetricError(f"{name} must be an (n, 3) array, got shape {a.shape}")
+    if n is not None and len(a) != n:
+        raise MetricError(f"{name} has {len(a)} vertices, expected {n}")
+    return a
+
+
+def _frames(name: str, a) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise MetricError(f"{name} must be an (f, n, 3) array, got shape {a.shape}")
+    return a
+
+
+def pve(result: np.ndarray, ground_truth: np.ndarray) -> float:
+    """Mean per-vertex error vs the ground truth, mm, after removing each mean translation."""
+    result = _points("result", result)
+    ground_truth = _points("ground truth", ground_truth, len(result))
+    d = (result - result.mean(axis=0)) - (ground_truth - ground_truth.mean(axis=0))
+    return float(np.linalg.norm(d, axis=1).mean() * MM)
+
+
+def ground_depth(vertices: np.ndarray, ground: float = 0.0) -> float:
+    """Largest depth of any vertex below the ground plane z = ``ground``, mm (0 if none)."""
+    vertices = _points("vertices", vertices)
+    return float(max(0.0, ground - float(vertices[:, 2].min())) * MM)
+
+
+def contact_distances(vertices: np.ndarray, pairs) -> np.ndarray:
+    """Distances (metres) between the vertices of each (i, j) pair."""
+    vertices = _points("vertices", vertices)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    if len(pairs) and (pairs.min() < 0 or pairs.max() >= len(vertices)):
+        raise MetricError(
+            f"contact pairs index vertices {pairs.min()}..{pairs.max()}, "
+            f"but the mesh has {len(vertices)} vertices")
+    return np.linalg.norm(vertices[pairs[:, 0]] - vertices[pairs[:, 1]], axis=1)
+
+
+def contacts(vertices: np.ndarray, pairs, threshold: float, groups=None) -> dict:
+    """Contact preservation for vertex pairs expected to touch.
+
+    ``pairs``: (k, 2) vertex indices; ``threshold``: metres (a pair is kept if
+    its distance is <= threshold); ``groups``: optional (k,) labels (e.g. one
+    per contact group) for a per-group minimum gap.
+
+    Returns ``kept_percent`` (None without pairs), ``min_gap_mm`` (smallest
+    pair distance), ``worst_group_gap_mm`` (the largest of the per-group
+    minimum gaps: the contact that is farthest from touching), ``pairs``.
+    """
+    d = contact_distances(vertices, pairs)
+    out = {"pairs": int(len(d)), "kept_percent": None, "min_gap_mm": None,
+           "worst_group_gap_mm": None}
+    if not len(d):
+        return out
+    out["kept_percent"] = float(np.mean(d <= threshold) * 100.0)
+    out["min_gap_mm"] = float(d.min() * MM)
+    if groups is None:
+        out["worst_group_gap_mm"] = out["min_gap_mm"]
+    else:
+        groups = np.asarray(groups)
+        if groups.shape != (len(d),):
+            raise MetricError(f"{len(groups)} group labels for {len(d)} contact pairs")
+        out["worst_group_gap_mm"] = float(max(d[groups == g].min() for g in np.unique(groups)) * MM)
+    return out
+
+
+def jitter(frames: np.ndarray) -> float:
+    """Mean norm of the second time difference of vertex positions, mm/frame² (0 for < 3 frames)."""
+    frames = _frames("frames", frames)
+    if len(frames) < 3:
+        return 0.0
+    acc = frames[2:] - 2.0 * frames[1:-1] + frames[:-2]
+    return float(np.linalg.norm(acc, axis=2).mean() * MM)
+
+
+def foot_skating(frames: np.ndarray, ground: float = 0.0,
+                 contact_height: float = GROUND_CONTACT_HEIGHT) -> float | None:
+    """Horizontal speed of ground-contact vertices while in contact, mm/frame.
+
+    A vertex is in contact at a frame when its height above ``ground`` is at
+    most ``contact_height`` (metres); for each pair of consecutive frames in
+    which it is in contact at both, its XY displacement counts. Returns the
+    mean over those (vertex, frame pair) samples, or None if there are none.
+    """
+    frames = _frames("frames", frames)
+    if len(frames) < 2:
+        return None
+    touching = frames[:, :, 2] - ground <= contact_height
+    both = touching[1:] & touching[:-1]
+    if not both.any():
+        return None
+    step = np.linalg.norm(frames[1:, :, :2] - frames[:-1, :, :2], axis=2)
+    return float(step[both].mean() * MM)
+
+
+# --- Metrics that need the part structure -----------------------------------------------
+
+def _seam_joints(layout, vertices: np.ndarray) -> dict:
+    """For each pair of parts sharing a seam: (joint (3,), seam radius) in metres.
+
+    The joint is the centroid of the seam loops between the two parts (for a
+    parent and child this is the child's joint); the radius is the largest
+    distance of a seam vertex from it.
+    """
+    out = {}
+    for a in range(layout.n_parts):
+        for b in range(a + 1, layout.n_parts):
+            if not layout.adjacent[a, b]:
+                continue
+            sel = [layout.loops[k] for k in range(len(layout.loops))
+                   if {int(layout.loop_part[k]), int(layout.loop_neighbor[k])} == {a, b}]
+            if not sel:
+                continue
+            idx = np.unique(np.concatenate(sel))
+            joint = vertices[idx].mean(axis=0)
+            radius = float(np.linalg.norm(vertices[idx] - joint, axis=1).max())
+            out[(a, b)] = out[(b, a)] = (joint, radius)
+    return out
+
+
+def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
+                joint_radius_factor: float = JOINT_RADIUS_FACTOR) -> dict:
+    """Vertices inside another part's closed surface (see the module docstring).
+
+    ``layout``: ``core.parts.PartLayout``; ``vertices`` (n, 3) metres.
+    Returns ``percent`` (of all n vertices), ``count``, ``max_depth_mm``
+    (largest distance of a penetrating vertex to the surface it is inside),
+    ``ground_depth_mm``, and ``by_pair``: {"inner>outer": vertex count}.
+    """
+    from .inside import build_tree, inside_mask_tree
+    from .parts import closed_surface
+
+    vertices = _points("vertices", vertices, layout.n_vertices)
+    label = layout.label
+    seams = _seam_joints(layout, vertices)
+    depth = np.zeros(len(vertices))
+    hit = np.zeros(len(vertices), dtype=bool)
+    by_pair: dict = {}
+    for p in range(layout.n_parts):
+        sv, st = closed_surface(layout, vertices, p)
+        lo, hi = sv.min(axis=0), sv.max(axis=0)
+        cand = np.flatnonzero(np.all((vertices >= lo) & (vertices <= hi), axis=1) & (label != p))
+        if not cand.size:
+            continue
+        tree = build_tree(sv, st)
+        cand = cand[inside_mask_tree(tree, vertices[cand], float(np.linalg.norm(hi - lo)))]
+        # Seam neighbours overlap around their joint after skinning: judge them
+        # only away from it.
+        keep = np.ones(len(cand), dtype=bool)
+        for q in np.unique(label[cand]):
+            if (p, int(q)) in seams:
+                joint, radius = seams[(p, int(q))]
+                sel = label[cand] == q
+                near = np.linalg.norm(vertices[cand] - joint, axis=1) <= joint_radius_factor * radius
+                keep &= ~(sel & near)
+        cand = cand[keep]
+        if not cand.size:
+            continue
+        d = np.array([tree.find_nearest(vertices[i].tolist())[3] for i in cand], dtype=np.float64)
+        depth[cand] = np.maximum(depth[cand], d)
+        hit[cand] = True
+        for q, c in zip(*np.unique(label[cand], return_counts=True)):
+            by_pair[f"{layout.names[q]}>{layout.names[p]}"] = int(c)
+    return {
+        "percent": float(hit.mean() * 100.0),
+        "count": int(hit.sum()),
+        "max_depth_mm": float(depth.max() * MM) if hit.any() else 0.0,
+        "ground_depth_mm": ground_depth(vertices, ground),
+        "by_pair": dict(sorted(by_pair.items(), key=lambda kv: -kv[1])),
+    }
+
+
+def volume_error(layout, vertices: np.ndarray, target_rest: np.ndarray,
+                 target_volumes: np.ndarray | None = None) -> dict:
+    """Per-part volume error vs the target's rest, percent of the target's volume.
+
+    Returns ``per_part`` {name: signed %}, ``max_abs_percent``, ``mean_abs_percent``,
+    ``worst_part``.
+    """
+    from .volume import part_volumes
+
+    vertices = _points("vertices", vertices, layout.n_vertices)
+    if target_volumes is None:
+        target_volumes = part_volumes(layout, _points("target rest", target_rest, layout.n_vertices))
+    err = (part_volumes(layout, vertices) - target_volumes) / np.abs(target_volumes) * 100.0
+    worst = int(np.argmax(np.abs(err)))
+    return {
+        "per_part": {layout.names[q]: float(err[q]) for q in range(layout.n_parts)},
+        "max_abs_percent": float(np.abs(err).max()),
+        "mean_abs_percent": float(np.abs(err).mean()),
+        "worst_part": layout.names[worst],
+    }
+
+
+class ShapeReference:
+    """Local-frame Laplacian offsets of a reference shape (the target's rest).
+
+    Offsets are the uniform Laplacian L v expressed in each vertex's local frame
+    (normal, fixed neighbour projected on the tangent plane, their cross
+    product; ``core.mesh.local_frames``), so they do not change under a rigid
+    motion of the surface around the vertex.
+    """
+
+    def __init__(self, reference: np.ndarray, polygons):
+        from .mesh import frame_anchors, triangulate, uniform_laplacian
+
+        reference = _points("reference", reference)
+        n = len(reference)
+        self.triangles = triangulate(polygons)
+        self.laplacian = uniform_laplacian(n, polygons)
+        self.anchors = frame_anchors(n, polygons)
+        self.offsets = self.local_offsets(reference)
+
+    def local_offsets(self, vertices: np.ndarray) -> np.ndarray:
+        """(n, 3) Laplacian offsets of ``vertices`` in their local frames, metres."""
+        from .mesh import local_frames
+
+        frames = local_frames(vertices, self.triangles, self.anchors)
+        return np.einsum("nij,nj->ni", frames, self.laplacian @ vertices)
+
+    def error(self, vertices: np.ndarray) -> float:
+        """Mean norm of the difference of local offsets vs the reference, mm."""
+        vertices = _points("vertices", vertices, len(self.offsets))
+        return float(np.linalg.norm(self.local_offsets(vertices) - self.offsets, axis=1).mean() * MM)
+
+
+def shape_error(vertices: np.ndarray, target_rest: np.ndarray, polygons) -> float:
+    """Mean difference of local-frame Laplacian offsets vs the target's rest, mm."""
+    return ShapeReference(target_rest, polygons).error(vertices)
+
+
+class Evaluator:
+    """All metrics of results on one target, with the target-only work done once.
+
+    ``target_rest`` (n, 3) metres; ``polygons``, ``parts`` (name -> vertex
+    indices), ``root``: the shared topology; ``ground``: ground height, metres.
+    """
+
+    def __init__(self, target_rest, polygons, parts: Mapping[str, Sequence[int]], root: str,
+                 ground: float = 0.0, layout=None):
+        from .parts import part_layout
+        from .volume import part_volumes
+
+        self.target_rest = _points("target rest", target_rest)
+        self.layout = layout if layout is not None else part_layout(polygons, parts, root)
+        if self.layout.n_vertices != len(self.target_rest):
+            raise MetricError(f"target rest has {len(self.target_rest)} vertices, "
+                              f"the topology {self.layout.n_vertices}")
+        self.ground = float(ground)
+        self.target_volumes = part_volumes(self.layout, self.target_rest)
+        self.shape = ShapeReference(self.target_rest, polygons)
+        self.height = float(np.ptp(self.target_rest[:, 2]))
+
+    def __call__(self, result_vertices, ground_truth=None, contact_pairs=None,
+                 threshold: float | None = None, contact_groups=None) -> dict:
+        """Metrics of one result (n, 3); see ``evaluate`` for the keys."""
+        v = _points("result", result_vertices, len(self.target_rest))
+        if threshold is None:
+            threshold = DEFAULT_THRESHOLD_FRACTION * self.height
+        pen = penetration(self.layout, v, ground=self.ground)
+        vol = volume_error(self.layout, v, self.target_rest, self.target_volumes)
+        out = {
+            "pve_mm": pve(v, ground_truth) if ground_truth is not None else None,
+            "penetration_percent": pen["percent"],
+            "penetration_count": pen["count"],
+            "max_depth_mm": pen["max_depth_mm"],
+            "ground_depth_mm": pen["ground_depth_mm"],
+            "penetration_by_pair": pen["by_pair"],
+            "volume_error_max_percent": vol["max_abs_percent"],
+            "volume_error_mean_percent": vol["mean_abs_percent"],
+            "volume_worst_part": vol["worst_part"],
+            "volume_error_per_part": vol["per_part"],
+            "shape_error_mm": self.shape.error(v),
+            "contact_threshold_mm": float(threshold * MM),
+        }
+        c = contacts(v, np.zeros((0, 2), dtype=np.int64) if contact_pairs is None else contact_pairs,
+                     threshold, contact_groups)
+        out.update({"contact_pairs": c["pairs"], "contacts_kept_percent": c["kept_percent"],
+                    "contact_min_gap_mm": c["min_gap_mm"],
+                    "contact_worst_group_gap_mm": c["worst_group_gap_mm"]})
+        return out
+
+
+def evaluate(result_vertices, target_rest, polygons, parts, root, ground_truth=None,
+             contact_pairs=None, threshold: float | None = None, ground: float = 0.0,
+             contact_groups=None) -> dict:
+    """One summary dict of every metric for a result on the target (benchmark, report box).
+
+    ``result_vertices``, ``target_rest``, ``ground_truth``: (n, 3) metres;
+    ``contact_pairs``: (k, 2) vertex pairs expected to touch; ``threshold``:
+    contact threshold in metres (default ``DEFAULT_THRESHOLD_FRACTION`` of the
+    target's height); ``ground``: ground height, metres.
+
+    Keys: ``pve_mm`` (None without ground truth), ``penetration_percent``,
+    ``penetration_count``, ``max_depth_mm``, ``ground_depth_mm``,
+    ``penetration_by_pair``, ``volume_error_max_percent``,
+    ``volume_error_mean_percent``, ``volume_worst_part``,
+    ``volume_error_per_part``, ``shape_error_mm``, ``contact_threshold_mm``,
+    ``contact_pairs``, ``contacts_kept_percent`` (None without pairs),
+    ``contact_min_gap_mm``, ``contact_worst_group_gap_mm``.
+    """
+    return Evaluator(target_rest, polygons, parts, root, ground)(
+        result_vertices, ground_truth, contact_pairs, threshold, contact_groups)
+
+
+def sequence_metrics(frames: np.ndarray, ground: float = 0.0) -> dict:
+    """``foot_skating_mm_per_frame`` (None without ground contact) and ``jitter_mm_per_frame2``."""
+    return {"foot_skating_mm_per_frame": foot_skating(frames, ground),
+            "jitter_mm_per_frame2": jitter(frames)}
