@@ -44,6 +44,7 @@ class PartLayout:
     the (k,) vertex cycle. fan: (f, 3) int, rows (b, a, loop) for each seam
     half-edge a -> b; the closing triangle is (b, a, centroid of loop).
     centroid_matrix: (l, n) sparse; rows average each loop's vertices.
+    caps: (c, 4) int, rows (a, b, c, part): closing triangles between seam junctions.
     joint_matrix: (p, n) sparse; rows give each part's joint (centroid of the seam
     with its parent; the root: centroid of its own vertices).
     adjacent: (p, p) bool, parts sharing a seam. subtree: (p, p) bool,
@@ -72,6 +73,7 @@ class PartLayout:
     subtree: np.ndarray
     open_edges: np.ndarray
     n_vertices: int
+    caps: np.ndarray = None
     extra: dict = field(default_factory=dict)
 
     @property
@@ -152,8 +154,10 @@ def _seam_loops(tris, tri_part, n, n_parts):
     open_edges = np.bincount(he_part[~good], minlength=n_parts)
     nb = np.where(good, he_part[np.maximum(twin_idx, 0)], -1)
     seam = good & (nb != he_part)
+    seam_count = np.zeros((n_parts, n_parts))
+    np.add.at(seam_count, (he_part[seam], nb[seam]), 1.0)
 
-    loops, loop_part, loop_nb, fan = [], [], [], []
+    loops, loop_part, loop_nb, fan, caps = [], [], [], [], []
     for p in range(n_parts):
         sel = np.flatnonzero(seam & (he_part == p))
         if sel.size == 0:
@@ -165,6 +169,7 @@ def _seam_loops(tris, tri_part, n, n_parts):
         while remaining:
             start = next(v for v, lst in out.items() if lst)
             cycle, nbs = [start], []
+            fan_start = len(fan)
             cur, cur_nb = start, None
             while True:
                 lst = out[cur]
@@ -179,7 +184,6 @@ def _seam_loops(tris, tri_part, n, n_parts):
                 b, q = lst.pop(pick)
                 remaining -= 1
                 nbs.append(q)
-                fan.append((b, cur, len(loops)))
                 cur, cur_nb = b, q
                 if cur == start:
                     break
@@ -188,14 +192,60 @@ def _seam_loops(tris, tri_part, n, n_parts):
                 # the chain did not close (non-manifold or inconsistently oriented):
                 # its edges stay open
                 open_edges[p] += len(nbs)
-                del fan[len(fan) - len(nbs):]
                 continue
-            vals, cnt = np.unique(nbs, return_counts=True)
-            loops.append(np.asarray(cycle, dtype=np.int64))
-            loop_part.append(p)
-            loop_nb.append(int(vals[np.argmax(cnt)]))
+            _close_cycle(p, cycle + [start], nbs, loops, loop_part, loop_nb, fan, fan_start, caps)
     return (tuple(loops), np.asarray(loop_part, dtype=np.int64), np.asarray(loop_nb, dtype=np.int64),
-            np.asarray(fan, dtype=np.int64).reshape(-1, 3), open_edges)
+            np.asarray(fan, dtype=np.int64).reshape(-1, 3), np.asarray(caps, dtype=np.int64).reshape(-1, 4),
+            open_edges, seam_count)
+
+
+def _close_cycle(p, verts, nbs, loops, loop_part, loop_nb, fan, fan_start, caps):
+    """Close one boundary cycle of part p (verts[k] -> verts[k + 1] borders part nbs[k]).
+
+    A cycle along one neighbour gets one fan to its centroid. A cycle that runs
+    along several neighbours (e.g. the chest around neck and both shoulders,
+    which touch each other) is split into runs, one per neighbour stretch: each
+    run of two or more edges is closed by a fan to its own centroid plus a chord
+    triangle back to its start, and the run ends (junctions) are closed by one
+    polygon (reverse order), whose edges pair with the chords and with the
+    one-edge runs. So each opening gets its own, nearly planar cap.
+    """
+    del fan_start
+    m = len(nbs)
+    if len(set(nbs)) == 1:
+        li = len(loops)
+        loops.append(np.asarray(verts[:-1], dtype=np.int64))
+        loop_part.append(p)
+        loop_nb.append(nbs[0])
+        for k in range(m):
+            fan.append((verts[k + 1], verts[k], li))
+        return
+    # rotate so that edge 0 starts a run
+    s0 = next(k for k in range(m) if nbs[k] != nbs[k - 1])
+    edges = [(verts[(s0 + k) % m], verts[(s0 + k) % m + 1], nbs[(s0 + k) % m]) for k in range(m)]
+    runs, cur = [], [edges[0]]
+    for e in edges[1:]:
+        if e[2] == cur[-1][2]:
+            cur.append(e)
+        else:
+            runs.append(cur)
+            cur = [e]
+    runs.append(cur)
+    junctions = [r[0][0] for r in runs]
+    for r in runs:
+        if len(r) < 2:
+            continue  # the edge itself is closed by the junction polygon
+        li = len(loops)
+        loops.append(np.asarray([e[0] for e in r] + [r[-1][1]], dtype=np.int64))
+        loop_part.append(p)
+        loop_nb.append(r[0][2])
+        for a, b, _ in r:
+            fan.append((b, a, li))
+        fan.append((r[0][0], r[-1][1], li))  # chord: the virtual edge end -> start
+    if len(runs) >= 3:
+        poly = junctions[::-1]
+        for k in range(1, len(poly) - 1):
+            caps.append((poly[0], poly[k], poly[k + 1], p))
 
 
 def _average_matrix(groups, n):
@@ -233,18 +283,11 @@ def part_layout(polygons, parts, root):
     p = len(names)
     r = names.index(root)
     tris, tri_part = _assign_faces(polygons, label, p)
-    loops, loop_part, loop_nb, fan, open_edges = _seam_loops(tris, tri_part, n, p)
+    loops, loop_part, loop_nb, fan, caps, open_edges, seam_len = _seam_loops(tris, tri_part, n, p)
 
-    # seam length (edge count) between parts
-    seam_len = np.zeros((p, p))
-    fan_part = loop_part[fan[:, 2]] if len(fan) else np.zeros(0, dtype=np.int64)
-    # the neighbour of each fan edge is recomputed from the loop majority (good enough for weights)
-    np.add.at(seam_len, (fan_part, loop_nb[fan[:, 2]] if len(fan) else fan_part), 1.0)
-    valid = loop_nb >= 0
-    adjacent = np.zeros((p, p), dtype=bool)
-    adjacent[loop_part[valid], loop_nb[valid]] = True
-    adjacent |= adjacent.T
+    # seam length (edge count) between parts; adjacent = sharing at least one seam edge
     seam_len = seam_len + seam_len.T
+    adjacent = seam_len > 0
 
     parent = np.full(p, -2, dtype=np.int64)
     depth = np.zeros(p, dtype=np.int64)
@@ -290,7 +333,7 @@ def part_layout(polygons, parts, root):
                       depth=depth, children=children, members=members, triangles=tris, tri_part=tri_part,
                       loop_part=loop_part, loop_neighbor=loop_nb, loops=loops, fan=fan,
                       centroid_matrix=centroid_matrix, joint_matrix=joint_matrix, adjacent=adjacent,
-                      subtree=subtree, open_edges=open_edges, n_vertices=n)
+                      subtree=subtree, open_edges=open_edges, n_vertices=n, caps=caps)
 
 
 def closing_triangles(layout, vertices):
@@ -305,8 +348,8 @@ def closing_triangles(layout, vertices):
     aug = np.vstack([v, cent]) if len(cent) else v
     fan = layout.fan
     fan_tris = np.stack([fan[:, 0], fan[:, 1], n + fan[:, 2]], axis=1)
-    tris = np.vstack([layout.triangles, fan_tris])
-    part = np.concatenate([layout.tri_part, layout.loop_part[fan[:, 2]]])
+    tris = np.vstack([layout.triangles, fan_tris, layout.caps[:, :3]])
+    part = np.concatenate([layout.tri_part, layout.loop_part[fan[:, 2]], layout.caps[:, 3]])
     return aug, tris, part
 
 
@@ -325,12 +368,14 @@ def closed_surface(layout, vertices, part):
     fsel = np.isin(layout.fan[:, 2], lsel)
     fan = layout.fan[fsel]
     cent = layout.centroid_matrix[lsel] @ v if lsel.size else np.zeros((0, 3))
-    used = np.unique(np.concatenate([own.reshape(-1), fan[:, :2].reshape(-1)]))
+    cap = layout.caps[layout.caps[:, 3] == part, :3]
+    used = np.unique(np.concatenate([own.reshape(-1), fan[:, :2].reshape(-1), cap.reshape(-1)]))
     remap = np.full(n, -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     lremap = np.full(len(layout.loops), -1, dtype=np.int64)
     lremap[lsel] = len(used) + np.arange(len(lsel))
-    tris = np.vstack([remap[own], np.stack([remap[fan[:, 0]], remap[fan[:, 1]], lremap[fan[:, 2]]], axis=1)])
+    tris = np.vstack([remap[own], np.stack([remap[fan[:, 0]], remap[fan[:, 1]], lremap[fan[:, 2]]], axis=1),
+                      remap[cap]])
     verts = np.vstack([v[used], cent])
     return verts, tris.astype(np.int64)
 

@@ -116,3 +116,27 @@ def test_inside_mask_on_a_tube_part():
     sv, st = core.closed_surface(lay, v, "p1")
     q = np.array([[0.45, 0.0, 0.0], [0.45, 0.03, 0.03], [0.45, 0.05, 0.05], [0.1, 0, 0], [0.59, 0, 0.0]])
     assert core.inside_mask(q, sv, st).tolist() == [True, True, False, False, True]
+
+
+def test_real_body_parts_close_watertight_and_volumes_add_up():
+    from bl_ext.user_default.contact_shape_transfer.core import body_data as bd
+    topo = bd.load_topology()
+    rest = bd.load_body("average_male").rest
+    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
+    assert lay.names[lay.root] == "hips"
+    assert lay.names[lay.parent[lay.index("hand.L")]] == "forearm.L"
+    assert lay.names[lay.parent[lay.index("upperarm.R")]] == "chest"
+    assert lay.open_edges.sum() == 0
+    for p in range(lay.n_parts):
+        sv, st = core.closed_surface(lay, rest, p)
+        directed = np.concatenate([st[:, [0, 1]], st[:, [1, 2]], st[:, [2, 0]]])
+        _, cnt = np.unique(directed, axis=0, return_counts=True)
+        assert np.all(cnt == 1), lay.names[p]  # no directed edge twice: consistently oriented
+        und = np.sort(directed, axis=1)
+        _, cnt = np.unique(und, axis=0, return_counts=True)
+        assert np.all(cnt == 2), lay.names[p]  # every edge in two triangles: watertight
+    vols = core.part_volumes(lay, rest)
+    whole = core.part_volumes(core.part_layout(topo.polygons, {"all": np.arange(len(rest))}, "all"), rest)[0]
+    assert np.all(vols > 0)
+    assert np.isclose(vols.sum(), whole, rtol=1e-9)
+    assert 0.055 < whole < 0.07  # the average male is about 63 L
