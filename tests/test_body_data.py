@@ -1,0 +1,155 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The generated body/pose fixtures and their loader (core/body_data.py)."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from bl_ext.user_default.contact_shape_transfer.core import body_data as bd
+
+# heights (m) measured from the MakeHuman macro factors (shared notes on the data)
+NOTE_HEIGHTS = {"thin_tall_male": 1.947, "average_male": 1.730, "average_female": 1.590,
+                "fat_male": 1.730, "fat_female": 1.440, "child": 1.309, "muscular_male": 1.730}
+STATIC = ("a_pose", "arms_down", "walk", "run")
+
+
+@pytest.fixture(scope="module")
+def topo():
+    return bd.load_topology()
+
+
+@pytest.fixture(scope="module")
+def bodies():
+    return {n: bd.load_body(n) for n in bd.list_bodies()}
+
+
+def test_topology_shapes(topo):
+    n = topo.vertex_count
+    assert n == 13380
+    assert topo.polygons.shape == (13378, 4) and topo.polygons.dtype == np.int32
+    assert topo.polygons.min() == 0 and topo.polygons.max() == n - 1
+    assert topo.part_names == bd.PART_NAMES and topo.root == "hips"
+    assert len(topo.bone_parents) == len(topo.bone_names) == topo.weights.shape[1]
+    # parents precede children (skinning relies on it); exactly one root bone
+    assert all(p < j for j, p in enumerate(topo.bone_parents))
+    assert (topo.bone_parents < 0).sum() == 1
+
+
+def test_weights_top8_normalised(topo):
+    W = topo.weights
+    assert np.allclose(np.asarray(W.sum(axis=1)).ravel(), 1.0, atol=1e-9)
+    assert np.diff(W.indptr).max() <= 8 and W.data.min() > 0
+
+
+def test_parts_partition_connected_symmetric(topo):
+    n = topo.vertex_count
+    counts = np.zeros(n, dtype=int)
+    for idx in topo.parts.values():
+        counts[idx] += 1
+    assert (counts == 1).all(), "every vertex in exactly one part"
+    q = topo.polygons
+    e = np.concatenate([q[:, [0, 1]], q[:, [1, 2]], q[:, [2, 3]], q[:, [3, 0]]])
+    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    for name, idx in topo.parts.items():
+        ncomp, _ = connected_components(A[idx][:, idx], directed=False)
+        assert ncomp == 1, f"{name} has {ncomp} components"
+        if name.endswith(".L"):
+            assert len(idx) == len(topo.parts[name[:-2] + ".R"])
+
+
+def test_left_is_plus_x(topo, bodies):
+    rest = bodies["average_male"].rest
+    assert rest[topo.parts["hand.L"], 0].mean() > 0.3
+    assert rest[topo.parts["hand.R"], 0].mean() < -0.3
+    # faces -Y: the toes are in front of the heels
+    foot = rest[topo.parts["foot.L"]]
+    assert foot[foot[:, 2] < 0.02, 1].min() < rest[topo.parts["shin.L"], 1].min() - 0.05
+
+
+def test_bodies_rest_on_ground_and_heights(bodies):
+    assert set(bodies) == set(NOTE_HEIGHTS)
+    for name, b in bodies.items():
+        assert b.rest.shape == (13380, 3)
+        assert abs(b.rest[:, 2].min()) < 1e-6, name
+        h = b.rest[:, 2].max() - b.rest[:, 2].min()
+        assert abs(h - b.height) < 1e-6
+        assert abs(h - NOTE_HEIGHTS[name]) < 0.02, (name, h)
+
+
+def test_a_pose_is_rest(topo, bodies):
+    for name, b in bodies.items():
+        V = bd.skin(topo, b, bd.load_pose(name, "a_pose"))
+        assert V.shape == (13380, 3)
+        assert np.abs(V - b.rest).max() < 1e-6
+
+
+def test_every_body_has_every_static_pose(bodies):
+    for name in bodies:
+        poses = bd.list_poses(name)
+        for p in STATIC:
+            assert p in poses, (name, p)
+            assert not bd.load_pose(name, p).contact
+
+
+def test_arms_down_close_but_clear(topo, bodies):
+    arm = np.concatenate([topo.parts[f"{p}.{s}"] for s in "LR" for p in ("forearm", "hand")])
+    trunk = np.concatenate([topo.parts[p] for p in ("hips", "belly", "chest", "thigh.L", "thigh.R")])
+    gaps = {}
+    for name, b in bodies.items():
+        V = bd.skin(topo, b, bd.load_pose(name, "arms_down"))
+        d, _ = cKDTree(V[trunk]).query(V[arm])
+        gaps[name] = d.min()
+        up = V[topo.parts["hand.L"], 2].mean()
+        assert up < b.rest[topo.parts["hand.L"], 2].mean(), "hands lower than in the A-pose"
+    # the fattest body sets the shared angle: close (a few cm at most) but not touching
+    assert 0.004 < min(gaps.values()) < 0.04, gaps
+
+
+@pytest.mark.parametrize("cycle", ["walk", "run"])
+def test_cycles_planted_on_ground(topo, bodies, cycle):
+    for name in ("average_male", "fat_female", "child"):
+        b = bodies[name]
+        pose = bd.load_pose(name, cycle)
+        assert pose.frame_count >= 40
+        V = bd.skin(topo, b, pose)
+        assert V.shape == (pose.frame_count, 13380, 3)
+        assert np.abs(V[:, :, 2].min(axis=1)).max() < 1e-4, "a foot touches z = 0 every frame"
+        skate, handovers = [], 0
+        for i in range(1, len(V)):
+            c = np.flatnonzero((V[i, :, 2] < 0.003) & (V[i - 1, :, 2] < 0.003))
+            if len(c) == 0:   # the stance foot changed between these frames
+                handovers += 1
+                continue
+            skate.append(np.linalg.norm(V[i, c, :2] - V[i - 1, c, :2], axis=1).mean())
+        assert handovers <= 2, (name, cycle, handovers)
+        # measured 0.22-0.51 mm per frame on average; the body travels forward (-Y)
+        assert np.mean(skate) < 1e-3, (name, np.mean(skate))
+        assert pose.root_translation[-1, 1] < -0.8
+
+
+def test_contact_free_ground_truth_and_skeletal_copy(topo, bodies):
+    src = bd.load_pose("average_male", "walk")
+    gt = bd.ground_truth(topo, "average_male", "child", "walk")
+    own = bd.skin(topo, bodies["child"], bd.load_pose("child", "walk"))
+    assert gt.shape == own.shape
+    assert np.abs(gt - own).max() < 1e-3   # same parameters, same root rule
+    sc = bd.skeletal_copy(topo, "average_male", "child", "walk")
+    assert np.abs(sc[:, :, 2].min(axis=1)).max() < 1e-4
+    assert not np.allclose(sc, gt, atol=1e-3)  # its root xy is scaled, not planted
+    frames = bd.skin(topo, bodies["child"], bd.load_pose("child", "walk"), frames=[0, 5])
+    assert frames.shape == (2, 13380, 3) and np.allclose(frames[1], own[5])
+    assert src.rotations.shape[1] == len(topo.bone_names)
+
+
+def test_no_file_in_both_folders_and_compact():
+    names = [p.name for d in bd.DATA_DIRS for p in d.glob("*.npz")]
+    assert len(names) == len(set(names))
+    size = sum(p.stat().st_size for d in bd.DATA_DIRS for p in d.iterdir() if p.is_file())
+    assert size < 15e6
+
+
+def test_missing_fixture_is_a_clear_error():
+    with pytest.raises(bd.BodyDataError, match="not found"):
+        bd.load_body("no_such_body")
