@@ -17,8 +17,10 @@ Definitions (kept in line with ``shared/notes/peers-and-metrics.md``):
   *away from the joint*: farther from the joint (the centroid of their seam)
   than ``JOINT_RADIUS_FACTOR`` times the seam's radius (the largest distance
   of a seam vertex from the joint), measured on the evaluated mesh. A vertex
-  inside several parts counts once, with its largest depth. Separately, the
-  largest depth below the ground plane.
+  inside several parts counts once, with its largest depth; depths up to
+  ``MIN_DEPTH`` do not count (a vertex on the surface). The depth and count
+  are also given for non-adjacent parts alone (the solver's hard target).
+  Separately, the largest depth below the ground plane.
 - Contacts: share of the given contact vertex pairs (i, j) whose distance in
   the result is within the threshold (kept), and the minimum gap (distance)
   of the pairs, overall and per group.
@@ -44,6 +46,9 @@ MM = 1000.0
 # Adjacent parts are judged only farther than this many seam radii from their
 # joint (skinning collapses the armpit by 1-2.5 cm, about 0.5 seam radii).
 JOINT_RADIUS_FACTOR = 1.5
+# A vertex counts as inside only deeper than this (metres): vertices where three
+# parts meet lie on a third part's seam fan, where ray parity is ambiguous.
+MIN_DEPTH = 1e-4
 # A vertex this close to the ground (metres) is in ground contact.
 GROUND_CONTACT_HEIGHT = 0.005
 # Default contact threshold as a fraction of the target's height.
@@ -184,7 +189,9 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
     ``layout``: ``core.parts.PartLayout``; ``vertices`` (n, 3) metres.
     Returns ``percent`` (of all n vertices), ``count``, ``max_depth_mm``
     (largest distance of a penetrating vertex to the surface it is inside),
-    ``ground_depth_mm``, and ``by_pair``: {"inner>outer": vertex count}.
+    ``count_nonadjacent`` and ``max_depth_nonadjacent_mm`` (the same for parts
+    that share no seam), ``ground_depth_mm``, and ``by_pair``:
+    {"inner>outer": vertex count}.
     """
     from .inside import build_tree, inside_mask_tree
     from .parts import closed_surface
@@ -193,7 +200,7 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
     label = layout.label
     seams = _seam_joints(layout, vertices)
     depth = np.zeros(len(vertices))
-    hit = np.zeros(len(vertices), dtype=bool)
+    depth_far = np.zeros(len(vertices))  # inside non-adjacent parts only
     by_pair: dict = {}
     for p in range(layout.n_parts):
         sv, st = closed_surface(layout, vertices, p)
@@ -216,14 +223,20 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
         if not cand.size:
             continue
         d = np.array([tree.find_nearest(vertices[i].tolist())[3] for i in cand], dtype=np.float64)
+        deep = d > MIN_DEPTH
+        cand, d = cand[deep], d[deep]
         depth[cand] = np.maximum(depth[cand], d)
-        hit[cand] = True
+        far = ~layout.adjacent[p, label[cand]]
+        depth_far[cand[far]] = np.maximum(depth_far[cand[far]], d[far])
         for q, c in zip(*np.unique(label[cand], return_counts=True)):
             by_pair[f"{layout.names[q]}>{layout.names[p]}"] = int(c)
+    hit = depth > 0
     return {
         "percent": float(hit.mean() * 100.0),
         "count": int(hit.sum()),
-        "max_depth_mm": float(depth.max() * MM) if hit.any() else 0.0,
+        "max_depth_mm": float(depth.max() * MM),
+        "count_nonadjacent": int((depth_far > 0).sum()),
+        "max_depth_nonadjacent_mm": float(depth_far.max() * MM),
         "ground_depth_mm": ground_depth(vertices, ground),
         "by_pair": dict(sorted(by_pair.items(), key=lambda kv: -kv[1])),
     }
@@ -323,6 +336,8 @@ class Evaluator:
             "penetration_percent": pen["percent"],
             "penetration_count": pen["count"],
             "max_depth_mm": pen["max_depth_mm"],
+            "max_depth_nonadjacent_mm": pen["max_depth_nonadjacent_mm"],
+            "penetration_count_nonadjacent": pen["count_nonadjacent"],
             "ground_depth_mm": pen["ground_depth_mm"],
             "penetration_by_pair": pen["by_pair"],
             "volume_error_max_percent": vol["max_abs_percent"],
@@ -351,7 +366,8 @@ def evaluate(result_vertices, target_rest, polygons, parts, root, ground_truth=N
     target's height); ``ground``: ground height, metres.
 
     Keys: ``pve_mm`` (None without ground truth), ``penetration_percent``,
-    ``penetration_count``, ``max_depth_mm``, ``ground_depth_mm``,
+    ``penetration_count``, ``max_depth_mm``, ``max_depth_nonadjacent_mm``,
+    ``penetration_count_nonadjacent``, ``ground_depth_mm``,
     ``penetration_by_pair``, ``volume_error_max_percent``,
     ``volume_error_mean_percent``, ``volume_worst_part``,
     ``volume_error_per_part``, ``shape_error_mm``, ``contact_threshold_mm``,

@@ -159,6 +159,7 @@ def test_penetration_of_a_non_adjacent_part_known_count_and_depth(bar):
     assert p["max_depth_mm"] == pytest.approx(expected * 1000.0, abs=1e-3)
     assert p["max_depth_mm"] == pytest.approx(300.0, abs=1e-3)
     assert p["by_pair"] == {"p3>p0": 9}
+    assert p["count_nonadjacent"] == 9 and p["max_depth_nonadjacent_mm"] == p["max_depth_mm"]
 
 
 def test_penetration_between_adjacent_parts_only_away_from_the_joint(bar):
@@ -169,6 +170,8 @@ def test_penetration_between_adjacent_parts_only_away_from_the_joint(bar):
     # ... 1.2 radii (0.85 m) still exclude the seam ring (on both parts' surfaces) but not the cap
     p = metrics.penetration(layout, moved, joint_radius_factor=1.2)
     assert p["by_pair"] == {"p3>p2": 9}
+    assert p["count"] == 9 and p["count_nonadjacent"] == 0 and p["max_depth_nonadjacent_mm"] == 0.0
+    assert p["max_depth_mm"] > 0.0
     # the same vertices 1.8 m from the joint (in p1, not adjacent to p3) count
     moved, cap = _push_cap(v, parts, 1.2)
     assert metrics.penetration(layout, moved)["count"] == 9
