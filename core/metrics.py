@@ -339,6 +339,7 @@ class Evaluator:
             "max_depth_nonadjacent_mm": pen["max_depth_nonadjacent_mm"],
             "penetration_count_nonadjacent": pen["count_nonadjacent"],
             "ground_depth_mm": pen["ground_depth_mm"],
+            "lowest_point_mm": float((v[:, 2].min() - self.ground) * MM),
             "penetration_by_pair": pen["by_pair"],
             "volume_error_max_percent": vol["max_abs_percent"],
             "volume_error_mean_percent": vol["mean_abs_percent"],
@@ -367,7 +368,8 @@ def evaluate(result_vertices, target_rest, polygons, parts, root, ground_truth=N
 
     Keys: ``pve_mm`` (None without ground truth), ``penetration_percent``,
     ``penetration_count``, ``max_depth_mm``, ``max_depth_nonadjacent_mm``,
-    ``penetration_count_nonadjacent``, ``ground_depth_mm``,
+    ``penetration_count_nonadjacent``, ``ground_depth_mm``, ``lowest_point_mm``
+    (signed height of the lowest vertex above the ground),
     ``penetration_by_pair``, ``volume_error_max_percent``,
     ``volume_error_mean_percent``, ``volume_worst_part``,
     ``volume_error_per_part``, ``shape_error_mm``, ``contact_threshold_mm``,

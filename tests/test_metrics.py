@@ -215,6 +215,7 @@ def test_evaluate_summary(bar):
     assert r["pve_mm"] == pytest.approx(0.0, abs=1e-9)
     assert r["penetration_count"] == 9
     assert r["ground_depth_mm"] == pytest.approx(10.0)
+    assert r["lowest_point_mm"] == pytest.approx(-10.0)
     assert r["contacts_kept_percent"] == pytest.approx(50.0)
     assert r["volume_worst_part"] == "p3" and r["volume_error_per_part"]["p0"] == pytest.approx(0.0)
     assert r["shape_error_mm"] > 0.0

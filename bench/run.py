@@ -1,0 +1,473 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The benchmark: every method on every case, one table, one JSON file.
+
+Run from the Blender-5.0.1 virtual environment (``make bench`` / ``make bench-quick``):
+
+    .venv/blender-5.0.1/bin/python bench/run.py [--quick] [--methods a,b] [--frames N]
+
+Cases: source = average_male and fat_male; each other body as target; every
+stored pose of the source except the rest pose, and the walk/run cycles
+(``--frames`` consecutive frames from frame 0). Methods are measured side by
+side in one process: ``copy``, ``skeletal-copy``, ``deformation-transfer``,
+``surface-deform`` (Blender's modifier through bpy), ``cst-fast`` and
+``cst-paper`` (this project's solver, once ``core.transfer_pose`` exists), plus
+``ground-truth`` as a reference row (its own penetration and contacts).
+
+Seconds: per pose (per frame for cycles), median of repeated runs for methods
+that are cheap; one-off set-up per target (deformation-transfer
+factorization, Surface Deform bind) is reported separately as ``setup_s``.
+Contacts kept: pose-driven contacts detected on the source
+(``core.detect_contacts``), judged with the contact threshold of the target.
+Results go to ``bench/results/<timestamp>.json`` and ``bench/results/latest.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import pathlib
+import platform
+import statistics
+import sys
+import tempfile
+import time
+
+# Blender must not write into the home folder: isolate before bpy is imported.
+_BLENDER_HOME = tempfile.mkdtemp(prefix="cst-bench-blender-")
+os.environ.setdefault("BLENDER_USER_RESOURCES", os.path.join(_BLENDER_HOME, "resources"))
+os.environ.setdefault("XDG_CACHE_HOME", os.path.join(_BLENDER_HOME, "cache"))
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy  # noqa: E402
+
+import contact_shape_transfer.core as core  # noqa: E402
+from contact_shape_transfer.core import body_data, metrics  # noqa: E402
+from contact_shape_transfer.bench import baselines  # noqa: E402
+from contact_shape_transfer.bench.surface_deform import SurfaceDeform, SurfaceDeformRefused  # noqa: E402
+
+RESULTS = pathlib.Path(__file__).resolve().parent / "results"
+SOURCES = ("average_male", "fat_male")
+CYCLES = ("walk", "run")
+QUICK_CASES = (
+    ("average_male", "fat_male", "hand_on_belly"),
+    ("average_male", "child", "hand_on_shoulder"),
+    ("fat_male", "thin_tall_male", "arms_down"),
+    ("average_male", "fat_male", "walk"),
+)
+QUICK_FRAMES = 5
+FULL_FRAMES = 12
+BASE_METHODS = ("copy", "skeletal-copy", "deformation-transfer", "surface-deform")
+CST_METHODS = ("cst-fast", "cst-paper")
+REFERENCE = "ground-truth"
+# Repeat a method's run for the timing median while one run is cheaper than this (s).
+CHEAP = 0.5
+REPEATS = 3
+
+# Table columns: (header, key, format)
+COLUMNS = (
+    ("s", "seconds", "{:.3f}"),
+    ("PVE", "pve_mm", "{:.1f}"),
+    ("pen%", "penetration_percent", "{:.2f}"),
+    ("depth", "max_depth_mm", "{:.1f}"),
+    ("d-far", "max_depth_nonadjacent_mm", "{:.1f}"),
+    ("ground", "ground_depth_mm", "{:.1f}"),
+    ("kept%", "contacts_kept_percent", "{:.0f}"),
+    ("gap", "contact_worst_group_gap_mm", "{:.1f}"),
+    ("vol%", "volume_error_max_percent", "{:.2f}"),
+    ("shape", "shape_error_mm", "{:.2f}"),
+    ("skate", "foot_skating_mm_per_frame", "{:.2f}"),
+    ("jitter", "jitter_mm_per_frame2", "{:.2f}"),
+)
+
+
+def log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# --- Contacts on the source -----------------------------------------------------------------
+
+def _threshold_fraction() -> float:
+    """Contact threshold as a fraction of body height: the solver's default if it has one."""
+    settings_cls = getattr(core, "Settings", None)
+    if settings_cls is not None:
+        s = settings_cls()
+        for name in ("threshold_fraction", "contact_threshold", "threshold"):
+            value = getattr(s, name, None)
+            if isinstance(value, float) and 0 < value < 0.2:
+                return value
+    return metrics.DEFAULT_THRESHOLD_FRACTION
+
+
+def source_contacts(source_rest, source_posed, topo, notes):
+    """(pairs (k, 2), group labels (k,), groups) of the pose-driven contacts on the source,
+    plus the groups themselves (kept for the solver)."""
+    detect = getattr(core, "detect_contacts", None)
+    if detect is None:
+        if "no-detect" not in notes:
+            notes["no-detect"] = "core.detect_contacts not importable: contacts not measured"
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64), None
+    groups = detect(source_rest, source_posed, topo.polygons, topo.parts, topo.root)
+    kept = [g for g in groups if _is_pose_driven(g)]
+    pairs, labels = [], []
+    for k, g in enumerate(kept):
+        p = np.asarray(_group_pairs(g), dtype=np.int64).reshape(-1, 2)
+        pairs.append(p)
+        labels.append(np.full(len(p), k))
+    if not pairs:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64), groups
+    return np.concatenate(pairs), np.concatenate(labels), groups
+
+
+def _is_pose_driven(group) -> bool:
+    for name in ("pose_driven",):
+        if hasattr(group, name):
+            return bool(getattr(group, name))
+    for name in ("shape_driven", "in_rest", "at_rest"):
+        if hasattr(group, name):
+            return not bool(getattr(group, name))
+    return bool(getattr(group, "keep", True))
+
+
+def _group_pairs(group):
+    for name in ("pairs", "vertex_pairs"):
+        if hasattr(group, name):
+            return getattr(group, name)
+    raise AttributeError(f"contact group {group!r} has no vertex pairs")
+
+
+# --- Methods ----------------------------------------------------------------------------------
+
+def _timed(fn, repeat: bool):
+    """(result, median seconds); repeated while cheap so the median means something."""
+    t0 = time.perf_counter()
+    out = fn()
+    times = [time.perf_counter() - t0]
+    if repeat and times[0] < CHEAP:
+        for _ in range(REPEATS - 1):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return out, statistics.median(times)
+
+
+class TargetRig:
+    """Everything set up once per (source, target): evaluator, DT factorization, SD bind."""
+
+    def __init__(self, topo, source, target, methods, notes):
+        self.topo, self.source, self.target = topo, source, target
+        self.evaluator = metrics.Evaluator(target.rest, topo.polygons, topo.parts, topo.root)
+        self.setup = {}
+        self.dt = self.sd = None
+        if "deformation-transfer" in methods:
+            t0 = time.perf_counter()
+            self.dt = baselines.DeformationTransfer(target.rest, core.triangulate(topo.polygons))
+            self.setup["deformation-transfer"] = time.perf_counter() - t0
+        if "surface-deform" in methods:
+            t0 = time.perf_counter()
+            try:
+                self.sd = SurfaceDeform(source.rest, target.rest, topo.polygons)
+                self.setup["surface-deform"] = time.perf_counter() - t0
+            except SurfaceDeformRefused as exc:
+                notes[f"sd-{source.name}-{target.name}"] = f"Surface Deform refused: {exc}"
+        self.anchor = topo.parts[topo.root]
+
+    def close(self):
+        if self.sd is not None:
+            self.sd.close()
+
+    def run(self, method, source_posed, skeletal, frame, repeat, contacts, settings_cache):
+        """(vertices (n, 3), seconds) of one method on one pose/frame."""
+        rest = self.source.rest
+        if method == "copy":
+            return _timed(lambda: baselines.copy_pose(source_posed), repeat)
+        if method == "skeletal-copy":
+            return skeletal[frame], skeletal.seconds_per_frame
+        if method == "deformation-transfer":
+            return _timed(lambda: self.dt.transfer(rest, source_posed, anchor=self.anchor), repeat)
+        if method == "surface-deform":
+            if self.sd is None:
+                return None, None
+            return _timed(lambda: self.sd.transfer(source_posed), repeat)
+        if method in CST_METHODS:
+            settings = settings_cache.setdefault(
+                method, core.Settings(minimizer=method.split("-", 1)[1]))
+            result, seconds = _timed(
+                lambda: core.transfer_pose(rest, source_posed, self.target.rest, self.topo.polygons,
+                                           self.topo.parts, self.topo.root, settings=settings,
+                                           contacts=contacts), repeat)
+            return np.asarray(result.vertices, dtype=np.float64), seconds
+        raise ValueError(f"unknown method {method!r}")
+
+
+class _Frames(np.ndarray):
+    """A (f, n, 3) array that remembers how long it took per frame."""
+    seconds_per_frame = 0.0
+
+
+def _sequence(fn):
+    t0 = time.perf_counter()
+    out = np.asarray(fn(), dtype=np.float64)
+    if out.ndim == 2:
+        out = out[None]
+    frames = out.view(_Frames)
+    frames.seconds_per_frame = (time.perf_counter() - t0) / len(out)
+    return frames
+
+
+# --- Cases ------------------------------------------------------------------------------------
+
+def build_cases(quick: bool, sources, targets_filter, poses_filter):
+    if quick:
+        return [c for c in QUICK_CASES
+                if (not poses_filter or c[2] in poses_filter) and (not targets_filter or c[1] in targets_filter)]
+    cases = []
+    bodies = body_data.list_bodies()
+    for source in sources:
+        poses = [p for p in body_data.list_poses(source) if p != "a_pose"]
+        for target in bodies:
+            if target == source or (targets_filter and target not in targets_filter):
+                continue
+            for pose in poses:
+                if not poses_filter or pose in poses_filter:
+                    cases.append((source, target, pose))
+    return cases
+
+
+def _aggregate(per_frame: list, frames_out: np.ndarray | None, seconds: list) -> dict:
+    """One row from per-frame metrics: means of shares/errors, max of depths and volume errors."""
+    row = {"seconds": float(np.mean(seconds)) if seconds and seconds[0] is not None else None,
+           "frames": len(per_frame)}
+    mean_keys = ("pve_mm", "penetration_percent", "contacts_kept_percent", "shape_error_mm")
+    row["lowest_point_mm"] = float(min(m["lowest_point_mm"] for m in per_frame))
+    max_keys = ("max_depth_mm", "max_depth_nonadjacent_mm", "ground_depth_mm",
+                "volume_error_max_percent", "contact_worst_group_gap_mm")
+    for k in mean_keys:
+        vals = [m[k] for m in per_frame if m.get(k) is not None]
+        row[k] = float(np.mean(vals)) if vals else None
+    for k in max_keys:
+        vals = [m[k] for m in per_frame if m.get(k) is not None]
+        row[k] = float(np.max(vals)) if vals else None
+    row["contact_pairs"] = int(sum(m["contact_pairs"] for m in per_frame))
+    row["penetration_by_pair"] = per_frame[-1]["penetration_by_pair"] if len(per_frame) == 1 else None
+    row["volume_worst_part"] = per_frame[int(np.argmax([m["volume_error_max_percent"] for m in per_frame]))][
+        "volume_worst_part"]
+    if frames_out is not None and len(frames_out) > 1:
+        row.update(metrics.sequence_metrics(frames_out))
+    return row
+
+
+def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, settings_cache):
+    topo = rig.topo
+    if pose_name not in body_data.list_poses(source_name):
+        notes[f"pose-{source_name}-{pose_name}"] = f"no {pose_name} pose for {source_name} yet: case skipped"
+        return None
+    pose = body_data.load_pose(source_name, pose_name)
+    is_cycle = pose.frame_count > 1
+    frame_ids = np.arange(min(frames, pose.frame_count)) if is_cycle else None
+    posed = body_data.skin(topo, rig.source, pose, frames=frame_ids)
+    posed = posed[None] if posed.ndim == 2 else posed
+    if pose.contact and pose_name not in body_data.list_poses(target_name):
+        notes[f"gt-{target_name}-{pose_name}"] = f"no {pose_name} ground truth for {target_name}: case skipped"
+        return None
+    gt = np.asarray(body_data.ground_truth(topo, source_name, target_name, pose_name))
+    gt = gt[None] if gt.ndim == 2 else gt
+    gt = gt[: len(posed)]
+    skeletal = _sequence(lambda: body_data.skeletal_copy(topo, source_name, target_name, pose_name))
+    skeletal = skeletal[: len(posed)]
+    threshold = _threshold_fraction() * rig.evaluator.height
+    rows = {}
+    outputs = {m: [] for m in methods}
+    per_frame = {m: [] for m in methods}
+    seconds = {m: [] for m in methods}
+    per_frame[REFERENCE] = []
+    contact_counts = []
+    for f in range(len(posed)):
+        pairs, labels, groups = source_contacts(rig.source.rest, posed[f], topo, notes)
+        contact_counts.append(len(pairs))
+        for method in methods:
+            try:
+                out, sec = rig.run(method, posed[f], skeletal, f, repeat=not is_cycle,
+                                   contacts=groups, settings_cache=settings_cache)
+            except Exception as exc:  # a peer failing is a result, not a crash of the run
+                notes[f"{method}-{source_name}-{target_name}-{pose_name}"] = f"{type(exc).__name__}: {exc}"
+                out, sec = None, None
+            if out is None:
+                continue
+            outputs[method].append(out)
+            seconds[method].append(sec)
+            per_frame[method].append(rig.evaluator(out, gt[f], pairs, threshold, labels))
+        per_frame[REFERENCE].append(rig.evaluator(gt[f], gt[f], pairs, threshold, labels))
+    for method in list(methods) + [REFERENCE]:
+        if not per_frame[method]:
+            continue
+        frames_out = np.stack(outputs[method]) if method != REFERENCE else gt
+        row = _aggregate(per_frame[method], frames_out if is_cycle else None,
+                         seconds.get(method, [None]) if method != REFERENCE else [None])
+        if method in rig.setup:
+            row["setup_s"] = rig.setup[method]
+        rows[method] = row
+    return {"source": source_name, "target": target_name, "pose": pose_name,
+            "frames": int(len(posed)), "contact_pairs_on_source": int(np.sum(contact_counts)),
+            "contact_threshold_mm": float(threshold * 1000.0), "methods": rows}
+
+
+# --- Output -----------------------------------------------------------------------------------
+
+def _fmt(value, fmt):
+    return "-" if value is None else fmt.format(value)
+
+
+def format_table(cases, methods) -> str:
+    head = f"{'case':<44} {'method':<21}" + "".join(f"{h:>8}" for h, _, _ in COLUMNS)
+    lines = [head, "-" * len(head)]
+    for case in cases:
+        name = f"{case['source']}>{case['target']} {case['pose']}"
+        if case["frames"] > 1:
+            name += f" [{case['frames']}f]"
+        for method in list(methods) + [REFERENCE]:
+            row = case["methods"].get(method)
+            if row is None:
+                continue
+            lines.append(f"{name:<44} {method:<21}" + "".join(f"{_fmt(row.get(k), f):>8}" for _, k, f in COLUMNS))
+    return "\n".join(lines)
+
+
+def summarize(cases, methods) -> dict:
+    out = {}
+    for method in list(methods) + [REFERENCE]:
+        rows = [c["methods"][method] for c in cases if method in c["methods"]]
+        if not rows:
+            continue
+        summary = {"cases": len(rows)}
+        for _, key, _ in COLUMNS:
+            vals = [r[key] for r in rows if r.get(key) is not None]
+            summary[key] = float(np.median(vals)) if vals else None
+        vals = [r["max_depth_nonadjacent_mm"] for r in rows if r.get("max_depth_nonadjacent_mm") is not None]
+        summary["worst_depth_nonadjacent_mm"] = float(np.max(vals)) if vals else None
+        vals = [r["contacts_kept_percent"] for r in rows if r.get("contacts_kept_percent") is not None]
+        summary["worst_contacts_kept_percent"] = float(np.min(vals)) if vals else None
+        out[method] = summary
+    return out
+
+
+def format_summary(summary) -> str:
+    head = f"{'median over cases':<44} {'method':<21}" + "".join(f"{h:>8}" for h, _, _ in COLUMNS)
+    lines = [head, "-" * len(head)]
+    for method, s in summary.items():
+        lines.append(f"{'(' + str(s['cases']) + ' cases)':<44} {method:<21}"
+                     + "".join(f"{_fmt(s.get(k), f):>8}" for _, k, f in COLUMNS))
+    return "\n".join(lines)
+
+
+def machine_info() -> dict:
+    cpu = platform.processor() or ""
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
+            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "blender": bpy.app.version_string}
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a few cases (development)")
+    ap.add_argument("--methods", help="comma-separated subset of methods")
+    ap.add_argument("--frames", type=int, help="consecutive frames of each cycle "
+                    f"(default {QUICK_FRAMES} quick, {FULL_FRAMES} full)")
+    ap.add_argument("--sources", help="comma-separated source bodies (full mode)")
+    ap.add_argument("--targets", help="comma-separated target bodies")
+    ap.add_argument("--poses", help="comma-separated poses")
+    ap.add_argument("--output", help="JSON path (default bench/results/<timestamp>.json and latest.json)")
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    notes: dict = {}
+    methods = list(BASE_METHODS)
+    if hasattr(core, "transfer_pose") and hasattr(core, "Settings"):
+        methods += list(CST_METHODS)
+    else:
+        notes["cst"] = "core.transfer_pose / core.Settings not importable yet: cst-fast, cst-paper skipped"
+    if args.methods:
+        wanted = args.methods.split(",")
+        unknown = set(wanted) - set(BASE_METHODS) - set(CST_METHODS)
+        if unknown:
+            print(f"unknown methods: {', '.join(sorted(unknown))}", file=sys.stderr)
+            return 2
+        methods = [m for m in methods if m in wanted]
+    frames = args.frames or (QUICK_FRAMES if args.quick else FULL_FRAMES)
+    split = lambda s: s.split(",") if s else None  # noqa: E731
+    cases = build_cases(args.quick, split(args.sources) or SOURCES, split(args.targets), split(args.poses))
+    for note in notes.values():
+        print(f"note: {note}")
+    log(f"{len(cases)} cases x {len(methods)} methods, cycles: {frames} frames")
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    topo = body_data.load_topology()
+    bodies = {}
+    results = []
+    settings_cache: dict = {}
+    t_start = time.perf_counter()
+    by_pair: dict = {}
+    for case in cases:
+        by_pair.setdefault(case[:2], []).append(case[2])
+    for (source_name, target_name), poses in by_pair.items():
+        source = bodies.setdefault(source_name, body_data.load_body(source_name))
+        target = bodies.setdefault(target_name, body_data.load_body(target_name))
+        rig = TargetRig(topo, source, target, methods, notes)
+        try:
+            for pose_name in poses:
+                t0 = time.perf_counter()
+                case = run_case(rig, source_name, target_name, pose_name, frames, methods, notes, settings_cache)
+                if case is not None:
+                    results.append(case)
+                log(f"  {source_name} > {target_name} {pose_name}: {time.perf_counter() - t0:.1f} s")
+        finally:
+            rig.close()
+    total = time.perf_counter() - t_start
+
+    summary = summarize(results, methods)
+    print()
+    print(format_table(results, methods))
+    print()
+    print(format_summary(summary))
+    print()
+    print("units: s per pose (per frame for cycles); PVE, depth (any part away from joints), d-far "
+          "(non-adjacent parts), ground, gap (worst contact group's closest pair), shape in mm; "
+          "pen% of vertices; kept% of pose contacts within threshold; vol% worst part; "
+          "skate mm/frame; jitter mm/frame^2")
+    new_notes = [n for k, n in notes.items() if k != "cst"]
+    for note in new_notes:
+        print(f"note: {note}")
+    print(f"total {total:.1f} s")
+
+    report = {
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "mode": "quick" if args.quick else "full", "cycle_frames": frames, "methods": methods,
+        "machine": machine_info(), "total_seconds": total, "notes": list(notes.values()),
+        "summary": summary, "cases": results,
+    }
+    if args.output:
+        paths = [pathlib.Path(args.output)]
+    else:
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        paths = [RESULTS / f"{stamp}{'-quick' if args.quick else ''}.json", RESULTS / "latest.json"]
+    for path in paths:
+        path.write_text(json.dumps(report, indent=1))
+    print(f"wrote {', '.join(str(p) for p in paths)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
