@@ -1,5 +1,9 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The solver: plain numpy/scipy plus mathutils' BVHTree. Never imports bpy."""
+"""The solver: plain numpy/scipy plus mathutils' BVHTree. Never imports bpy.
+
+Public API: Settings, detect_contacts, transfer_pose, validate, ContactGroup,
+TransferResult, the typed errors, and the geometry primitives.
+"""
 
 from . import errors, mesh, parts, volume, inside
 from .errors import TransferError
@@ -7,3 +11,7 @@ from .mesh import triangulate, unique_edges, uniform_laplacian, vertex_normals, 
 from .parts import PartLayout, part_layout, closed_surface, joints
 from .volume import part_volumes
 from .inside import inside_mask
+from .settings import Settings
+from .contacts import ContactGroup, detect_contacts
+from .validate import validate
+from .transfer import TransferResult, transfer_pose

@@ -42,3 +42,23 @@ def volume_gradient(layout, vertices):
         for q in range(p):
             gv[q] += CT @ g[q, n:, :]
     return gv
+
+
+def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0, normals=None):
+    """(n, 3) displacement along vertex normals that changes each part's volume by
+    ``fraction`` of its gap to ``target_volumes`` (m^3), to first order.
+
+    By the divergence theorem, moving a surface by s along its normals changes the
+    enclosed volume by s times its area, so part P moves by
+    s_P = fraction * (V_T,P - V_P) / A_P (metres), where A_P is the area of P's
+    vertices (each vertex: a third of its triangles' area). normals: optional
+    precomputed (normals, area) of a nearby configuration (Newton steps reuse them).
+    """
+    from .mesh import vertex_normals
+
+    V = np.asarray(vertices, dtype=np.float64)
+    normals, area = vertex_normals(V, triangles, return_area=True) if normals is None else normals
+    vol = part_volumes(layout, V)
+    A = np.bincount(layout.label, weights=area, minlength=layout.n_parts)
+    s = fraction * (np.asarray(target_volumes) - vol) / np.where(A > 0, A, 1.0)
+    return normals * s[layout.label][:, None]

@@ -1,0 +1,161 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Contacts of the posed source (paper section 4.3.2), as data the caller controls.
+
+A vertex closer than the threshold t to a vertex of another part is in contact
+with that part; the contact is the pair (vertex, its closest vertex there).
+Pairs are grouped by part pair and by origin: a vertex already in contact with
+the same part in the source's standard pose is shape-driven (e.g. heavy thighs
+touching), otherwise pose-driven (e.g. a hand on the belly). Default: keep
+pose-driven groups, drop shape-driven ones. Seam neighbours are not in contact
+near their joint (within ``joint_radius_factor`` seam radii), as for repulsion.
+Ground contacts (vertices within t of the ground in the posed source) form
+groups with ``parts = (part, "ground")`` and pairs (vertex, -1); they are kept
+by default whatever their origin (feet stand in the standard pose too).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import errors
+from .collision import CollisionModel
+from .parts import part_layout
+from .settings import Settings
+
+GROUND = "ground"
+
+
+@dataclass
+class ContactGroup:
+    """parts: (name_a, name_b) (name_b may be "ground"); pairs: (k, 2) int vertex
+    pairs (a-vertex, b-vertex; -1 for the ground); pose_driven: absent in the
+    source's standard pose; keep: whether the solver attracts them."""
+
+    parts: tuple
+    pairs: np.ndarray
+    pose_driven: bool
+    keep: bool
+
+    @property
+    def is_ground(self):
+        return self.parts[1] == GROUND
+
+    def __len__(self):
+        return len(self.pairs)
+
+
+def body_height(vertices):
+    """Height in metres: extent along Z."""
+    v = np.asarray(vertices, dtype=np.float64)
+    return float(v[:, 2].max() - v[:, 2].min())
+
+
+def _close_pairs(layout, vertices, t, cm, exclude=None):
+    """For each vertex i and each other part q with a vertex within t: (i, nearest j in q)."""
+    V = vertices
+    label = layout.label
+    seams = cm.seam_joints(V)
+    rows = []
+    for q in range(layout.n_parts):
+        mem = layout.members[q]
+        pq = V[mem]
+        lo, hi = pq.min(axis=0) - t, pq.max(axis=0) + t
+        cand = np.flatnonzero(np.all((V >= lo) & (V <= hi), axis=1) & (label != q))
+        if exclude is not None:
+            cand = cand[~exclude[cand]]
+        if cand.size == 0:
+            continue
+        d, j = cKDTree(pq).query(V[cand], k=1, distance_upper_bound=t)
+        ok = np.isfinite(d) & (d <= t)
+        i, j = cand[ok], mem[j[ok]]
+        if exclude is not None:
+            keep = ~exclude[j]
+            i, j = i[keep], j[keep]
+        # seam neighbours touch along the seam: not a contact near their joint
+        keep = np.ones(len(i), dtype=bool)
+        for r in np.flatnonzero(layout.adjacent[q]):
+            key = (min(q, r), max(q, r))
+            if key in seams:
+                c, rad = seams[key]
+                sel = label[i] == r
+                near = np.linalg.norm(V[i[sel]] - c, axis=1) <= cm.joint_radius_factor * rad
+                keep[np.flatnonzero(sel)[near]] = False
+        rows.append(np.stack([i[keep], j[keep]], axis=1))
+    return np.concatenate(rows) if rows else np.zeros((0, 2), dtype=np.int64)
+
+
+def detect_contacts(source_rest, source_posed, polygons, parts, root, settings=None,
+                    never_attract=None, layout=None):
+    """Contact groups of the posed source (list of ContactGroup).
+
+    source_rest, source_posed: (n, 3) metres; polygons, parts, root: the shared
+    topology (see ``transfer_pose``). The threshold is the settings' threshold
+    for the source's rest height. never_attract: optional (n,) bool mask of
+    vertices that never attract (left out of every group).
+    """
+    s = (settings or Settings()).check()
+    lay = layout if layout is not None else part_layout(polygons, parts, root)
+    rest = np.asarray(source_rest, dtype=np.float64)
+    posed = np.asarray(source_posed, dtype=np.float64)
+    n = lay.n_vertices
+    excl = None
+    if never_attract is not None:
+        excl = np.asarray(never_attract, dtype=bool).reshape(-1)
+        if excl.shape != (n,):
+            raise errors.ContactError(f"never_attract has {excl.size} entries, the mesh has {n} vertices")
+    t = s.threshold(body_height(rest))
+    cm = CollisionModel(lay, s.joint_radius_factor)
+    posed_pairs = _close_pairs(lay, posed, t, cm, excl)
+    rest_pairs = _close_pairs(lay, rest, t, cm, excl)
+    label = lay.label
+    # (vertex, other part) already in contact at rest -> shape-driven
+    rest_key = set((rest_pairs[:, 0] * lay.n_parts + label[rest_pairs[:, 1]]).tolist())
+    groups = []
+    if len(posed_pairs):
+        a, b = label[posed_pairs[:, 0]], label[posed_pairs[:, 1]]
+        shape = np.array([k in rest_key for k in (posed_pairs[:, 0] * lay.n_parts + b).tolist()])
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        for (pa, pb, sd) in sorted(set(zip(lo.tolist(), hi.tolist(), shape.tolist()))):
+            sel = (lo == pa) & (hi == pb) & (shape == sd)
+            pr = posed_pairs[sel]
+            # orient pairs as (vertex in pa, vertex in pb)
+            flip = label[pr[:, 0]] != pa
+            pr[flip] = pr[flip][:, ::-1]
+            pr = np.unique(pr, axis=0)
+            groups.append(ContactGroup((lay.names[pa], lay.names[pb]), pr, pose_driven=not sd, keep=not sd))
+    if s.use_ground:
+        g = s.ground_height
+        near = posed[:, 2] - g <= t
+        if excl is not None:
+            near &= ~excl
+        at_rest = rest[:, 2] - g <= t
+        for q in range(lay.n_parts):
+            sel = near & (label == q)
+            if np.any(sel):
+                idx = np.flatnonzero(sel)
+                pr = np.stack([idx, np.full(len(idx), -1)], axis=1)
+                groups.append(ContactGroup((lay.names[q], GROUND), pr,
+                                           pose_driven=not bool(np.any(at_rest[idx])), keep=True))
+    return groups
+
+
+def kept_pairs(groups, n, never_attract=None):
+    """(vertex pairs (k, 2), ground vertices (g,)) of the kept groups, minus never-attract vertices."""
+    pairs, ground = [], []
+    for gr in groups or ():
+        if not gr.keep:
+            continue
+        pr = np.asarray(gr.pairs, dtype=np.int64).reshape(-1, 2)
+        if pr.size and (pr[:, 0].min() < 0 or pr[:, 0].max() >= n or pr[:, 1].max() >= n
+                        or (not gr.is_ground and pr[:, 1].min() < 0)):
+            raise errors.ContactError(
+                f"contact group {gr.parts} has vertex indices outside 0..{n - 1}")
+        (ground if gr.is_ground else pairs).append(pr)
+    P = np.concatenate(pairs) if pairs else np.zeros((0, 2), dtype=np.int64)
+    G = np.concatenate(ground)[:, 0] if ground else np.zeros(0, dtype=np.int64)
+    if never_attract is not None:
+        m = np.asarray(never_attract, dtype=bool).reshape(-1)
+        P = P[~(m[P[:, 0]] | m[P[:, 1]])]
+        G = G[~m[G]]
+    return P, np.unique(G)

@@ -1,0 +1,118 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The energy of Eq. 1 and the contact residuals both minimizers use.
+
+E = gS*E_shape + gV*E_vol + gR*E_r + gRG*E_rg + gA*E_a + gAG*E_ag, with
+E_shape (m^2, Eq. 3), E_vol = sum_P (V_P - V_T,P)^2 (m^6, Eq. 4), E_r = sum of
+squared depths of vertices inside other parts (Eq. 6), E_rg = sum of squared
+depths below the ground, E_a = sum over kept pairs of max(d - t, 0)^2 and
+E_ag = sum over ground-contact vertices of max(height - t, 0)^2 (Eq. 7).
+The paper writes gR inside E_r and again in E_C; here each weight is applied once.
+Overlaps already present in the target's rest shape (vertex inside a part) are
+not repelled: they belong to the shape, not to the pose.
+"""
+
+import numpy as np
+
+from . import rigid
+from .collision import CollisionModel
+from .parts import joints
+from .shape import ShapeModel
+from .volume import part_volumes
+
+TERMS = ("shape", "volume", "repulsion", "ground_repulsion", "attraction", "ground_attraction")
+
+
+class EnergyModel:
+    """Everything one transfer needs to evaluate Eq. 1 and its contact residuals."""
+
+    def __init__(self, layout, polygons, target_rest, settings, pairs, ground_vertices, threshold):
+        self.layout = layout
+        self.settings = settings
+        self.shape = ShapeModel(polygons, layout.triangles, target_rest)
+        self.collision = CollisionModel(layout, settings.joint_radius_factor)
+        self.rest_overlaps = self.collision.ignore_rest_overlaps(np.asarray(target_rest, dtype=np.float64))
+        self.target_volumes = part_volumes(layout, target_rest)
+        self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        self.ground_vertices = np.asarray(ground_vertices, dtype=np.int64)
+        self.threshold = float(threshold)
+        self.ground = float(settings.ground_height)
+        s = settings
+        self.weights = {"shape": s.gamma_shape, "volume": s.gamma_volume, "repulsion": s.gamma_repulsion,
+                        "ground_repulsion": s.gamma_ground_repulsion if s.use_ground else 0.0,
+                        "attraction": s.gamma_attraction,
+                        "ground_attraction": s.gamma_ground_attraction if s.use_ground else 0.0}
+
+    def pair_distances(self, V):
+        p = self.pairs
+        return np.linalg.norm(V[p[:, 0]] - V[p[:, 1]], axis=1)
+
+    def energies(self, V, penetrations=None):
+        """Dict of the six terms (unweighted) and ``total`` (weighted), for vertices V."""
+        pen = self.collision.penetrations(V) if penetrations is None else penetrations
+        below = np.maximum(self.ground - V[:, 2], 0.0)
+        gap = np.maximum(self.pair_distances(V) - self.threshold, 0.0)
+        gg = np.maximum(V[self.ground_vertices, 2] - self.ground - self.threshold, 0.0)
+        e = {"shape": self.shape.energy(V),
+             "volume": float(np.sum((part_volumes(self.layout, V) - self.target_volumes) ** 2)),
+             "repulsion": pen.energy,
+             "ground_repulsion": float(np.sum(below ** 2)) if self.settings.use_ground else 0.0,
+             "attraction": float(np.sum(gap ** 2)),
+             "ground_attraction": float(np.sum(gg ** 2))}
+        e["total"] = float(sum(self.weights[k] * e[k] for k in TERMS))
+        return e
+
+    def contact_residuals(self, V, pen, attraction_margin=0.0, repulsion_margin=0.0):
+        """Weighted contact residuals r (k,) and their Jacobian J (k, 3p + 3) w.r.t.
+        per-part rotation increments about the current joints and the root translation.
+        0.5 |r|^2 is half the weighted contact energy (with the margins: a stricter one)."""
+        lay = self.layout
+        w = self.weights
+        label = lay.label
+        c = joints(lay, V)
+        rows_r, rows_J = [], []
+        ez = np.array([0.0, 0.0, 1.0])
+        if len(pen.vertex) and w["repulsion"] > 0:
+            v = V[pen.vertex]
+            u = pen.nearest - v
+            ln = np.linalg.norm(u, axis=1, keepdims=True)
+            u = u / np.where(ln > 0, ln, 1.0)
+            sw = np.sqrt(w["repulsion"])
+            Jv = rigid.point_jacobian_rows(lay, v, label[pen.vertex], u, c)
+            Jp = rigid.point_jacobian_rows(lay, pen.nearest, pen.part, u, c)
+            rows_r.append(sw * (pen.depth + repulsion_margin))
+            rows_J.append(-sw * (Jv - Jp))
+        if w["ground_repulsion"] > 0:
+            idx = np.flatnonzero(V[:, 2] < self.ground)
+            if idx.size:
+                sw = np.sqrt(w["ground_repulsion"])
+                rows_r.append(sw * (self.ground - V[idx, 2] + repulsion_margin))
+                rows_J.append(-sw * rigid.point_jacobian_rows(lay, V[idx], label[idx], np.tile(ez, (len(idx), 1)), c))
+        t = self.threshold * (1.0 - attraction_margin)
+        if len(self.pairs) and w["attraction"] > 0:
+            d = self.pair_distances(V)
+            sel = d > t
+            if np.any(sel):
+                i, j = self.pairs[sel, 0], self.pairs[sel, 1]
+                u = (V[i] - V[j]) / d[sel][:, None]
+                sw = np.sqrt(w["attraction"])
+                rows_r.append(sw * (d[sel] - t))
+                rows_J.append(sw * (rigid.point_jacobian_rows(lay, V[i], label[i], u, c)
+                                    - rigid.point_jacobian_rows(lay, V[j], label[j], u, c)))
+        if len(self.ground_vertices) and w["ground_attraction"] > 0:
+            gv = self.ground_vertices
+            h = V[gv, 2] - self.ground
+            # no margin here: vertices up to t above the ground were in contact
+            sel = h > self.threshold
+            if np.any(sel):
+                idx = gv[sel]
+                sw = np.sqrt(w["ground_attraction"])
+                rows_r.append(sw * (h[sel] - self.threshold))
+                rows_J.append(sw * rigid.point_jacobian_rows(lay, V[idx], label[idx], np.tile(ez, (len(idx), 1)), c))
+        if not rows_r:
+            return np.zeros(0), np.zeros((0, 3 * lay.n_parts + 3)), c
+        return np.concatenate(rows_r), np.vstack(rows_J), c
+
+    def apply_increment(self, V, delta, c):
+        """Move V by the increment (3p rotation-vector entries, then 3 translation)."""
+        p = self.layout.n_parts
+        return rigid.apply(self.layout, V, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)

@@ -1,0 +1,107 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The fast minimizer (default): same energies, far fewer and cheaper iterations.
+
+Each outer iteration:
+1. Shape: with the local frames of the current mesh fixed, minimise
+   |L X - D|^2 + mu |X - V|^2 in one sparse solve; L^T L + mu I never changes,
+   so it is factorised once per transfer (the paper takes a 0.3 step towards
+   d(v) instead, so low-frequency changes need hundreds of iterations).
+2. Volume: Newton steps along the vertex normals, per part, scaled by the
+   divergence theorem (s_P = dV_P / A_P), until every part has its target volume.
+3. Contact: damped Gauss-Newton steps on the 17 part rotations (about their
+   joints, applied to descendants) and the root translation, with the
+   repulsion/attraction residuals and their analytic Jacobian; a step is kept
+   only if the contact energy decreases. Kept pairs are pulled a margin inside
+   the threshold and penetrating vertices pushed a margin outside, so the
+   result lands strictly inside the paper's bounds (which only lowers Eq. 1).
+Stops on the relative change of the total energy, like the paper.
+"""
+
+import numpy as np
+
+from .mesh import vertex_normals
+from .volume import volume_correction
+
+
+def _contact_value(model, V, pen, s):
+    r, _, _ = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin)
+    return float(r @ r)
+
+
+def contact_solve(model, V, s, steps):
+    """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
+
+    The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
+    rigid.motion_hessian), so each step is the smallest motion of the whole mesh
+    that fixes the contacts, and parameters the contacts barely see stay put.
+    Trial configurations are tested against the part surfaces of the starting
+    configuration moved rigidly (no BVH rebuild); the returned penetrations are
+    recomputed on fresh surfaces.
+    """
+    from .rigid import motion_hessian, part_transforms
+
+    cm = model.collision
+    snap = cm.snapshot(V)
+    p = model.layout.n_parts
+    Rc, oc = np.tile(np.eye(3), (p, 1, 1)), np.zeros((p, 3))
+    pen = cm.penetrations(V, snap=snap, transforms=(Rc, oc))
+    moved = False
+    lam = 1.0
+    for _ in range(steps):
+        r, J, c = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin)
+        if len(r) == 0:
+            break
+        f0 = float(r @ r)
+        H = J.T @ J
+        g = J.T @ r
+        M = s.motion_weight * motion_hessian(model.layout, V, c)
+        # a translation deforms nothing: damp it only lightly
+        M[-3:, :] *= 0.03
+        M[:, -3:] *= 0.03
+        accepted = False
+        for _try in range(4):
+            delta = -np.linalg.solve(H + lam * M + 1e-12 * np.eye(len(g)), g)
+            # trust region: at most 0.25 rad per part per step
+            big = np.linalg.norm(delta[:-3].reshape(-1, 3), axis=1).max()
+            if big > 0.25:
+                delta *= 0.25 / big
+            R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
+            Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
+            lab = model.layout.label
+            Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
+            pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
+            f1 = _contact_value(model, Vn, pn, s)
+            if f1 + lam * float(delta @ M @ delta) < f0:
+                V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
+                lam = max(lam * 0.5, 0.05)
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted or f1 < 1e-14:
+            break
+    if moved:
+        pen = cm.penetrations(V)
+    return V, pen
+
+
+def minimize(model, V0, settings, on_iteration=None):
+    s = settings
+    tris = model.layout.triangles
+    V = np.array(V0, dtype=np.float64)
+    history = [model.energies(V)]
+    it = 0
+    for it in range(1, s.iterations() + 1):
+        X = model.shape.solve(V, s.proximal_weight * s.gamma_shape, anchor=V) if s.gamma_shape > 0 else V
+        if s.gamma_volume > 0:
+            nrm = vertex_normals(X, tris, return_area=True)
+            for _ in range(s.volume_steps):
+                X = X + volume_correction(model.layout, X, model.target_volumes, tris, normals=nrm)
+        V, pen = contact_solve(model, X, s, s.contact_steps)
+        e = model.energies(V, pen)
+        history.append(e)
+        if on_iteration is not None:
+            on_iteration(it, V, e)
+        prev = history[-2]["total"]
+        if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300):
+            break
+    return V, history, it

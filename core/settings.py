@@ -1,0 +1,63 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Solver settings: the paper's weights and the minimizers' controls."""
+
+from dataclasses import dataclass
+
+from . import errors
+
+MINIMIZERS = ("fast", "paper")
+
+
+@dataclass
+class Settings:
+    """Weights default to the paper's (Basset et al. 2019, section 4-5).
+
+    Lengths are metres; the contact threshold is ``contact_threshold`` if set, else
+    ``threshold_ratio`` times the body height (the source's when detecting
+    contacts, the target's when attracting them).
+    """
+
+    minimizer: str = "fast"
+    gamma_shape: float = 1.0
+    gamma_volume: float = 1.0
+    gamma_repulsion: float = 1.0
+    gamma_attraction: float = 1.0
+    gamma_ground_repulsion: float = 0.1
+    gamma_ground_attraction: float = 0.1
+    epsilon: float = 0.3                  # paper: vertex step length
+    threshold_ratio: float = 0.01         # contact threshold / body height
+    contact_threshold: float = None       # metres; overrides threshold_ratio
+    ground_height: float = 0.0            # metres (z of the ground plane)
+    use_ground: bool = True               # repel from and attract to the ground
+    joint_radius_factor: float = 1.5      # seam neighbours overlap within this many seam radii of their joint
+    max_iterations: int = None            # None: 500 for "paper", 6 for "fast"
+    tolerance: float = 1e-4               # stop when |E_k - E_k-1| <= tolerance * E_k-1
+    # fast minimizer
+    proximal_weight: float = 0.05         # weight of the previous positions in the shape solve
+    contact_steps: int = 2                # Gauss-Newton steps on the rotations per outer iteration
+    attraction_margin: float = 0.3        # fast: pull kept pairs to (1 - margin) * threshold
+    repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
+    motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
+    volume_steps: int = 3                 # Newton steps of the per-part volume correction
+
+    def iterations(self):
+        if self.max_iterations is not None:
+            return int(self.max_iterations)
+        return 500 if self.minimizer == "paper" else 6
+
+    def check(self):
+        if self.minimizer not in MINIMIZERS:
+            raise errors.TransferError(
+                f"unknown minimizer {self.minimizer!r}; choose one of {', '.join(MINIMIZERS)}")
+        for name in ("gamma_shape", "gamma_volume", "gamma_repulsion", "gamma_attraction",
+                     "gamma_ground_repulsion", "gamma_ground_attraction", "epsilon", "threshold_ratio",
+                     "tolerance", "proximal_weight"):
+            if not (getattr(self, name) >= 0):
+                raise errors.TransferError(f"setting {name} must be >= 0, got {getattr(self, name)!r}")
+        return self
+
+    def threshold(self, height):
+        """Contact threshold in metres for a body of the given height (metres)."""
+        if self.contact_threshold is not None:
+            return float(self.contact_threshold)
+        return float(self.threshold_ratio) * float(height)

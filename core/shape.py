@@ -1,0 +1,68 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Shape term (paper Eqs. 2-3): the target's uniform-Laplacian offsets expressed in
+per-vertex local frames, and the desired positions they give on the current mesh.
+
+E_shape(V) = sum_i |v_i - d(v_i)|^2 = |L V - D(V)|^2, where D(V) are the target's
+frame coordinates rebuilt in V's frames. Units: metres, energy in m^2.
+"""
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .mesh import frame_anchors, local_frames, uniform_laplacian
+
+
+class ShapeModel:
+    """Target shape representation on a shared topology.
+
+    polygons: the shared polygons; triangles: their triangulation (for normals);
+    target_rest: (n, 3) metres.
+    """
+
+    def __init__(self, polygons, triangles, target_rest):
+        target = np.asarray(target_rest, dtype=np.float64)
+        self.n = len(target)
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        self.L = uniform_laplacian(self.n, polygons)
+        self.anchors = frame_anchors(self.n, polygons)
+        F = local_frames(target, self.triangles, self.anchors)
+        # omega[i, k] = coordinate of the target's Laplacian offset along frame row k
+        self.omega = np.einsum("nkj,nj->nk", F, self.L @ target)
+        self._factor = None
+        self._factor_weight = None
+
+    def offsets(self, vertices, frames=None):
+        """(n, 3) the target's offsets expressed in the frames of ``vertices``."""
+        F = local_frames(vertices, self.triangles, self.anchors) if frames is None else frames
+        return np.einsum("nk,nkj->nj", self.omega, F)
+
+    def desired(self, vertices, frames=None):
+        """(n, 3) desired positions d(v_i) = mean of neighbours - offset (Eq. 2)."""
+        V = np.asarray(vertices, dtype=np.float64)
+        return V + self.L @ V - self.offsets(V, frames)
+
+    def residual(self, vertices, frames=None):
+        """(n, 3) v_i - d(v_i)."""
+        V = np.asarray(vertices, dtype=np.float64)
+        return self.offsets(V, frames) - self.L @ V
+
+    def energy(self, vertices, frames=None):
+        """E_shape in m^2 (Eq. 3)."""
+        r = self.residual(vertices, frames)
+        return float(np.einsum("ij,ij->", r, r))
+
+    def solve(self, vertices, weight, anchor=None):
+        """Minimise |L X - D(V)|^2 + weight |X - anchor|^2 with the frames of V fixed.
+
+        One prefactored sparse solve (the matrix L^T L + weight I does not change);
+        anchor defaults to V. Returns X (n, 3).
+        """
+        V = np.asarray(vertices, dtype=np.float64)
+        Y = V if anchor is None else np.asarray(anchor, dtype=np.float64)
+        if self._factor is None or self._factor_weight != weight:
+            A = (self.L.T @ self.L + weight * sp.identity(self.n)).tocsc()
+            self._factor = spla.splu(A, permc_spec="MMD_AT_PLUS_A")
+            self._factor_weight = weight
+        rhs = self.L.T @ self.offsets(V) + weight * Y
+        return self._factor.solve(rhs)

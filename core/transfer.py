@@ -1,0 +1,61 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""transfer_pose: morph the posed source into the target's shape (the public entry point)."""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import minimize_fast, minimize_paper
+from .contacts import body_height, detect_contacts, kept_pairs
+from .energy import TERMS, EnergyModel
+from .settings import Settings
+from .validate import validate
+
+
+@dataclass
+class TransferResult:
+    """vertices (n, 3) metres; energies: dict term -> (iterations + 1,) array (index 0 =
+    the start), terms as in core.energy.TERMS plus "total"; seconds: wall time of
+    the whole call; iterations: outer iterations run; contacts: the contact groups
+    used (kept and dropped); threshold: contact threshold in metres; minimizer."""
+
+    vertices: np.ndarray
+    energies: dict
+    seconds: float
+    iterations: int
+    contacts: list
+    threshold: float
+    minimizer: str
+
+
+def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
+                  contacts=None, never_attract=None, on_iteration=None):
+    """Give the posed source the target's shape, keeping its kept contacts, without
+    interpenetration.
+
+    source_rest, source_posed, target_rest: (n, 3) metres, Z up, ground at
+    settings.ground_height; polygons: shared (m, k) array or list of n-gons; parts:
+    mapping part name -> vertex indices (each vertex in one part); root: root part.
+    contacts: list of ContactGroup (default: ``detect_contacts`` with its defaults;
+    only groups with keep=True attract). never_attract: (n,) bool mask of vertices
+    that never attract. on_iteration(it, vertices, energies): optional progress hook.
+    Raises the typed errors of ``validate`` before any work.
+    """
+    t0 = time.perf_counter()
+    s = (settings or Settings()).check()
+    layout = validate(source_rest, source_posed, target_rest, polygons, parts, root, s, contacts)
+    src_rest = np.asarray(source_rest, dtype=np.float64)
+    posed = np.asarray(source_posed, dtype=np.float64)
+    target = np.asarray(target_rest, dtype=np.float64)
+    if contacts is None:
+        contacts = detect_contacts(src_rest, posed, polygons, parts, root, s, never_attract, layout)
+    pairs, ground = kept_pairs(contacts, layout.n_vertices, never_attract)
+    threshold = s.threshold(body_height(target))
+    model = EnergyModel(layout, polygons, target, s, pairs, ground, threshold)
+    run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
+    V, history, iterations = run(model, posed, s, on_iteration)
+    energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}
+    return TransferResult(vertices=V, energies=energies, seconds=time.perf_counter() - t0,
+                          iterations=iterations, contacts=list(contacts), threshold=threshold,
+                          minimizer=s.minimizer)

@@ -1,0 +1,93 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Input validation, run before any work; raises typed errors with counts."""
+
+import numpy as np
+
+from . import errors
+from .mesh import _polygon_arrays, face_normals, triangulate
+from .parts import labels_from_parts, part_layout
+
+# triangles smaller than this (m^2; 1 um x 1 um) are degenerate
+MIN_TRIANGLE_AREA = 1e-12
+
+
+def _points(name, a):
+    try:
+        v = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise errors.TransferError(f"{name}: not an array of coordinates ({exc})") from None
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise errors.TransferError(f"{name}: expected an (n, 3) array, got shape {v.shape}")
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise errors.NonFiniteError(
+            f"{name}: {int(bad.sum())} of {len(v)} vertices have NaN or infinite coordinates "
+            f"(first: {np.flatnonzero(bad)[:5].tolist()})")
+    return v
+
+
+def _same_polygons(a, b):
+    ca, sa, za = _polygon_arrays(a)
+    cb, sb, zb = _polygon_arrays(b)
+    return np.array_equal(za, zb) and np.array_equal(ca, cb)
+
+
+def validate(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
+             contacts=None, source_polygons=None, target_polygons=None):
+    """Check the inputs of ``transfer_pose``; return the PartLayout.
+
+    Raises NonFiniteError, VertexCountMismatch (names the counts), PolygonMismatch
+    (polygon lists differ, or index missing vertices), PartAssignmentError,
+    EmptyPartError, PartTreeError, OpenPartSurfaceError (names the part and the
+    boundary edges left after closing seams), DegenerateFaceError, ContactError.
+    """
+    from .contacts import kept_pairs
+    from .settings import Settings
+
+    (settings or Settings()).check()
+    sr = _points("source rest", source_rest)
+    sp_ = _points("source posed", source_posed)
+    tr = _points("target rest", target_rest)
+    counts = {"source rest": len(sr), "source posed": len(sp_), "target rest": len(tr)}
+    if len(set(counts.values())) != 1:
+        raise errors.VertexCountMismatch(
+            "vertex counts differ: " + ", ".join(f"{k} has {v}" for k, v in counts.items()))
+    n = len(sr)
+    for name, other in (("source", source_polygons), ("target", target_polygons)):
+        if other is not None and not _same_polygons(polygons, other):
+            na, nb = len(_polygon_arrays(polygons)[1]), len(_polygon_arrays(other)[1])
+            raise errors.PolygonMismatch(
+                f"the {name}'s polygon list differs from the shared one ({nb} vs {na} polygons)")
+    corners, _, sizes = _polygon_arrays(polygons)
+    if len(sizes) == 0:
+        raise errors.PolygonMismatch("the polygon list is empty")
+    if np.any(sizes < 3):
+        raise errors.DegenerateFaceError(f"{int(np.sum(sizes < 3))} polygons have fewer than 3 corners")
+    if corners.min() < 0 or corners.max() >= n:
+        raise errors.PolygonMismatch(
+            f"polygons index vertices outside 0..{n - 1} (min {corners.min()}, max {corners.max()}); "
+            f"the meshes have {n} vertices")
+    labels_from_parts(n, parts)  # PartAssignmentError / EmptyPartError with counts
+    tris = triangulate(polygons)
+    rep = (tris[:, 0] == tris[:, 1]) | (tris[:, 1] == tris[:, 2]) | (tris[:, 0] == tris[:, 2])
+    if rep.any():
+        raise errors.DegenerateFaceError(f"{int(rep.sum())} triangles repeat a vertex")
+    for name, v in (("source rest", sr), ("target rest", tr), ("source posed", sp_)):
+        area = 0.5 * np.linalg.norm(face_normals(v, tris, normalize=False), axis=1)
+        small = area < MIN_TRIANGLE_AREA
+        if small.any():
+            raise errors.DegenerateFaceError(
+                f"{name}: {int(small.sum())} of {len(tris)} triangles have (near) zero area "
+                f"(< {MIN_TRIANGLE_AREA} m^2)")
+    lay = part_layout(polygons, parts, root)  # PartTreeError
+    if lay.n_vertices != n:
+        raise errors.PolygonMismatch(f"the topology has {lay.n_vertices} vertices, the meshes {n}")
+    openp = np.flatnonzero(lay.open_edges > 0)
+    if openp.size:
+        desc = ", ".join(f"{lay.names[q]} ({int(lay.open_edges[q])} boundary edges)" for q in openp)
+        raise errors.OpenPartSurfaceError(
+            f"{openp.size} part(s) are not watertight after closing their seams: {desc}; "
+            "the mesh must be closed and consistently oriented")
+    if contacts is not None:
+        kept_pairs(contacts, n)
+    return lay
