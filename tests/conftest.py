@@ -72,3 +72,25 @@ def empty_scene():
 @pytest.fixture
 def package():
     return sys.modules[PACKAGE]
+
+
+_exit_status = 0
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_sessionfinish(session, exitstatus):
+    global _exit_status
+    _exit_status = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    # Blender 4.2's bpy module segfaults while the interpreter exits once any
+    # PointerProperty with a `poll` callback was registered (even after
+    # unregistering; 5.0 is fine). Measured with a 10-line script, independent
+    # of this add-on. Everything has been reported by now: leave without
+    # running the module's teardown, keeping pytest's exit status.
+    if bpy.app.version < (4, 3, 0):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_exit_status)
