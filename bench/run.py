@@ -58,6 +58,10 @@ QUICK_CASES = (
     ("average_male", "fat_male", "walk"),
 )
 QUICK_FRAMES = 5
+# cst-paper takes many seconds a pose: in full mode it runs on these pairs only (the
+# quality cases of issue 4), and on cycles on the first PAPER_FRAMES frames.
+PAPER_PAIRS = (("average_male", "fat_male"), ("average_male", "child"), ("fat_male", "thin_tall_male"))
+PAPER_FRAMES = 3
 FULL_FRAMES = 12
 BASE_METHODS = ("copy", "skeletal-copy", "deformation-transfer", "surface-deform")
 CST_METHODS = ("cst-fast", "cst-paper")
@@ -89,53 +93,33 @@ def log(msg: str) -> None:
 
 # --- Contacts on the source -----------------------------------------------------------------
 
-def _threshold_fraction() -> float:
-    """Contact threshold as a fraction of body height: the solver's default if it has one."""
+def contact_threshold(height: float) -> float:
+    """Contact threshold in metres for a body of this height: the solver's rule if it exists."""
     settings_cls = getattr(core, "Settings", None)
-    if settings_cls is not None:
-        s = settings_cls()
-        for name in ("threshold_fraction", "contact_threshold", "threshold"):
-            value = getattr(s, name, None)
-            if isinstance(value, float) and 0 < value < 0.2:
-                return value
-    return metrics.DEFAULT_THRESHOLD_FRACTION
+    if settings_cls is not None and hasattr(settings_cls, "threshold"):
+        return float(settings_cls().threshold(height))
+    return metrics.DEFAULT_THRESHOLD_FRACTION * height
 
 
-def source_contacts(source_rest, source_posed, topo, notes):
-    """(pairs (k, 2), group labels (k,), groups) of the pose-driven contacts on the source,
-    plus the groups themselves (kept for the solver)."""
+def source_contacts(source_rest, source_posed, topo, layout, notes):
+    """Contacts detected on the posed source (``core.detect_contacts``, default settings).
+
+    Returns (pairs (k, 2), group labels (k,)) of the pose-driven body contacts (no
+    ground groups) for the kept-contacts metric, and all groups (for the solver,
+    which keeps its defaults: pose-driven and ground kept, shape-driven dropped).
+    """
     detect = getattr(core, "detect_contacts", None)
+    empty = np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
     if detect is None:
-        if "no-detect" not in notes:
-            notes["no-detect"] = "core.detect_contacts not importable: contacts not measured"
-        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64), None
-    groups = detect(source_rest, source_posed, topo.polygons, topo.parts, topo.root)
-    kept = [g for g in groups if _is_pose_driven(g)]
-    pairs, labels = [], []
-    for k, g in enumerate(kept):
-        p = np.asarray(_group_pairs(g), dtype=np.int64).reshape(-1, 2)
-        pairs.append(p)
-        labels.append(np.full(len(p), k))
-    if not pairs:
-        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64), groups
-    return np.concatenate(pairs), np.concatenate(labels), groups
-
-
-def _is_pose_driven(group) -> bool:
-    for name in ("pose_driven",):
-        if hasattr(group, name):
-            return bool(getattr(group, name))
-    for name in ("shape_driven", "in_rest", "at_rest"):
-        if hasattr(group, name):
-            return not bool(getattr(group, name))
-    return bool(getattr(group, "keep", True))
-
-
-def _group_pairs(group):
-    for name in ("pairs", "vertex_pairs"):
-        if hasattr(group, name):
-            return getattr(group, name)
-    raise AttributeError(f"contact group {group!r} has no vertex pairs")
+        notes["no-detect"] = "core.detect_contacts not importable: contacts not measured"
+        return (*empty, None)
+    groups = detect(source_rest, source_posed, topo.polygons, topo.parts, topo.root, layout=layout)
+    pose = [g for g in groups if g.pose_driven and not g.is_ground]
+    if not pose:
+        return (*empty, groups)
+    pairs = np.concatenate([np.asarray(g.pairs, dtype=np.int64).reshape(-1, 2) for g in pose])
+    labels = np.concatenate([np.full(len(g.pairs), k) for k, g in enumerate(pose)])
+    return pairs, labels, groups
 
 
 # --- Methods ----------------------------------------------------------------------------------
@@ -179,8 +163,9 @@ class TargetRig:
             self.sd.close()
 
     def run(self, method, source_posed, skeletal, frame, repeat, contacts, settings_cache):
-        """(vertices (n, 3), seconds) of one method on one pose/frame."""
+        """(vertices (n, 3), seconds) of one method on one pose/frame (solver details in last_extra)."""
         rest = self.source.rest
+        self.last_extra = None
         if method == "copy":
             return _timed(lambda: baselines.copy_pose(source_posed), repeat)
         if method == "skeletal-copy":
@@ -198,6 +183,9 @@ class TargetRig:
                 lambda: core.transfer_pose(rest, source_posed, self.target.rest, self.topo.polygons,
                                            self.topo.parts, self.topo.root, settings=settings,
                                            contacts=contacts), repeat)
+            energies = {k: float(np.asarray(v)[-1]) for k, v in result.energies.items() if len(v)}
+            self.last_extra = {"iterations": int(result.iterations), "final_energy": energies.get("total"),
+                               "final_energies": energies}
             return np.asarray(result.vertices, dtype=np.float64), seconds
         raise ValueError(f"unknown method {method!r}")
 
@@ -259,7 +247,19 @@ def _aggregate(per_frame: list, frames_out: np.ndarray | None, seconds: list) ->
     return row
 
 
-def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, settings_cache):
+def _animate(rig, method, posed, settings_cache):
+    """cst on a whole sequence with ``core.transfer_animation`` (warm starts, temporal terms)."""
+    settings = settings_cache.setdefault(method, core.Settings(minimizer=method.split("-", 1)[1]))
+    t0 = time.perf_counter()
+    result = core.transfer_animation(rig.source.rest, posed, rig.target.rest, rig.topo.polygons,
+                                     rig.topo.parts, rig.topo.root, settings=settings)
+    seconds = (time.perf_counter() - t0) / len(posed)
+    return np.asarray(result.frames, dtype=np.float64), seconds
+
+
+def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, settings_cache,
+             paper_frames=None):
+    """Every method on one case; cst-paper sees only the first ``paper_frames`` cycle frames."""
     topo = rig.topo
     if pose_name not in body_data.list_poses(source_name):
         notes[f"pose-{source_name}-{pose_name}"] = f"no {pose_name} pose for {source_name} yet: case skipped"
@@ -277,20 +277,38 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
     gt = gt[: len(posed)]
     skeletal = _sequence(lambda: body_data.skeletal_copy(topo, source_name, target_name, pose_name))
     skeletal = skeletal[: len(posed)]
-    threshold = _threshold_fraction() * rig.evaluator.height
+    threshold = contact_threshold(rig.evaluator.height)
     rows = {}
     outputs = {m: [] for m in methods}
     per_frame = {m: [] for m in methods}
     seconds = {m: [] for m in methods}
     per_frame[REFERENCE] = []
     contact_counts = []
+    extras: dict = {}
+    limit = {m: len(posed) for m in methods}
+    if is_cycle and "cst-paper" in limit and paper_frames is not None:
+        limit["cst-paper"] = min(paper_frames, len(posed))
+    animated = {}
+    if is_cycle and hasattr(core, "transfer_animation"):
+        for method in (m for m in methods if m in CST_METHODS and limit[m] > 0):
+            try:
+                animated[method] = _animate(rig, method, posed[: limit[method]], settings_cache)
+            except Exception as exc:
+                notes[f"{method}-{source_name}-{target_name}-{pose_name}"] = f"{type(exc).__name__}: {exc}"
+                limit[method] = 0
     for f in range(len(posed)):
-        pairs, labels, groups = source_contacts(rig.source.rest, posed[f], topo, notes)
+        pairs, labels, groups = source_contacts(rig.source.rest, posed[f], topo, rig.evaluator.layout, notes)
         contact_counts.append(len(pairs))
         for method in methods:
+            if f >= limit[method]:
+                continue
             try:
-                out, sec = rig.run(method, posed[f], skeletal, f, repeat=not is_cycle,
-                                   contacts=groups, settings_cache=settings_cache)
+                if method in animated:
+                    rig.last_extra = None
+                    out, sec = animated[method][0][f], animated[method][1]
+                else:
+                    out, sec = rig.run(method, posed[f], skeletal, f, repeat=not is_cycle,
+                                       contacts=groups, settings_cache=settings_cache)
             except Exception as exc:  # a peer failing is a result, not a crash of the run
                 notes[f"{method}-{source_name}-{target_name}-{pose_name}"] = f"{type(exc).__name__}: {exc}"
                 out, sec = None, None
@@ -298,6 +316,8 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
                 continue
             outputs[method].append(out)
             seconds[method].append(sec)
+            if rig.last_extra is not None:
+                extras.setdefault(method, []).append(rig.last_extra)
             per_frame[method].append(rig.evaluator(out, gt[f], pairs, threshold, labels))
         per_frame[REFERENCE].append(rig.evaluator(gt[f], gt[f], pairs, threshold, labels))
     for method in list(methods) + [REFERENCE]:
@@ -308,9 +328,14 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
                          seconds.get(method, [None]) if method != REFERENCE else [None])
         if method in rig.setup:
             row["setup_s"] = rig.setup[method]
+        if method in extras:
+            row["iterations"] = float(np.mean([e["iterations"] for e in extras[method]]))
+            row["final_energy"] = float(np.mean([e["final_energy"] for e in extras[method]]))
+            row["final_energies"] = extras[method][-1]["final_energies"]
         rows[method] = row
     return {"source": source_name, "target": target_name, "pose": pose_name,
-            "frames": int(len(posed)), "contact_pairs_on_source": int(np.sum(contact_counts)),
+            "frames": int(len(posed)), "animated": sorted(animated),
+            "contact_pairs_on_source": int(np.sum(contact_counts)),
             "contact_threshold_mm": float(threshold * 1000.0), "methods": rows}
 
 
@@ -331,7 +356,8 @@ def format_table(cases, methods) -> str:
             row = case["methods"].get(method)
             if row is None:
                 continue
-            lines.append(f"{name:<44} {method:<21}" + "".join(f"{_fmt(row.get(k), f):>8}" for _, k, f in COLUMNS))
+            label = method if row["frames"] == case["frames"] else f"{method} [{row['frames']}f]"
+            lines.append(f"{name:<44} {label:<21}" + "".join(f"{_fmt(row.get(k), f):>8}" for _, k, f in COLUMNS))
     return "\n".join(lines)
 
 
@@ -362,6 +388,24 @@ def format_summary(summary) -> str:
     return "\n".join(lines)
 
 
+def format_paper_vs_fast(cases) -> str | None:
+    """Time and final total energy of the two minimizers on the cases where both ran."""
+    lines = []
+    for case in cases:
+        fast, paper = case["methods"].get("cst-fast"), case["methods"].get("cst-paper")
+        if not fast or not paper or fast.get("final_energy") is None or paper.get("final_energy") is None:
+            continue
+        name = f"{case['source']}>{case['target']} {case['pose']}"
+        lines.append(f"{name:<44} {fast['seconds']:>9.3f} {paper['seconds']:>9.3f} "
+                     f"{fast['final_energy']:>12.5g} {paper['final_energy']:>12.5g} "
+                     f"{fast.get('iterations', 0):>6.0f} {paper.get('iterations', 0):>6.0f}")
+    if not lines:
+        return None
+    head = (f"{'paper vs fast (static poses)':<44} {'fast s':>9} {'paper s':>9} "
+            f"{'fast E':>12} {'paper E':>12} {'it f':>6} {'it p':>6}")
+    return "\n".join([head, "-" * len(head)] + lines)
+
+
 def machine_info() -> dict:
     cpu = platform.processor() or ""
     try:
@@ -386,6 +430,10 @@ def parse_args(argv):
     ap.add_argument("--sources", help="comma-separated source bodies (full mode)")
     ap.add_argument("--targets", help="comma-separated target bodies")
     ap.add_argument("--poses", help="comma-separated poses")
+    ap.add_argument("--paper", choices=("subset", "all", "none"), default="subset",
+                    help="cases for cst-paper: the quick cases / PAPER_PAIRS in full mode (subset), all, none")
+    ap.add_argument("--paper-frames", type=int,
+                    help=f"cycle frames for cst-paper (default 0 quick, {PAPER_FRAMES} full)")
     ap.add_argument("--output", help="JSON path (default bench/results/<timestamp>.json and latest.json)")
     return ap.parse_args(argv)
 
@@ -406,6 +454,8 @@ def main(argv=None) -> int:
             return 2
         methods = [m for m in methods if m in wanted]
     frames = args.frames or (QUICK_FRAMES if args.quick else FULL_FRAMES)
+    if args.paper_frames is None:
+        args.paper_frames = 0 if args.quick else PAPER_FRAMES
     split = lambda s: s.split(",") if s else None  # noqa: E731
     cases = build_cases(args.quick, split(args.sources) or SOURCES, split(args.targets), split(args.poses))
     for note in notes.values():
@@ -424,11 +474,16 @@ def main(argv=None) -> int:
     for (source_name, target_name), poses in by_pair.items():
         source = bodies.setdefault(source_name, body_data.load_body(source_name))
         target = bodies.setdefault(target_name, body_data.load_body(target_name))
-        rig = TargetRig(topo, source, target, methods, notes)
+        here = list(methods)
+        if "cst-paper" in here and (args.paper == "none" or (
+                args.paper == "subset" and not args.quick and (source_name, target_name) not in PAPER_PAIRS)):
+            here.remove("cst-paper")
+        rig = TargetRig(topo, source, target, here, notes)
         try:
             for pose_name in poses:
                 t0 = time.perf_counter()
-                case = run_case(rig, source_name, target_name, pose_name, frames, methods, notes, settings_cache)
+                case = run_case(rig, source_name, target_name, pose_name, frames, here, notes, settings_cache,
+                                paper_frames=args.paper_frames)
                 if case is not None:
                     results.append(case)
                 log(f"  {source_name} > {target_name} {pose_name}: {time.perf_counter() - t0:.1f} s")
@@ -442,6 +497,10 @@ def main(argv=None) -> int:
     print()
     print(format_summary(summary))
     print()
+    versus = format_paper_vs_fast(results)
+    if versus:
+        print(versus)
+        print()
     print("units: s per pose (per frame for cycles); PVE, depth (any part away from joints), d-far "
           "(non-adjacent parts), ground, gap (worst contact group's closest pair), shape in mm; "
           "pen% of vertices; kept% of pose contacts within threshold; vol% worst part; "
@@ -454,6 +513,8 @@ def main(argv=None) -> int:
     report = {
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "mode": "quick" if args.quick else "full", "cycle_frames": frames, "methods": methods,
+        "paper": {"cases": args.paper, "cycle_frames": args.paper_frames,
+                  "pairs": [list(p) for p in PAPER_PAIRS] if args.paper == "subset" and not args.quick else None},
         "machine": machine_info(), "total_seconds": total, "notes": list(notes.values()),
         "summary": summary, "cases": results,
     }
