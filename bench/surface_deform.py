@@ -60,7 +60,8 @@ class SurfaceDeform:
         # The bind itself happens on the next evaluation; errors show up there.
         bpy.context.evaluated_depsgraph_get().update()
         if not mod.is_bound:
-            # Blender shows the reason only in the modifier panel / log.
+            # Blender gives the reason (e.g. "edges with more than two polygons")
+            # only in its log and the modifier panel.
             self.close()
             raise SurfaceDeformRefused(
                 f"Surface Deform did not bind {self.n_vertices} target vertices to the source")

@@ -115,3 +115,12 @@ def test_surface_deform_follows_a_rigid_motion_of_the_source():
     finally:
         rig.close()
     assert not [ob for ob in bpy.data.objects if ob.name.startswith("csx_sd_")]
+
+
+def test_surface_deform_refusal_is_reported_and_cleaned_up():
+    # Three faces on one edge: Blender refuses to bind ("edges with more than two polygons").
+    v = np.array([[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0], [0.5, 0, 1]], dtype=float)
+    polygons = [(0, 1, 2), (1, 0, 3), (0, 1, 4)]
+    with pytest.raises(surface_deform.SurfaceDeformRefused, match="5 target vertices"):
+        surface_deform.SurfaceDeform(v, v + [0.0, 0.0, 0.1], polygons)
+    assert not [ob for ob in bpy.data.objects if ob.name.startswith("csx_sd_")]
