@@ -2,11 +2,17 @@
 """The energy of Eq. 1 and the contact residuals both minimizers use.
 
 E = gS*E_shape + gV*E_vol + gR*E_r + gRG*E_rg + gA*E_a + gAG*E_ag, with
-E_shape (m^2, Eq. 3), E_vol = sum_P (V_P - V_T,P)^2 (m^6, Eq. 4), E_r = sum of
+E_shape (m^2, Eq. 3), E_vol = sum_P n_P * ((V_P - V_T,P) / A_P)^2 (m^2), E_r = sum of
 squared depths of vertices inside other parts (Eq. 6), E_rg = sum of squared
 depths below the ground, E_a = sum over kept pairs of max(d - t, 0)^2 and
 E_ag = sum over ground-contact vertices of max(height - t, 0)^2 (Eq. 7).
 The paper writes gR inside E_r and again in E_C; here each weight is applied once.
+Volume: the paper's Eq. 4 sums squared volume differences (m^6), which next to
+E_shape (m^2) weighs nothing. Here each part's gap is expressed as the normal
+offset that closes it (divergence theorem: dV / A_P metres, the paper's own
+volume direction), squared and counted once per vertex of the part (n_P), so
+the term is in the same units as E_shape and the paper's vertex step
+eps * (ds + dv) is a gradient step on E_shape + E_vol.
 Overlaps already present in the target's rest shape (vertex inside a part) are
 not repelled: they belong to the shape, not to the pose.
 """
@@ -15,6 +21,7 @@ import numpy as np
 
 from . import rigid
 from .collision import CollisionModel
+from .mesh import vertex_normals
 from .parts import joints
 from .shape import ShapeModel
 from .volume import part_volumes
@@ -32,6 +39,7 @@ class EnergyModel:
         self.collision = CollisionModel(layout, settings.joint_radius_factor)
         self.rest_overlaps = self.collision.ignore_rest_overlaps(np.asarray(target_rest, dtype=np.float64))
         self.target_volumes = part_volumes(layout, target_rest)
+        self.part_sizes = np.bincount(layout.label, minlength=layout.n_parts).astype(np.float64)
         self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         self.ground_vertices = np.asarray(ground_vertices, dtype=np.int64)
         self.threshold = float(threshold)
@@ -46,6 +54,13 @@ class EnergyModel:
         p = self.pairs
         return np.linalg.norm(V[p[:, 0]] - V[p[:, 1]], axis=1)
 
+    def volume_energy(self, V):
+        """sum_P n_P * ((V_P - V_T,P) / A_P)^2 in m^2 (A_P: area of P's vertices)."""
+        _, area = vertex_normals(V, self.layout.triangles, return_area=True)
+        A = np.bincount(self.layout.label, weights=area, minlength=self.layout.n_parts)
+        gap = (part_volumes(self.layout, V) - self.target_volumes) / np.where(A > 0, A, 1.0)
+        return float(np.sum(self.part_sizes * gap ** 2))
+
     def energies(self, V, penetrations=None):
         """Dict of the six terms (unweighted) and ``total`` (weighted), for vertices V."""
         pen = self.collision.penetrations(V) if penetrations is None else penetrations
@@ -53,7 +68,7 @@ class EnergyModel:
         gap = np.maximum(self.pair_distances(V) - self.threshold, 0.0)
         gg = np.maximum(V[self.ground_vertices, 2] - self.ground - self.threshold, 0.0)
         e = {"shape": self.shape.energy(V),
-             "volume": float(np.sum((part_volumes(self.layout, V) - self.target_volumes) ** 2)),
+             "volume": self.volume_energy(V),
              "repulsion": pen.energy,
              "ground_repulsion": float(np.sum(below ** 2)) if self.settings.use_ground else 0.0,
              "attraction": float(np.sum(gap ** 2)),

@@ -92,6 +92,10 @@ def minimize(model, V0, settings, on_iteration=None):
     it = 0
     for it in range(1, s.iterations() + 1):
         X = model.shape.solve(V, s.proximal_weight * s.gamma_shape, anchor=V) if s.gamma_shape > 0 else V
+        # a few of the paper's local steps (frames refreshed each time) smooth what the
+        # global solve (frames fixed) leaves behind; then the volumes are set exactly
+        for _ in range(s.local_steps if s.gamma_shape > 0 else 0):
+            X = X + s.local_step * (model.shape.desired(X) - X)
         if s.gamma_volume > 0:
             nrm = vertex_normals(X, tris, return_area=True)
             for _ in range(s.volume_steps):

@@ -38,6 +38,8 @@ class Settings:
     attraction_margin: float = 0.3        # fast: pull kept pairs to (1 - margin) * threshold
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
     motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
+    local_steps: int = 3                  # fast: paper-style shape steps after each solve
+    local_step: float = 0.5               # fast: their step length (the paper's epsilon)
     volume_steps: int = 3                 # Newton steps of the per-part volume correction
 
     def iterations(self):

@@ -1,0 +1,133 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The solver on hand-made tubes: repulsion, kept and dropped contacts, both minimizers."""
+
+import numpy as np
+import pytest
+
+from bl_ext.user_default.contact_shape_transfer import core
+from bl_ext.user_default.contact_shape_transfer.core import rigid, tube
+from bl_ext.user_default.contact_shape_transfer.core.collision import CollisionModel
+
+LENGTHS = (0.3, 0.15, 0.3)
+
+
+def u_tube(radius_source, radius_target, bend=np.pi / 2):
+    """A three-part tube bent into a U in the x-y plane (1 m above the ground).
+
+    Returns source rest, source posed, target rest, polygons, parts. The two arms
+    of the U (p0 and p2) have their axes ~0.15 m apart.
+    """
+    src, polys, parts = tube.tube(LENGTHS, radius=radius_source, ring_vertices=20, rings_per_part=8)
+    tgt, _, _ = tube.tube(LENGTHS, radius=radius_target, ring_vertices=20, rings_per_part=8)
+    lift = np.array([0.0, 0.0, 1.0])
+    src, tgt = src + lift, tgt + lift
+    lay = core.part_layout(polys, parts, "p0")
+    rv = np.zeros((3, 3))
+    rv[1] = [0, 0, bend]
+    rv[2] = [0, 0, bend]
+    posed = rigid.apply(lay, src, rv, np.zeros(3), core.joints(lay, src))
+    return src, posed, tgt, polys, parts
+
+
+def max_depth_between(vertices, polys, parts, inner, outer):
+    """Largest depth (m) of `inner` vertices inside `outer`'s closed surface, by brute force."""
+    lay = core.part_layout(polys, parts, "p0")
+    sv, st = core.closed_surface(lay, vertices, outer)
+    idx = lay.members[lay.index(inner)]
+    ins = core.inside_mask(vertices[idx], sv, st)
+    if not ins.any():
+        return 0.0
+    from bl_ext.user_default.contact_shape_transfer.core.inside import build_tree
+    tree = build_tree(sv, st)
+    return max(tree.find_nearest(p.tolist())[3] for p in vertices[idx][ins])
+
+
+def test_fattened_u_tube_arms_are_pushed_apart():
+    src, posed, tgt, polys, parts = u_tube(0.04, 0.09)
+    # copying the pose onto the fat tube makes its arms overlap by ~3 cm
+    copy = rigid.apply(core.part_layout(polys, parts, "p0"), tgt,
+                       np.array([[0, 0, 0], [0, 0, np.pi / 2], [0, 0, np.pi / 2]]), np.zeros(3),
+                       core.joints(core.part_layout(polys, parts, "p0"), tgt))
+    assert max_depth_between(copy, polys, parts, "p2", "p0") > 0.02
+    res = core.transfer_pose(src, posed, tgt, polys, parts, "p0", core.Settings(max_iterations=10))
+    V = res.vertices
+    assert max_depth_between(V, polys, parts, "p2", "p0") <= 0.002
+    assert max_depth_between(V, polys, parts, "p0", "p2") <= 0.002
+    vol = core.part_volumes(core.part_layout(polys, parts, "p0"), V)
+    vt = core.part_volumes(core.part_layout(polys, parts, "p0"), tgt)
+    assert np.all(np.abs(vol - vt) <= 0.02 * vt)
+    assert res.energies["repulsion"][-1] < 1e-6
+    assert len(res.energies["total"]) == res.iterations + 1
+    assert res.seconds > 0
+
+
+def _touching_case():
+    """A three-link tube "arm" (p1, p2, p3) on a "trunk" p0 (radius 0.05), folded
+    so that the side of the last link's tip touches the trunk's top (closest
+    vertices a few mm apart). The target's trunk is thinner (0.03): with the
+    source's joint angles the tip would float ~2 cm above it; three joints let
+    the tip move down without turning."""
+    lengths = (0.5, 0.2, 0.15, 0.18)
+    src, polys, parts = tube.tube(lengths, radius=0.05, ring_vertices=20, rings_per_part=8)
+    thin = lambda x: np.where(x < 0.5, 0.03, 0.05)
+    tgt, _, _ = tube.tube(lengths, radius=thin, ring_vertices=20, rings_per_part=8)
+    lift = np.array([0.0, 0.0, 1.0])
+    src, tgt = src + lift, tgt + lift
+    lay = core.part_layout(polys, parts, "p0")
+    rv = np.radians([[0, 0, 0], [0, 0, 90], [0, 0, 90], [0, 0, 45]])
+    posed = rigid.apply(lay, src, rv, np.zeros(3), core.joints(lay, src))
+    return src, posed, tgt, polys, parts
+
+
+def _arm_pairs(groups):
+    return [g for g in groups if set(g.parts) == {"p0", "p3"}]
+
+
+def test_contacts_are_pose_driven_groups():
+    src, posed, tgt, polys, parts = _touching_case()
+    s = core.Settings(contact_threshold=0.02, use_ground=False)
+    groups = core.detect_contacts(src, posed, polys, parts, "p0", s)
+    arm = _arm_pairs(groups)
+    assert len(arm) == 1 and arm[0].pose_driven and arm[0].keep and len(arm[0]) > 0
+    d = np.linalg.norm(posed[arm[0].pairs[:, 0]] - posed[arm[0].pairs[:, 1]], axis=1)
+    assert np.all(d <= 0.02)
+    # the same contact in the rest pose is shape-driven, dropped by default
+    groups = core.detect_contacts(posed, posed, polys, parts, "p0", s)
+    arm = _arm_pairs(groups)
+    assert len(arm) == 1 and not arm[0].pose_driven and not arm[0].keep
+    # a never-attract mask removes those vertices from every group
+    mask = np.zeros(len(src), dtype=bool)
+    mask[core.part_layout(polys, parts, "p0").members[3]] = True
+    assert not _arm_pairs(core.detect_contacts(src, posed, polys, parts, "p0", s, never_attract=mask))
+
+
+def test_kept_contact_ends_within_threshold_and_dropped_one_is_free():
+    src, posed, tgt, polys, parts = _touching_case()
+    t = 0.02
+    s = core.Settings(contact_threshold=t, use_ground=False, max_iterations=10)
+    groups = core.detect_contacts(src, posed, polys, parts, "p0", s)
+    pairs = _arm_pairs(groups)[0].pairs
+    kept = core.transfer_pose(src, posed, tgt, polys, parts, "p0", s, contacts=groups)
+    dk = np.linalg.norm(kept.vertices[pairs[:, 0]] - kept.vertices[pairs[:, 1]], axis=1)
+    assert np.mean(dk <= t) >= 0.95
+    for g in groups:
+        if set(g.parts) == {"p0", "p3"}:
+            g.keep = False
+    free = core.transfer_pose(src, posed, tgt, polys, parts, "p0", s, contacts=groups)
+    df = np.linalg.norm(free.vertices[pairs[:, 0]] - free.vertices[pairs[:, 1]], axis=1)
+    # without attraction the arm keeps the pose: its tip floats above the thin trunk
+    assert np.median(df) > 0.02
+    assert free.energies["attraction"][-1] == 0.0
+
+
+def test_fast_reaches_the_paper_energy():
+    src, posed, tgt, polys, parts = u_tube(0.04, 0.07)
+    s = core.Settings(use_ground=False)
+    fast = core.transfer_pose(src, posed, tgt, polys, parts, "p0", s)
+    paper = core.transfer_pose(src, posed, tgt, polys, parts, "p0",
+                               core.Settings(minimizer="paper", use_ground=False, max_iterations=300))
+    assert paper.minimizer == "paper" and paper.iterations > fast.iterations
+    assert fast.energies["total"][-1] <= paper.energies["total"][-1] * 1.0001
+    # both lowered the energy a lot from the posed source
+    for r in (fast, paper):
+        assert r.energies["total"][-1] < 0.5 * r.energies["total"][0]
