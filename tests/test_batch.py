@@ -2,6 +2,7 @@
 """The demo scene builder (tools/demo.py) and the headless batch (batch.py), each run
 in a subprocess with this venv's Python and its own temporary Blender user folders."""
 
+import json
 import os
 import pathlib
 import subprocess
@@ -64,3 +65,152 @@ def test_demo_scene_plays_the_walk_like_the_fixture_skinning(demo_blend):
         rest = body_data.load_body(name).rest
         offset = np.array(target.matrix_world.translation)
         np.testing.assert_allclose(mesh_io.rest_vertices(target) - offset, rest, atol=1e-6)
+
+
+BATCH = ROOT / "batch.py"
+FAST = ["--max-iterations", "3"]  # solver quality is tested elsewhere; here the plumbing
+
+
+def batch(args, tmp_path, timeout=300):
+    return run_tool([BATCH, *args], tmp_path, timeout)
+
+
+def test_help_lists_inputs_settings_and_outputs(tmp_path):
+    run = batch(["--help"], tmp_path)
+    assert run.returncode == 0, run.stderr
+    for option in ("--source", "--import-target", "--segmentation", "--frames", "--overlap",
+                   "--keep", "--drop", "--gamma-shape", "--minimizer", "--output", "--alembic",
+                   "--merge", "--quiet"):
+        assert option in run.stdout, option
+
+
+@pytest.mark.parametrize("args, code, words", [
+    (["--source", "nobody", "--target", "fat_male"], 1, ["no object named 'nobody'"]),
+    (["--source", "average_male", "--target", "average_male_rig"], 1, ["armature, not a mesh"]),
+    (["--source", "average_male", "--target", "child", "--frames", "5:2"], 2, ["empty range"]),
+    (["--source", "average_male", "--target", "child", "--parts", "hips,belly"], 1,
+     ["parts:", "vertices are in no part"]),
+    (["--source", "average_male", "--target", "child", "--gamma-shape", "-1"], 2, ["gamma_shape"]),
+    (["--source", "average_male", "--target", "child", "--keep", "hand.L"], 2, ["part pair"]),
+    (["--source", "average_male", "--target", "child", "--bogus"], 2, ["unrecognized arguments"]),
+])
+def test_bad_input_is_one_clear_line_and_no_output(demo_blend, tmp_path, args, code, words):
+    out = tmp_path / "result.blend"
+    run = batch([demo_blend, *args, "--output", out], tmp_path)
+    assert run.returncode == code, run.stderr
+    lines = [ln for ln in run.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("batch: error:"), run.stderr
+    assert "Traceback" not in run.stderr + run.stdout
+    for w in words:
+        assert w in lines[0]
+    assert not list(tmp_path.glob("*.blend")) and not list(tmp_path.glob("*.json"))
+
+
+def test_missing_scene_file_fails_cleanly(tmp_path):
+    run = batch([tmp_path / "missing.blend", "--source", "a", "--target", "b", "--output",
+                 tmp_path / "r.blend"], tmp_path)
+    assert run.returncode == 1 and "does not exist" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_pose_with_imported_target_writes_blend_report_and_alembic(demo_blend, tmp_path):
+    # The target comes from an OBJ file (Blender's own exporter and importer).
+    bpy.ops.wm.open_mainfile(filepath=str(demo_blend), load_ui=False)
+    child = bpy.data.objects["child"]
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o == child)
+    bpy.ops.wm.obj_export(filepath=str(tmp_path / "child.obj"), export_selected_objects=True,
+                          export_materials=False, export_uv=False, export_normals=False,
+                          apply_modifiers=False)
+    out = tmp_path / "result.blend"
+    run = batch([demo_blend, "--source", "average_male", "--import-target", tmp_path / "child.obj",
+                 "--frame", 3, "--drop", "*:ground", *FAST, "--output", out,
+                 "--alembic", tmp_path / "result.abc"], tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "frame 3 (1/1)" in run.stderr
+    report = json.loads((tmp_path / "result.json").read_text())
+    assert report["versions"]["blender"] == bpy.app.version_string
+    assert report["settings"]["max_iterations"] == 3
+    assert report["frames"]["written"] == [3, 3]
+    assert all(not c["keep"] for c in report["contacts"] if c["parts"][1] == "ground")
+    frame = report["per_frame"][0]
+    assert frame["iterations"] >= 1 and "total" in frame["energies_final"]
+    assert frame["metrics"]["volume_error_max_percent"] is not None
+    assert (tmp_path / "result.abc").stat().st_size > 10000
+    assert not [p for p in tmp_path.iterdir() if ".partial" in p.name]
+
+    bpy.ops.wm.open_mainfile(filepath=str(out), load_ui=False)
+    result = bpy.data.objects[report["result_object"]]
+    keys = result.data.shape_keys.key_blocks
+    assert [k.name for k in keys] == ["Basis", mesh_io.frame_key_name(3)]
+    imported_child = [o for o in bpy.data.objects if o.name.startswith("child") and o is not result
+                      and o.name != "child"]
+    assert imported_child, [o.name for o in bpy.data.objects]
+    got = np.empty(len(keys[1].data) * 3, dtype=np.float32)
+    keys[1].data.foreach_get("co", got)
+    got = got.reshape(-1, 3)
+    posed = mesh_io.posed_vertices(bpy.data.objects["average_male"], frame=3)
+    assert np.abs(got - posed).max() > 0.01  # the child's shape, not the source's
+    # The child's volume (27 L), not the source's (63 L): the imported target was used.
+    polys = body_data.load_topology().polygons
+    assert abs(mesh_volume(got, polys) / mesh_volume(body_data.load_body("child").rest, polys) - 1) < 0.05
+
+
+def mesh_volume(vertices, quads):
+    v = np.asarray(vertices, dtype=np.float64)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def result_frames(path):
+    """{frame: (n, 3) coordinates} of the result object saved in a batch output."""
+    bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+    result = next(o for o in bpy.data.objects if mesh_io.SETUP_PROPERTY in o)
+    out = {}
+    for frame in mesh_io.shape_key_frames(result):
+        block = result.data.shape_keys.key_blocks[mesh_io.frame_key_name(frame)]
+        co = np.empty(len(block.data) * 3, dtype=np.float32)
+        block.data.foreach_get("co", co)
+        out[frame] = co.reshape(-1, 3)
+    return out
+
+
+# Two chunks with the documented overlap, merged, equal one run within this (docs/batch.md).
+MERGE_TOLERANCE_M = 0.001
+
+
+def test_two_chunks_merged_equal_one_run(demo_blend, tmp_path):
+    common = [demo_blend, "--source", "average_male", "--target", "fat_male", "--max-iterations", 2,
+              "--no-metrics", "--quiet"]
+    jobs = {
+        "single": [*common, "--frames", "1:4", "--output", tmp_path / "single.blend"],
+        "a": [*common, "--frames", "1:2", "--overlap", 1, "--chunk", tmp_path / "a.npz",
+              "--output", tmp_path / "a.blend"],
+        "b": [*common, "--frames", "3:4", "--overlap", 1, "--chunk", tmp_path / "b.npz",
+              "--output", tmp_path / "b.blend"],
+    }
+    env_dir = tmp_path
+    procs = {k: subprocess.Popen([sys.executable, str(BATCH), *map(str, v)], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True, cwd=str(env_dir),
+                                 env={**os.environ, "BLENDER_USER_RESOURCES": str(env_dir / f"u{k}"),
+                                      "XDG_CACHE_HOME": str(env_dir / f"c{k}")})
+             for k, v in jobs.items()}
+    for k, p in procs.items():
+        _out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, (k, err[-2000:])
+        assert "frame" not in err  # --quiet
+    chunk_a = json.loads((tmp_path / "a.json").read_text())
+    assert chunk_a["frames"] == {"written": [1, 2], "solved": [1, 3], "overlap": 1}
+    run = batch([demo_blend, "--merge", tmp_path / "b.npz", tmp_path / "a.npz", "--target", "fat_male",
+                 "--output", tmp_path / "merged.blend"], tmp_path)
+    assert run.returncode == 0, run.stderr
+    merged, single = result_frames(tmp_path / "merged.blend"), result_frames(tmp_path / "single.blend")
+    assert sorted(merged) == sorted(single) == [1, 2, 3, 4]
+    worst = max(float(np.abs(merged[f] - single[f]).max()) for f in single)
+    assert worst <= MERGE_TOLERANCE_M, worst
+    report = json.loads((tmp_path / "merged.json").read_text())
+    assert [c["frames"] for c in report["chunks"]] == [[1, 2], [3, 4]]
+    # Overlapping written frames are refused.
+    run = batch([demo_blend, "--merge", tmp_path / "a.npz", tmp_path / "a.npz", "--target", "fat_male",
+                 "--output", tmp_path / "bad.blend"], tmp_path)
+    assert run.returncode == 1 and "overlap" in run.stderr and not (tmp_path / "bad.blend").exists()

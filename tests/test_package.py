@@ -59,6 +59,7 @@ def test_built_package_is_valid_and_holds_what_it_should(package_zip):
     top = {n.split("/")[0] for n in names}
     assert {"__init__.py", "core", "operators", "panels", "data", "wheels"} <= top
     assert not top & {"tests", "tools", "bench", "docs", ".ci", ".git", ".venv", "Makefile", "build"}
+    assert "batch.py" in names  # the headless entry ships with the extension
     assert "data/topology.npz" in names and any(n.startswith("data/body_") for n in names)
     assert not any(n.endswith((".pyc",)) or "__pycache__" in n for n in names)
     wheels = [n for n in names if n.endswith(".whl")]

@@ -1,0 +1,679 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Headless batch: retarget a pose or a frame range of a source character onto a target.
+
+Runs both ways (arguments after ``--`` if there is one, else all arguments):
+
+    blender --background scene.blend --python <extension folder>/batch.py -- [options]
+    python batch.py scene.blend [options]          (with the PyPI ``bpy`` module)
+
+Writes the scene with the result object (one shape key per frame) as ``--output``,
+a JSON report (metrics, timings, energies, settings, versions) next to it, and on
+request an Alembic file. Every output is written to a temporary name and renamed
+only when everything succeeded: a failed run leaves no half-written file.
+
+Frame ranges are farmable: run ``--frames A:B --overlap W --chunk part.npz`` per
+machine, then ``--merge part1.npz part2.npz ...`` once (see docs/batch.md).
+Exit codes: 0 done, 1 bad input or failed run, 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import fnmatch
+import importlib
+import importlib.util
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+import traceback
+
+import bpy
+import numpy as np
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+CHUNK_FORMAT = 1
+IMPORTERS = {  # file suffix -> Blender's own importer
+    ".obj": ("wm", "obj_import"),
+    ".fbx": ("import_scene", "fbx"),
+    ".glb": ("import_scene", "gltf"),
+    ".gltf": ("import_scene", "gltf"),
+}
+
+
+class BatchError(Exception):
+    """Bad input or arguments: reported as one line, no traceback."""
+
+    def __init__(self, message, code=EXIT_FAILED):
+        super().__init__(message)
+        self.code = code
+
+
+class _HelpShown(Exception):
+    pass
+
+
+# --- the package this file belongs to --------------------------------------------------
+
+def _package_dir() -> pathlib.Path:
+    return pathlib.Path(os.path.abspath(__file__)).parent
+
+
+def load_package():
+    """The extension package this file sits in: the already imported one when Blender has
+    the extension enabled, else imported from this folder under the folder's name."""
+    here = _package_dir()
+    init = here / "__init__.py"
+    for module in list(sys.modules.values()):
+        f = getattr(module, "__file__", None)
+        if f and os.path.basename(f) == "__init__.py" and os.path.exists(f) and os.path.samefile(f, init):
+            return module
+    name = here.name if here.name.isidentifier() else "shape_transfer_package"
+    if name in sys.modules:
+        name = f"_batch_{name}"
+    spec = importlib.util.spec_from_file_location(name, here / "__init__.py",
+                                                  submodule_search_locations=[str(here)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+# --- arguments -----------------------------------------------------------------------------
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise BatchError(f"{message} (see --help)", EXIT_USAGE)
+
+    def exit(self, status=0, message=None):
+        if message:
+            print(message, file=sys.stderr, end="")
+        raise _HelpShown()
+
+
+def _settings_fields(core):
+    hints = {}
+    for f in dataclasses.fields(core.Settings):
+        kind = f.type if isinstance(f.type, type) else {"float": float, "int": int, "str": str,
+                                                         "bool": bool}.get(str(f.type), str)
+        if kind is not bool and f.default is not None and not isinstance(f.default, kind):
+            kind = type(f.default)
+        hints[f.name] = (kind, f.default)
+    return hints
+
+
+def build_parser(core) -> argparse.ArgumentParser:
+    ap = _Parser(prog="batch.py", description=__doc__.split("\n\n")[0],
+                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                 epilog="Part pairs are written A:B (e.g. hand.L:belly, foot.L:ground); * and ? "
+                        "match like file names. Later --keep/--drop rules win.")
+    ap.add_argument("scene", nargs="?", help=".blend file to open (with a Blender binary, the "
+                    "file given before --python is used when omitted)")
+    g = ap.add_argument_group("objects")
+    g.add_argument("--source", help="source object in the standard pose")
+    g.add_argument("--posed-source", help="posed source object (default: the source itself, "
+                   "evaluated through its armature/modifiers)")
+    g.add_argument("--target", help="target object in the standard pose")
+    for role in ("source", "posed-source", "target"):
+        g.add_argument(f"--import-{role}", metavar="FILE",
+                       help=f"import the {role.replace('-', ' ')} from an OBJ, FBX or glTF file")
+    g = ap.add_argument_group("parts")
+    g.add_argument("--parts", help="comma-separated vertex groups that are the parts "
+                   "(default: the 17 standard part names found on the parts object)")
+    g.add_argument("--parts-from", metavar="OBJECT",
+                   help="object whose vertex groups hold the parts (default: the source)")
+    g.add_argument("--segmentation", metavar="PRESET",
+                   help="parts from the source's armature weights: AUTO, MPFB, MIXAMO, SMPL or GENERIC")
+    g.add_argument("--root", help="root part (default: hips, or the preset's root)")
+    g = ap.add_argument_group("frames")
+    g.add_argument("--frame", type=int, help="one frame (default: the scene's current frame)")
+    g.add_argument("--frames", metavar="A:B", help="inclusive frame range, written as shape keys")
+    g.add_argument("--overlap", type=int, default=0, metavar="W",
+                   help="also solve W frames before A and after B (not written): warm start and "
+                        "temporal filter of a chunk then match a single run (docs/batch.md)")
+    g = ap.add_argument_group("contacts")
+    g.add_argument("--keep", action="append", default=[], metavar="A:B", help="keep contact groups of this part pair")
+    g.add_argument("--drop", action="append", default=[], metavar="A:B", help="drop contact groups of this part pair")
+    g.add_argument("--keep-shape-driven", action="store_true",
+                   help="keep contacts that already exist in the standard pose (dropped by default)")
+    g = ap.add_argument_group("solver settings (core.Settings; defaults from the paper)")
+    for name, (kind, default) in _settings_fields(core).items():
+        opt = "--" + name.replace("_", "-")
+        if kind is bool:
+            g.add_argument(opt, dest=f"setting_{name}", action=argparse.BooleanOptionalAction,
+                           default=None, help=f"default {default}")
+        else:
+            g.add_argument(opt, dest=f"setting_{name}", type=kind, default=None, metavar=kind.__name__.upper(),
+                           help=f"default {default}")
+    g = ap.add_argument_group("output")
+    g.add_argument("--output", help="result .blend (the scene plus the result object)")
+    g.add_argument("--report", help="JSON report (default: the output with .json)")
+    g.add_argument("--alembic", metavar="FILE.abc", help="also export the result as Alembic")
+    g.add_argument("--chunk", metavar="FILE.npz", help="also save this chunk's frames for --merge")
+    g.add_argument("--merge", nargs="+", metavar="FILE.npz",
+                   help="merge chunks (from --chunk) into one result; needs the scene and --target")
+    g.add_argument("--result-name", help="name of the result object")
+    g.add_argument("--no-metrics", action="store_true", help="skip the per-frame quality metrics")
+    g.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    g.add_argument("--debug", action="store_true", help="show tracebacks of unexpected errors")
+    return ap
+
+
+def script_arguments(argv=None):
+    """Arguments after ``--`` (a Blender binary's own arguments come before it), else argv[1:]."""
+    argv = list(sys.argv if argv is None else argv)
+    if "--" in argv:
+        return argv[argv.index("--") + 1:]
+    return argv[1:]
+
+
+# --- the run -----------------------------------------------------------------------------------
+
+class Batch:
+    def __init__(self, args, pkg):
+        self.args = args
+        self.pkg = pkg
+        self.core = importlib.import_module(pkg.__name__ + ".core")
+        self.mesh_io = importlib.import_module(pkg.__name__ + ".operators.mesh_io")
+        self.metrics = importlib.import_module(pkg.__name__ + ".core.metrics")
+        self.body_data = importlib.import_module(pkg.__name__ + ".core.body_data")
+        self.t0 = time.perf_counter()
+        self.timings = {}
+
+    def log(self, msg):
+        if not self.args.quiet:
+            print(f"batch: {msg}", file=sys.stderr, flush=True)
+
+    # inputs
+    def open_scene(self):
+        a = self.args
+        if a.scene:
+            path = pathlib.Path(a.scene)
+            if not path.is_file():
+                raise BatchError(f"scene file '{a.scene}' does not exist")
+            current = bpy.data.filepath
+            if not current or not os.path.samefile(current, path):
+                try:
+                    bpy.ops.wm.open_mainfile(filepath=str(path.resolve()), load_ui=False)
+                except RuntimeError as exc:
+                    raise BatchError(f"cannot open '{a.scene}': {str(exc).strip().splitlines()[-1]}")
+        elif bpy.app.module and not any((a.import_source, a.import_target)):
+            raise BatchError("give a scene .blend or --import-source/--import-target files", EXIT_USAGE)
+
+    def import_mesh(self, path, role):
+        path = pathlib.Path(path)
+        if not path.is_file():
+            raise BatchError(f"{role} file '{path}' does not exist")
+        op = IMPORTERS.get(path.suffix.lower())
+        if op is None:
+            raise BatchError(f"{role} file '{path.name}': unsupported format "
+                             f"(use {', '.join(sorted(IMPORTERS))})")
+        before = set(bpy.data.objects)
+        try:
+            getattr(getattr(bpy.ops, op[0]), op[1])(filepath=str(path.resolve()))
+        except (RuntimeError, AttributeError) as exc:
+            raise BatchError(f"importing {role} '{path.name}' failed: {str(exc).strip().splitlines()[-1]}")
+        meshes = [o for o in bpy.data.objects if o not in before and o.type == 'MESH']
+        if len(meshes) != 1:
+            raise BatchError(f"{role} file '{path.name}' holds {len(meshes)} mesh objects"
+                             + (f" ({', '.join(o.name for o in meshes)})" if meshes else "")
+                             + "; it must hold exactly one")
+        return meshes[0]
+
+    def objects(self):
+        a = self.args
+        found = {}
+        for role, name, file in (("source", a.source, a.import_source),
+                                 ("posed source", a.posed_source, a.import_posed_source),
+                                 ("target", a.target, a.import_target)):
+            if name and file:
+                raise BatchError(f"give either --{role.replace(' ', '-')} or --import-"
+                                 f"{role.replace(' ', '-')}, not both", EXIT_USAGE)
+            if file:
+                found[role] = self.import_mesh(file, role)
+            elif name:
+                obj = bpy.data.objects.get(name)
+                if obj is None:
+                    meshes = sorted(o.name for o in bpy.data.objects if o.type == 'MESH')
+                    raise BatchError(f"no object named '{name}' (the {role}) in the scene; meshes: "
+                                     + (", ".join(meshes[:12]) or "none"))
+                if obj.type != 'MESH':
+                    raise BatchError(f"{role} '{name}' is a {obj.type.lower()}, not a mesh")
+                found[role] = obj
+        for role in ("source", "target"):
+            if role not in found:
+                raise BatchError(f"no {role}: give --{role} NAME or --import-{role} FILE", EXIT_USAGE)
+        found.setdefault("posed source", found["source"])
+        counts = {role: len(o.data.vertices) for role, o in found.items()}
+        if len(set(counts.values())) > 1:
+            raise BatchError("vertex counts differ: " + ", ".join(
+                f"{role} '{found[role].name}' has {n}" for role, n in counts.items()))
+        for role, obj in found.items():
+            if self.mesh_io.has_negative_scale(obj):
+                raise BatchError(f"{role} '{obj.name}' has a negative scale: apply it first")
+        return found["source"], found["posed source"], found["target"]
+
+    def parts(self, source):
+        a, mio = self.args, self.mesh_io
+        try:
+            if a.segmentation:
+                if a.parts or a.parts_from:
+                    raise BatchError("give either --segmentation or --parts/--parts-from", EXIT_USAGE)
+                parts, root, preset = mio.segment_from_armature(source, a.segmentation.upper())
+                self.segmentation = preset
+            else:
+                holder = source
+                if a.parts_from:
+                    holder = bpy.data.objects.get(a.parts_from)
+                    if holder is None or holder.type != 'MESH':
+                        raise BatchError(f"--parts-from: no mesh object named '{a.parts_from}'")
+                    if len(holder.data.vertices) != len(source.data.vertices):
+                        raise BatchError(f"--parts-from '{holder.name}' has {len(holder.data.vertices)} "
+                                         f"vertices, the source {len(source.data.vertices)}")
+                if a.parts:
+                    names = [n.strip() for n in a.parts.split(",") if n.strip()]
+                else:
+                    standard = self.body_data.PART_NAMES
+                    names = [n for n in standard if n in holder.vertex_groups]
+                    if not names:
+                        raise BatchError(f"'{holder.name}' has none of the standard part vertex groups "
+                                         f"({', '.join(standard[:5])}, ...): give --parts or --segmentation")
+                parts = mio.parts_from_vertex_groups(holder, names)
+                root = "hips" if "hips" in parts else names[0]
+                self.segmentation = f"vertex groups of '{holder.name}'"
+        except mio.MeshInputError as exc:
+            raise BatchError(str(exc))
+        if a.root:
+            if a.root not in parts:
+                raise BatchError(f"root part '{a.root}' is not one of the {len(parts)} parts")
+            root = a.root
+        report = mio.partition_report(len(source.data.vertices), parts, mio.edges(source), root)
+        if not report.ok:
+            raise BatchError("parts: " + "; ".join(report.problems()))
+        return parts, root
+
+    def frames(self, scene):
+        a = self.args
+        if a.frames and a.frame is not None:
+            raise BatchError("give --frame or --frames, not both", EXIT_USAGE)
+        if a.overlap < 0:
+            raise BatchError(f"--overlap must be >= 0, got {a.overlap}", EXIT_USAGE)
+        if a.frames:
+            try:
+                lo, hi = (int(x) for x in a.frames.split(":"))
+            except ValueError:
+                raise BatchError(f"--frames must look like A:B (inclusive), got '{a.frames}'", EXIT_USAGE)
+            if hi < lo:
+                raise BatchError(f"--frames {a.frames} is an empty range", EXIT_USAGE)
+            written = list(range(lo, hi + 1))
+            # Overlap frames come from the scene's own range only (no extrapolated motion).
+            solved = list(range(max(lo - a.overlap, min(scene.frame_start, lo)),
+                                min(hi + a.overlap, max(scene.frame_end, hi)) + 1))
+            return written, solved
+        frame = scene.frame_current if a.frame is None else a.frame
+        return [frame], [frame]
+
+    def settings(self):
+        values = {}
+        for name in _settings_fields(self.core):
+            v = getattr(self.args, f"setting_{name}")
+            if v is not None:
+                values[name] = v
+        try:
+            return self.core.Settings(**values).check()
+        except (self.core.TransferError, TypeError) as exc:
+            raise BatchError(f"settings: {exc}", EXIT_USAGE)
+
+    def contact_rule(self, group):
+        """Keep or drop a contact group by the --keep/--drop rules (later rules win)."""
+        keep = bool(group.keep)
+        if not group.pose_driven and not group.is_ground:
+            keep = bool(self.args.keep_shape_driven)
+        a, b = group.parts
+        for rule, value in self._rules:
+            pa, _, pb = rule.partition(":")
+            if (fnmatch.fnmatchcase(a, pa) and fnmatch.fnmatchcase(b, pb)) or \
+                    (fnmatch.fnmatchcase(a, pb) and fnmatch.fnmatchcase(b, pa)):
+                keep = value
+        return keep
+
+    def _parse_rules(self, argv):
+        rules = []
+        # order of appearance on the command line decides precedence
+        for i, tok in enumerate(argv):
+            for flag, value in (("--keep", True), ("--drop", False)):
+                if tok == flag and i + 1 < len(argv):
+                    rules.append((argv[i + 1], value))
+                elif tok.startswith(flag + "="):
+                    rules.append((tok[len(flag) + 1:], value))
+        for rule, _ in rules:
+            if rule.count(":") != 1 or not all(rule.split(":")):
+                raise BatchError(f"contact rule '{rule}' must be a part pair A:B", EXIT_USAGE)
+        self._rules = rules
+
+    # solving
+    def solve(self, source, posed, target, parts, root, settings, written, solved, scene):
+        core, mio = self.core, self.mesh_io
+        polygons = mio.polygons(source)
+        t = time.perf_counter()
+        src_rest = mio.rest_vertices(source)
+        tgt_rest = mio.rest_vertices(target)
+        if posed is source:
+            frames_v = mio.frames_vertices(source, solved, scene=scene)
+        else:
+            frames_v = mio.frames_vertices(posed, solved, scene=scene)
+        self.timings["read_seconds"] = time.perf_counter() - t
+        try:
+            layout = core.validate(src_rest, frames_v[0], tgt_rest, polygons, parts, root, settings)
+        except core.TransferError as exc:
+            raise BatchError(str(exc))
+        n = len(solved)
+        per_frame = []
+        out = np.empty((n, len(src_rest), 3))
+        contacts_used = {}
+
+        def progress(i, count, seconds=None):
+            if not self.args.quiet:
+                extra = f" {seconds:.2f} s" if seconds is not None else ""
+                mark = "" if solved[i] in written else " (overlap, not written)"
+                self.log(f"frame {solved[i]} ({i + 1}/{count}){extra}{mark}")
+            return False
+
+        t = time.perf_counter()
+        if hasattr(core, "transfer_animation"):
+            mode = "animation"
+            result = self._transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
+                                              settings, progress)
+            out[:] = result["frames"]
+            per_frame = result["per_frame"]
+            contacts_used = result["contacts"]
+        else:
+            # Without the animation solver: each frame on its own (no warm start, no filter).
+            mode = "per-frame"
+            for i in range(n):
+                tf = time.perf_counter()
+                groups = core.detect_contacts(src_rest, frames_v[i], polygons, parts, root, settings)
+                for gr in groups:
+                    gr.keep = self.contact_rule(gr)
+                    key = gr.parts + (gr.pose_driven,)
+                    entry = contacts_used.setdefault(key, {"parts": list(gr.parts), "pose_driven": bool(gr.pose_driven),
+                                                           "keep": bool(gr.keep), "frames": [], "max_pairs": 0})
+                    entry["frames"].append(solved[i])
+                    entry["max_pairs"] = max(entry["max_pairs"], len(gr))
+                r = core.transfer_pose(src_rest, frames_v[i], tgt_rest, polygons, parts, root,
+                                       settings, contacts=groups)
+                out[i] = r.vertices
+                per_frame.append({"frame": solved[i], "seconds": time.perf_counter() - tf,
+                                  "iterations": int(r.iterations), "threshold_m": float(r.threshold),
+                                  "energies_final": {k: float(v[-1]) for k, v in r.energies.items()},
+                                  "energies": {k: [float(x) for x in v] for k, v in r.energies.items()},
+                                  "_groups": groups})
+                progress(i, n, per_frame[-1]["seconds"])
+        self.timings["solve_seconds"] = time.perf_counter() - t
+        self.mode = mode
+        keep_idx = [solved.index(f) for f in written]
+        frames_out = out[keep_idx]
+        per_frame_out = [per_frame[i] for i in keep_idx]
+        if not self.args.no_metrics:
+            t = time.perf_counter()
+            ev = self.metrics.Evaluator(tgt_rest, polygons, parts, root, settings.ground_height, layout)
+            for entry, v in zip(per_frame_out, frames_out):
+                kept = [g for g in entry.get("_groups", []) if g.keep and not g.is_ground]
+                pairs = np.concatenate([g.pairs for g in kept]) if kept else np.zeros((0, 2), np.int64)
+                labels = np.concatenate([[j] * len(g) for j, g in enumerate(kept)]) if kept else None
+                m = ev(v, contact_pairs=pairs, threshold=entry.get("threshold_m"), contact_groups=labels)
+                entry["metrics"] = {k: val for k, val in m.items()
+                                    if k not in ("penetration_by_pair", "volume_error_per_part")}
+            self.timings["metrics_seconds"] = time.perf_counter() - t
+        for entry in per_frame:
+            entry.pop("_groups", None)
+        return frames_out, per_frame_out, list(contacts_used.values()), tgt_rest, polygons
+
+    def _transfer_animation(self, src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress):
+        core = self.core
+        rules = self.contact_rule
+
+        # Contacts: detected on the whole motion by the core, then the rules decide.
+        groups = None
+        if hasattr(core, "detect_animation_contacts"):
+            groups = core.detect_animation_contacts(src_rest, frames_v, polygons, parts, root, settings)
+            for gr in groups:
+                gr.keep = rules(gr)
+        r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
+                                    settings=settings, contacts=groups,
+                                    progress=lambda i, c: progress(i, c))
+        frames = np.asarray(r.frames)
+        per = []
+        energies = getattr(r, "energies", None) or [None] * len(frames)
+        seconds = getattr(r, "frame_seconds", None) or [None] * len(frames)
+        for i in range(len(frames)):
+            e = energies[i] if i < len(energies) else None
+            per.append({"frame": None, "seconds": seconds[i],
+                        "energies_final": {k: float(np.asarray(v)[-1]) for k, v in e.items()} if e else None,
+                        "threshold_m": getattr(r, "threshold", None)})
+        used = [{"parts": list(g.parts), "pose_driven": bool(g.pose_driven), "keep": bool(g.keep),
+                 "pairs": int(len(g))} for g in (getattr(r, "contacts", None) or groups or [])]
+        return {"frames": frames, "per_frame": per, "contacts": {i: u for i, u in enumerate(used)}}
+
+    # outputs
+    def versions(self):
+        manifest = _package_dir() / "blender_manifest.toml"
+        ext_version = None
+        if manifest.exists():
+            import tomllib
+            ext_version = tomllib.loads(manifest.read_text(encoding="utf-8")).get("version")
+        import scipy
+        return {"blender": bpy.app.version_string, "python": platform.python_version(),
+                "numpy": np.__version__, "scipy": scipy.__version__, "extension": ext_version,
+                "platform": platform.platform()}
+
+    def run(self):
+        a = self.args
+        if a.merge:
+            return self.run_merge()
+        if not a.output:
+            raise BatchError("give --output RESULT.blend", EXIT_USAGE)
+        self.open_scene()
+        scene = bpy.context.scene
+        settings = self.settings()
+        source, posed, target = self.objects()
+        parts, root = self.parts(source)
+        written, solved = self.frames(scene)
+        self.log(f"{len(written)} frame(s) {written[0]}..{written[-1]}"
+                 + (f", solving {solved[0]}..{solved[-1]}" if solved != written else "")
+                 + f": '{posed.name}' -> '{target.name}', {len(parts)} parts, root {root}")
+        frames_out, per_frame, contacts, tgt_rest, polygons = self.solve(
+            source, posed, target, parts, root, settings, written, solved, scene)
+        report = self.report(source, posed, target, parts, root, settings, written, solved,
+                             per_frame, contacts, frames_out)
+        chunk = None
+        if a.chunk:
+            chunk = {"format": CHUNK_FORMAT, "frames": np.asarray(written), "solved": np.asarray(solved),
+                     "vertices": frames_out.astype(np.float32), "target": target.name,
+                     "report": json.dumps(report)}
+        self.write_outputs(target, written, frames_out, report, chunk,
+                           setup=self.mesh_io.setup_key('ANIMATION' if a.frames else 'POSE', source, posed,
+                                                        target, None if a.frames else written[0]))
+        return EXIT_OK
+
+    def report(self, source, posed, target, parts, root, settings, written, solved, per_frame,
+               contacts, frames_out):
+        core = self.core
+        seq = self.metrics.sequence_metrics(frames_out, settings.ground_height) \
+            if len(frames_out) > 1 and not self.args.no_metrics else None
+        metrics = [e.get("metrics") for e in per_frame if e.get("metrics")]
+
+        def worst(key, fn=max):
+            vals = [m[key] for m in metrics if m.get(key) is not None]
+            return fn(vals) if vals else None
+
+        for e, f in zip(per_frame, written):
+            e["frame"] = f
+        return {
+            "tool": "contact_shape_transfer batch", "versions": self.versions(),
+            "mode": self.mode,
+            "inputs": {"source": source.name, "posed_source": posed.name, "target": target.name,
+                       "vertices": len(source.data.vertices), "parts": {k: int(len(v)) for k, v in parts.items()},
+                       "root": root, "segmentation": self.segmentation,
+                       "scene": bpy.data.filepath or None},
+            "frames": {"written": [written[0], written[-1]], "solved": [solved[0], solved[-1]],
+                       "overlap": self.args.overlap},
+            "settings": dataclasses.asdict(settings),
+            "contact_rules": [{"pair": r, "keep": v} for r, v in self._rules]
+            + [{"shape_driven": "keep" if self.args.keep_shape_driven else "drop"}],
+            "contacts": contacts,
+            "summary": {
+                "frames": len(written),
+                "seconds_total": time.perf_counter() - self.t0,
+                "seconds_per_frame_mean": float(np.mean([e["seconds"] for e in per_frame
+                                                         if e.get("seconds") is not None] or [0.0])),
+                "max_depth_nonadjacent_mm": worst("max_depth_nonadjacent_mm"),
+                "penetration_percent_max": worst("penetration_percent"),
+                "ground_depth_mm": worst("ground_depth_mm"),
+                "contacts_kept_percent_min": worst("contacts_kept_percent", min),
+                "volume_error_max_percent": worst("volume_error_max_percent"),
+                **(seq or {}),
+            },
+            "timings": self.timings,
+            "per_frame": per_frame,
+        }
+
+    def write_outputs(self, target, frames, vertices, report, chunk, setup):
+        a = self.args
+        output = pathlib.Path(a.output).resolve()
+        report_path = pathlib.Path(a.report).resolve() if a.report else output.with_suffix(".json")
+        targets = [output, report_path] + ([pathlib.Path(a.alembic).resolve()] if a.alembic else []) \
+            + ([pathlib.Path(a.chunk).resolve()] if chunk is not None else [])
+        for p in targets:
+            if not p.parent.is_dir():
+                raise BatchError(f"output folder '{p.parent}' does not exist")
+        tmp = {p: p.with_name(f".{p.stem}.partial{os.getpid()}{p.suffix}") for p in targets}
+        try:
+            t = time.perf_counter()
+            obj = self.mesh_io.write_result(target, frames, vertices, setup, name=a.result_name)
+            scene = bpy.context.scene
+            if len(frames) > 1:
+                scene.frame_start, scene.frame_end = frames[0], frames[-1]
+            report["result_object"] = obj.name
+            if a.alembic:
+                self.export_alembic(obj, frames, tmp[pathlib.Path(a.alembic).resolve()])
+            bpy.ops.wm.save_as_mainfile(filepath=str(tmp[output]), check_existing=False, copy=True)
+            self.timings["write_seconds"] = time.perf_counter() - t
+            report["summary"]["seconds_total"] = time.perf_counter() - self.t0
+            tmp[report_path].write_text(json.dumps(report, indent=1, default=_json_default), encoding="utf-8")
+            if chunk is not None:
+                with open(tmp[pathlib.Path(a.chunk).resolve()], "wb") as fh:
+                    np.savez_compressed(fh, **chunk)
+            for p in targets:
+                os.replace(tmp[p], p)
+        finally:
+            for p in tmp.values():
+                if p.exists():
+                    p.unlink()
+        self.log(f"wrote {output.name} (result '{obj.name}', {len(frames)} frame(s)), {report_path.name}"
+                 + (f", {pathlib.Path(a.alembic).name}" if a.alembic else "")
+                 + f" in {time.perf_counter() - self.t0:.1f} s")
+
+    def export_alembic(self, obj, frames, path):
+        for o in bpy.context.view_layer.objects:
+            o.select_set(o == obj)
+        with bpy.context.temp_override(active_object=obj, object=obj, selected_objects=[obj]):
+            bpy.ops.wm.alembic_export(filepath=str(path), start=frames[0], end=frames[-1], selected=True,
+                                      as_background_job=False, check_existing=False)
+        if not path.exists():
+            raise BatchError("the Alembic export wrote no file")
+
+    def run_merge(self):
+        a = self.args
+        if not a.output or not a.target:
+            raise BatchError("--merge needs --output RESULT.blend and --target NAME (and the scene)", EXIT_USAGE)
+        self.open_scene()
+        target = bpy.data.objects.get(a.target)
+        if target is None or target.type != 'MESH':
+            raise BatchError(f"no mesh object named '{a.target}' (the target) in the scene")
+        chunks = []
+        for path in a.merge:
+            try:
+                with np.load(path) as z:
+                    chunks.append({k: z[k] for k in z.files})
+            except (OSError, ValueError) as exc:
+                raise BatchError(f"cannot read chunk '{path}': {exc}")
+            if int(chunks[-1].get("format", -1)) != CHUNK_FORMAT:
+                raise BatchError(f"chunk '{path}' is not a batch chunk of format {CHUNK_FORMAT}")
+        n = len(target.data.vertices)
+        for path, c in zip(a.merge, chunks):
+            if c["vertices"].shape[1] != n:
+                raise BatchError(f"chunk '{path}' has {c['vertices'].shape[1]} vertices, "
+                                 f"target '{target.name}' has {n}")
+        order = np.argsort([int(c["frames"][0]) for c in chunks])
+        chunks = [chunks[i] for i in order]
+        paths = [a.merge[i] for i in order]
+        frames = np.concatenate([c["frames"] for c in chunks]).tolist()
+        if len(set(frames)) != len(frames):
+            raise BatchError("chunks overlap in their written frames: "
+                             + ", ".join(f"{p}: {int(c['frames'][0])}..{int(c['frames'][-1])}"
+                                         for p, c in zip(paths, chunks)))
+        gaps = [f for f in range(frames[0], frames[-1] + 1) if f not in set(frames)]
+        if gaps:
+            raise BatchError(f"chunks leave {len(gaps)} frame(s) out, first {gaps[0]}")
+        vertices = np.concatenate([c["vertices"] for c in chunks]).astype(np.float64)
+        reports = [json.loads(str(c["report"])) for c in chunks]
+        self.mode = "merge"
+        report = {"tool": "contact_shape_transfer batch", "versions": self.versions(), "mode": "merge",
+                  "chunks": [{"file": os.path.basename(p), "frames": [int(c["frames"][0]), int(c["frames"][-1])],
+                              "solved": [int(c["solved"][0]), int(c["solved"][-1])]}
+                             for p, c in zip(paths, chunks)],
+                  "inputs": reports[0].get("inputs"), "settings": reports[0].get("settings"),
+                  "frames": {"written": [frames[0], frames[-1]]},
+                  "per_frame": [e for r in reports for e in r.get("per_frame", [])],
+                  "summary": {"frames": len(frames), "seconds_total": sum(r["summary"]["seconds_total"] for r in reports)},
+                  "timings": {}}
+        inputs = reports[0].get("inputs") or {}
+        setup = "ANIMATION:" + "|".join(str(inputs.get(k, "")) for k in ("source", "posed_source", "target"))
+        self._rules = []
+        self.write_outputs(target, frames, vertices, report, None, setup)
+        return EXIT_OK
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def main(argv=None) -> int:
+    args_list = script_arguments(argv)
+    debug = "--debug" in args_list
+    try:
+        pkg = load_package()
+        core = importlib.import_module(pkg.__name__ + ".core")
+        parser = build_parser(core)
+        try:
+            args = parser.parse_args(args_list)
+        except _HelpShown:
+            return EXIT_OK
+        batch = Batch(args, pkg)
+        batch._parse_rules(args_list)
+        return batch.run()
+    except BatchError as exc:
+        print(f"batch: error: {exc}", file=sys.stderr, flush=True)
+        return exc.code
+    except Exception as exc:  # an unexpected failure is still one line unless --debug
+        if debug:
+            traceback.print_exc()
+        msg = str(exc).strip().splitlines()
+        print(f"batch: failed: {type(exc).__name__}: {msg[-1] if msg else ''} (--debug shows where)",
+              file=sys.stderr, flush=True)
+        return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    sys.exit(code)
