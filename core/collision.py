@@ -69,6 +69,13 @@ class CollisionModel:
         counts = np.bincount(layout.label, minlength=layout.n_parts)
         self._label_starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
 
+    def fresh(self):
+        """A copy sharing the topology's surfaces and seams, with nothing ignored."""
+        import copy
+        other = copy.copy(self)
+        other.ignore = np.zeros_like(self.ignore)
+        return other
+
     def ignore_rest_overlaps(self, rest_vertices):
         """Never repel a vertex from a part it is already inside in this rest shape
         (e.g. a heavy upper arm sunk into the neck where they touch): that overlap

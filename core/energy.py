@@ -32,11 +32,14 @@ TERMS = ("shape", "volume", "repulsion", "ground_repulsion", "attraction", "grou
 class EnergyModel:
     """Everything one transfer needs to evaluate Eq. 1 and its contact residuals."""
 
-    def __init__(self, layout, polygons, target_rest, settings, pairs, ground_vertices, threshold):
+    def __init__(self, layout, polygons, target_rest, settings, pairs, ground_vertices, threshold,
+                 shape_operator=None, collision=None):
         self.layout = layout
         self.settings = settings
-        self.shape = ShapeModel(polygons, layout.triangles, target_rest)
-        self.collision = CollisionModel(layout, settings.joint_radius_factor)
+        self.shape = ShapeModel(polygons, layout.triangles, target_rest, shape_operator)
+        if collision is None or collision.joint_radius_factor != settings.joint_radius_factor:
+            collision = CollisionModel(layout, settings.joint_radius_factor)
+        self.collision = collision.fresh()
         self.rest_overlaps = self.collision.ignore_rest_overlaps(np.asarray(target_rest, dtype=np.float64))
         self.target_volumes = part_volumes(layout, target_rest)
         self.part_sizes = np.bincount(layout.label, minlength=layout.n_parts).astype(np.float64)

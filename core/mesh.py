@@ -24,6 +24,15 @@ def _polygon_arrays(polygons):
     return corners, starts, sizes
 
 
+def cross(a, b):
+    """Row-wise cross product of (k, 3) arrays (np.cross is slow on small rows)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def triangulate(polygons, return_index=False):
     """Fan-triangulate polygons: (t, 3) int64; with return_index also (t,) polygon index."""
     corners, starts, sizes = _polygon_arrays(polygons)
@@ -78,7 +87,8 @@ def face_normals(vertices, triangles, normalize=True):
     """Per-triangle normals; unnormalized they are 2 * area * unit normal."""
     v = np.asarray(vertices, dtype=np.float64)
     t = np.asarray(triangles, dtype=np.int64)
-    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    a = v[t[:, 0]]
+    fn = cross(v[t[:, 1]] - a, v[t[:, 2]] - a)
     if normalize:
         ln = np.linalg.norm(fn, axis=1, keepdims=True)
         fn = fn / np.where(ln > 0, ln, 1.0)
@@ -143,5 +153,5 @@ def local_frames(vertices, triangles, anchors, normals=None):
         f2[bad] = alt
         ln[bad] = np.linalg.norm(alt, axis=1)
     f2 = f2 / np.where(ln > 0, ln, 1.0)[:, None]
-    f3 = np.cross(f1, f2)
+    f3 = cross(f1, f2)
     return np.stack([f1, f2, f3], axis=1)

@@ -84,6 +84,20 @@ def contact_solve(model, V, s, steps):
     return V, pen
 
 
+def _shape_step(model, V, s):
+    """The global solve as a search direction: with the frames fixed it ignores how
+    frames turn with the surface, so near convergence a full step can raise the
+    true shape energy; take the longest of 1, 1/2, 1/4 that lowers it (else none)."""
+    sh = model.shape
+    e0 = sh.energy(V)
+    D = sh.solve(V, s.proximal_weight * s.gamma_shape, anchor=V) - V
+    for a in (1.0, 0.5, 0.25):
+        X = V + a * D
+        if sh.energy(X) < e0:
+            return X
+    return V
+
+
 def minimize(model, V0, settings, on_iteration=None):
     s = settings
     tris = model.layout.triangles
@@ -91,7 +105,7 @@ def minimize(model, V0, settings, on_iteration=None):
     history = [model.energies(V)]
     it = 0
     for it in range(1, s.iterations() + 1):
-        X = model.shape.solve(V, s.proximal_weight * s.gamma_shape, anchor=V) if s.gamma_shape > 0 else V
+        X = _shape_step(model, V, s) if s.gamma_shape > 0 else V
         # a few of the paper's local steps (frames refreshed each time) smooth what the
         # global solve (frames fixed) leaves behind; then the volumes are set exactly
         for _ in range(s.local_steps if s.gamma_shape > 0 else 0):

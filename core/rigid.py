@@ -8,6 +8,8 @@ about the joints of the current mesh; translations are metres.
 
 import numpy as np
 
+from .mesh import cross
+
 
 def rotvec_to_matrix(rv):
     """(..., 3) rotation vectors -> (..., 3, 3) matrices (Rodrigues)."""
@@ -78,7 +80,7 @@ def point_jacobian_rows(layout, points, point_parts, directions, joint_positions
     for q in range(p):
         sel = layout.subtree[q, point_parts]
         if np.any(sel):
-            J[sel, 3 * q:3 * q + 3] = np.cross(pts[sel] - c[q], u[sel])
+            J[sel, 3 * q:3 * q + 3] = cross(pts[sel] - c[q], u[sel])
     if with_translation:
         J[:, 3 * p:] = u
     return J

@@ -13,24 +13,43 @@ import scipy.sparse.linalg as spla
 from .mesh import frame_anchors, local_frames, uniform_laplacian
 
 
+class ShapeOperator:
+    """The topology's part of the shape term: Laplacian, frame anchors and the
+    factorisations of L^T L + w I (kept per weight, reused across transfers)."""
+
+    def __init__(self, polygons, triangles, n):
+        self.n = int(n)
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        self.L = uniform_laplacian(self.n, polygons)
+        self.LT = self.L.T.tocsr()
+        self.anchors = frame_anchors(self.n, polygons)
+        self._factors = {}
+
+    def factor(self, weight):
+        f = self._factors.get(weight)
+        if f is None:
+            A = (self.LT @ self.L + weight * sp.identity(self.n)).tocsc()
+            f = self._factors[weight] = spla.splu(A, permc_spec="MMD_AT_PLUS_A")
+        return f
+
+
 class ShapeModel:
     """Target shape representation on a shared topology.
 
     polygons: the shared polygons; triangles: their triangulation (for normals);
-    target_rest: (n, 3) metres.
+    target_rest: (n, 3) metres; operator: a ShapeOperator of the same topology to reuse.
     """
 
-    def __init__(self, polygons, triangles, target_rest):
+    def __init__(self, polygons, triangles, target_rest, operator=None):
         target = np.asarray(target_rest, dtype=np.float64)
         self.n = len(target)
-        self.triangles = np.asarray(triangles, dtype=np.int64)
-        self.L = uniform_laplacian(self.n, polygons)
-        self.anchors = frame_anchors(self.n, polygons)
+        self.op = operator if operator is not None else ShapeOperator(polygons, triangles, self.n)
+        self.triangles = self.op.triangles
+        self.L = self.op.L
+        self.anchors = self.op.anchors
         F = local_frames(target, self.triangles, self.anchors)
         # omega[i, k] = coordinate of the target's Laplacian offset along frame row k
         self.omega = np.einsum("nkj,nj->nk", F, self.L @ target)
-        self._factor = None
-        self._factor_weight = None
 
     def offsets(self, vertices, frames=None):
         """(n, 3) the target's offsets expressed in the frames of ``vertices``."""
@@ -60,9 +79,5 @@ class ShapeModel:
         """
         V = np.asarray(vertices, dtype=np.float64)
         Y = V if anchor is None else np.asarray(anchor, dtype=np.float64)
-        if self._factor is None or self._factor_weight != weight:
-            A = (self.L.T @ self.L + weight * sp.identity(self.n)).tocsc()
-            self._factor = spla.splu(A, permc_spec="MMD_AT_PLUS_A")
-            self._factor_weight = weight
-        rhs = self.L.T @ self.offsets(V) + weight * Y
-        return self._factor.solve(rhs)
+        rhs = self.op.LT @ self.offsets(V) + weight * Y
+        return self.op.factor(weight).solve(rhs)

@@ -1,6 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """transfer_pose: morph the posed source into the target's shape (the public entry point)."""
 
+import hashlib
 import time
 from dataclasses import dataclass
 
@@ -8,9 +9,34 @@ import numpy as np
 
 from . import minimize_fast, minimize_paper
 from .contacts import body_height, detect_contacts, kept_pairs
+from .collision import CollisionModel
 from .energy import TERMS, EnergyModel
+from .mesh import _polygon_arrays
+from .shape import ShapeOperator
 from .settings import Settings
 from .validate import validate
+
+
+# The last topology's validated layout, Laplacian factorisation and part surfaces:
+# the add-on and the benchmark transfer many poses on one topology.
+_TOPOLOGY_CACHE = {}
+
+
+def _topology_key(polygons, parts, root):
+    corners, _, sizes = _polygon_arrays(polygons)
+    h = hashlib.blake2b(digest_size=16)
+    h.update(np.ascontiguousarray(corners, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(sizes, dtype=np.int64).tobytes())
+    for name in parts:
+        h.update(repr(name).encode())
+        h.update(np.ascontiguousarray(np.asarray(parts[name]).reshape(-1), dtype=np.int64).tobytes())
+    h.update(repr(root).encode())
+    return h.hexdigest()
+
+
+def clear_cache():
+    """Forget the cached topology (layout, factorisations, part surfaces)."""
+    _TOPOLOGY_CACHE.clear()
 
 
 @dataclass
@@ -44,7 +70,15 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     """
     t0 = time.perf_counter()
     s = (settings or Settings()).check()
-    layout = validate(source_rest, source_posed, target_rest, polygons, parts, root, s, contacts)
+    key = _topology_key(polygons, parts, root)
+    cached = _TOPOLOGY_CACHE.get(key)
+    layout = validate(source_rest, source_posed, target_rest, polygons, parts, root, s, contacts,
+                      layout=cached["layout"] if cached else None)
+    if cached is None:
+        _TOPOLOGY_CACHE.clear()
+        cached = _TOPOLOGY_CACHE[key] = {
+            "layout": layout, "shape": ShapeOperator(polygons, layout.triangles, layout.n_vertices),
+            "collision": CollisionModel(layout, s.joint_radius_factor)}
     src_rest = np.asarray(source_rest, dtype=np.float64)
     posed = np.asarray(source_posed, dtype=np.float64)
     target = np.asarray(target_rest, dtype=np.float64)
@@ -52,7 +86,8 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
         contacts = detect_contacts(src_rest, posed, polygons, parts, root, s, never_attract, layout)
     pairs, ground = kept_pairs(contacts, layout.n_vertices, never_attract)
     threshold = s.threshold(body_height(target))
-    model = EnergyModel(layout, polygons, target, s, pairs, ground, threshold)
+    model = EnergyModel(layout, polygons, target, s, pairs, ground, threshold,
+                        shape_operator=cached["shape"], collision=cached["collision"])
     run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
     V, history, iterations = run(model, posed, s, on_iteration)
     energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}

@@ -33,11 +33,13 @@ def _same_polygons(a, b):
 
 
 def validate(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
-             contacts=None, source_polygons=None, target_polygons=None):
+             contacts=None, source_polygons=None, target_polygons=None, layout=None):
     """Check the inputs of ``transfer_pose``; return the PartLayout.
 
     Raises NonFiniteError, VertexCountMismatch (names the counts), PolygonMismatch
     (polygon lists differ, or index missing vertices), PartAssignmentError,
+    layout: the PartLayout of this exact topology if already validated (skips the
+    part tree and watertightness checks).
     EmptyPartError, PartTreeError, OpenPartSurfaceError (names the part and the
     boundary edges left after closing seams), DegenerateFaceError, ContactError.
     """
@@ -79,7 +81,7 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
             raise errors.DegenerateFaceError(
                 f"{name}: {int(small.sum())} of {len(tris)} triangles have (near) zero area "
                 f"(< {MIN_TRIANGLE_AREA} m^2)")
-    lay = part_layout(polygons, parts, root)  # PartTreeError
+    lay = part_layout(polygons, parts, root) if layout is None else layout  # PartTreeError
     if lay.n_vertices != n:
         raise errors.PolygonMismatch(f"the topology has {lay.n_vertices} vertices, the meshes {n}")
     openp = np.flatnonzero(lay.open_edges > 0)

@@ -3,6 +3,7 @@
 
 import numpy as np
 
+from .mesh import cross
 from .parts import closing_triangles
 
 
@@ -19,7 +20,7 @@ def part_volumes(layout, vertices):
     the sum over the part's triangles and closing fans of det(a, b, c) / 6."""
     _, aug, tris, part = _terms(layout, vertices)
     a, b, c = aug[tris[:, 0]], aug[tris[:, 1]], aug[tris[:, 2]]
-    vol = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+    vol = np.einsum("ij,ij->i", a, cross(b, c)) / 6.0
     return np.bincount(part, weights=vol, minlength=layout.n_parts)
 
 
@@ -32,7 +33,7 @@ def volume_gradient(layout, vertices):
     n, m, p = len(v), len(aug), layout.n_parts
     a, b, c = aug[tris[:, 0]], aug[tris[:, 1]], aug[tris[:, 2]]
     g = np.zeros((p, m, 3))
-    for idx, gr in ((tris[:, 0], np.cross(b, c)), (tris[:, 1], np.cross(c, a)), (tris[:, 2], np.cross(a, b))):
+    for idx, gr in ((tris[:, 0], cross(b, c)), (tris[:, 1], cross(c, a)), (tris[:, 2], cross(a, b))):
         flat = part * m + idx
         for k in range(3):
             g[:, :, k] += np.bincount(flat, weights=gr[:, k] / 6.0, minlength=p * m).reshape(p, m)
