@@ -18,6 +18,7 @@ class Settings:
     """
 
     minimizer: str = "fast"
+    start: str = None                     # "source" (the paper) or "parts"; None: "source" for paper, "parts" for fast
     gamma_shape: float = 1.0
     gamma_volume: float = 1.0
     gamma_repulsion: float = 1.0
@@ -42,6 +43,11 @@ class Settings:
     local_step: float = 0.5               # fast: their step length (the paper's epsilon)
     volume_steps: int = 3                 # Newton steps of the per-part volume correction
 
+    def start_from(self):
+        if self.start is not None:
+            return self.start
+        return "source" if self.minimizer == "paper" else "parts"
+
     def iterations(self):
         if self.max_iterations is not None:
             return int(self.max_iterations)
@@ -51,6 +57,8 @@ class Settings:
         if self.minimizer not in MINIMIZERS:
             raise errors.TransferError(
                 f"unknown minimizer {self.minimizer!r}; choose one of {', '.join(MINIMIZERS)}")
+        if self.start not in (None, "source", "parts"):
+            raise errors.TransferError(f"unknown start {self.start!r}; choose 'source' or 'parts'")
         for name in ("gamma_shape", "gamma_volume", "gamma_repulsion", "gamma_attraction",
                      "gamma_ground_repulsion", "gamma_ground_attraction", "epsilon", "threshold_ratio",
                      "tolerance", "proximal_weight"):

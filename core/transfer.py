@@ -11,6 +11,7 @@ from . import minimize_fast, minimize_paper
 from .contacts import body_height, detect_contacts, kept_pairs
 from .collision import CollisionModel
 from .energy import TERMS, EnergyModel
+from .initial import posed_by_parts
 from .mesh import _polygon_arrays
 from .shape import ShapeOperator
 from .settings import Settings
@@ -89,7 +90,8 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     model = EnergyModel(layout, polygons, target, s, pairs, ground, threshold,
                         shape_operator=cached["shape"], collision=cached["collision"])
     run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
-    V, history, iterations = run(model, posed, s, on_iteration)
+    start = posed if s.start_from() == "source" else posed_by_parts(layout, src_rest, posed, target, s.ground_height)
+    V, history, iterations = run(model, start, s, on_iteration)
     energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}
     return TransferResult(vertices=V, energies=energies, seconds=time.perf_counter() - t0,
                           iterations=iterations, contacts=list(contacts), threshold=threshold,
