@@ -1,0 +1,91 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The issue's quality bounds on real MakeHuman bodies (fixtures), fast minimizer.
+
+Bounds: no vertex deeper than 2 mm inside a non-adjacent part or below the
+ground, every part volume within 2 % of the target's, contact-free poses within
+10 mm PVE of the ground truth, >= 95 % of kept pose contacts within threshold.
+"""
+
+import numpy as np
+import pytest
+
+from bl_ext.user_default.contact_shape_transfer import core
+from bl_ext.user_default.contact_shape_transfer.core import body_data as bd
+from bl_ext.user_default.contact_shape_transfer.core import metrics
+
+
+@pytest.fixture(scope="module")
+def topo():
+    return bd.load_topology()
+
+
+def _frame0(a):
+    return a[0] if a.ndim == 3 else a
+
+
+def _have(body, pose):
+    return pose in bd.list_poses(body)
+
+
+def transfer(topo, src, tgt, pose, drop_part_contacts=False):
+    S, T = bd.load_body(src), bd.load_body(tgt)
+    posed = _frame0(bd.skin(topo, S, bd.load_pose(src, pose)))
+    groups = core.detect_contacts(S.rest, posed, topo.polygons, topo.parts, topo.root)
+    if drop_part_contacts:
+        for g in groups:
+            if not g.is_ground:
+                g.keep = False
+    res = core.transfer_pose(S.rest, posed, T.rest, topo.polygons, topo.parts, topo.root, contacts=groups)
+    kept = [g.pairs for g in groups if g.keep and not g.is_ground]
+    pairs = np.concatenate(kept) if kept else None
+    gt = _frame0(bd.ground_truth(topo, src, tgt, pose))
+    m = metrics.evaluate(res.vertices, T.rest, topo.polygons, topo.parts, topo.root, ground_truth=gt,
+                         contact_pairs=pairs, threshold=res.threshold)
+    copy = _frame0(bd.skeletal_copy(topo, src, tgt, pose))
+    mc = metrics.evaluate(copy, T.rest, topo.polygons, topo.parts, topo.root)
+    return res, m, mc
+
+
+def assert_bounds(m):
+    assert m["max_depth_nonadjacent_mm"] <= 2.0, m
+    assert m["ground_depth_mm"] <= 2.0, m
+    assert m["volume_error_max_percent"] <= 2.0, m
+
+
+def test_average_to_fat_arms_down_pushes_the_arms_out(topo):
+    res, m, copy = transfer(topo, "average_male", "fat_male", "arms_down")
+    assert copy["max_depth_nonadjacent_mm"] > 2.0  # the skeletal copy sinks the arms in
+    assert_bounds(m)
+    assert m["pve_mm"] <= 10.0, m
+    e = res.energies
+    assert e["total"][-1] < 0.2 * e["total"][0]
+    assert e["repulsion"][-1] < 1e-6 and e["volume"][-1] < 1e-4
+
+
+def test_fat_to_thin_arms_down(topo):
+    res, m, _ = transfer(topo, "fat_male", "thin_tall_male", "arms_down")
+    assert_bounds(m)
+    # without the fat body's arm-trunk contacts the pose is contact-free
+    res, m, _ = transfer(topo, "fat_male", "thin_tall_male", "arms_down", drop_part_contacts=True)
+    assert_bounds(m)
+    assert m["pve_mm"] <= 10.0, m
+
+
+def test_adult_to_child_walk(topo):
+    res, m, _ = transfer(topo, "average_male", "child", "walk")
+    assert_bounds(m)
+    assert m["pve_mm"] <= 10.0, m
+
+
+@pytest.mark.skipif(not _have("thin_tall_male", "hand_on_belly"), reason="hand_on_belly fixture not generated yet")
+def test_thin_to_fat_hand_on_belly(topo):
+    res, m, copy = transfer(topo, "thin_tall_male", "fat_male", "hand_on_belly")
+    assert_bounds(m)
+    assert m["contacts_kept_percent"] >= 95.0, m
+
+
+@pytest.mark.skipif(not _have("average_male", "hand_on_shoulder"), reason="hand_on_shoulder fixture not generated yet")
+def test_adult_to_child_hand_on_shoulder(topo):
+    res, m, copy = transfer(topo, "average_male", "child", "hand_on_shoulder")
+    assert_bounds(m)
+    assert m["contacts_kept_percent"] >= 95.0, m
