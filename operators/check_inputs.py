@@ -3,25 +3,9 @@
 
 import bpy
 
+from .common import input_problems, settings_of
 
-def input_problems(settings):
-    """Return a list of human-readable problems with the picked objects (empty when usable)."""
-    picked = {
-        "Source": settings.source,
-        "Posed Source": settings.posed_source,
-        "Target": settings.target,
-    }
-    problems = [f"{role} is not set" for role, obj in picked.items() if obj is None]
-    present = {role: obj for role, obj in picked.items() if obj is not None}
-    for role, obj in present.items():
-        if obj.type != 'MESH':
-            problems.append(f"{role} '{obj.name}' is a {obj.type.lower()}, not a mesh")
-    meshes = {role: obj for role, obj in present.items() if obj.type == 'MESH'}
-    counts = {role: len(obj.data.vertices) for role, obj in meshes.items()}
-    if len(set(counts.values())) > 1:
-        listing = ", ".join(f"{role} '{meshes[role].name}' has {n}" for role, n in counts.items())
-        problems.append(f"vertex counts differ: {listing}")
-    return problems
+__all__ = ("CST_OT_check_inputs", "input_problems")
 
 
 class CST_OT_check_inputs(bpy.types.Operator):
@@ -34,7 +18,7 @@ class CST_OT_check_inputs(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if getattr(context.scene, "shape_transfer", None) is None:
+        if settings_of(context) is None:
             cls.poll_message_set("The add-on's scene settings are missing")
             return False
         return True

@@ -279,6 +279,8 @@ def _sided(table, left_tokens, right_tokens):
 _MPFB = {
     "root": "hips", "spine05": "hips", "spine04": "belly", "spine03": "belly",
     "spine02": "chest", "spine01": "chest", "neck01": "neck", "head": "head",
+    # bones renamed so that no bone shares a part's name (the shipped demo rig)
+    "headbone": "head", "footbonel": "foot.L", "footboner": "foot.R",
     **{_normalise_bone(k.format(s=s)): v.format(S=S)
        for s, S in (("L", "L"), ("R", "R"))
        for k, v in {
@@ -522,25 +524,38 @@ def _replace_mesh(obj, mesh):
         bpy.data.actions.remove(action)
 
 
-def _frame_curves(key, action_name):
-    """An empty action assigned to the shape-key datablock, and a function making its f-curves.
+def new_action(id_data, name, id_type):
+    """A new action assigned to ``id_data``; returns (action, new_fcurve(data_path, index=0)).
 
     Blender 4.4+ has slotted (layered) actions and 5.0 removed ``Action.fcurves``:
-    f-curves then live in the channelbag of the action's slot for this key.
+    f-curves then live in the channelbag of the action's slot for this datablock.
+    ``id_type`` is the slot's ID type ('KEY', 'OBJECT', ...).
     """
-    animation = key.animation_data_create()
-    action = bpy.data.actions.new(action_name)
+    animation = id_data.animation_data or id_data.animation_data_create()
+    action = bpy.data.actions.new(name)
     animation.action = action
     if hasattr(action, "slots"):
         from bpy_extras import anim_utils
 
         slot = animation.action_slot
         if slot is None:
-            slot = action.slots.new(id_type='KEY', name=key.name)
+            slot = action.slots.new(id_type=id_type, name=id_data.name)
             animation.action_slot = slot
         channelbag = anim_utils.action_ensure_channelbag_for_slot(action, slot)
         return action, channelbag.fcurves.new
     return action, action.fcurves.new
+
+
+def write_fcurve(new_fcurve, data_path, frames, values, index=0, linear=True):
+    """One f-curve from arrays of frames and values, written in bulk."""
+    curve = new_fcurve(data_path=data_path, index=index)
+    points = np.stack([np.asarray(frames, dtype=np.float32), np.asarray(values, dtype=np.float32)], axis=1)
+    curve.keyframe_points.add(len(points))
+    curve.keyframe_points.foreach_set("co", points.ravel())
+    if linear:
+        curve.keyframe_points.foreach_set("interpolation", [_linear_code()] * len(points))
+    curve.update()
+    return curve
 
 
 _LINEAR = None
@@ -558,18 +573,15 @@ def _linear_code():
 def _key_frames(key, frames, action_name):
     order = np.argsort(frames)
     sorted_frames = [frames[i] for i in order]
-    _action, new_curve = _frame_curves(key, action_name)
+    _action, new_curve = new_action(key, action_name, 'KEY')
     for position, frame in enumerate(sorted_frames):
         points = [(frame, 1.0)]
         if position > 0:
             points.insert(0, (sorted_frames[position - 1], 0.0))
         if position + 1 < len(sorted_frames):
             points.append((sorted_frames[position + 1], 0.0))
-        curve = new_curve(data_path=f'key_blocks["{frame_key_name(frame)}"].value')
-        curve.keyframe_points.add(len(points))
-        curve.keyframe_points.foreach_set("co", np.asarray(points, dtype=np.float32).ravel())
-        curve.keyframe_points.foreach_set("interpolation", [_linear_code()] * len(points))
-        curve.update()
+        times, values = zip(*points)
+        write_fcurve(new_curve, f'key_blocks["{frame_key_name(frame)}"].value', times, values)
 
 
 def shape_key_frames(obj):

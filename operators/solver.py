@@ -1,0 +1,263 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The bridge to ``core``: settings, frame ranges, and a transfer job in small steps.
+
+A ``TransferJob`` reads the posed source one frame per step (the depsgraph must be
+used from the main thread), then solves, then writes the result object, the report
+and the energy plot. The operators drive it: synchronously in background mode or
+when not invoked, from a modal timer in the UI (Esc cancels between frames).
+The job keeps object names, not Python references, across steps (undo and file
+loads make references invalid).
+"""
+
+from __future__ import annotations
+
+import time
+
+import bpy
+import numpy as np
+
+from .. import core
+from ..core import metrics
+from . import mesh_io
+from .common import gather_inputs
+
+#: At most this many frames of a bake are evaluated for the report (metrics cost ~0.1 s a frame).
+REPORT_SAMPLE_FRAMES = 5
+
+
+def _decimal(value):
+    """A float property's value as the decimal the user typed (float32 -> '0.1', not 0.10000000149)."""
+    return float(f"{value:.7g}")
+
+
+def core_settings(settings) -> "core.Settings":
+    """The scene settings as ``core.Settings`` (the panel's units converted)."""
+    return core.Settings(
+        minimizer=settings.minimizer,
+        gamma_shape=_decimal(settings.weight_shape),
+        gamma_volume=_decimal(settings.weight_volume),
+        gamma_repulsion=_decimal(settings.weight_repulsion),
+        gamma_attraction=_decimal(settings.weight_attraction),
+        gamma_ground_repulsion=_decimal(settings.weight_ground_repulsion),
+        gamma_ground_attraction=_decimal(settings.weight_ground_attraction),
+        epsilon=_decimal(settings.step),
+        threshold_ratio=_decimal(settings.contact_threshold) / 100.0,
+        ground_height=_decimal(settings.ground_height),
+        max_iterations=settings.iterations or None,
+        tolerance=_decimal(settings.tolerance),
+    )
+
+
+def frame_range(scene, settings):
+    """The frames a bake solves, as a list of ints (MeshInputError when empty)."""
+    if settings.use_scene_range:
+        start, end, where = scene.frame_start, scene.frame_end, "the scene's"
+    else:
+        start, end, where = settings.frame_start, settings.frame_end, "the bake's"
+    if end < start:
+        raise mesh_io.MeshInputError(f"empty frame range: {where} End {end} is before its Start {start}")
+    return list(range(start, end + 1))
+
+
+def animation_available():
+    return hasattr(core, "transfer_animation")
+
+
+class TransferJob:
+    """One transfer (one frame: kind 'POSE'; several: kind 'ANIMATION') in steps.
+
+    ``step(threaded)`` does one unit of work and returns True when the job is over:
+    reading one frame (main thread), then solving all frames (directly, or in a
+    worker thread that the next steps poll, so the UI stays live), then writing.
+    ``cancel()`` asks the job to stop after the current frame; the solved frames
+    are kept and written (the report says how many). The worker thread touches
+    no Blender data. Raises MeshInputError / core.TransferError from the
+    constructor for bad input, before anything in the scene changed.
+    """
+
+    def __init__(self, context, kind, frames):
+        from .contacts import item_key  # (contacts imports this module)
+
+        self.scene_name = context.scene.name
+        settings = context.scene.shape_transfer
+        self.inputs = gather_inputs(settings)
+        self.kind = kind
+        self.frames = [int(f) for f in frames]
+        if not self.frames:
+            raise mesh_io.MeshInputError("empty frame range")
+        self.settings = core_settings(settings).check()
+        self.filter_strength = settings.filter_strength
+        self.choices = {item_key(item): item.keep for item in settings.contacts}
+        inp = self.inputs
+        # The core checks topology, parts, tree and closed part surfaces before any work.
+        core.validate(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons, inp.parts,
+                      inp.root, self.settings)
+        self.names = (inp.source.name, inp.posed_source.name, inp.target.name)
+        self.posed = []
+        self.solved = []
+        self.results = []
+        self.phase = 'READ'
+        self.cancelled = False
+        self.started = time.perf_counter()
+        self.solve_seconds = 0.0
+        self.result_name = None
+        self.report = []
+        self.error = None
+        self._thread = None
+
+    # --- progress -------------------------------------------------------------------------
+    @property
+    def fraction(self):
+        count = len(self.frames)
+        return (len(self.posed) + len(self.solved) + (self.phase == 'DONE')) / (2 * count + 1)
+
+    @property
+    def status(self):
+        count = len(self.frames)
+        if self.phase == 'READ':
+            return f"Reading frame {len(self.posed) + 1} of {count}"
+        if self.phase == 'SOLVE':
+            done = len(self.solved)
+            return f"Solving frame {min(done + 1, count)} of {count} ({self.frames[min(done, count - 1)]})"
+        if self.phase == 'WRITE':
+            return "Writing the result"
+        return "Cancelled" if self.cancelled else "Done"
+
+    def cancel(self):
+        self.cancelled = True
+
+    # --- work -----------------------------------------------------------------------------
+    def _objects(self):
+        objects = bpy.data.objects
+        missing = [name for name in self.names if objects.get(name) is None]
+        if missing:
+            raise mesh_io.MeshInputError(f"object {', '.join(missing)} disappeared during the transfer")
+        return [objects[name] for name in self.names]
+
+    def step(self, threaded=False):
+        """One frame read, the solve (or a poll of its thread), or the final write.
+        Returns True when the job is over. Worker errors are re-raised here."""
+        scene = bpy.data.scenes[self.scene_name]
+        if self.phase == 'READ':
+            if self.cancelled:
+                self.phase = 'DONE'
+                return True
+            _source, posed, _target = self._objects()
+            frame = self.frames[len(self.posed)]
+            self.posed.append(mesh_io.posed_vertices(posed, frame=frame, scene=scene))
+            if len(self.posed) == len(self.frames):
+                scene.frame_set(self.frames[0] if self.kind == 'ANIMATION' else self.frames[-1])
+                self.phase = 'SOLVE'
+            return False
+        if self.phase == 'SOLVE':
+            if threaded:
+                if self._thread is None:
+                    import threading
+
+                    self._thread = threading.Thread(target=self._solve_guarded, daemon=True)
+                    self._thread.start()
+                    return False
+                if self._thread.is_alive():
+                    return False
+                self._thread = None
+            else:
+                self._solve_guarded()
+            if self.error is not None:
+                self.phase = 'DONE'
+                raise self.error
+            self.phase = 'WRITE' if self.solved else 'DONE'
+            return self.phase == 'DONE'
+        if self.phase == 'WRITE':
+            self._write(scene)
+            self.phase = 'DONE'
+            return True
+        return True
+
+    def run(self):
+        """The synchronous driver (background mode, or not invoked)."""
+        while not self.step():
+            pass
+
+    def _solve_guarded(self):
+        try:
+            self._solve_all()
+        except Exception as error:  # noqa: BLE001 - re-raised on the main thread by step()
+            self.error = error
+
+    def _contacts(self, posed):
+        from .contacts import group_key
+
+        inp = self.inputs
+        groups = core.detect_contacts(inp.source_rest, posed, inp.polygons, inp.parts, inp.root, self.settings)
+        for group in groups:
+            key = group_key(group.parts, group.pose_driven)
+            if key in self.choices:
+                group.keep = self.choices[key]
+        return groups
+
+    def _solve_all(self):
+        inp = self.inputs
+        for posed in self.posed:
+            if self.cancelled:
+                break
+            t0 = time.perf_counter()
+            result = core.transfer_pose(inp.source_rest, posed, inp.target_rest, inp.polygons, inp.parts,
+                                        inp.root, self.settings, contacts=self._contacts(posed))
+            self.solve_seconds += time.perf_counter() - t0
+            self.results.append(result)
+            self.solved.append(result.vertices)
+
+    def _write(self, scene):
+        source, posed, target = self._objects()
+        frames = self.frames[:len(self.solved)]
+        setup = mesh_io.setup_key(self.kind, source, posed, target,
+                                  frame=frames[0] if self.kind == 'POSE' else None)
+        name = (f"{target.name} pose {frames[0]}" if self.kind == 'POSE'
+                else f"{target.name} animation")
+        obj = mesh_io.write_result(target, frames, np.stack(self.solved), setup, name=name)
+        self.result_name = obj.name
+        self._report(scene, obj, frames)
+
+    def _report(self, scene, obj, frames):
+        from .energy_plot import write_plot
+
+        inp = self.inputs
+        evaluator = metrics.Evaluator(inp.target_rest, inp.polygons, inp.parts, inp.root,
+                                      ground=self.settings.ground_height)
+        count = len(frames)
+        sample = sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int)))
+        rows = []
+        for i in sample:
+            result = self.results[i]
+            kept = [g for g in result.contacts if g.keep and not g.is_ground]
+            pairs = (np.concatenate([np.asarray(g.pairs).reshape(-1, 2) for g in kept])
+                     if kept else None)
+            rows.append(evaluator(result.vertices, contact_pairs=pairs, threshold=result.threshold))
+        worst_pen = max(rows, key=lambda r: r["max_depth_nonadjacent_mm"])
+        kept_values = [r["contacts_kept_percent"] for r in rows if r["contacts_kept_percent"] is not None]
+        pair_count = sum(r["contact_pairs"] for r in rows)
+        worst_volume = max(rows, key=lambda r: r["volume_error_max_percent"])
+        seconds = time.perf_counter() - self.started
+        where = f"frame {frames[0]}" if count == 1 else f"{count} frames ({frames[0]}-{frames[-1]})"
+        lines = [
+            f"Result: {obj.name}",
+            f"Time: {seconds:.2f} s for {where}, solver {self.solve_seconds / count:.2f} s a frame",
+            f"Penetration: {worst_pen['penetration_percent']:.2f} % of vertices, "
+            f"deepest {worst_pen['max_depth_nonadjacent_mm']:.1f} mm (non-adjacent parts), "
+            f"ground {worst_pen['ground_depth_mm']:.1f} mm",
+            ("Contacts kept: " + (f"{min(kept_values):.0f} % of {pair_count} pairs" if kept_values
+                                  else "no kept contacts between parts")),
+            f"Volume error: max {worst_volume['volume_error_max_percent']:.2f} % "
+            f"({worst_volume['volume_worst_part']})",
+        ]
+        if count > 1:
+            lines.append(f"Metrics over {len(sample)} of {count} frames (worst shown)")
+        if self.cancelled:
+            lines.insert(1, f"Cancelled: kept {count} of {len(self.frames)} frames")
+        self.report = lines
+        settings = scene.shape_transfer
+        settings.report_lines = "\n".join(lines)
+        settings.report_result = obj
+        last = self.results[-1]
+        settings.report_plot = write_plot(last.energies)
+        settings.report_plot["cst_frame"] = frames[-1]

@@ -1,0 +1,198 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Transfer Pose and Bake Animation on the demo characters: the synchronous driver,
+the modal driver stepped by hand, cancel, undo, the report box and the energy plot."""
+
+from types import SimpleNamespace
+
+import bpy
+import numpy as np
+import pytest
+
+from bl_ext.user_default.contact_shape_transfer import core
+from bl_ext.user_default.contact_shape_transfer.operators import energy_plot, mesh_io, solver, transfer
+from test_addon_demo import demo_blend, open_demo, scene_census  # noqa: F401 (fixture)
+
+# A few iterations keep the tests quick; quality is the benchmark's job.
+FAST_ITERATIONS = 2
+
+
+def _quick(settings):
+    settings.iterations = FAST_ITERATIONS
+    return settings
+
+
+def test_transfer_pose_writes_a_result_report_and_plot_and_rebake_replaces(demo_blend):
+    settings = _quick(open_demo(demo_blend))
+    scene = bpy.context.scene
+    scene.frame_set(12)
+    target_rest = mesh_io.rest_vertices(settings.target)
+    posed = mesh_io.posed_vertices(settings.source)
+    assert bpy.ops.shape_transfer.transfer_pose() == {'FINISHED'}
+    result = settings.report_result
+    assert result is not None and result.name == "fat_male pose 12"
+    assert result.get(mesh_io.SETUP_PROPERTY) == "POSE:average_male|average_male|fat_male@12"
+    keys = result.data.shape_keys.key_blocks
+    assert [k.name for k in keys] == ["Basis", "frame 0012"] and keys["frame 0012"].value == 1.0
+    shown = mesh_io.posed_vertices(result)
+    # The result took the pose: near the posed source, not the target's rest, and not the source itself.
+    assert np.linalg.norm(shown - posed, axis=1).mean() < np.linalg.norm(target_rest - posed, axis=1).mean()
+    assert np.abs(shown - posed).max() > 0.005
+    assert np.allclose(mesh_io.rest_vertices(settings.target), target_rest)  # target untouched
+    lines = settings.report_lines.split("\n")
+    assert lines[0] == "Result: fat_male pose 12"
+    assert lines[1].startswith("Time: ") and "for frame 12" in lines[1]
+    assert lines[2].startswith("Penetration: ") and lines[4].startswith("Volume error: max ")
+    plot = settings.report_plot
+    assert plot is not None and tuple(plot.size) == (512, 256) and plot.packed_file is not None
+    assert list(plot["cst_terms"]) == list(core.energy.TERMS) + ["total"]
+
+    counts = (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.images))
+    assert bpy.ops.shape_transfer.transfer_pose() == {'FINISHED'}
+    assert (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.images)) == counts
+    scene.frame_set(13)
+    bpy.ops.shape_transfer.transfer_pose()
+    assert len(bpy.data.objects) == counts[0] + 1  # another frame is another setup
+
+
+def test_undo_after_a_transfer_restores_the_scene(demo_blend):
+    settings = _quick(open_demo(demo_blend))
+    bpy.ops.ed.undo_push(message="settings")
+    before = scene_census()
+    # Called as a button does: EXEC with undo (Python calls skip the undo push by default).
+    assert bpy.ops.shape_transfer.transfer_pose('EXEC_DEFAULT', True) == {'FINISHED'}
+    assert scene_census() != before
+    assert bpy.ops.ed.undo() == {'FINISHED'}
+    assert scene_census() == before
+    settings = bpy.context.scene.shape_transfer
+    assert settings.report_result is None and settings.report_lines == ""
+    assert bpy.ops.ed.redo() == {'FINISHED'}
+    assert "fat_male pose 1" in bpy.data.objects
+
+
+class StandIn(transfer.TransferDriver):
+    """The operator's modal driver on a plain object: ``report`` is recorded."""
+
+    def __init__(self, kind, frames):
+        self.kind, self.frames, self.reports = kind, frames, []
+
+    def make_job(self, context):
+        return solver.TransferJob(context, self.kind, self.frames)
+
+    def report(self, level, message):
+        self.reports.append((set(level).pop(), message))
+
+
+def _tick(driver, event_type='TIMER'):
+    return driver.modal_step(bpy.context, SimpleNamespace(type=event_type, value='PRESS'))
+
+
+def test_modal_driver_stepped_by_hand_shows_progress_and_finishes(demo_blend):
+    settings = _quick(open_demo(demo_blend))
+    driver = StandIn('POSE', [5])
+    driver.start_job(bpy.context)
+    assert settings.running and not bpy.ops.shape_transfer.transfer_pose.poll()
+    seen = []
+    for _ in range(2000):
+        state = _tick(driver)
+        seen.append((settings.status, round(settings.progress, 3)))
+        if state != {'RUNNING_MODAL'}:
+            break
+        assert _tick(driver, 'MOUSEMOVE') == {'PASS_THROUGH'}  # the UI stays usable
+        if driver.job._thread is not None:
+            driver.job._thread.join(0.05)  # a timer would fire meanwhile
+    assert state == {'FINISHED'}, driver.reports
+    statuses = [s for s, _p in seen]
+    assert "Solving frame 1 of 1 (5)" in statuses and "Writing the result" in statuses
+    progress = [p for _s, p in seen[:-1]]
+    assert progress == sorted(progress) and 0 < progress[0] < 1
+    assert not settings.running and settings.status == ""
+    assert driver.reports[-1][0] == 'INFO' and "fat_male pose 5" in driver.reports[-1][1]
+    assert "fat_male pose 5" in bpy.data.objects
+
+
+def test_esc_before_any_solved_frame_changes_nothing(demo_blend):
+    settings = _quick(open_demo(demo_blend))
+    before = scene_census()
+    driver = StandIn('ANIMATION', [1, 2, 3])
+    driver.start_job(bpy.context)
+    assert _tick(driver, 'ESC') == {'RUNNING_MODAL'}
+    assert settings.status.startswith("Cancelling")
+    assert _tick(driver) == {'CANCELLED'}
+    assert driver.reports == [('WARNING', "Cancelled before any frame was solved: nothing changed")]
+    assert not settings.running
+    after = scene_census()
+    assert after == before
+
+
+def test_esc_while_solving_keeps_the_frames_done(demo_blend):
+    settings = _quick(open_demo(demo_blend))
+    driver = StandIn('ANIMATION', [1, 2, 3, 4])
+    driver.start_job(bpy.context)
+    job = driver.job
+    while job.phase == 'READ':
+        assert _tick(driver) == {'RUNNING_MODAL'}
+    assert _tick(driver) == {'RUNNING_MODAL'}  # the worker thread starts
+    while len(job.solved) < 1:
+        job._thread.join(0.05)
+    assert _tick(driver, 'ESC') == {'RUNNING_MODAL'}
+    state = {'RUNNING_MODAL'}
+    for _ in range(2000):
+        state = _tick(driver)
+        if state != {'RUNNING_MODAL'}:
+            break
+        if job._thread is not None:
+            job._thread.join(0.05)
+    assert state == {'FINISHED'}
+    kept = len(job.solved)
+    assert 1 <= kept < 4
+    level, message = driver.reports[-1]
+    assert level == 'WARNING' and message.startswith(f"Cancelled: kept {kept} of 4 frames in 'fat_male animation'")
+    result = bpy.data.objects["fat_male animation"]
+    assert mesh_io.shape_key_frames(result) == [1, 2, 3, 4][:kept]
+    assert f"Cancelled: kept {kept} of 4 frames" in settings.report_lines
+
+
+def test_energy_plot_draws_every_term_survives_save_and_opens_in_an_image_editor(tmp_path):
+    energies = {"shape": [1.0, 0.5, 0.2, 0.1], "volume": [1e-3, 1e-4, 1e-5, 1e-6],
+                "repulsion": [0.0, 0.0, 0.0, 0.0], "total": [1.1, 0.6, 0.25, 0.12]}
+    image = energy_plot.write_plot(energies)
+    pixels = np.empty(512 * 256 * 4, dtype=np.float32)
+    image.pixels.foreach_get(pixels)
+    rgb = pixels.reshape(256, 512, 4)[..., :3]
+    colours = energy_plot.term_colours(energies)
+    for term in ("shape", "volume", "total"):
+        assert np.all(np.isclose(rgb, colours[term], atol=0.006), axis=-1).sum() > 100, term
+    assert not np.all(np.isclose(rgb, colours["repulsion"], atol=0.006), axis=-1).any()  # zeros: no line
+    # The shape line falls from left to right (log scale, row 0 at the bottom).
+    rows, cols = np.nonzero(np.all(np.isclose(rgb, colours["shape"], atol=0.006), axis=-1))
+    assert rows[cols < 50].mean() > rows[cols > 460].mean()
+
+    bpy.context.scene.shape_transfer.report_plot = image
+    path = str(tmp_path / "plot.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
+    image = bpy.context.scene.shape_transfer.report_plot
+    again = np.empty_like(pixels)
+    image.pixels.foreach_get(again)
+    assert np.allclose(again, pixels, atol=1 / 255)
+
+    area = bpy.context.window.screen.areas[0]
+    area.type = 'IMAGE_EDITOR'
+    with bpy.context.temp_override(window=bpy.context.window, screen=bpy.context.window.screen):
+        assert bpy.ops.shape_transfer.open_energy_plot() == {'FINISHED'}
+    assert area.spaces.active.image == image
+
+
+@pytest.mark.skipif(not solver.animation_available(), reason="core.transfer_animation is not there yet")
+def test_bake_250_frames_saves_reopens_and_plays_back(tmp_path):
+    bpy.ops.shape_transfer.add_demo_characters(frames=250)
+    settings = _quick(bpy.context.scene.shape_transfer)
+    assert bpy.ops.shape_transfer.bake_animation() == {'FINISHED'}
+    result = settings.report_result
+    assert mesh_io.shape_key_frames(result) == list(range(1, 251))
+    path = str(tmp_path / "bake.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
+    result = bpy.data.objects[result.name]
+    first, later = mesh_io.posed_vertices(result, frame=1), mesh_io.posed_vertices(result, frame=200)
+    assert first[:, 1].mean() - later[:, 1].mean() > 2.0  # it walks
