@@ -6,8 +6,10 @@ with that part; the contact is the pair (vertex, its closest vertex there).
 Pairs are grouped by part pair and by origin: a vertex already in contact with
 the same part in the source's standard pose is shape-driven (e.g. heavy thighs
 touching), otherwise pose-driven (e.g. a hand on the belly). Default: keep
-pose-driven groups, drop shape-driven ones. Seam neighbours are not in contact
-near their joint (within ``joint_radius_factor`` seam radii), as for repulsion.
+pose-driven groups, drop shape-driven ones. Seam neighbours (parent and child)
+are never in contact: they touch along their seam anyway, and around the joint
+(armpit, back of the knee) their closeness is the skinning's, which the shape
+term owns; pulling such pairs fights the repulsion of the same two parts.
 Ground contacts (vertices within t of the ground in the posed source) form
 groups with ``parts = (part, "ground")`` and pairs (vertex, -1); they are kept
 by default whatever their origin (feet stand in the standard pose too).
@@ -19,7 +21,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import errors
-from .collision import CollisionModel
 from .parts import part_layout
 from .settings import Settings
 
@@ -51,17 +52,17 @@ def body_height(vertices):
     return float(v[:, 2].max() - v[:, 2].min())
 
 
-def _close_pairs(layout, vertices, t, cm, exclude=None):
+def _close_pairs(layout, vertices, t, exclude=None):
     """For each vertex i and each other part q with a vertex within t: (i, nearest j in q)."""
     V = vertices
     label = layout.label
-    seams = cm.seam_joints(V)
     rows = []
     for q in range(layout.n_parts):
         mem = layout.members[q]
         pq = V[mem]
         lo, hi = pq.min(axis=0) - t, pq.max(axis=0) + t
-        cand = np.flatnonzero(np.all((V >= lo) & (V <= hi), axis=1) & (label != q))
+        cand = np.flatnonzero(np.all((V >= lo) & (V <= hi), axis=1) & (label != q)
+                              & ~layout.adjacent[q][label])
         if exclude is not None:
             cand = cand[~exclude[cand]]
         if cand.size == 0:
@@ -72,15 +73,7 @@ def _close_pairs(layout, vertices, t, cm, exclude=None):
         if exclude is not None:
             keep = ~exclude[j]
             i, j = i[keep], j[keep]
-        # seam neighbours touch along the seam: not a contact near their joint
         keep = np.ones(len(i), dtype=bool)
-        for r in np.flatnonzero(layout.adjacent[q]):
-            key = (min(q, r), max(q, r))
-            if key in seams:
-                c, rad = seams[key]
-                sel = label[i] == r
-                near = np.linalg.norm(V[i[sel]] - c, axis=1) <= cm.joint_radius_factor * rad
-                keep[np.flatnonzero(sel)[near]] = False
         rows.append(np.stack([i[keep], j[keep]], axis=1))
     return np.concatenate(rows) if rows else np.zeros((0, 2), dtype=np.int64)
 
@@ -105,9 +98,8 @@ def detect_contacts(source_rest, source_posed, polygons, parts, root, settings=N
         if excl.shape != (n,):
             raise errors.ContactError(f"never_attract has {excl.size} entries, the mesh has {n} vertices")
     t = s.threshold(body_height(rest))
-    cm = CollisionModel(lay, s.joint_radius_factor)
-    posed_pairs = _close_pairs(lay, posed, t, cm, excl)
-    rest_pairs = _close_pairs(lay, rest, t, cm, excl)
+    posed_pairs = _close_pairs(lay, posed, t, excl)
+    rest_pairs = _close_pairs(lay, rest, t, excl)
     label = lay.label
     # (vertex, other part) already in contact at rest -> shape-driven
     rest_key = set((rest_pairs[:, 0] * lay.n_parts + label[rest_pairs[:, 1]]).tolist())
