@@ -247,14 +247,33 @@ def _aggregate(per_frame: list, frames_out: np.ndarray | None, seconds: list) ->
     return row
 
 
+def _transfer_animation():
+    """``core.transfer_animation`` if the solver has it (also before it is exported)."""
+    fn = getattr(core, "transfer_animation", None)
+    if fn is None:
+        try:
+            from contact_shape_transfer.core import animation
+            fn = getattr(animation, "transfer_animation", None)
+        except ImportError:
+            fn = None
+    return fn
+
+
 def _animate(rig, method, posed, settings_cache):
-    """cst on a whole sequence with ``core.transfer_animation`` (warm starts, temporal terms)."""
+    """cst on a whole sequence with ``core.transfer_animation`` (warm starts, temporal terms):
+    (frames (f, n, 3), seconds per frame, per-frame extras)."""
     settings = settings_cache.setdefault(method, core.Settings(minimizer=method.split("-", 1)[1]))
     t0 = time.perf_counter()
-    result = core.transfer_animation(rig.source.rest, posed, rig.target.rest, rig.topo.polygons,
-                                     rig.topo.parts, rig.topo.root, settings=settings)
+    result = _transfer_animation()(rig.source.rest, posed, rig.target.rest, rig.topo.polygons,
+                                   rig.topo.parts, rig.topo.root, settings=settings)
     seconds = (time.perf_counter() - t0) / len(posed)
-    return np.asarray(result.frames, dtype=np.float64), seconds
+    extras = []
+    for f in range(len(result.frames)):
+        e = result.energies[f] if f < len(result.energies) else {}
+        last = {k: float(np.asarray(v)[-1]) for k, v in e.items() if len(np.atleast_1d(v))}
+        extras.append({"iterations": int(np.asarray(result.iterations)[f]),
+                       "final_energy": last.get("total"), "final_energies": last})
+    return np.asarray(result.frames, dtype=np.float64), seconds, extras
 
 
 def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, settings_cache,
@@ -289,7 +308,7 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
     if is_cycle and "cst-paper" in limit and paper_frames is not None:
         limit["cst-paper"] = min(paper_frames, len(posed))
     animated = {}
-    if is_cycle and hasattr(core, "transfer_animation"):
+    if is_cycle and _transfer_animation() is not None:
         for method in (m for m in methods if m in CST_METHODS and limit[m] > 0):
             try:
                 animated[method] = _animate(rig, method, posed[: limit[method]], settings_cache)
@@ -304,7 +323,7 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
                 continue
             try:
                 if method in animated:
-                    rig.last_extra = None
+                    rig.last_extra = animated[method][2][f]
                     out, sec = animated[method][0][f], animated[method][1]
                 else:
                     out, sec = rig.run(method, posed[f], skeletal, f, repeat=not is_cycle,
