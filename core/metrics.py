@@ -41,18 +41,20 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from .errors import TransferError
+from .settings import Settings
 
 MM = 1000.0
 # Adjacent parts are judged only farther than this many seam radii from their
-# joint (skinning collapses the armpit by 1-2.5 cm, about 0.5 seam radii).
-JOINT_RADIUS_FACTOR = 1.5
+# joint (skinning collapses the armpit by 1-2.5 cm); the solver's repulsion
+# uses the same rule, so metrics and solver agree on what penetrates.
+JOINT_RADIUS_FACTOR = Settings.joint_radius_factor
 # A vertex counts as inside only deeper than this (metres): vertices where three
 # parts meet lie on a third part's seam fan, where ray parity is ambiguous.
 MIN_DEPTH = 1e-4
 # A vertex this close to the ground (metres) is in ground contact.
 GROUND_CONTACT_HEIGHT = 0.005
-# Default contact threshold as a fraction of the target's height.
-DEFAULT_THRESHOLD_FRACTION = 0.01
+# Default contact threshold as a fraction of the target's height (the solver's).
+DEFAULT_THRESHOLD_FRACTION = Settings.threshold_ratio
 
 
 class MetricError(TransferError):
