@@ -93,40 +93,14 @@ class CollisionModel:
         return out
 
     @staticmethod
-    def _obb_mask(points, pv):
-        """Points inside the oriented box of the principal axes of pv."""
+    def _obb(pv):
+        """Oriented box of pv from its principal axes: (centre, axes rows, lo, hi, corners (8, 3))."""
         c = pv.mean(axis=0)
         _, _, axes = np.linalg.svd(pv - c, full_matrices=False)
         loc = (pv - c) @ axes.T
-        olo, ohi = loc.min(axis=0), loc.max(axis=0)
-        pl = (points - c) @ axes.T
-        return ((pl[:, 0] >= olo[0]) & (pl[:, 0] <= ohi[0]) & (pl[:, 1] >= olo[1]) & (pl[:, 1] <= ohi[1])
-                & (pl[:, 2] >= olo[2]) & (pl[:, 2] <= ohi[2]))
-
-    def _candidates(self, V, q, sv, lo, hi, vlo, vhi, candidates):
-        """Vertices of other parts inside q's axis-aligned and oriented boxes.
-
-        First the paper's box-box test on whole parts (AABBs of their vertices),
-        then a per-vertex test against both boxes of q.
-        """
-        lay = self.layout
-        hit = np.all((vlo <= hi) & (vhi >= lo), axis=1)
-        hit[q] = False
-        out = []
-        for r in np.flatnonzero(hit):
-            mem = lay.members[r]
-            P = V[mem]
-            m = ((P[:, 0] >= lo[0]) & (P[:, 0] <= hi[0]) & (P[:, 1] >= lo[1]) & (P[:, 1] <= hi[1])
-                 & (P[:, 2] >= lo[2]) & (P[:, 2] <= hi[2]))
-            m &= ~self.ignore[q, mem]
-            if candidates is not None:
-                m &= candidates[mem]
-            if np.any(m):
-                out.append(mem[m])
-        if not out:
-            return np.zeros(0, dtype=np.int64)
-        cand = np.concatenate(out)
-        return cand[self._obb_mask(V[cand], sv)]
+        lo, hi = loc.min(axis=0), loc.max(axis=0)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return c, axes, lo, hi, corners @ axes + c
 
     def snapshot(self, vertices):
         """Closed part surfaces of this configuration; their trees are built on first use.
@@ -136,7 +110,9 @@ class CollisionModel:
         """
         V = np.asarray(vertices, dtype=np.float64)
         aug, _, _ = closing_triangles(self.layout, V)
-        return {"sv": [aug[used] for used, _ in self._surf], "trees": {}}
+        sv = [aug[used] for used, _ in self._surf]
+        return {"sv": sv, "trees": {}, "obb": [self._obb(x) for x in sv],
+                "aabb": np.array([[x.min(axis=0), x.max(axis=0)] for x in sv])}
 
     def _tree(self, snap, q):
         tree = snap["trees"].get(q)
@@ -157,20 +133,40 @@ class CollisionModel:
         label = lay.label
         seams = self.seam_joints(V)
         out_v, out_p, out_n, out_d = [], [], [], []
-        srt = V[self._by_label]
-        vlo = np.minimum.reduceat(srt, self._label_starts, axis=0)
-        vhi = np.maximum.reduceat(srt, self._label_starts, axis=0)
-        for q in (range(lay.n_parts) if parts is None else parts):
-            sv0 = snap["sv"][q]
-            if transforms is None:
-                R, o, sv = None, None, sv0
-            else:
+        p = lay.n_parts
+        # the moved parts' boxes: axis-aligned box of the moved oriented box (the
+        # surface's own box when nothing moved), and the moved oriented box
+        obbs = []
+        box = snap["aabb"].copy()
+        for q in range(p):
+            c, axes, olo, ohi, corners = snap["obb"][q]
+            if transforms is not None:
                 R, o = transforms[0][q], transforms[1][q]
-                sv = sv0 @ R.T + o
-            lo, hi = sv.min(axis=0), sv.max(axis=0)
-            cand = self._candidates(V, q, sv, lo, hi, vlo, vhi, candidates)
+                c, axes, corners = R @ c + o, axes @ R.T, corners @ R.T + o
+                box[q] = corners.min(axis=0), corners.max(axis=0)
+            obbs.append((c, axes, olo, ohi))
+        # every vertex against every part's axis-aligned box at once
+        inbox = np.ones((len(V), p), dtype=bool)
+        for k in range(3):
+            x = V[:, k:k + 1]
+            inbox &= (x >= box[:, 0, k]) & (x <= box[:, 1, k])
+        inbox[np.arange(len(V)), label] = False
+        if candidates is not None:
+            inbox &= np.asarray(candidates, dtype=bool)[:, None]
+        for q in (range(p) if parts is None else parts):
+            cand = np.flatnonzero(inbox[:, q] & ~self.ignore[q])
             if cand.size == 0:
                 continue
+            c, axes, olo, ohi = obbs[q]
+            loc = (V[cand] - c) @ axes.T
+            cand = cand[np.all((loc >= olo) & (loc <= ohi), axis=1)]
+            if cand.size == 0:
+                continue
+            if transforms is None:
+                R, o = None, None
+            else:
+                R, o = transforms[0][q], transforms[1][q]
+            lo, hi = box[q]
             # seam neighbours: only away from their joint
             keep = np.ones(len(cand), dtype=bool)
             for r in np.flatnonzero(lay.adjacent[q]):

@@ -14,7 +14,9 @@ Each outer iteration:
    only if the contact energy decreases. Kept pairs are pulled a margin inside
    the threshold and penetrating vertices pushed a margin outside, so the
    result lands strictly inside the paper's bounds (which only lowers Eq. 1).
-Stops on the relative change of the total energy, like the paper.
+Stops on the relative change of the total energy, like the paper, and returns
+the iterate with the lowest total energy (the alternation is not monotone when
+attraction and repulsion pull the same limb in opposite directions).
 """
 
 import numpy as np
@@ -28,7 +30,7 @@ def _contact_value(model, V, pen, s):
     return float(r @ r)
 
 
-def contact_solve(model, V, s, steps):
+def contact_solve(model, V, s, steps, exact=True):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -36,7 +38,7 @@ def contact_solve(model, V, s, steps):
     that fixes the contacts, and parameters the contacts barely see stay put.
     Trial configurations are tested against the part surfaces of the starting
     configuration moved rigidly (no BVH rebuild); the returned penetrations are
-    recomputed on fresh surfaces.
+    recomputed on fresh surfaces if ``exact`` (else those of the moved surfaces).
     """
     from .rigid import motion_hessian, part_transforms
 
@@ -61,10 +63,10 @@ def contact_solve(model, V, s, steps):
         accepted = False
         for _try in range(4):
             delta = -np.linalg.solve(H + lam * M + 1e-12 * np.eye(len(g)), g)
-            # trust region: at most 0.25 rad per part per step
+            # trust region: at most max_step_angle per part per step
             big = np.linalg.norm(delta[:-3].reshape(-1, 3), axis=1).max()
-            if big > 0.25:
-                delta *= 0.25 / big
+            if big > s.max_step_angle:
+                delta *= s.max_step_angle / big
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
             lab = model.layout.label
@@ -79,7 +81,7 @@ def contact_solve(model, V, s, steps):
             lam *= 10.0
         if not accepted or f1 < 1e-14:
             break
-    if moved:
+    if moved and exact:
         pen = cm.penetrations(V)
     return V, pen
 
@@ -103,6 +105,7 @@ def minimize(model, V0, settings, on_iteration=None):
     tris = model.layout.triangles
     V = np.array(V0, dtype=np.float64)
     history = [model.energies(V)]
+    best = None
     it = 0
     for it in range(1, s.iterations() + 1):
         X = _shape_step(model, V, s) if s.gamma_shape > 0 else V
@@ -114,12 +117,23 @@ def minimize(model, V0, settings, on_iteration=None):
             nrm = vertex_normals(X, tris, return_area=True)
             for _ in range(s.volume_steps):
                 X = X + volume_correction(model.layout, X, model.target_volumes, tris, normals=nrm)
-        V, pen = contact_solve(model, X, s, s.contact_steps)
+        last = it == s.iterations()
+        V, pen = contact_solve(model, X, s, s.contact_steps, exact=last)
         e = model.energies(V, pen)
+        if not last and abs(history[-1]["total"] - e["total"]) <= s.tolerance * max(history[-1]["total"], 1e-300):
+            pen = model.collision.penetrations(V)   # about to stop: record exact energies
+            e = model.energies(V, pen)
         history.append(e)
         if on_iteration is not None:
             on_iteration(it, V, e)
+        if best is None or e["total"] < best[1]["total"]:
+            best = (V, e, pen)
         prev = history[-2]["total"]
         if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300):
             break
+    V, e, pen = best
+    if history[-1] is not e:
+        # the best iterate was an earlier one: record it (with exact penetrations) as the result
+        e = model.energies(V, model.collision.penetrations(V))
+        history.append(e)
     return V, history, it

@@ -42,8 +42,10 @@ def clear_cache():
 
 @dataclass
 class TransferResult:
-    """vertices (n, 3) metres; energies: dict term -> (iterations + 1,) array (index 0 =
-    the start), terms as in core.energy.TERMS plus "total"; seconds: wall time of
+    """vertices (n, 3) metres; energies: dict term -> array, index 0 = the start, then
+    one entry per iteration; the last entry is always the returned vertices' (the fast
+    minimizer returns its lowest-energy iterate, appended again if it was an earlier
+    one); terms as in core.energy.TERMS plus "total"; seconds: wall time of
     the whole call; iterations: outer iterations run; contacts: the contact groups
     used (kept and dropped); threshold: contact threshold in metres; minimizer."""
 

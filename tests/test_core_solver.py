@@ -57,7 +57,8 @@ def test_fattened_u_tube_arms_are_pushed_apart():
     vt = core.part_volumes(core.part_layout(polys, parts, "p0"), tgt)
     assert np.all(np.abs(vol - vt) <= 0.02 * vt)
     assert res.energies["repulsion"][-1] < 1e-6
-    assert len(res.energies["total"]) == res.iterations + 1
+    # start + one entry per iteration (+ the returned iterate if it was an earlier one)
+    assert len(res.energies["total"]) in (res.iterations + 1, res.iterations + 2)
     assert res.seconds > 0
 
 
