@@ -145,16 +145,31 @@ class CollisionModel:
                 c, axes, corners = R @ c + o, axes @ R.T, corners @ R.T + o
                 box[q] = corners.min(axis=0), corners.max(axis=0)
             obbs.append((c, axes, olo, ohi))
-        # every vertex against every part's axis-aligned box at once
-        inbox = np.ones((len(V), p), dtype=bool)
-        for k in range(3):
-            x = V[:, k:k + 1]
-            inbox &= (x >= box[:, 0, k]) & (x <= box[:, 1, k])
-        inbox[np.arange(len(V)), label] = False
-        if candidates is not None:
-            inbox &= np.asarray(candidates, dtype=bool)[:, None]
+        # the paper's box-box test on whole parts (vertex boxes against surface boxes),
+        # then the vertices of overlapping parts against the boxes they overlap
+        srt = V[self._by_label]
+        vlo = np.minimum.reduceat(srt, self._label_starts, axis=0)
+        vhi = np.maximum.reduceat(srt, self._label_starts, axis=0)
+        over = np.all((vlo[:, None, :] <= box[None, :, 1, :]) & (vhi[:, None, :] >= box[None, :, 0, :]), axis=2)
+        np.fill_diagonal(over, False)
+        lists = [[] for _ in range(p)]
+        cmask = None if candidates is None else np.asarray(candidates, dtype=bool)
+        for r in np.flatnonzero(over.any(axis=1)):
+            qs = np.flatnonzero(over[r])
+            mem = lay.members[r]
+            P = V[mem][:, None, :]
+            ib = np.all((P >= box[qs, 0][None]) & (P <= box[qs, 1][None]), axis=2)
+            for j, q in enumerate(qs):
+                sel = mem[ib[:, j]]
+                if sel.size:
+                    lists[q].append(sel)
         for q in (range(p) if parts is None else parts):
-            cand = np.flatnonzero(inbox[:, q] & ~self.ignore[q])
+            if not lists[q]:
+                continue
+            cand = np.concatenate(lists[q])
+            cand = cand[~self.ignore[q, cand]]
+            if cmask is not None:
+                cand = cand[cmask[cand]]
             if cand.size == 0:
                 continue
             c, axes, olo, ohi = obbs[q]

@@ -51,20 +51,30 @@ class ShapeModel:
         # omega[i, k] = coordinate of the target's Laplacian offset along frame row k
         self.omega = np.einsum("nkj,nj->nk", F, self.L @ target)
 
+    def frames(self, vertices):
+        """Local frames of ``vertices``; the last array's are kept (callers never
+        modify vertex arrays in place, so identity is a safe key)."""
+        cache = getattr(self, "_frames_cache", None)
+        if cache is not None and cache[0] is vertices:
+            return cache[1]
+        F = local_frames(vertices, self.triangles, self.anchors)
+        self._frames_cache = (vertices, F)
+        return F
+
     def offsets(self, vertices, frames=None):
         """(n, 3) the target's offsets expressed in the frames of ``vertices``."""
-        F = local_frames(vertices, self.triangles, self.anchors) if frames is None else frames
+        F = self.frames(vertices) if frames is None else frames
         return np.einsum("nk,nkj->nj", self.omega, F)
 
     def desired(self, vertices, frames=None):
         """(n, 3) desired positions d(v_i) = mean of neighbours - offset (Eq. 2)."""
         V = np.asarray(vertices, dtype=np.float64)
-        return V + self.L @ V - self.offsets(V, frames)
+        return V + self.L @ V - self.offsets(vertices, frames)
 
     def residual(self, vertices, frames=None):
         """(n, 3) v_i - d(v_i)."""
         V = np.asarray(vertices, dtype=np.float64)
-        return self.offsets(V, frames) - self.L @ V
+        return self.offsets(vertices, frames) - self.L @ V
 
     def energy(self, vertices, frames=None):
         """E_shape in m^2 (Eq. 3)."""
