@@ -147,6 +147,10 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         name="Iterations", default=0, min=0, soft_max=1000,
         description=("Most iterations per frame (0: automatic, 12 for Fast, 500 for Paper); "
                      "the solver stops earlier when the energy stops changing"))
+    warm_iterations: bpy.props.IntProperty(
+        name="Later Frames", default=2, min=1, soft_max=50,
+        description=("Bake: iterations for each frame after the first; each starts from the previous "
+                     "frame's solution, so few are needed (more: slower, closer to a full solve)"))
     step: bpy.props.FloatProperty(
         name="Step", default=0.3, min=0.0, soft_max=1.0,
         description="Paper minimizer: how far each iteration moves the vertices along the shape and volume directions")
@@ -154,7 +158,7 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         name="Tolerance", default=1e-4, min=0.0, soft_max=0.1, precision=6,
         description="Stop when the total energy changes by less than this fraction between iterations")
     filter_strength: bpy.props.FloatProperty(
-        name="Smoothing", default=0.0, min=0.0, soft_max=5.0,
+        name="Smoothing", default=0.0, min=0.0, max=1.0, subtype='FACTOR',
         description="Strength of the zero-phase low-pass filter run over a baked animation (0: off)")
     use_scene_range: bpy.props.BoolProperty(
         name="Scene Range", default=True,

@@ -101,16 +101,24 @@ class CST_OT_detect_contacts(ObjectsPoll, bpy.types.Operator):
         solver_settings = core_settings(settings)
         layout = core.parts.part_layout(inputs.polygons, inputs.parts, inputs.root)
         original = scene.frame_current
-        per_frame = []
         try:
-            for frame in frames:
-                posed = mesh_io.posed_vertices(inputs.posed_source, frame=frame, scene=scene)
-                per_frame.append((frame, core.detect_contacts(
-                    inputs.source_rest, posed, inputs.polygons, inputs.parts, inputs.root,
-                    solver_settings, layout=layout)))
+            posed = [mesh_io.posed_vertices(inputs.posed_source, frame=frame, scene=scene) for frame in frames]
         finally:
             scene.frame_set(original)
-        entries = merge_frames(per_frame)
+        if len(frames) > 1 and hasattr(core, "detect_animation_contacts"):
+            # The same merged groups the bake uses (frames are indices into the range).
+            groups = core.detect_animation_contacts(inputs.source_rest, np.stack(posed), inputs.polygons,
+                                                    inputs.parts, inputs.root, solver_settings, layout=layout)
+            entries = merge_frames([])
+            for group in groups:
+                used = np.asarray(group.frames, dtype=np.int64)
+                entries.append({"parts": tuple(group.parts), "pose_driven": group.pose_driven,
+                                "keep": group.keep, "pairs": np.asarray(group.pairs).reshape(-1, 2),
+                                "first": frames[int(used.min())], "last": frames[int(used.max())]})
+        else:
+            entries = merge_frames([(frame, core.detect_contacts(
+                inputs.source_rest, p, inputs.polygons, inputs.parts, inputs.root, solver_settings, layout=layout))
+                for frame, p in zip(frames, posed)])
         where = f"frame {frames[0]}" if len(frames) == 1 else f"frames {frames[0]}-{frames[-1]}"
         store_groups(settings, entries, f"'{inputs.posed_source.name}', {where}")
         body = [e for e in entries if e["parts"][1] != core.contacts.GROUND]

@@ -86,7 +86,8 @@ class TransferJob:
         if not self.frames:
             raise mesh_io.MeshInputError("empty frame range")
         self.settings = core_settings(settings).check()
-        self.filter_strength = settings.filter_strength
+        self.filter_strength = _decimal(settings.filter_strength)
+        self.warm_iterations = settings.warm_iterations
         self.choices = {item_key(item): item.keep for item in settings.contacts}
         inp = self.inputs
         # The core checks topology, parts, tree and closed part surfaces before any work.
@@ -95,7 +96,9 @@ class TransferJob:
         self.names = (inp.source.name, inp.posed_source.name, inp.target.name)
         self.posed = []
         self.solved = []
+        self.frames_solved = 0  # advanced by the solver's progress callback (worker thread)
         self.results = []
+        self.animation = None
         self.phase = 'READ'
         self.cancelled = False
         self.started = time.perf_counter()
@@ -109,7 +112,7 @@ class TransferJob:
     @property
     def fraction(self):
         count = len(self.frames)
-        return (len(self.posed) + len(self.solved) + (self.phase == 'DONE')) / (2 * count + 1)
+        return (len(self.posed) + self.frames_solved + (self.phase == 'DONE')) / (2 * count + 1)
 
     @property
     def status(self):
@@ -117,7 +120,7 @@ class TransferJob:
         if self.phase == 'READ':
             return f"Reading frame {len(self.posed) + 1} of {count}"
         if self.phase == 'SOLVE':
-            done = len(self.solved)
+            done = self.frames_solved
             return f"Solving frame {min(done + 1, count)} of {count} ({self.frames[min(done, count - 1)]})"
         if self.phase == 'WRITE':
             return "Writing the result"
@@ -184,11 +187,9 @@ class TransferJob:
         except Exception as error:  # noqa: BLE001 - re-raised on the main thread by step()
             self.error = error
 
-    def _contacts(self, posed):
+    def _apply_choices(self, groups):
         from .contacts import group_key
 
-        inp = self.inputs
-        groups = core.detect_contacts(inp.source_rest, posed, inp.polygons, inp.parts, inp.root, self.settings)
         for group in groups:
             key = group_key(group.parts, group.pose_driven)
             if key in self.choices:
@@ -196,16 +197,57 @@ class TransferJob:
         return groups
 
     def _solve_all(self):
+        if self.kind == 'ANIMATION' and animation_available():
+            self._solve_animation()
+            return
         inp = self.inputs
         for posed in self.posed:
             if self.cancelled:
                 break
             t0 = time.perf_counter()
+            groups = self._apply_choices(core.detect_contacts(
+                inp.source_rest, posed, inp.polygons, inp.parts, inp.root, self.settings))
             result = core.transfer_pose(inp.source_rest, posed, inp.target_rest, inp.polygons, inp.parts,
-                                        inp.root, self.settings, contacts=self._contacts(posed))
+                                        inp.root, self.settings, contacts=groups)
             self.solve_seconds += time.perf_counter() - t0
             self.results.append(result)
             self.solved.append(result.vertices)
+            self.frames_solved = len(self.solved)
+
+    def _solve_animation(self):
+        """The whole range in one core call: warm starts, planted feet, the temporal filter."""
+        inp = self.inputs
+        frames = np.stack(self.posed)
+        t0 = time.perf_counter()
+        groups = self._apply_choices(core.detect_animation_contacts(
+            inp.source_rest, frames, inp.polygons, inp.parts, inp.root, self.settings))
+
+        def progress(index, _count):
+            self.frames_solved = index + 1
+            return self.cancelled
+
+        result = core.transfer_animation(inp.source_rest, frames, inp.target_rest, inp.polygons, inp.parts,
+                                         inp.root, self.settings, contacts=groups, progress=progress,
+                                         filter_strength=self.filter_strength,
+                                         warm_iterations=self.warm_iterations)
+        self.solve_seconds = time.perf_counter() - t0
+        self.animation = result
+        self.solved = list(result.frames)
+        self.frames_solved = len(self.solved)
+
+    def _frame_view(self, index):
+        """(vertices, kept body contact pairs or None, threshold, energies) of one solved frame."""
+        if self.animation is not None:
+            res = self.animation
+            kept = [g.pairs_at(index) for g in res.contacts if g.keep and not g.is_ground]
+            energies, threshold = res.energies[index], res.threshold
+        else:
+            res = self.results[index]
+            kept = [np.asarray(g.pairs) for g in res.contacts if g.keep and not g.is_ground]
+            energies, threshold = res.energies, res.threshold
+        kept = [k.reshape(-1, 2) for k in kept if len(k)]
+        pairs = np.concatenate(kept) if kept else None
+        return self.solved[index], pairs, threshold, energies
 
     def _write(self, scene):
         source, posed, target = self._objects()
@@ -228,11 +270,8 @@ class TransferJob:
         sample = sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int)))
         rows = []
         for i in sample:
-            result = self.results[i]
-            kept = [g for g in result.contacts if g.keep and not g.is_ground]
-            pairs = (np.concatenate([np.asarray(g.pairs).reshape(-1, 2) for g in kept])
-                     if kept else None)
-            rows.append(evaluator(result.vertices, contact_pairs=pairs, threshold=result.threshold))
+            vertices, pairs, threshold, _energies = self._frame_view(i)
+            rows.append(evaluator(vertices, contact_pairs=pairs, threshold=threshold))
         worst_pen = max(rows, key=lambda r: r["max_depth_nonadjacent_mm"])
         kept_values = [r["contacts_kept_percent"] for r in rows if r["contacts_kept_percent"] is not None]
         pair_count = sum(r["contact_pairs"] for r in rows)
@@ -252,12 +291,18 @@ class TransferJob:
         ]
         if count > 1:
             lines.append(f"Metrics over {len(sample)} of {count} frames (worst shown)")
+        if self.animation is not None and count > 1:
+            motion = self.animation.sequence_metrics()
+            skating = motion.get("foot_skating_mm_per_frame")
+            lines.append("Foot skating: " + (f"{skating:.2f} mm a frame" if skating is not None
+                                             else "no ground contact")
+                         + f", jitter {motion['jitter_mm_per_frame2']:.2f} mm/frame²")
         if self.cancelled:
             lines.insert(1, f"Cancelled: kept {count} of {len(self.frames)} frames")
         self.report = lines
         settings = scene.shape_transfer
         settings.report_lines = "\n".join(lines)
         settings.report_result = obj
-        last = self.results[-1]
-        settings.report_plot = write_plot(last.energies)
-        settings.report_plot["cst_frame"] = frames[-1]
+        # The first frame is solved from a cold start: its iterations tell the most.
+        settings.report_plot = write_plot(self._frame_view(0)[3])
+        settings.report_plot["cst_frame"] = frames[0]

@@ -157,6 +157,7 @@ class CST_PT_settings(_Sidebar, bpy.types.Panel):
         column = layout.column(align=True)
         column.prop(settings, "minimizer")
         column.prop(settings, "iterations")
+        column.prop(settings, "warm_iterations")
         column.prop(settings, "tolerance")
         if settings.minimizer == 'paper':
             column.prop(settings, "step")
