@@ -214,3 +214,22 @@ def test_two_chunks_merged_equal_one_run(demo_blend, tmp_path):
     run = batch([demo_blend, "--merge", tmp_path / "a.npz", tmp_path / "a.npz", "--target", "fat_male",
                  "--output", tmp_path / "bad.blend"], tmp_path)
     assert run.returncode == 1 and "overlap" in run.stderr and not (tmp_path / "bad.blend").exists()
+
+
+def test_demo_main_job_small(tmp_path):
+    """tools/demo.py end to end on two walk frames: batch jobs, table, .blend, contact sheet."""
+    out = tmp_path / "out" / "demo.blend"
+    run = run_tool([ROOT / "tools" / "demo.py", "--frames", 2, "--output", out], tmp_path, timeout=600)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    assert "skeletal copy" in run.stdout and "walk_to_fat_male" in run.stdout
+    report = json.loads((tmp_path / "out" / "demo_report.json").read_text())
+    assert set(report["summary"]) >= {"walk_to_fat_male", "walk_to_child"}
+    for name, job in report["summary"].items():
+        assert set(job) == {"skeletal copy", "ours"}
+        assert job["ours"]["frames"] == (2 if name.startswith("walk") else 1)
+    sheet = tmp_path / "out" / "demo_contact_sheet.png"
+    assert sheet.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and sheet.stat().st_size > 20000
+    bpy.ops.wm.open_mainfile(filepath=str(out), load_ui=False)
+    for name in ("walk_to_fat_male", "walk_to_child"):
+        objs = bpy.data.collections[name].objects
+        assert len(objs) == 2 and all(len(o.data.shape_keys.key_blocks) == 3 for o in objs)

@@ -13,6 +13,13 @@ Every mesh carries the 17 parts as vertex groups. MakeHuman bones named like a p
 (``head``, ``foot.L``, ``foot.R``) are renamed ``head_bone``, ``foot_bone.L``, ...: a
 vertex group is either a part or a bone's skin weights, never both.
 
+The main job: ``batch.py`` runs once per job (two processes at a time), the
+average male's walk and hand-on-belly pose to each target; the skeletal-copy baseline
+(``body_data.skeletal_copy``) is measured with the same metrics; the results and the
+copies go into ``out/demo.blend`` (one collection per job), a summary table is
+printed and saved as ``out/demo_report.json``, and ``out/demo_contact_sheet.png``
+shows source, skeletal copy and our result side by side (Workbench render).
+
 Run: ``python tools/demo.py --output out/demo.blend`` with the ``bpy`` module
 installed (``make demo``); ``--scene-only`` stops after building the scene.
 """
@@ -20,7 +27,10 @@ installed (``make demo``); ``--scene-only`` stops after building the scene.
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import shutil
+import subprocess
 import pathlib
 import sys
 import tempfile
@@ -215,19 +225,281 @@ def save(path: pathlib.Path):
     os.replace(tmp, path)
 
 
+# --- the main job ------------------------------------------------------------------------
+
+def jobs_for(made):
+    """(name, pose, batch arguments) of each retargeting job in the demo."""
+    start, end = made["frames"]
+    jobs = []
+    for target in made["targets"]:
+        jobs.append((f"walk_to_{target}", "walk", target,
+                     ["--source", made["source"], "--target", target, "--frames", f"{start}:{end}"]))
+        if made["contact_pose"]:
+            jobs.append((f"{CONTACT_POSE}_to_{target}", CONTACT_POSE, target,
+                         ["--source", made["source"], "--posed-source", made["contact_pose"],
+                          "--target", target, "--frame", str(start)]))
+    return jobs
+
+
+def run_jobs(scene_path, jobs, work, parallel=2, log=print):
+    """Run batch.py once per job (two at a time: the machine has 2 cores); return reports."""
+    env = dict(os.environ)
+    running, done = [], {}
+    queue = list(jobs)
+    t0 = time.perf_counter()
+    while queue or running:
+        while queue and len(running) < parallel:
+            name, _pose, _target, args = queue.pop(0)
+            cmd = [sys.executable, str(ROOT / "batch.py"), str(scene_path), *args,
+                   "--output", str(work / f"{name}.blend"), "--chunk", str(work / f"{name}.npz")]
+            err = open(work / f"{name}.log", "w")
+            running.append((name, subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env), err))
+            log(f"demo: started {name}")
+        time.sleep(0.5)
+        for item in list(running):
+            name, proc, err = item
+            if proc.poll() is None:
+                continue
+            err.close()
+            running.remove(item)
+            text = (work / f"{name}.log").read_text()
+            if proc.returncode != 0:
+                raise RuntimeError(f"batch job {name} failed: " + (text.strip().splitlines() or ["?"])[-1])
+            last = [ln for ln in text.splitlines() if ln.startswith("batch: frame")]
+            log(f"demo: finished {name} ({len(last)} frames, {time.perf_counter() - t0:.0f} s since start)")
+            with np.load(work / f"{name}.npz") as z:
+                done[name] = {"frames": z["frames"].tolist(), "vertices": z["vertices"].astype(np.float64),
+                              "report": json.loads(str(z["report"]))}
+    return done
+
+
+def baseline_metrics(topology, pose, target, frames, results, log=print):
+    """Skeletal copy vs ours on the same metrics, same contact pairs, same thresholds."""
+    core = import_module(PKG.__name__ + ".core")
+    metrics = import_module(PKG.__name__ + ".core.metrics")
+    source = body_data.load_body(SOURCE)
+    rest = body_data.load_body(target).rest
+    t = time.perf_counter()
+    copy = body_data.skeletal_copy(topology, SOURCE, target, pose)
+    copy_seconds = (time.perf_counter() - t) / max(1, len(frames))
+    copy = copy.reshape(-1, len(rest), 3)
+    posed = body_data.skin(topology, source, body_data.load_pose(SOURCE, pose)).reshape(-1, len(rest), 3)
+    ev = metrics.Evaluator(rest, topology.polygons, topology.parts, topology.root)
+    rows = {"skeletal copy": [], "ours": []}
+    threshold = core.Settings().threshold(float(np.ptp(rest[:, 2])))
+    for k, frame in enumerate(frames):
+        index = min(k, len(copy) - 1)
+        groups = core.detect_contacts(source.rest, posed[index], topology.polygons, topology.parts,
+                                      topology.root)
+        kept = [g for g in groups if g.keep and not g.is_ground]
+        pairs = np.concatenate([g.pairs for g in kept]) if kept else np.zeros((0, 2), np.int64)
+        for method, verts in (("skeletal copy", copy[index]), ("ours", results[k])):
+            rows[method].append(ev(verts, contact_pairs=pairs, threshold=threshold))
+    return rows, copy, copy_seconds
+
+
+def summarise(name, rows, seconds):
+    out = {}
+    for method, ms in rows.items():
+        def worst(key, fn=max):
+            vals = [m[key] for m in ms if m.get(key) is not None]
+            return fn(vals) if vals else None
+        out[method] = {"seconds_per_frame": seconds[method],
+                       "penetration_percent_max": worst("penetration_percent"),
+                       "max_depth_nonadjacent_mm": worst("max_depth_nonadjacent_mm"),
+                       "ground_depth_mm": worst("ground_depth_mm"),
+                       "contacts_kept_percent_min": worst("contacts_kept_percent", min),
+                       "volume_error_max_percent": worst("volume_error_max_percent"),
+                       "frames": len(ms)}
+    return out
+
+
+def print_table(summary):
+    def f(v, fmt):
+        return "—" if v is None else format(v, fmt)
+    head = f"{'job':<26} {'method':<14} {'s/frame':>8} {'pen %':>6} {'depth mm':>9} {'ground mm':>9} " \
+           f"{'contacts %':>10} {'vol err %':>9}"
+    print(head)
+    print("-" * len(head))
+    for job, methods in summary.items():
+        for method, m in methods.items():
+            print(f"{job:<26} {method:<14} {f(m['seconds_per_frame'], '8.3f')} "
+                  f"{f(m['penetration_percent_max'], '6.2f')} {f(m['max_depth_nonadjacent_mm'], '9.1f')} "
+                  f"{f(m['ground_depth_mm'], '9.1f')} {f(m['contacts_kept_percent_min'], '10.1f')} "
+                  f"{f(m['volume_error_max_percent'], '9.2f')}")
+    print("pen %: vertices inside another part (worst frame); depth: deepest vertex inside a "
+          "non-adjacent part; contacts: the source's pose contacts kept (worst frame; — = none)")
+
+
+def add_results(made, jobs, solved, copies, log=print):
+    """The batch results and the skeletal copies as shape-keyed objects, one collection per job."""
+    mesh_io = import_module(PKG.__name__ + ".operators.mesh_io")
+    placed = {}
+    for name, pose, target, _args in jobs:
+        col = bpy.data.collections.new(name)
+        bpy.context.scene.collection.children.link(col)
+        target_obj = bpy.data.objects[target]
+        frames = solved[name]["frames"]
+        ours = mesh_io.write_result(target_obj, frames, solved[name]["vertices"], f"DEMO:{name}:ours",
+                                    name=f"{target} {pose} (ours)", collection=col)
+        copy = mesh_io.write_result(target_obj, frames, copies[name][:len(frames)], f"DEMO:{name}:copy",
+                                    name=f"{target} {pose} (skeletal copy)", collection=col)
+        placed[name] = (ours, copy)
+    return placed
+
+
+def contact_sheet(path, made, jobs, placed, rows_frames, log=print):
+    """Render rows (frames) x columns (source, per target: skeletal copy, ours) with Workbench."""
+    t0 = time.perf_counter()
+    mesh_io = import_module(PKG.__name__ + ".operators.mesh_io")
+    scene = bpy.context.scene
+    scene.render.engine = 'BLENDER_WORKBENCH'
+    scene.display.shading.light = 'STUDIO'
+    scene.display.shading.color_type = 'OBJECT'
+    scene.render.resolution_x, scene.render.resolution_y = 1500, 520
+    scene.render.film_transparent = False
+    world = scene.world or bpy.data.worlds.new("demo")
+    scene.world = world
+    world.color = (1.0, 1.0, 1.0)
+    cam = bpy.data.objects.new("contact sheet camera", bpy.data.cameras.new("contact sheet camera"))
+    scene.collection.objects.link(cam)
+    cam.data.type = 'ORTHO'
+    scene.camera = cam
+    colours = {"source": (0.6, 0.6, 0.6, 1), "copy": (0.85, 0.45, 0.25, 1), "ours": (0.3, 0.55, 0.85, 1)}
+    everything = [o for o in scene.objects if o.type in ('MESH', 'FONT')]
+    rows = []
+    for row_name, pose, frame in rows_frames:
+        row_jobs = [j for j in jobs if j[1] == pose]
+        source = bpy.data.objects[made["source"] if pose == "walk" else made["contact_pose"]]
+        cells = [(source, "source", "average male (source)")]
+        for name, _pose, target, _a in row_jobs:
+            ours, copy = placed[name]
+            cells += [(copy, "copy", f"{target}: skeletal copy"), (ours, "ours", f"{target}: ours")]
+        scene.frame_set(frame)
+        saved = {o: (o.hide_render, o.location.copy()) for o in everything}
+        labels = []
+        for o in everything:
+            o.hide_render = True
+        # Side by side along X, spaced by each body's width; the source's rig moves it.
+        x = 0.0
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for obj, kind, label in cells:
+            obj.hide_render = False
+            obj.color = colours[kind]
+            mover = obj.parent if obj.parent is not None else obj
+            co = mesh_io.posed_vertices(obj, scene=scene)
+            width = np.ptp(co[:, 0])
+            shift = x - co[:, 0].min()
+            mover.location.x += shift
+            co[:, 0] += shift
+            lo, hi = np.minimum(lo, co.min(0)), np.maximum(hi, co.max(0))
+            text = bpy.data.curves.new(f"label {label}", 'FONT')
+            text.body = label
+            text.size = 0.07
+            text.align_x = 'CENTER'
+            t_obj = bpy.data.objects.new(f"label {label}", text)
+            scene.collection.objects.link(t_obj)
+            t_obj.location = (x + width / 2, float(co[:, 1].min()) - 0.3, -0.12)
+            t_obj.rotation_euler = (1.5708, 0, 0)
+            t_obj.color = (0.1, 0.1, 0.1, 1)
+            labels.append(t_obj)
+            x += width + 0.25
+        bpy.context.view_layer.update()
+        centre = (lo + hi) / 2
+        cam.location = (centre[0], lo[1] - 5.0, centre[2] - 0.05)
+        cam.rotation_euler = (1.5708, 0, 0)
+        cam.data.ortho_scale = max(hi[0] - lo[0] + 0.4, (hi[2] - lo[2] + 0.35) * 1500 / 520)
+        title = bpy.data.curves.new("row title", 'FONT')
+        title.body = row_name
+        title.size = 0.09
+        title_obj = bpy.data.objects.new("row title", title)
+        scene.collection.objects.link(title_obj)
+        half_w = cam.data.ortho_scale / 2
+        title_obj.location = (centre[0] - half_w + 0.05, lo[1] - 0.3, centre[2] + half_w * 520 / 1500 - 0.12)
+        title_obj.rotation_euler = (1.5708, 0, 0)
+        title_obj.color = (0.1, 0.1, 0.1, 1)
+        labels.append(title_obj)
+        png = pathlib.Path(path).with_name(f".row{len(rows)}.png")
+        scene.render.filepath = str(png)
+        bpy.ops.render.render(write_still=True)
+        img = bpy.data.images.load(str(png))
+        px = np.empty(img.size[0] * img.size[1] * 4, dtype=np.float32)
+        img.pixels.foreach_get(px)
+        rows.append(px.reshape(img.size[1], img.size[0], 4))
+        bpy.data.images.remove(img)
+        png.unlink()
+        for t_obj in labels:
+            bpy.data.objects.remove(t_obj)
+        for o, (hidden, loc) in saved.items():
+            o.hide_render = hidden
+            o.location = loc
+    sheet = np.concatenate(rows[::-1], axis=0)  # Blender images are stored bottom row first
+    img = bpy.data.images.new("contact sheet", sheet.shape[1], sheet.shape[0], alpha=True)
+    img.pixels.foreach_set(sheet.ravel())
+    img.filepath_raw = str(pathlib.Path(path).resolve())
+    img.file_format = 'PNG'
+    img.save()
+    bpy.data.images.remove(img)
+    bpy.data.objects.remove(cam)
+    log(f"demo: contact sheet {path} ({len(rows)} rows, rendered with Workbench in "
+        f"{time.perf_counter() - t0:.1f} s)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Build the demo scene and run the demo main job.")
     ap.add_argument("--output", type=pathlib.Path, default=ROOT / "out" / "demo.blend")
     ap.add_argument("--scene-only", action="store_true", help="only build and save the scene")
     ap.add_argument("--frames", type=int, default=None, help="use only the first N walk frames")
+    ap.add_argument("--no-sheet", action="store_true", help="skip the PNG contact sheet")
     args = ap.parse_args(argv)
+    t0 = time.perf_counter()
     made = build_scene(frames=args.frames)
-    core = import_module(PKG.__name__ + ".core")
-    if not args.scene_only and not hasattr(core, "transfer_animation"):
-        print("demo: the solver (core.transfer_animation) is not in this checkout yet: "
-              "only the scene was built, nothing was retargeted")
-    save(args.output)
-    print(f"demo: saved {args.output}")
+    output = args.output.resolve()
+    if args.scene_only:
+        save(output)
+        print(f"demo: saved the scene only to {output}")
+        return 0
+    out_dir = output.parent
+    out_dir.mkdir(parents=True, exist_ok=True)
+    work = pathlib.Path(tempfile.mkdtemp(prefix="cst-demo-jobs-"))
+    scene_path = work / "scene.blend"
+    save(scene_path)
+    jobs = jobs_for(made)
+    print(f"demo: {len(jobs)} batch jobs: " + ", ".join(j[0] for j in jobs))
+    solved = run_jobs(scene_path, jobs, work)
+    topology = body_data.load_topology()
+    summary, copies, reports = {}, {}, {}
+    for name, pose, target, _args in jobs:
+        frames = solved[name]["frames"]
+        rows, copy, copy_seconds = baseline_metrics(topology, pose, target, frames, solved[name]["vertices"])
+        copies[name] = copy
+        report = solved[name]["report"]
+        reports[name] = report
+        summary[name] = summarise(name, rows, {"skeletal copy": copy_seconds,
+                                               "ours": report["summary"]["seconds_per_frame_mean"]})
+    # Back in the scene: add the results, render the sheet, save.
+    bpy.ops.wm.open_mainfile(filepath=str(scene_path), load_ui=False)
+    placed = add_results(made, jobs, solved, copies)
+    start, end = made["frames"]
+    rows_frames = [(f"walk, frame {f}", "walk", f)
+                   for f in sorted({start, start + (end - start) // 3, start + 2 * (end - start) // 3})]
+    if made["contact_pose"]:
+        rows_frames.append((CONTACT_POSE.replace("_", " "), CONTACT_POSE, start))
+    sheet = out_dir / (output.stem + "_contact_sheet.png")
+    if not args.no_sheet:
+        contact_sheet(sheet, made, jobs, placed, rows_frames)
+    bpy.context.scene.frame_set(start)
+    save(output)
+    (out_dir / (output.stem + "_report.json")).write_text(json.dumps(
+        {"summary": summary, "jobs": reports}, indent=1, default=str))
+    print()
+    print_table(summary)
+    print()
+    print(f"demo: saved {output} ({len(jobs)} results + skeletal copies, one collection per job), "
+          f"{output.stem}_report.json" + ("" if args.no_sheet else f", {sheet.name}")
+          + f" in {time.perf_counter() - t0:.0f} s")
+    shutil.rmtree(work, ignore_errors=True)
     return 0
 
 
