@@ -56,6 +56,17 @@ class _HelpShown(Exception):
     pass
 
 
+@dataclasses.dataclass
+class _FramePairs:
+    """One contact group's pairs at one frame (what the metrics need)."""
+    pairs: np.ndarray
+    keep: bool
+    is_ground: bool
+
+    def __len__(self):
+        return len(self.pairs)
+
+
 # --- the package this file belongs to --------------------------------------------------
 
 def _package_dir() -> pathlib.Path:
@@ -105,6 +116,25 @@ def _settings_fields(core):
     return hints
 
 
+ANIMATION_SKIP = {"source_rest", "source_frames", "target_rest", "polygons", "parts", "root",
+                  "settings", "contacts", "progress", "never_attract"}
+
+
+def _animation_options(core):
+    """transfer_animation's own keyword options (filter, warm start, pins, ...) with defaults."""
+    fn = getattr(core, "transfer_animation", None)
+    if fn is None:
+        return {}
+    import inspect
+    out = {}
+    for name, prm in inspect.signature(fn).parameters.items():
+        if name in ANIMATION_SKIP or prm.default is inspect.Parameter.empty:
+            continue
+        if isinstance(prm.default, (bool, int, float, str)):
+            out[name] = (type(prm.default), prm.default)
+    return out
+
+
 def build_parser(core) -> argparse.ArgumentParser:
     ap = _Parser(prog="batch.py", description=__doc__.split("\n\n")[0],
                  formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -148,6 +178,19 @@ def build_parser(core) -> argparse.ArgumentParser:
         else:
             g.add_argument(opt, dest=f"setting_{name}", type=kind, default=None, metavar=kind.__name__.upper(),
                            help=f"default {default}")
+    options = _animation_options(core)
+    if options:
+        g = ap.add_argument_group("animation (core.transfer_animation, used for --frames ranges)")
+        for name, (kind, default) in options.items():
+            opt = "--" + name.replace("_", "-")
+            if kind is bool:
+                g.add_argument(opt, dest=f"anim_{name}", action=argparse.BooleanOptionalAction,
+                               default=None, help=f"default {default}")
+            else:
+                g.add_argument(opt, dest=f"anim_{name}", type=kind, default=None,
+                               metavar=kind.__name__.upper(), help=f"default {default}")
+    g.add_argument("--per-frame", action="store_true",
+                   help="solve every frame on its own with transfer_pose (no warm start, no filter)")
     g = ap.add_argument_group("output")
     g.add_argument("--output", help="result .blend (the scene plus the result object)")
     g.add_argument("--report", help="JSON report (default: the output with .json)")
@@ -383,15 +426,12 @@ class Batch:
             return False
 
         t = time.perf_counter()
-        if hasattr(core, "transfer_animation"):
+        if hasattr(core, "transfer_animation") and len(solved) > 1 and not self.args.per_frame:
             mode = "animation"
-            result = self._transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
-                                              settings, progress)
-            out[:] = result["frames"]
-            per_frame = result["per_frame"]
-            contacts_used = result["contacts"]
+            out[:], per_frame, contacts_used = self._transfer_animation(
+                src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress, solved)
         else:
-            # Without the animation solver: each frame on its own (no warm start, no filter).
+            # One pose, or no animation solver: each frame on its own (no warm start, no filter).
             mode = "per-frame"
             for i in range(n):
                 tf = time.perf_counter()
@@ -421,7 +461,7 @@ class Batch:
             t = time.perf_counter()
             ev = self.metrics.Evaluator(tgt_rest, polygons, parts, root, settings.ground_height, layout)
             for entry, v in zip(per_frame_out, frames_out):
-                kept = [g for g in entry.get("_groups", []) if g.keep and not g.is_ground]
+                kept = [g for g in entry.get("_groups", []) if g.keep and not g.is_ground and len(g)]
                 pairs = np.concatenate([g.pairs for g in kept]) if kept else np.zeros((0, 2), np.int64)
                 labels = np.concatenate([[j] * len(g) for j, g in enumerate(kept)]) if kept else None
                 m = ev(v, contact_pairs=pairs, threshold=entry.get("threshold_m"), contact_groups=labels)
@@ -432,31 +472,58 @@ class Batch:
             entry.pop("_groups", None)
         return frames_out, per_frame_out, list(contacts_used.values()), tgt_rest, polygons
 
-    def _transfer_animation(self, src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress):
+    def _transfer_animation(self, src_rest, frames_v, tgt_rest, polygons, parts, root, settings,
+                            progress, solved):
+        """The whole range through core.transfer_animation (warm starts, planted feet, filter)."""
         core = self.core
-        rules = self.contact_rule
-
-        # Contacts: detected on the whole motion by the core, then the rules decide.
+        kwargs = {name: getattr(self.args, f"anim_{name}") for name in _animation_options(core)
+                  if getattr(self.args, f"anim_{name}", None) is not None}
         groups = None
-        if hasattr(core, "detect_animation_contacts"):
-            groups = core.detect_animation_contacts(src_rest, frames_v, polygons, parts, root, settings)
+        detect = getattr(core, "detect_animation_contacts", None)
+        if detect is not None:  # contacts over the whole range; the rules decide per group
+            extra = {"detect_every": kwargs["detect_every"]} if "detect_every" in kwargs else {}
+            groups = detect(src_rest, frames_v, polygons, parts, root, settings, **extra)
             for gr in groups:
-                gr.keep = rules(gr)
-        r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
-                                    settings=settings, contacts=groups,
-                                    progress=lambda i, c: progress(i, c))
+                gr.keep = self.contact_rule(gr)
+        last = [time.perf_counter()]
+
+        def step(i, count):
+            now = time.perf_counter()
+            progress(i, count, now - last[0])
+            last[0] = now
+            return False
+
+        try:
+            r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
+                                        settings=settings, contacts=groups, progress=step, **kwargs)
+        except core.TransferError as exc:
+            raise BatchError(str(exc))
+        self.animation_options = kwargs
         frames = np.asarray(r.frames)
+        if len(frames) != len(solved):
+            raise BatchError(f"the solver returned {len(frames)} of {len(solved)} frames")
+        used = list(getattr(r, "contacts", None) or groups or [])
         per = []
-        energies = getattr(r, "energies", None) or [None] * len(frames)
-        seconds = getattr(r, "frame_seconds", None) or [None] * len(frames)
         for i in range(len(frames)):
-            e = energies[i] if i < len(energies) else None
-            per.append({"frame": None, "seconds": seconds[i],
-                        "energies_final": {k: float(np.asarray(v)[-1]) for k, v in e.items()} if e else None,
-                        "threshold_m": getattr(r, "threshold", None)})
-        used = [{"parts": list(g.parts), "pose_driven": bool(g.pose_driven), "keep": bool(g.keep),
-                 "pairs": int(len(g))} for g in (getattr(r, "contacts", None) or groups or [])]
-        return {"frames": frames, "per_frame": per, "contacts": {i: u for i, u in enumerate(used)}}
+            e = r.energies[i]
+            at = []
+            for g in used:
+                pr = g.pairs_at(i) if hasattr(g, "pairs_at") else g.pairs
+                if len(pr):
+                    at.append(_FramePairs(np.asarray(pr), bool(g.keep), bool(g.is_ground)))
+            per.append({"frame": solved[i], "seconds": float(r.seconds[i]), "iterations": int(r.iterations[i]),
+                        "threshold_m": float(r.threshold),
+                        "energies_final": {k: float(np.asarray(v)[-1]) for k, v in e.items()},
+                        "energies": {k: [float(x) for x in np.asarray(v)] for k, v in e.items()},
+                        "solver_metrics": r.metrics[i] if getattr(r, "metrics", None) else None,
+                        "_groups": at})
+        contacts = []
+        for g in used:
+            fr = getattr(g, "frames", None)
+            contacts.append({"parts": list(g.parts), "pose_driven": bool(g.pose_driven), "keep": bool(g.keep),
+                             "pairs": int(len(g)),
+                             "frames": [solved[int(i)] for i in fr] if fr is not None else [solved[0], solved[-1]]})
+        return frames, per, {i: c for i, c in enumerate(contacts)}
 
     # outputs
     def versions(self):
@@ -522,6 +589,7 @@ class Batch:
             "frames": {"written": [written[0], written[-1]], "solved": [solved[0], solved[-1]],
                        "overlap": self.args.overlap},
             "settings": dataclasses.asdict(settings),
+            "animation_options": getattr(self, "animation_options", None),
             "contact_rules": [{"pair": r, "keep": v} for r, v in self._rules]
             + [{"shape_driven": "keep" if self.args.keep_shape_driven else "drop"}],
             "contacts": contacts,
