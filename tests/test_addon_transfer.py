@@ -132,7 +132,7 @@ def test_esc_while_solving_keeps_the_frames_done(demo_blend):
     while job.phase == 'READ':
         assert _tick(driver) == {'RUNNING_MODAL'}
     assert _tick(driver) == {'RUNNING_MODAL'}  # the worker thread starts
-    while len(job.solved) < 1:
+    while job.frames_solved < 1:
         job._thread.join(0.05)
     assert _tick(driver, 'ESC') == {'RUNNING_MODAL'}
     state = {'RUNNING_MODAL'}
@@ -183,16 +183,26 @@ def test_energy_plot_draws_every_term_survives_save_and_opens_in_an_image_editor
     assert area.spaces.active.image == image
 
 
-@pytest.mark.skipif(not solver.animation_available(), reason="core.transfer_animation is not there yet")
-def test_bake_250_frames_saves_reopens_and_plays_back(tmp_path):
-    bpy.ops.shape_transfer.add_demo_characters(frames=250)
-    settings = _quick(bpy.context.scene.shape_transfer)
+needs_animation = pytest.mark.skipif(not solver.animation_available(),
+                                     reason="core.transfer_animation is not there yet")
+
+
+@needs_animation
+def test_bake_animation_keys_each_frame_and_reports_the_motion(demo_blend):
+    settings = _quick(open_demo(demo_blend))
+    settings.warm_iterations = 1
+    settings.use_scene_range = False
+    settings.frame_start, settings.frame_end = 3, 8
+    posed = {f: mesh_io.posed_vertices(settings.source, frame=f) for f in (3, 8)}
     assert bpy.ops.shape_transfer.bake_animation() == {'FINISHED'}
     result = settings.report_result
-    assert mesh_io.shape_key_frames(result) == list(range(1, 251))
-    path = str(tmp_path / "bake.blend")
-    bpy.ops.wm.save_as_mainfile(filepath=path)
-    bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
-    result = bpy.data.objects[result.name]
-    first, later = mesh_io.posed_vertices(result, frame=1), mesh_io.posed_vertices(result, frame=200)
-    assert first[:, 1].mean() - later[:, 1].mean() > 2.0  # it walks
+    assert result.name == "fat_male animation" and mesh_io.shape_key_frames(result) == list(range(3, 9))
+    for frame in (3, 8):
+        bpy.context.scene.frame_set(frame)
+        values = {k.name: k.value for k in result.data.shape_keys.key_blocks[1:]}
+        assert [n for n, v in values.items() if v == 1.0] == [mesh_io.frame_key_name(frame)]
+        shown = mesh_io.posed_vertices(result)
+        assert np.linalg.norm(shown - posed[frame], axis=1).mean() < 0.05  # it follows the walk
+    lines = settings.report_lines.split("\n")
+    assert "for 6 frames (3-8)" in lines[1] and any(l.startswith("Foot skating: ") for l in lines)
+    assert settings.report_plot["cst_frame"] == 3

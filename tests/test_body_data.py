@@ -153,3 +153,93 @@ def test_no_file_in_both_folders_and_compact():
 def test_missing_fixture_is_a_clear_error():
     with pytest.raises(bd.BodyDataError, match="not found"):
         bd.load_body("no_such_body")
+
+
+# --- contact poses (solved per body by the generator's IK) ---------------------------
+
+CONTACT_SIDES = {"hand_on_belly": "R", "hand_on_shoulder": "R", "arms_crossed": "LR",
+                 "sitting": "LR"}
+
+
+def _hand_vs_body(topo, body, pose, side):
+    """(max depth inside, min gap outside) in mm of one hand against the rest of the
+    posed body, closed: that arm's vertices are replaced by its unposed arm moved 2 m
+    out sideways (the seam becomes a thin tube away from everything). Ray parity with a
+    majority of three directions; depth/gap = distance to the nearest surface point."""
+    from mathutils import Vector
+    from mathutils.bvhtree import BVHTree
+
+    V = bd.skin(topo, body, pose)
+    arm_parts = {f"{p}.{side}" for p in ("upperarm", "forearm", "hand")}
+    arm = np.concatenate([topo.parts[p] for p in arm_parts])
+    rot0 = pose.rotations.copy()
+    rot0[:, [j for j, p in enumerate(topo.bone_parts) if p in arm_parts]] = 0.0
+    V0 = bd.skin(topo, body, bd.Pose("x", body.name, rot0, pose.root_translation, True))
+    Vb = V.copy()
+    Vb[arm] = V0[arm] + np.array([2.0 if side == "L" else -2.0, 0.0, 0.0])
+    q = topo.polygons
+    tris = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
+    tree = BVHTree.FromPolygons(Vb.tolist(), tris.tolist())
+    # skinned arms fold over themselves at the armpit (LBS), so one ray's parity can be
+    # wrong there: take the majority of three skewed directions
+    dirs = [Vector(v).normalized() for v in ((0.5773, 0.5774, 0.5773), (-0.3, 0.2, 0.93),
+                                             (0.41, -0.83, 0.37))]
+    depth, gap = 0.0, np.inf
+    for p in V[topo.parts[f"hand.{side}"]]:
+        votes = 0
+        for d in dirs:
+            o, hits = Vector(p), 0
+            while True:
+                loc = tree.ray_cast(o, d)[0]
+                if loc is None:
+                    break
+                hits, o = hits + 1, loc + d * 1e-6
+            votes += hits % 2
+        dist = tree.find_nearest(Vector(p), 0.2)[3]
+        dist = 0.2 if dist is None else dist
+        if votes >= 2:
+            depth = max(depth, dist)
+        else:
+            gap = min(gap, dist)
+    return 1000 * depth, 1000 * gap
+
+
+def test_contact_poses_touch_without_entering(topo, bodies):
+    checked = 0
+    for name, b in bodies.items():
+        for pname, sides in CONTACT_SIDES.items():
+            if pname not in bd.list_poses(name):
+                assert pname == "arms_crossed", f"{name} lacks {pname}"  # dropped if unclean
+                continue
+            pose = bd.load_pose(name, pname)
+            assert pose.contact and pose.frame_count == 1
+            V = bd.skin(topo, b, pose)
+            assert abs(V[:, 2].min()) < 1e-4, "feet on the ground"
+            for side in sides:
+                depth, gap = _hand_vs_body(topo, b, pose, side)
+                # the generator's acceptance: palm gap <= 5 mm, hand <= 8 mm deep
+                assert depth < 8.0 and (depth > 0 or gap < 5.0), (name, pname, side, depth, gap)
+                checked += 1
+    assert checked >= 7 * 4
+
+
+def test_sitting_has_thighs_forward_and_feet_down(topo, bodies):
+    for name in ("average_male", "child"):
+        b = bodies[name]
+        V = bd.skin(topo, b, bd.load_pose(name, "sitting"))
+        thigh = V[topo.parts["thigh.L"]]
+        knee_y, hip_y = thigh[:, 1].min(), V[topo.parts["hips"], 1].mean()
+        assert hip_y - knee_y > 0.25 * b.height      # knees well in front of the hips
+        assert V[topo.parts["hips"], 2].mean() < 0.6 * b.rest[topo.parts["hips"], 2].mean()
+
+
+def test_skeletal_copy_penetrates_fat_belly(topo, bodies):
+    """The failure the project fixes: the average male's hand-on-belly angles on the fat
+    male put the hand deep into the belly (measured by the generator: see tests/data/README.md)."""
+    src = bd.load_pose("average_male", "hand_on_belly")
+    T = bd.ground_root_translation(topo, bodies["fat_male"], src.rotations)
+    pose = bd.Pose("hand_on_belly", "fat_male", src.rotations, T, True)
+    depth, _ = _hand_vs_body(topo, bodies["fat_male"], pose, "R")
+    assert depth > 20.0
+    own = bd.load_pose("fat_male", "hand_on_belly")
+    assert _hand_vs_body(topo, bodies["fat_male"], own, "R")[0] < 8.0

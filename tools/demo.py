@@ -50,14 +50,21 @@ from mathutils import Matrix  # noqa: E402
 
 
 def _package():
-    """The checkout as a package: the venv link ``contact_shape_transfer`` (Makefile),
-    else the repository's parent folder on sys.path under the extension id."""
+    """This checkout as a package: the venv's ``contact_shape_transfer`` link (Makefile) if it
+    points here, else loaded from this folder (another clone may own that name)."""
+    init = ROOT / "__init__.py"
     try:
         import contact_shape_transfer as pkg
+        if os.path.samefile(pkg.__file__, init):
+            return pkg
     except ImportError:
-        sys.path.insert(0, str(ROOT.parent))
-        import importlib
-        pkg = importlib.import_module(ROOT.name)
+        pass
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("cst_checkout", init,
+                                                  submodule_search_locations=[str(ROOT)])
+    pkg = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = pkg
+    spec.loader.exec_module(pkg)
     return pkg
 
 
@@ -231,9 +238,10 @@ def jobs_for(made):
     """(name, pose, batch arguments) of each retargeting job in the demo."""
     start, end = made["frames"]
     jobs = []
-    for target in made["targets"]:
+    for target in made["targets"]:  # the long jobs first: two run at a time
         jobs.append((f"walk_to_{target}", "walk", target,
                      ["--source", made["source"], "--target", target, "--frames", f"{start}:{end}"]))
+    for target in made["targets"]:
         if made["contact_pose"]:
             jobs.append((f"{CONTACT_POSE}_to_{target}", CONTACT_POSE, target,
                          ["--source", made["source"], "--posed-source", made["contact_pose"],

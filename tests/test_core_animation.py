@@ -1,0 +1,165 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Animation transfer: warm starts, planted feet, the temporal filter, cancel, contact frames."""
+
+import numpy as np
+import pytest
+
+from bl_ext.user_default.contact_shape_transfer import core
+from bl_ext.user_default.contact_shape_transfer.core import animation, body_data, metrics, rigid, tube
+from bl_ext.user_default.contact_shape_transfer.core.temporal_filter import lowpass, smooth_corrections
+
+
+# --- hand-made sequences ------------------------------------------------------------------
+
+def bending_u(frames=7, lift=1.0):
+    """A three-part tube (p0-p1-p2) whose joints bend from straight to a U and back,
+    over ``frames`` frames; returns rest, frames (f, n, 3), polygons, parts, bend angles."""
+    rest, polys, parts = tube.tube((0.3, 0.06, 0.3), radius=0.04, ring_vertices=16, rings_per_part=6)
+    rest = rest + [0.0, 0.0, lift]
+    lay = core.part_layout(polys, parts, "p0")
+    bends = np.pi / 2 * np.sin(np.linspace(0.0, np.pi, frames))
+    out = []
+    for b in bends:
+        rv = np.zeros((3, 3))
+        rv[1] = rv[2] = [0, 0, b]
+        out.append(rigid.apply(lay, rest, rv, np.zeros(3), core.joints(lay, rest)))
+    return rest, np.stack(out), polys, parts, bends
+
+
+def test_contact_groups_carry_the_frames_where_they_occur():
+    rest, F, polys, parts, _ = bending_u(frames=9)
+    # the tube also sinks towards the ground and rises again
+    heights = np.array([0.3, 0.2, 0.1, 0.05, 0.045, 0.05, 0.1, 0.2, 0.3])
+    F = F - [0, 0, 1.0] + heights[:, None, None]
+    t = 0.025    # the arms come within 20-22 mm on frames 3-5 only
+    s = core.Settings(contact_threshold=t)
+    groups = animation.detect_animation_contacts(rest, F, polys, parts, "p0", s)
+    lay = core.part_layout(polys, parts, "p0")
+    a, b = lay.members[0], lay.members[2]
+    # brute force: frames where some p0 vertex is within t of some p2 vertex
+    close = [bool((np.linalg.norm(V[a][:, None] - V[b][None], axis=2) <= t).any()) for V in F]
+    expect = np.flatnonzero(close)
+    assert expect.tolist() == [3, 4, 5]
+    arm = [g for g in groups if set(g.parts) == {"p0", "p2"}]
+    assert len(arm) == 1 and arm[0].pose_driven and arm[0].keep
+    assert arm[0].frames.tolist() == expect.tolist()
+    assert arm[0].ranges() == [(int(expect[0]), int(expect[-1]))]
+    for f in range(len(F)):
+        pr = arm[0].pairs_at(f)
+        assert (len(pr) > 0) == (f in expect)
+        if len(pr):
+            assert np.all(np.linalg.norm(F[f][pr[:, 0]] - F[f][pr[:, 1]], axis=1) <= t)
+    # ground contacts: frames whose lowest vertex is within t of z = 0
+    ground = [g for g in groups if g.is_ground]
+    gframes = sorted({int(f) for g in ground for f in g.frames})
+    assert gframes == np.flatnonzero(F[:, :, 2].min(axis=1) <= t).tolist() == [3, 4, 5]
+    # dropping a group drops it on every frame
+    for g in arm:
+        g.keep = False
+    for f in range(len(F)):
+        pairs, _ = animation._frame_contacts(groups, f, lay.n_vertices)
+        assert len(pairs) == 0
+
+
+def test_cancel_returns_the_frames_done_marked_partial():
+    rest, F, polys, parts, _ = bending_u(frames=5)
+    target, _, _ = tube.tube((0.3, 0.06, 0.3), radius=0.045, ring_vertices=16, rings_per_part=6)
+    target = target + [0.0, 0.0, 1.0]
+    s = core.Settings(use_ground=False, max_iterations=3)
+    seen = []
+
+    def stop_after_second(i, n):
+        seen.append((i, n))
+        return i == 1
+
+    res = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s, progress=stop_after_second)
+    assert seen == [(0, 5), (1, 5)]
+    assert res.partial and res.frames_done == 2 and res.frame_count == 5
+    assert res.frames.shape == (2, len(rest), 3) and len(res.seconds) == len(res.energies) == 2
+
+    def raise_at_third(i, n):
+        if i == 2:
+            raise animation.Cancelled()
+
+    res2 = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s, progress=raise_at_third)
+    assert res2.partial and res2.frames_done == 3
+    # the frames done are the real solutions (the same as in the run cancelled earlier)
+    assert np.allclose(res2.frames[:2], res.frames, atol=1e-9)
+    full = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s)
+    assert not full.partial and full.frames_done == 5 and full.frames.shape[0] == 5
+
+
+# --- the filter ---------------------------------------------------------------------------
+
+def noisy_sequence(f=60, n=40, noise=0.002, seed=1):
+    rng = np.random.default_rng(seed)
+    t = np.arange(f)[:, None, None]
+    phase = rng.uniform(0, 2 * np.pi, (1, n, 3))
+    clean = 0.1 * np.sin(2 * np.pi * t / 40.0 + phase) + 0.01 * t * np.array([1.0, 0.0, 0.0])
+    return clean, clean + rng.normal(0.0, noise, clean.shape)
+
+
+def test_filter_at_zero_is_identity_and_positive_reduces_jitter():
+    clean, noisy = noisy_sequence()
+    assert np.array_equal(lowpass(noisy, 0.0), noisy)
+    assert np.array_equal(smooth_corrections(clean, noisy, 0.0), noisy)
+    out = lowpass(noisy, 0.9)
+    assert metrics.jitter(noisy) > 2.5 * metrics.jitter(clean)
+    assert metrics.jitter(out) < 1.3 * metrics.jitter(clean)
+    # zero phase: it removes the noise without lagging the motion
+    assert np.abs(out - clean).mean() < 0.6 * np.abs(noisy - clean).mean()
+    lag = [np.abs(np.roll(out, k, axis=0)[5:-5] - clean[5:-5]).mean() for k in (-1, 0, 1)]
+    assert np.argmin(lag) == 1
+    # filtering the correction keeps the source's own motion; held vertices stay put
+    hold = np.zeros(noisy.shape[:2], dtype=bool)
+    hold[:, :5] = True
+    sm = smooth_corrections(clean, noisy, 0.9, hold=hold)
+    assert np.allclose(sm[:, :5], noisy[:, :5], rtol=0, atol=1e-12)
+    assert metrics.jitter(sm[:, 5:]) < 1.3 * metrics.jitter(clean[:, 5:])
+    with pytest.raises(core.TransferError):
+        lowpass(noisy, 1.5)
+
+
+# --- real bodies: a few walk frames, average male -> fat male ------------------------------
+
+@pytest.fixture(scope="module")
+def walk_frames():
+    topo = body_data.load_topology()
+    src = body_data.load_body("average_male")
+    tgt = body_data.load_body("fat_male")
+    # frames 4-8: the left foot lands while the right one stands
+    P = body_data.skin(topo, src, body_data.load_pose("average_male", "walk"))[4:9]
+    warm = animation.transfer_animation(src.rest, P, tgt.rest, topo.polygons, topo.parts, topo.root)
+    cold = animation.transfer_animation(src.rest, P, tgt.rest, topo.polygons, topo.parts, topo.root,
+                                        warm_start=False)
+    return topo, P, warm, cold
+
+
+def test_warm_start_needs_fewer_iterations_than_cold(walk_frames):
+    topo, P, warm, cold = walk_frames
+    assert cold.iterations[1:].min() > warm.iterations[1:].max()
+    for t in range(1, len(P)):
+        ew, ec = warm.energies[t]["total"], cold.energies[t]["total"]
+        # the warm start is already far closer to a solution than the cold one ...
+        assert ew[0] < 0.2 * ec[0]
+        # ... and after its few iterations, as good as a cold start after those iterations
+        k = warm.iterations[t]
+        assert ew[-1] <= ec[min(k, len(ec) - 1)]
+
+
+def test_planted_feet_do_not_slide(walk_frames):
+    topo, P, warm, cold = walk_frames
+    for t in range(1, len(P)):
+        pv = warm.pinned[t]
+        if not len(pv):
+            continue
+        # pinned vertices moved (horizontally) as the source's do, within the tolerance
+        moved = (warm.frames[t][pv] - warm.frames[t - 1][pv])[:, :2]
+        src_moved = (P[t][pv] - P[t - 1][pv])[:, :2]
+        assert np.linalg.norm(moved - src_moved, axis=1).max() <= 0.0005 + 1e-5
+    assert sum(len(p) for p in warm.pinned) > 100
+    sk = warm.sequence_metrics()["foot_skating_mm_per_frame"]
+    assert sk is not None and sk <= 2.0
+    for m in warm.metrics:
+        assert m["ground_depth_mm"] <= 2.0
+        assert m["skating_max_mm"] is None or m["skating_max_mm"] <= 4.0

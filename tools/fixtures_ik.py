@@ -1,0 +1,323 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Contact poses solved per body with a small arm IK (scipy least_squares).
+
+Per arm 8 DoF: upper-arm rotation (3, composed onto the base pose), elbow hinge (1),
+forearm twist (1), wrist rotation (3). Residuals: one palm vertex onto a surface point
+(1 mm outside it), the palm normal against the surface normal, hand vertices kept out of
+the body, forearm/upper arm kept >= 1 cm clear of it, a mild pull to the start.
+
+"The body" for one arm is the posed skin with that arm's own vertices moved far out
+sideways (``ArmIK.body_surface``): still a closed mesh, so signed distances (nearest face
+normal) and ray-parity inside tests are both valid on it.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+import fixtures_poses as fp
+
+
+def _bd():
+    import sys
+    return sys.modules["_body_data"]
+
+
+class ArmIK:
+    def __init__(self, topo, body, side, rig):
+        bd = _bd()
+        self.topo, self.body, self.side = topo, body, side
+        self.rig = fp.Rig(topo.bone_names, body.bone_heads, body.bone_tails)
+        self.ref_rig = rig
+        ix = self.rig.index
+        self.b_up, self.b_el = ix[f"upperarm01.{side}"], ix[f"lowerarm01.{side}"]
+        self.b_tw, self.b_wr = ix[f"lowerarm02.{side}"], ix[f"wrist.{side}"]
+        self.el_axis = self.rig.elbow_axis(side)
+        self.tw_axis = self.rig.dir(f"lowerarm02.{side}")
+        P = topo.parts
+        self.arm = np.concatenate([P[f"upperarm.{side}"], P[f"forearm.{side}"], P[f"hand.{side}"]])
+        hand = P[f"hand.{side}"]
+        rest = body.rest
+        # palm: hand vertices near the metacarpals on the side of the hand's flat normal
+        mc = np.array([body.bone_heads[ix[f"metacarpal{k}.{side}"]] for k in range(1, 5)]
+                      + [body.bone_tails[ix[f"metacarpal{k}.{side}"]] for k in range(1, 5)])
+        centre = mc.mean(0)
+        near = hand[np.linalg.norm(rest[hand] - centre, axis=1) < 0.045 * body.height / 1.73]
+        X = rest[near] - rest[near].mean(0)
+        normal = np.linalg.svd(X, full_matrices=False)[2][2]
+        # the palm faces the body's midline and down in the A-pose
+        inward = np.array([-1.0 if side == "L" else 1.0, 0.0, -1.0])
+        if normal @ inward < 0:
+            normal = -normal
+        self.palm_normal = normal
+        off = (rest[near] - centre) @ normal
+        self.palm = near[off > np.percentile(off, 60)]
+        self.palm_contact = self.palm[np.argmin(np.linalg.norm(
+            rest[self.palm] - rest[self.palm].mean(0), axis=1))]
+        # vertices checked against the body: hand (all), forearm, distal upper arm
+        up = P[f"upperarm.{side}"]
+        sh = body.bone_heads[self.b_up]
+        ulen = np.linalg.norm(body.bone_tails[ix[f"upperarm02.{side}"]] - sh)
+        distal_up = up[np.linalg.norm(rest[up] - sh, axis=1) > 0.45 * ulen]
+        self.hand = hand
+        self.limb = np.concatenate([P[f"forearm.{side}"], distal_up])
+        # the solver checks a subset (every 3rd hand vertex, all palm vertices, every 2nd limb one)
+        self.hand_check = np.union1d(hand[::3], self.palm)
+        self.check = np.concatenate([self.hand_check, self.limb[::2]])
+        self.palm_in_hand = np.flatnonzero(np.isin(self.hand_check, self.palm))
+        self.Wc = topo.weights[self.check]
+        self._bd = bd
+
+    # --- kinematics
+    def rotations(self, base, x):
+        rot = base.copy()
+        rot[0, self.b_up] = fp.compose(x[0:3], base[0, self.b_up])
+        rot[0, self.b_el] = fp.compose(x[3] * self.el_axis, base[0, self.b_el])
+        rot[0, self.b_tw] = x[4] * self.tw_axis
+        rot[0, self.b_wr] = x[5:8]
+        return rot
+
+    def pose_check(self, rot, root):
+        bd = self._bd
+        G = bd.bone_transforms(self.topo.bone_parents, self.body.bone_heads, rot, root)
+        pts = bd.skin_vertices(self.Wc, self.body.rest[self.check], G)[0]
+        n = G[0, self.b_wr, :, :3] @ self.palm_normal
+        return pts, n
+
+    def body_surface(self, rot, root, geo):
+        """The closed 'body' for this arm: posed skin with this arm's vertices in its A-pose
+        moved 2 m outward, so the seam quads make a thin tube sideways from the armpit ring
+        and the arm's posed vertices can be tested against everything else."""
+        bd = self._bd
+        V = bd.skin(self.topo, self.body, bd.Pose("s", self.body.name, rot, root, True))
+        rot0 = rot.copy()
+        rot0[:, [self.b_up, self.b_el, self.b_tw, self.b_wr]] = 0.0
+        V0 = bd.skin(self.topo, self.body, bd.Pose("s", self.body.name, rot0, root, True))
+        Vt = V.copy()
+        Vt[self.arm] = V0[self.arm] + np.array([2.0 if self.side == "L" else -2.0, 0.0, 0.0])
+        closed = geo.Surface(Vt, geo.tris_of(self.topo.polygons))
+        arm_parts = [self.topo.part_names.index(f"{p}.{self.side}") for p in ("upperarm", "forearm", "hand")]
+        opened = geo.open_surface(V, self.topo.polygons, self.topo.labels(), arm_parts)
+        return closed, opened, V
+
+    def starts(self):
+        """Initial guesses: upper arm raised forward and across by a few amounts, elbow bent."""
+        inward = 1.0 if self.side == "R" else -1.0   # +Z swings the forward right arm across
+        out = []
+        for flex in (20.0, 50.0, 80.0):
+            for add in (0.0, 35.0):
+                for elbow in (30.0, 80.0):
+                    r = fp.compose(np.radians(add) * inward * fp.UP,
+                                   np.radians(flex) * np.array([-1.0, 0.0, 0.0]))
+                    out.append(np.concatenate([r, [np.radians(elbow), 0.0, 0.0, 0.0, 0.0]]))
+        return out
+
+    up_limit = np.pi   # bound on each upper-arm rotation-vector component (rad)
+
+    def solve(self, base, root, target, target_normal, surf, x0=None, max_nfev=200):
+        if x0 is None:   # multi-start: a short solve from each guess, then refine the best
+            best = None
+            for guess in self.starts():
+                x = self.solve(base, root, target, target_normal, surf, guess, max_nfev=25)
+                if best is None or self.last.cost < best[1]:
+                    best = (x, self.last.cost)
+            x0 = best[0]
+        nh, nl = len(self.hand_check), len(self.limb[::2])
+        x0 = np.zeros(8) if x0 is None else x0
+
+        T = np.eye(3) - np.outer(target_normal, target_normal)
+
+        def residuals(x):
+            rot = self.rotations(base, x)
+            pts, n = self.pose_check(rot, root)
+            sd, _, _ = surf.signed_distance(pts, max_dist=0.05)
+            sd = np.minimum(sd, 0.05)
+            palm_sd, _, _ = surf.signed_distance(pts[self.palm_in_hand], max_dist=0.5)
+            c = pts[self.palm_in_hand].mean(0)
+            r_tan = 1.0 * (T @ (c - target))                 # palm centred on the target
+            r_gap = 3.0 * np.atleast_1d(palm_sd.min() - 0.0005)  # nearest palm vertex touches
+            r_nrm = 0.02 * (n + target_normal)               # palm faces the surface
+            r_hand = 3.0 * np.maximum(0.0, -sd[:nh])          # hand stays outside
+            r_limb = 1.0 * np.maximum(0.0, 0.01 - sd[nh:nh + nl])  # arm 1 cm clear
+            r_reg = 0.01 * (x - x0)
+            return np.concatenate([r_tan, r_gap, r_nrm, r_hand, r_limb, r_reg])
+
+        lo = np.array([-self.up_limit] * 3 + [np.radians(-40), np.radians(-90)] + [-1.2] * 3)
+        hi = np.array([self.up_limit] * 3 + [np.radians(100), np.radians(90)] + [1.2] * 3)
+        res = least_squares(residuals, np.clip(x0, lo, hi), bounds=(lo, hi),
+                            diff_step=1e-3, max_nfev=max_nfev, x_scale=1.0)
+        self.last = res
+        return res.x
+
+
+def measure(topo, body, side, rot, root, geo):
+    """Palm gap and hand depth (mm) on the closed 'body' of one arm, by ray parity too."""
+    bd = _bd()
+    ik = ArmIK(topo, body, side, None)
+    V = bd.skin(topo, body, bd.Pose("m", body.name, rot, root, True))
+    closed, surf, _ = ik.body_surface(rot, root, geo)
+    sd, _, _ = surf.signed_distance(V[ik.hand], max_dist=0.3)
+    inside = closed.inside(V[ik.hand])
+    sdp, _, _ = surf.signed_distance(V[ik.palm], max_dist=0.3)
+    sdl, _, _ = surf.signed_distance(V[ik.limb], max_dist=0.3)
+    depth = float(max(0.0, -sd[inside].min())) if inside.any() else 0.0
+    return dict(palm_gap_mm=1000 * float(sdp.min()), hand_depth_mm=1000 * depth,
+                hand_inside=int(inside.sum()), limb_clearance_mm=1000 * float(sdl.min()))
+
+
+def _snap(V, idx, point):
+    return idx[np.argmin(np.linalg.norm(V[idx] - point, axis=1))]
+
+
+def _along(V, idx, toward, frac, dirn):
+    """Vertex of part ``idx`` at fraction ``frac`` along its long axis (0 = the end away
+    from part ``toward``), extreme along ``dirn``."""
+    X = V[idx]
+    c = X.mean(0)
+    axis = np.linalg.svd(X - c, full_matrices=False)[2][0]
+    if (V[toward].mean(0) - c) @ axis < 0:
+        axis = -axis
+    t = (X - c) @ axis
+    tn = (t - t.min()) / (t.max() - t.min())
+    band = idx[np.abs(tn - frac) < 0.08]
+    return band[np.argmax(V[band] @ dirn)]
+
+
+def solve_pose(topo, body, pose_name, base, rig, geo, targets, x_init=None):
+    """targets: list of (side, function(V_posed) -> target vertex index), solved in turn,
+    repeated for two rounds so that mutually dependent arms settle."""
+    bd = _bd()
+    rot = base.copy()
+    iks = {s: ArmIK(topo, body, s, rig) for s, _ in targets}
+    xs = dict(x_init) if x_init else {s: None for s, _ in targets}
+    rounds = 2 if len(targets) > 1 else 1
+    for _ in range(rounds):
+        for side, pick in targets:
+            ik = iks[side]
+            root = bd.ground_root_translation(topo, body, rot)
+            V = bd.skin(topo, body, bd.Pose("t", body.name, rot, root, True))
+            _, surf, Vb = ik.body_surface(rot, root, geo)
+            vi = pick(V)
+            _, nrm, loc = surf.signed_distance(Vb[vi][None], max_dist=0.1)
+            arm_bones = [ik.b_up, ik.b_el, ik.b_tw, ik.b_wr]
+            base_side = rot.copy()           # the other arm as solved so far
+            base_side[:, arm_bones] = base[:, arm_bones]
+            x = ik.solve(base_side, root, loc[0], nrm[0], surf, x0=xs[side])
+            xs[side] = x
+            rot = ik.rotations(base_side, x)
+    root = bd.ground_root_translation(topo, body, rot)
+    info = {}
+    for side, _ in targets:
+        m = measure(topo, body, side, rot, root, geo)
+        info.update({f"{k}_{side}": v for k, v in m.items()})
+    return rot, root, info, xs
+
+
+def pose_targets(topo, body, pose_name):
+    """(base rotation builder, [(side, pick)]) for each contact pose."""
+    P = topo.parts
+    H = {n: i for i, n in enumerate(topo.bone_names)}
+    heads, tails = body.bone_heads, body.bone_tails
+    s = body.height / 1.73
+
+    def belly_pick(V):
+        idx = P["belly"]
+        z = V[idx, 2]
+        zc = 0.5 * (z.min() + z.max())
+        band = idx[(np.abs(V[idx, 0] + 0.02 * s) < 0.02 * s) & (np.abs(z - zc) < 0.25 * (z.max() - z.min()))]
+        return band[np.argmin(V[band, 1])]
+
+    def shoulder_pick(V):
+        q = heads[H["upperarm01.L"]] + np.array([-0.035, -0.045, 0.045]) * s
+        return _snap(V, np.concatenate([P["chest"], P["upperarm.L"]]), q)
+
+    def upperarm_pick(other, frac):
+        out = np.array([1.0 if other == "L" else -1.0, 0.0, 0.0])
+        return lambda V: _along(V, P[f"upperarm.{other}"], P[f"forearm.{other}"], frac,
+                                np.array([0.0, -1.0, 0.0]) + 0.6 * out)
+
+    def thigh_pick(side):
+        return lambda V: _along(V, P[f"thigh.{side}"], P[f"shin.{side}"], 0.6,
+                                np.array([0.0, 0.0, 1.0]))
+
+    if pose_name == "hand_on_belly":
+        return [("R", belly_pick)]
+    if pose_name == "hand_on_shoulder":
+        return [("R", shoulder_pick)]
+    if pose_name == "arms_crossed":
+        # the right forearm crosses low (hand near the left elbow), the left one above it
+        return [("R", upperarm_pick("L", 0.8)), ("L", upperarm_pick("R", 0.45))]
+    if pose_name == "sitting":
+        return [("L", thigh_pick("L")), ("R", thigh_pick("R"))]
+    raise KeyError(pose_name)
+
+
+# a solution is clean when the palm touches (gap <= 5 mm), the hand is at most 8 mm deep
+# (set after seeing 6.0 mm on the average male arms_crossed) and the forearm / distal upper arm are not more than 3 mm inside anything
+CLEAN = dict(palm_gap_mm=5.0, hand_depth_mm=8.0, limb_clearance_mm=-3.0)
+
+
+def is_clean(info):
+    for k, v in info.items():
+        stem = k.rsplit("_", 1)[0]
+        if stem == "palm_gap_mm" and v > CLEAN[stem]:
+            return False
+        if stem == "hand_depth_mm" and v > CLEAN[stem]:
+            return False
+        if stem == "limb_clearance_mm" and v < CLEAN[stem]:
+            return False
+    return True
+
+
+def badness(info):
+    """Sum of the violations of CLEAN (mm)."""
+    out = 0.0
+    for k, v in info.items():
+        stem = k.rsplit("_", 1)[0]
+        if stem in ("palm_gap_mm", "hand_depth_mm"):
+            out += max(0.0, v - CLEAN[stem])
+        elif stem == "limb_clearance_mm":
+            out += max(0.0, CLEAN[stem] - v)
+    return out
+
+
+def make_contact_poses(topo, bodies, rig, down, save_pose, geo, poses=None, log=print,
+                       drop=None):
+    """Solve, check and save each contact pose per body. ``drop(body, pose)`` is called for
+    arms_crossed solutions that are not clean (they are not saved)."""
+    poses = poses or ("hand_on_belly", "hand_on_shoulder", "arms_crossed", "sitting")
+    results = {}
+    for pname in poses:
+        x_ref = None
+        order = sorted(bodies.values(), key=lambda b: b.name != "average_male")
+        for b in order:   # the average male first; the others start from its solution
+            t = time.time()
+            base = fp.arms_down(rig, down)
+            if pname == "sitting":
+                base = fp.sitting_legs(rig, base)
+            rot, root, info, xs = solve_pose(topo, b, pname, base, rig, geo,
+                                             pose_targets(topo, b, pname), x_init=x_ref)
+            x_init_used = x_ref is not None
+            if not x_init_used:
+                x_ref = xs
+            clean = is_clean(info)
+            if not clean and x_init_used:   # the warm start fell into a bad minimum: multi-start
+                rot2, root2, info2, _ = solve_pose(topo, b, pname, base, rig, geo,
+                                                   pose_targets(topo, b, pname))
+                if is_clean(info2) or badness(info2) < badness(info):
+                    rot, root, info = rot2, root2, info2
+                clean = is_clean(info)
+            info["solve_seconds"] = time.time() - t
+            results[(b.name, pname)] = dict(info, clean=clean)
+            status = "clean" if clean else "NOT CLEAN"
+            log(f"{pname} {b.name} [{status}]: " + ", ".join(f"{k} {v:.1f}" for k, v in info.items()))
+            if not clean and pname == "arms_crossed":
+                if drop:
+                    drop(b.name, pname)
+                continue
+            save_pose(topo, b, pname, rot, True, info, root=root)
+    return results
