@@ -79,10 +79,15 @@ class EnergyModel:
         e["total"] = float(sum(self.weights[k] * e[k] for k in TERMS))
         return e
 
-    def contact_residuals(self, V, pen, attraction_margin=0.0, repulsion_margin=0.0):
+    def contact_residuals(self, V, pen, attraction_margin=0.0, repulsion_margin=0.0,
+                          repulsion_scale=1.0, no_attract=None):
         """Weighted contact residuals r (k,) and their Jacobian J (k, 3p + 3) w.r.t.
         per-part rotation increments about the current joints and the root translation.
-        0.5 |r|^2 is half the weighted contact energy (with the margins: a stricter one)."""
+        |r|^2 is the weighted contact energy (with the margins: a stricter one).
+        repulsion_scale multiplies the repulsion weights; no_attract: (n,) bool, pairs
+        with a masked vertex do not attract (used for vertices already inside another
+        part: the pull would only sink them deeper, a rigid hand cannot follow a
+        rounder belly everywhere)."""
         lay = self.layout
         w = self.weights
         label = lay.label
@@ -94,7 +99,7 @@ class EnergyModel:
             u = pen.nearest - v
             ln = np.linalg.norm(u, axis=1, keepdims=True)
             u = u / np.where(ln > 0, ln, 1.0)
-            sw = np.sqrt(w["repulsion"])
+            sw = np.sqrt(w["repulsion"] * repulsion_scale)
             Jv = rigid.point_jacobian_rows(lay, v, label[pen.vertex], u, c)
             Jp = rigid.point_jacobian_rows(lay, pen.nearest, pen.part, u, c)
             rows_r.append(sw * (pen.depth + repulsion_margin))
@@ -102,13 +107,15 @@ class EnergyModel:
         if w["ground_repulsion"] > 0:
             idx = np.flatnonzero(V[:, 2] < self.ground)
             if idx.size:
-                sw = np.sqrt(w["ground_repulsion"])
+                sw = np.sqrt(w["ground_repulsion"] * repulsion_scale)
                 rows_r.append(sw * (self.ground - V[idx, 2] + repulsion_margin))
                 rows_J.append(-sw * rigid.point_jacobian_rows(lay, V[idx], label[idx], np.tile(ez, (len(idx), 1)), c))
         t = self.threshold * (1.0 - attraction_margin)
         if len(self.pairs) and w["attraction"] > 0:
             d = self.pair_distances(V)
             sel = d > t
+            if no_attract is not None:
+                sel &= ~(no_attract[self.pairs[:, 0]] | no_attract[self.pairs[:, 1]])
             if np.any(sel):
                 i, j = self.pairs[sel, 0], self.pairs[sel, 1]
                 u = (V[i] - V[j]) / d[sel][:, None]

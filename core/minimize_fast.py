@@ -25,12 +25,13 @@ from .mesh import vertex_normals
 from .volume import volume_correction
 
 
-def _contact_value(model, V, pen, s):
-    r, _, _ = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin)
+def _contact_value(model, V, pen, s, no_attract=None, boost=None):
+    r, _, _ = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin,
+                                      s.repulsion_boost if boost is None else boost, no_attract)
     return float(r @ r)
 
 
-def contact_solve(model, V, s, steps, exact=True):
+def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -42,15 +43,23 @@ def contact_solve(model, V, s, steps, exact=True):
     """
     from .rigid import motion_hessian, part_transforms
 
+    boost = s.repulsion_boost if boost is None else boost
+
     cm = model.collision
     snap = cm.snapshot(V)
     p = model.layout.n_parts
     Rc, oc = np.tile(np.eye(3), (p, 1, 1)), np.zeros((p, 3))
     pen = cm.penetrations(V, snap=snap, transforms=(Rc, oc))
+    # vertices inside another part at the start do not attract during these steps
+    # (fixed for the steps, so the objective does not jump as they come out)
+    no_attract = np.zeros(len(V), dtype=bool) if attract else np.ones(len(V), dtype=bool)
+    if s.inside_never_attract:
+        no_attract[pen.vertex] = True
     moved = False
     lam = 1.0
     for _ in range(steps):
-        r, J, c = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin)
+        r, J, c = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin,
+                                          boost, no_attract)
         if len(r) == 0:
             break
         f0 = float(r @ r)
@@ -72,7 +81,7 @@ def contact_solve(model, V, s, steps, exact=True):
             lab = model.layout.label
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
             pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
-            f1 = _contact_value(model, Vn, pn, s)
+            f1 = _contact_value(model, Vn, pn, s, no_attract, boost)
             if f1 + lam * float(delta @ M @ delta) < f0:
                 V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
                 lam = max(lam * 0.5, 0.05)
@@ -132,8 +141,21 @@ def minimize(model, V0, settings, on_iteration=None):
         if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300):
             break
     V, e, pen = best
-    if history[-1] is not e:
-        # the best iterate was an earlier one: record it (with exact penetrations) as the result
-        e = model.energies(V, model.collision.penetrations(V))
-        history.append(e)
+    changed = history[-1] is not e
+    if changed:
+        pen = model.collision.penetrations(V)  # an earlier iterate: exact penetrations
+    if s.final_separation:
+        # attraction and repulsion balance with a hand a few mm inside a rounder belly;
+        # no penetration wins: rigid push-out steps with the attraction off
+        # first with the attraction on and the repulsion boosted, then, if anything
+        # is still inside, with the attraction off
+        for k in range(2 * s.separation_steps):
+            if len(pen.vertex) == 0:
+                break
+            soft = k < s.separation_steps and s.separation_boost > 0
+            V, pen = contact_solve(model, V, s, 1, exact=True, attract=soft,
+                                   boost=s.separation_boost if soft else None)
+            changed = True
+    if changed:
+        history.append(model.energies(V, pen))
     return V, history, it

@@ -38,6 +38,11 @@ class Settings:
     max_step_angle: float = 0.1           # fast: trust region, radians per part per Gauss-Newton step
     contact_steps: int = 2                # Gauss-Newton steps on the rotations per outer iteration
     attraction_margin: float = 0.3        # fast: pull kept pairs to (1 - margin) * threshold
+    repulsion_boost: float = 1.0          # fast: repulsion weight factor in the rigid steps (no penetration wins)
+    final_separation: bool = True         # fast: end with rigid steps that only repel
+    separation_steps: int = 3
+    separation_boost: float = 0.0         # > 0: keep attracting in the final steps, repulsion x this
+    inside_never_attract: bool = False    # fast: vertices inside another part do not attract
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
     motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
     local_steps: int = 3                  # fast: paper-style shape steps after each solve
