@@ -1,0 +1,516 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Animation transfer (paper section 6): a sequence of posed source frames, one
+solve per frame, coherent over time. See docs/animation.md.
+
+- Frame 0 is one pose: ``transfer_pose`` (cold start, the settings' iterations).
+- Every later frame starts from the previous frame's correction carried onto
+  this frame's cold start (``core.warm_start``) and runs ``warm_iterations``
+  outer iterations of the same minimizer on an ``EnergyModel`` extended with
+  two ground terms (``PinnedEnergyModel``); a frame that still penetrates the
+  ground or another part by more than ``resolve_depth`` gets more iterations,
+  one at a time, up to the cold budget.
+- Planted feet: a vertex in ground contact in the source at t-1 and at t is
+  pinned (the paper's max(d(v_t, v_t-1) - t, 0)^2 term, weight ``pin_weight``)
+  to its previous result position moved by the source's own motion of that
+  vertex (a rolling heel rolls; nothing slides that the source does not
+  slide). Differences from the paper: the tolerance is ``pin_tolerance``
+  (0.5 mm), not the contact threshold (1 % of a 1.7 m body is 17 mm, far
+  above a visible slide), and only the horizontal distance counts (the
+  height stays with the ground terms).
+- Ground clearance (not in the paper): a vertex off the ground in the source
+  (higher than its contact threshold) is kept at least ``clearance`` times the
+  target's threshold above it, so a swing foot that the shape change lowers
+  does not scrape the floor (which reads as foot skating).
+- Contacts are detected per frame (part pairs every ``detect_every``-th frame
+  with ``detect_contacts``, the ground every frame) and merged by part pair
+  across frames into ``AnimationContactGroup``s that carry their frames;
+  keeping or dropping a group applies to all its frames.
+- A zero-phase low-pass post-pass (``core.temporal_filter``) on the correction
+  (result - posed source), holding planted vertices to their unfiltered result.
+"""
+
+import copy
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import errors, minimize_fast, minimize_paper, rigid, transfer
+from .contacts import GROUND, ContactGroup, body_height, detect_contacts
+from .energy import TERMS, EnergyModel
+from .mesh import frame_anchors
+from .metrics import GROUND_CONTACT_HEIGHT, MM, sequence_metrics
+from .parts import part_layout
+from .settings import Settings
+from .temporal_filter import smooth_corrections
+from .transfer import transfer_pose
+from .initial import posed_by_parts
+from .validate import validate
+from .warm_start import WarmStart
+
+ANIMATION_TERMS = TERMS + ("ground_pin", "ground_clearance")
+
+
+class Cancelled(Exception):
+    """Raised by a ``progress`` callback to stop ``transfer_animation`` early."""
+
+
+@dataclass
+class AnimationContactGroup(ContactGroup):
+    """A contact group over a sequence. ``frames``: sorted (k,) frame indices where
+    it occurs; ``frame_pairs``: {frame: (m, 2) pairs detected at that frame};
+    ``pairs`` is the union over its frames (vertex, vertex; -1 for the ground)."""
+
+    frames: np.ndarray = None
+    frame_pairs: dict = field(default_factory=dict)
+
+    def ranges(self):
+        """Frame ranges as a list of inclusive (first, last) runs of consecutive frames."""
+        f = np.asarray(self.frames if self.frames is not None else [], dtype=np.int64)
+        if f.size == 0:
+            return []
+        cut = np.flatnonzero(np.diff(f) != 1)
+        starts = np.concatenate([[0], cut + 1])
+        ends = np.concatenate([cut, [len(f) - 1]])
+        return [(int(f[a]), int(f[b])) for a, b in zip(starts, ends)]
+
+    def pairs_at(self, frame):
+        """(m, 2) pairs at ``frame`` (empty if the group does not occur there)."""
+        pr = self.frame_pairs.get(int(frame))
+        return np.zeros((0, 2), dtype=np.int64) if pr is None else pr
+
+
+def _frames_array(name, frames, n=None):
+    try:
+        F = np.asarray(frames, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise errors.TransferError(f"{name}: not an array of frames ({exc})") from None
+    if F.ndim != 3 or F.shape[2] != 3 or len(F) == 0:
+        raise errors.TransferError(f"{name}: expected an (f, n, 3) array with f >= 1, got shape {F.shape}")
+    if n is not None and F.shape[1] != n:
+        raise errors.VertexCountMismatch(f"{name} have {F.shape[1]} vertices per frame, the rest shapes {n}")
+    bad = ~np.isfinite(F).all(axis=2)
+    if bad.any():
+        fr = np.flatnonzero(bad.any(axis=1))
+        raise errors.NonFiniteError(
+            f"{name}: {int(bad.sum())} vertex positions in {len(fr)} of {len(F)} frames are NaN or "
+            f"infinite (first frame: {int(fr[0])})")
+    return F
+
+
+def detect_animation_contacts(source_rest, source_frames, polygons, parts, root, settings=None,
+                              detect_every=1, never_attract=None, layout=None):
+    """Contact groups of a posed source sequence, merged across frames.
+
+    source_rest (n, 3), source_frames (f, n, 3): metres. Pairs between parts are
+    detected on every ``detect_every``-th frame (and the last); a frame in between
+    uses the pairs of the last detected frame before it. Ground contacts are
+    detected on every frame. Groups are merged by (part a, part b, shape- or
+    pose-driven) as in ``core.detect_contacts``; ground groups by part.
+    Returns a list of AnimationContactGroup (keep: pose-driven part pairs and all
+    ground contacts, as for one pose).
+    """
+    s = (settings or Settings()).check()
+    lay = layout if layout is not None else part_layout(polygons, parts, root)
+    n = lay.n_vertices
+    rest = np.asarray(source_rest, dtype=np.float64)
+    F = _frames_array("source frames", source_frames, n)
+    k = int(detect_every)
+    if k < 1:
+        raise errors.TransferError(f"detect_every must be >= 1, got {detect_every!r}")
+    excl = None
+    if never_attract is not None:
+        excl = np.asarray(never_attract, dtype=bool).reshape(-1)
+        if excl.shape != (n,):
+            raise errors.ContactError(f"never_attract has {excl.size} entries, the mesh has {n} vertices")
+    t = s.threshold(body_height(rest))
+    label = lay.label
+    found = {}   # key -> {frame: pairs}
+    nf = len(F)
+    detected = set(range(0, nf, k)) | {nf - 1}
+    s_parts = copy.copy(s)
+    s_parts.use_ground = False   # ground contacts are taken on every frame below
+    last = {}
+    for fr in range(nf):
+        if fr in detected:
+            # one pose's contacts, exactly as detect_contacts defines them
+            last = {}
+            for g in detect_contacts(rest, F[fr], polygons, parts, root, s_parts, excl, lay):
+                if not g.is_ground:
+                    last[(g.parts[0], g.parts[1], not g.pose_driven)] = np.asarray(g.pairs, dtype=np.int64)
+        for key, pr in last.items():
+            found.setdefault(key, {})[fr] = pr
+        if s.use_ground:
+            # ground contacts on every frame (cheap; the planted-foot pins need them)
+            near = F[fr][:, 2] - s.ground_height <= t
+            if excl is not None:
+                near &= ~excl
+            for q in np.unique(label[near]).tolist():
+                idx = np.flatnonzero(near & (label == q))
+                found.setdefault((lay.names[q], GROUND, None), {})[fr] = np.stack(
+                    [idx, np.full(len(idx), -1)], axis=1)
+    at_rest = rest[:, 2] - s.ground_height <= t
+    groups = []
+    for key in sorted(found, key=lambda kk: (kk[1] == GROUND, kk[0], kk[1], bool(kk[2]))):
+        fp = found[key]
+        frames = np.array(sorted(fp), dtype=np.int64)
+        union = np.unique(np.concatenate([fp[f] for f in frames]), axis=0)
+        if key[1] == GROUND:
+            pose_driven = not bool(np.any(at_rest[union[:, 0]]))
+            keep = True
+        else:
+            pose_driven = keep = not key[2]
+        groups.append(AnimationContactGroup((key[0], key[1]), union, pose_driven, keep,
+                                            frames=frames, frame_pairs=fp))
+    return groups
+
+
+def _frame_contacts(groups, frame, n, never_attract=None):
+    """Kept pairs (k, 2) and ground vertices (g,) active at ``frame``.
+
+    AnimationContactGroups contribute their pairs at that frame; plain
+    ContactGroups (no frames) apply to every frame."""
+    pairs, ground = [], []
+    for g in groups:
+        if not g.keep:
+            continue
+        if getattr(g, "frames", None) is not None:
+            pr = g.pairs_at(frame)
+        else:
+            pr = np.asarray(g.pairs, dtype=np.int64).reshape(-1, 2)
+        if not len(pr):
+            continue
+        (ground if g.is_ground else pairs).append(pr)
+    P = np.concatenate(pairs) if pairs else np.zeros((0, 2), dtype=np.int64)
+    G = np.unique(np.concatenate(ground)[:, 0]) if ground else np.zeros(0, dtype=np.int64)
+    if never_attract is not None:
+        P = P[~(never_attract[P[:, 0]] | never_attract[P[:, 1]])]
+        G = G[~never_attract[G]]
+    if len(P) and (P.min() < 0 or P.max() >= n) or len(G) and (G.min() < 0 or G.max() >= n):
+        raise errors.ContactError(f"contact groups at frame {frame} index vertices outside 0..{n - 1}")
+    return P, G
+
+
+class PinnedEnergyModel(EnergyModel):
+    """EnergyModel plus the planted-ground term: sum over pinned vertices of
+    max(|v - target|_xy - tolerance, 0)^2 (m^2), weight ``pin_weight``, named
+    ``ground_pin`` in the energies and added to the total. Only the horizontal
+    distance counts: sliding is horizontal, and the height stays with the
+    ground terms (a 3-D pin holding a vertex that the rigid parts cannot place
+    exactly keeps it below the floor)."""
+
+    def __init__(self, *args, pin_weight=1.0, pin_tolerance=0.0005, clearance_weight=1.0, **kw):
+        super().__init__(*args, **kw)
+        self.pin_weight = float(pin_weight)
+        self.pin_tolerance = float(pin_tolerance)
+        self.clearance_weight = float(clearance_weight)
+        self.set_pins(np.zeros(0, dtype=np.int64), np.zeros((0, 3)))
+        self.set_clearance(np.zeros(0, dtype=bool), 0.0)
+
+    def set_clearance(self, mask, height):
+        """Vertices (n,) bool that are off the ground in the source: keep them at
+        least ``height`` metres above it (a swing foot must not scrape the floor)."""
+        self.clear_mask = np.asarray(mask, dtype=bool)
+        self.clear_height = float(height)
+
+    def _clearance_gaps(self, V):
+        if not self.clear_mask.any() or self.clearance_weight <= 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0)
+        h = V[:, 2] - self.ground
+        idx = np.flatnonzero(self.clear_mask & (h < self.clear_height))
+        return idx, self.clear_height - h[idx]
+
+    def set_pins(self, vertices, targets):
+        self.pin_vertices = np.asarray(vertices, dtype=np.int64)
+        self.pin_targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
+
+    def pin_distances(self, V):
+        """Horizontal (x, y) distances of the pinned vertices to their targets, metres."""
+        return np.linalg.norm(V[self.pin_vertices, :2] - self.pin_targets[:, :2], axis=1)
+
+    def energies(self, V, penetrations=None):
+        e = super().energies(V, penetrations)
+        gap = np.maximum(self.pin_distances(V) - self.pin_tolerance, 0.0)
+        e["ground_pin"] = float(np.sum(gap ** 2))
+        _, low = self._clearance_gaps(V)
+        e["ground_clearance"] = float(np.sum(low ** 2))
+        e["total"] += self.pin_weight * e["ground_pin"] + self.clearance_weight * e["ground_clearance"]
+        return e
+
+    def contact_residuals(self, V, pen, *args, **kw):
+        # the base terms with whatever options the minimizer passes, then ours
+        r, J, c = super().contact_residuals(V, pen, *args, **kw)
+        low_idx, low = self._clearance_gaps(V)
+        if len(low_idx):
+            sw = np.sqrt(self.clearance_weight)
+            ez = np.tile([0.0, 0.0, 1.0], (len(low_idx), 1))
+            r = np.concatenate([r, sw * low])
+            J = np.vstack([J, -sw * rigid.point_jacobian_rows(self.layout, V[low_idx], self.layout.label[low_idx], ez, c)])
+        if not len(self.pin_vertices) or self.pin_weight <= 0:
+            return r, J, c
+        # Every pinned vertex gives two rows (x, y), zero inside the tolerance
+        # but always with their Jacobian: a hinge row only where it is already
+        # violated would let a step move planted feet unseen, and the step would
+        # then be rejected on the true energy.
+        idx = self.pin_vertices
+        x = V[idx, :2] - self.pin_targets[:, :2]
+        d = np.linalg.norm(x, axis=1)
+        shrink = np.maximum(d - self.pin_tolerance, 0.0) / np.where(d > 0, d, 1.0)
+        sw = np.sqrt(self.pin_weight)
+        lab = self.layout.label[idx]
+        rows = [sw * rigid.point_jacobian_rows(self.layout, V[idx], lab, np.tile(ax, (len(idx), 1)), c)
+                for ax in np.eye(3)[:2]]
+        rp = sw * (x * shrink[:, None]).T.reshape(-1)
+        return np.concatenate([r, rp]), np.vstack([J] + rows), c
+
+
+@dataclass
+class AnimationResult:
+    """frames (frames_done, n, 3) metres (filtered if filter_strength > 0);
+    unfiltered: the per-frame solutions before the filter (None without it);
+    energies: per frame, dict term -> (iterations + 1,) array (ANIMATION_TERMS and
+    "total"); seconds, iterations: per frame (solve incl. warm start and contact
+    bookkeeping); total_seconds: the whole call (setup, detection, filter);
+    partial: cancelled before the last frame; frames_done; frame_count (requested);
+    metrics: per frame, dict of cheap metrics (see ``frame_metrics``); contacts:
+    the AnimationContactGroups used; pinned: per frame, the pinned vertex indices;
+    threshold: contact threshold in metres."""
+
+    frames: np.ndarray
+    unfiltered: np.ndarray
+    energies: list
+    seconds: np.ndarray
+    iterations: np.ndarray
+    total_seconds: float
+    partial: bool
+    frames_done: int
+    frame_count: int
+    metrics: list
+    contacts: list
+    pinned: list
+    threshold: float
+    filter_strength: float = 0.0
+    ground_height: float = 0.0
+
+    def sequence_metrics(self):
+        """Foot skating (mm/frame) and jitter (mm/frame^2) of the result frames."""
+        return sequence_metrics(self.frames, self.ground_height)
+
+
+def frame_metrics(frames, ground=0.0, pairs=None, threshold=None, pinned=None, pin_targets=None):
+    """Cheap per-frame metrics of result frames (f, n, 3), a list of dicts:
+    ``ground_depth_mm`` (deepest vertex below the ground), ``skating_mm`` and
+    ``skating_max_mm`` (mean / largest XY step from the previous frame of vertices
+    within metrics.GROUND_CONTACT_HEIGHT of the ground in both; None if none),
+    ``contacts_kept_percent`` (of the frame's kept pairs within ``threshold``;
+    None without pairs), ``pinned`` (count)."""
+    F = np.asarray(frames, dtype=np.float64)
+    out = []
+    for t in range(len(F)):
+        V = F[t]
+        m = {"ground_depth_mm": float(max(0.0, ground - V[:, 2].min()) * MM),
+             "skating_mm": None, "skating_max_mm": None, "contacts_kept_percent": None,
+             "pinned": int(len(pinned[t])) if pinned is not None else 0}
+        if t > 0:
+            both = (V[:, 2] - ground <= GROUND_CONTACT_HEIGHT) & (F[t - 1][:, 2] - ground <= GROUND_CONTACT_HEIGHT)
+            if both.any():
+                step = np.linalg.norm(V[both, :2] - F[t - 1][both, :2], axis=1)
+                m["skating_mm"], m["skating_max_mm"] = float(step.mean() * MM), float(step.max() * MM)
+        if pairs is not None and len(pairs[t]) and threshold is not None:
+            d = np.linalg.norm(V[pairs[t][:, 0]] - V[pairs[t][:, 1]], axis=1)
+            m["contacts_kept_percent"] = float(np.mean(d <= threshold) * 100.0)
+        out.append(m)
+    return out
+
+
+def _hold_weights(L, steps=4):
+    def weights(mask):
+        m = mask.astype(np.float64)
+        w = m.copy()
+        for _ in range(steps):
+            w = np.maximum(w + 0.5 * (L @ w), m)
+        return np.clip(w, 0.0, 1.0)
+    return weights
+
+
+def _pose_groups(groups, frame):
+    """The groups occurring at ``frame`` as plain ContactGroups (for transfer_pose)."""
+    out = []
+    for g in groups:
+        if getattr(g, "frames", None) is not None:
+            pr = g.pairs_at(frame)
+            if len(pr):
+                out.append(ContactGroup(g.parts, pr, g.pose_driven, g.keep))
+        else:
+            out.append(g)
+    return out
+
+
+def _unresolved(model, V, energies, depth):
+    """Whether V still goes deeper than ``depth`` metres below the ground or into
+    another part."""
+    if depth <= 0:
+        return False
+    if model.settings.use_ground and model.ground - V[:, 2].min() > depth:
+        return True
+    if energies["repulsion"] <= depth ** 2:   # a sum of squared depths: none is deeper
+        return False
+    pen = model.collision.penetrations(V)
+    return bool(len(pen.depth)) and float(pen.depth.max()) > depth
+
+
+def _cold_start(layout, source_rest, posed, target_rest, settings):
+    """What transfer_pose starts one pose from: the target's rest posed part by part
+    (the fast minimizer's default) or the posed source."""
+    start = settings.start_from() if hasattr(settings, "start_from") else "source"
+    if start == "source":
+        return posed
+    return posed_by_parts(layout, source_rest, posed, target_rest, settings.ground_height)
+
+
+def _cached_operators(polygons, parts, root):
+    """transfer_pose's cached shape factorisation and part surfaces for this topology
+    (filled by the first frame's transfer_pose), as EnergyModel keyword arguments."""
+    cache = getattr(transfer, "_TOPOLOGY_CACHE", None)
+    if not cache or not hasattr(transfer, "_topology_key"):
+        return {}
+    hit = cache.get(transfer._topology_key(polygons, parts, root))
+    if not hit:
+        return {}
+    return {"shape_operator": hit.get("shape"), "collision": hit.get("collision")}
+
+
+def transfer_animation(source_rest, source_frames, target_rest, polygons, parts, root, settings=None,
+                       contacts=None, progress=None, filter_strength=0.0, warm_iterations=1,
+                       warm_start=True, pin_weight=1.0, pin_tolerance=0.0005, clearance=0.5,
+                       clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
+                       never_attract=None):
+    """Give every frame of the posed source the target's shape (see the module docstring).
+
+    source_rest, target_rest (n, 3); source_frames (f, n, 3); metres, Z up.
+    polygons, parts, root: the shared topology (as ``transfer_pose``).
+    contacts: AnimationContactGroups (``detect_animation_contacts``; default:
+    detected with its defaults) or plain ContactGroups (applied to every frame);
+    only kept groups attract. progress(frame_index, frame_count): called after
+    each solved frame (0-based index); returning True or raising ``Cancelled``
+    stops the run: the result then holds the frames done, partial=True.
+    filter_strength in [0, 1]: zero-phase low-pass post-pass, 0 = off.
+    warm_iterations: outer iterations per frame after the first (the first
+    uses the settings'). warm_start=False starts every frame from its posed
+    source (cold; for comparison). pin_weight, pin_tolerance (metres): the
+    planted-ground term. clearance (fraction of the target's contact threshold),
+    clearance_weight: vertices off the ground in the source (higher than its
+    threshold) are kept at least that high (0 = off). resolve_depth (metres): a
+    warm frame still deeper than this below the ground or inside another part
+    gets more iterations, one at a time, up to the settings' budget (0 = never).
+    relax in [0, 1]: share of the carried rigid correction given back to the
+    cold start per frame (0 = carry all), so a correction the energies no longer
+    need fades instead of persisting. detect_every: contact
+    detection stride (frames).
+    """
+    t_start = time.perf_counter()
+    s = (settings or Settings()).check()
+    if not (0.0 <= float(filter_strength) <= 1.0):
+        raise errors.TransferError(f"filter_strength must be in [0, 1], got {filter_strength!r}")
+    rest_arr = np.asarray(source_rest, dtype=np.float64)
+    n = rest_arr.shape[0] if rest_arr.ndim == 2 else None
+    P = _frames_array("source frames", source_frames, n)
+    layout = validate(source_rest, P[0], target_rest, polygons, parts, root, s)
+    src_rest = rest_arr
+    target = np.asarray(target_rest, dtype=np.float64)
+    na = None
+    if never_attract is not None:
+        na = np.asarray(never_attract, dtype=bool).reshape(-1)
+        if na.shape != (layout.n_vertices,):
+            raise errors.ContactError(f"never_attract has {na.size} entries, the mesh has {layout.n_vertices} vertices")
+    if contacts is None:
+        contacts = detect_animation_contacts(src_rest, P, polygons, parts, root, s, detect_every, na, layout)
+    contacts = list(contacts)
+    threshold = s.threshold(body_height(target))
+    threshold_src = s.threshold(body_height(src_rest))
+    model = None
+    run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
+    s_warm = copy.copy(s)
+    s_warm.max_iterations = int(warm_iterations)
+    s_one = copy.copy(s)
+    s_one.max_iterations = 1
+    starter = WarmStart(layout, polygons, layout.triangles, frame_anchors(layout.n_vertices, polygons))
+
+    f = len(P)
+    frames, energies, seconds, iters, pinned, frame_pairs = [], [], [], [], [], []
+    prev_ground = None
+    partial = False
+    for t in range(f):
+        t0 = time.perf_counter()
+        pairs, ground = _frame_contacts(contacts, t, layout.n_vertices, na)
+        if t == 0 or not warm_start:
+            # a first (or cold) frame is one pose: exactly what transfer_pose does
+            res = transfer_pose(src_rest, P[t], target, polygons, parts, root, s,
+                                contacts=_pose_groups(contacts, t), never_attract=na)
+            V, it = res.vertices, res.iterations
+            hist = dict(res.energies)
+            hist["ground_pin"] = np.zeros_like(hist["total"])
+            hist["ground_clearance"] = np.zeros_like(hist["total"])
+            pins = np.zeros(0, dtype=np.int64)
+        else:
+            if model is None:
+                model = PinnedEnergyModel(layout, polygons, target, s, pairs, ground, threshold,
+                                          pin_weight=pin_weight, pin_tolerance=pin_tolerance,
+                                          clearance_weight=clearance_weight,
+                                          **_cached_operators(polygons, parts, root))
+            model.pairs, model.ground_vertices = pairs, ground
+            if clearance > 0 and s.use_ground:
+                off = P[t][:, 2] - s.ground_height > threshold_src
+                off[ground] = False
+                model.set_clearance(off, clearance * threshold)
+            pv = np.intersect1d(prev_ground, ground)
+            # where the planted vertex would be if it moved exactly as the source's does
+            model.set_pins(pv, frames[-1][pv] + (P[t][pv] - P[t - 1][pv]))
+            base_now = _cold_start(layout, src_rest, P[t], target, s)
+            V0 = starter(base_prev, frames[-1], base_now, relax)
+            V, history, it = run(model, V0, s_warm)
+            # contacts the few warm iterations left unresolved (a foot landing) get
+            # more, one at a time, up to the cold start's budget
+            while it < s.iterations() and _unresolved(model, V, history[-1], resolve_depth):
+                V, more, k = run(model, V, s_one)
+                history += more[1:]
+                it += k
+            hist = {k: np.array([h[k] for h in history]) for k in ANIMATION_TERMS + ("total",)}
+            pins = model.pin_vertices.copy()
+        base_prev = base_now if t > 0 and warm_start else _cold_start(layout, src_rest, P[t], target, s)
+        frames.append(V)
+        energies.append(hist)
+        seconds.append(time.perf_counter() - t0)
+        iters.append(it)
+        pinned.append(pins)
+        frame_pairs.append(pairs)
+        prev_ground = ground
+        if progress is not None:
+            try:
+                stop = progress(t, f)
+            except Cancelled:
+                stop = True
+            if stop:
+                partial = t < f - 1
+                break
+    R = np.stack(frames)
+    done = len(R)
+    unfiltered = None
+    if filter_strength > 0 and done >= 3:
+        unfiltered = R
+        hold = np.zeros((done, layout.n_vertices), dtype=bool)
+        for t in range(done):
+            hold[t, pinned[t]] = True
+            if t + 1 < done:
+                hold[t, pinned[t + 1]] = True
+        from .mesh import uniform_laplacian
+        R = smooth_corrections(P[:done], R, filter_strength, hold,
+                               _hold_weights(uniform_laplacian(layout.n_vertices, polygons)))
+    met = frame_metrics(R, s.ground_height, frame_pairs, threshold, pinned)
+    for t in range(done):
+        met[t]["repulsion"] = float(energies[t]["repulsion"][-1])
+    return AnimationResult(frames=R, unfiltered=unfiltered, energies=energies, seconds=np.array(seconds),
+                           iterations=np.array(iters), total_seconds=time.perf_counter() - t_start,
+                           partial=partial, frames_done=done, frame_count=f, metrics=met,
+                           contacts=contacts, pinned=pinned, threshold=threshold,
+                           filter_strength=float(filter_strength), ground_height=s.ground_height)

@@ -1,0 +1,75 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Zero-phase low-pass filtering of vertex sequences (the paper's post-pass, section 6).
+
+``lowpass``: a 2nd-order Butterworth filter run forwards and backwards
+(scipy.signal.filtfilt), so the result has no phase lag (a foot strike stays on
+its frame). ``strength`` in [0, 1]: 0 = off (the input is returned unchanged),
+otherwise the cutoff is (1 - 0.9 * strength) times the Nyquist frequency
+(0.5 cycles per frame), i.e. strength 1 keeps periods of 20 frames and longer.
+
+``smooth_corrections`` filters only what the solver added to the source's
+motion (result - posed source), not the motion itself: the source's own
+accelerations (heel strikes) are kept, and where the correction is constant
+(a planted foot) filtering changes nothing. Vertices in a pin mask (ground
+contacts held in place) can be held to their unfiltered correction, blended
+smoothly into their neighbours, so the filter cannot make planted feet slide.
+"""
+
+import numpy as np
+
+from . import errors
+
+MIN_CUTOFF = 0.1  # fraction of Nyquist at strength 1
+
+
+def cutoff(strength):
+    """Cutoff frequency as a fraction of Nyquist for a strength in (0, 1]."""
+    return 1.0 - (1.0 - MIN_CUTOFF) * float(strength)
+
+
+def lowpass(frames, strength):
+    """Zero-phase low-pass of an (f, ...) array along axis 0 (frames).
+
+    strength 0 (or fewer than 3 frames) returns a copy of the input.
+    """
+    X = np.asarray(frames, dtype=np.float64)
+    s = float(strength)
+    if not (0.0 <= s <= 1.0):
+        raise errors.TransferError(f"filter strength must be in [0, 1], got {strength!r}")
+    if s == 0.0 or len(X) < 3:
+        return X.copy()
+    from scipy.signal import butter, filtfilt
+
+    b, a = butter(2, cutoff(s))
+    # filtfilt needs more frames than its padding; short sequences pad less
+    pad = min(3 * max(len(a), len(b)), len(X) - 1)
+    shape = X.shape
+    Y = filtfilt(b, a, X.reshape(len(X), -1), axis=0, padlen=pad, padtype="odd")
+    return Y.reshape(shape)
+
+
+def smooth_corrections(source_frames, result_frames, strength, hold=None, hold_weights=None):
+    """Low-pass the correction result - source over time and add it back.
+
+    source_frames, result_frames: (f, n, 3) metres. hold: optional (f, n) bool,
+    vertices whose unfiltered result is kept at that frame (planted feet);
+    hold_weights: optional function mapping an (n,) 0/1 array to (n,) weights in
+    [0, 1] (a smooth falloff around the held vertices; default: the mask itself).
+    Returns the filtered (f, n, 3) frames.
+    """
+    P = np.asarray(source_frames, dtype=np.float64)
+    R = np.asarray(result_frames, dtype=np.float64)
+    if P.shape != R.shape:
+        raise errors.TransferError(f"source frames {P.shape} and result frames {R.shape} differ")
+    if float(strength) == 0.0 or len(R) < 3:
+        return R.copy()
+    D = R - P
+    out = P + lowpass(D, strength)
+    if hold is not None:
+        H = np.asarray(hold, dtype=bool)
+        for t in range(len(R)):
+            if not H[t].any():
+                continue
+            w = H[t].astype(np.float64) if hold_weights is None else hold_weights(H[t])
+            out[t] += w[:, None] * (R[t] - out[t])
+    return out

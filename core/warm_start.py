@@ -1,0 +1,92 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Warm start for animation frames: carry the previous frame's correction over.
+
+A solved frame is split into its cold start P (what one pose would start from:
+the posed source, or the target's rest posed part by part with the source's
+part rotations) and the correction that turns it into the result R: one rigid alignment per part (Kabsch, P's part -> R's
+part) blended smoothly across the seams, plus the remaining non-rigid offsets
+(the target's shape: fatter limbs, shorter bones ...), expressed in per-vertex
+local frames (``core.mesh.local_frames``) of the rigidly aligned source. For the
+next frame the same rigid alignments are applied to the new cold start and
+the offsets are rebuilt in its local frames:
+
+    W_t = A_{t-1}(P_t) + F(A_{t-1}(P_t))^T F(A_{t-1}(P_{t-1})) (R_{t-1} - A_{t-1}(P_{t-1}))
+
+so W_t already has the target's shape, the previous frame's contact
+corrections, and the new frame's pose; the minimizer then only fixes what the
+motion changed. The correction is measured against the cold start (the
+source's joint angles on the target), not the result of the frame before, so
+it stays small and does not accumulate drift. Units: metres.
+"""
+
+import numpy as np
+
+from .mesh import local_frames, uniform_laplacian
+
+
+def part_alignments(layout, source, result):
+    """Per-part rigid alignment source -> result (least squares, no scale).
+
+    Returns (R (p, 3, 3), b (p, 3)) with result[part] ~= source[part] @ R.T + b.
+    """
+    S = np.asarray(source, dtype=np.float64)
+    T = np.asarray(result, dtype=np.float64)
+    p = layout.n_parts
+    R = np.tile(np.eye(3), (p, 1, 1))
+    b = np.zeros((p, 3))
+    for q in range(p):
+        idx = layout.members[q]
+        cs, ct = S[idx].mean(axis=0), T[idx].mean(axis=0)
+        H = (S[idx] - cs).T @ (T[idx] - ct)
+        U, _, Vt = np.linalg.svd(H)
+        d = np.sign(np.linalg.det(Vt.T @ U.T))
+        Rq = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+        R[q], b[q] = Rq, ct - Rq @ cs
+    return R, b
+
+
+def blend_weights(layout, polygons, smoothing_steps=6):
+    """(n, p) per-vertex weights of the part alignments: each part's indicator,
+    diffused ``smoothing_steps`` times over mesh edges (rows sum to 1), so a seam
+    between two differently aligned parts blends over a few edge rings instead
+    of tearing."""
+    n, p = layout.n_vertices, layout.n_parts
+    W = np.zeros((n, p))
+    W[np.arange(n), layout.label] = 1.0
+    L = uniform_laplacian(n, polygons)
+    for _ in range(int(smoothing_steps)):
+        W = W + 0.5 * (L @ W)
+    return W / W.sum(axis=1, keepdims=True)
+
+
+class WarmStart:
+    """Builds the starting vertices of frame t from the solved frame t-1."""
+
+    def __init__(self, layout, polygons, triangles, anchors, smoothing_steps=6):
+        self.layout = layout
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        self.anchors = np.asarray(anchors, dtype=np.int64)
+        self.weights = blend_weights(layout, polygons, smoothing_steps)
+
+    def align(self, vertices, R, b):
+        """Vertices moved by the blended part alignments (n, 3)."""
+        V = np.asarray(vertices, dtype=np.float64)
+        # per part x -> R x + b, blended per vertex with the diffused weights
+        moved = np.einsum("pij,nj->npi", R, V) + b[None]
+        return np.einsum("np,npi->ni", self.weights, moved)
+
+    def __call__(self, prev_source, prev_result, source, relax=0.0):
+        """Starting vertices (n, 3) for ``source`` (this frame's cold start),
+        given the previous frame's cold start and result. relax in [0, 1]: blend
+        this share of the rigid alignment back to the identity (the cold start),
+        so that corrections fade unless the energies keep asking for them."""
+        R, b = part_alignments(self.layout, prev_source, prev_result)
+        A_prev = self.align(prev_source, R, b)
+        A_now = self.align(source, R, b)
+        if relax > 0:
+            A_now = (1.0 - relax) * A_now + relax * np.asarray(source, dtype=np.float64)
+        offsets = np.asarray(prev_result, dtype=np.float64) - A_prev
+        F_prev = local_frames(A_prev, self.triangles, self.anchors)
+        F_now = local_frames(A_now, self.triangles, self.anchors)
+        coords = np.einsum("nkj,nj->nk", F_prev, offsets)
+        return A_now + np.einsum("nk,nkj->nj", coords, F_now)
