@@ -58,9 +58,10 @@ QUICK_CASES = (
     ("average_male", "fat_male", "walk"),
 )
 QUICK_FRAMES = 5
-# cst-paper takes many seconds a pose: in full mode it runs on these pairs only (the
-# quality cases of issue 4), and on cycles on the first PAPER_FRAMES frames.
-PAPER_PAIRS = (("average_male", "fat_male"), ("average_male", "child"), ("fat_male", "thin_tall_male"))
+# cst-paper (the reference alternation) takes minutes a pose: in full mode it runs on
+# the quick cases only (the quality cases of issue 4), on cycles on the first
+# PAPER_FRAMES frames; quick mode leaves it out unless --paper is given.
+PAPER_CASES = QUICK_CASES
 PAPER_FRAMES = 3
 FULL_FRAMES = 12
 BASE_METHODS = ("copy", "skeletal-copy", "deformation-transfer", "surface-deform")
@@ -80,6 +81,8 @@ COLUMNS = (
     ("ground", "ground_depth_mm", "{:.1f}"),
     ("kept%", "contacts_kept_percent", "{:.0f}"),
     ("gap", "contact_worst_group_gap_mm", "{:.1f}"),
+    ("skept%", "contacts_surface_kept_percent", "{:.0f}"),
+    ("sgap", "contact_surface_worst_group_gap_mm", "{:.1f}"),
     ("vol%", "volume_error_max_percent", "{:.2f}"),
     ("shape", "shape_error_mm", "{:.2f}"),
     ("skate", "foot_skating_mm_per_frame", "{:.2f}"),
@@ -228,10 +231,12 @@ def _aggregate(per_frame: list, frames_out: np.ndarray | None, seconds: list) ->
     """One row from per-frame metrics: means of shares/errors, max of depths and volume errors."""
     row = {"seconds": float(np.mean(seconds)) if seconds and seconds[0] is not None else None,
            "frames": len(per_frame)}
-    mean_keys = ("pve_mm", "penetration_percent", "contacts_kept_percent", "shape_error_mm")
+    mean_keys = ("pve_mm", "penetration_percent", "contacts_kept_percent",
+                 "contacts_surface_kept_percent", "shape_error_mm")
     row["lowest_point_mm"] = float(min(m["lowest_point_mm"] for m in per_frame))
     max_keys = ("max_depth_mm", "max_depth_nonadjacent_mm", "ground_depth_mm",
-                "volume_error_max_percent", "contact_worst_group_gap_mm")
+                "volume_error_max_percent", "contact_worst_group_gap_mm",
+                "contact_surface_worst_group_gap_mm")
     for k in mean_keys:
         vals = [m[k] for m in per_frame if m.get(k) is not None]
         row[k] = float(np.mean(vals)) if vals else None
@@ -365,7 +370,7 @@ def _fmt(value, fmt):
 
 
 def format_table(cases, methods) -> str:
-    head = f"{'case':<44} {'method':<21}" + "".join(f"{h:>8}" for h, _, _ in COLUMNS)
+    head = f"{'case':<40} {'method':<21}" + "".join(f"{h:>7}" for h, _, _ in COLUMNS)
     lines = [head, "-" * len(head)]
     for case in cases:
         name = f"{case['source']}>{case['target']} {case['pose']}"
@@ -376,7 +381,7 @@ def format_table(cases, methods) -> str:
             if row is None:
                 continue
             label = method if row["frames"] == case["frames"] else f"{method} [{row['frames']}f]"
-            lines.append(f"{name:<44} {label:<21}" + "".join(f"{_fmt(row.get(k), f):>8}" for _, k, f in COLUMNS))
+            lines.append(f"{name:<40} {label:<21}" + "".join(f"{_fmt(row.get(k), f):>7}" for _, k, f in COLUMNS))
     return "\n".join(lines)
 
 
@@ -399,11 +404,11 @@ def summarize(cases, methods) -> dict:
 
 
 def format_summary(summary) -> str:
-    head = f"{'median over cases':<44} {'method':<21}" + "".join(f"{h:>8}" for h, _, _ in COLUMNS)
+    head = f"{'median over cases':<40} {'method':<21}" + "".join(f"{h:>7}" for h, _, _ in COLUMNS)
     lines = [head, "-" * len(head)]
     for method, s in summary.items():
-        lines.append(f"{'(' + str(s['cases']) + ' cases)':<44} {method:<21}"
-                     + "".join(f"{_fmt(s.get(k), f):>8}" for _, k, f in COLUMNS))
+        lines.append(f"{'(' + str(s['cases']) + ' cases)':<40} {method:<21}"
+                     + "".join(f"{_fmt(s.get(k), f):>7}" for _, k, f in COLUMNS))
     return "\n".join(lines)
 
 
@@ -436,7 +441,8 @@ def machine_info() -> dict:
         pass
     return {"platform": platform.platform(), "cpu": cpu, "cpu_count": os.cpu_count(),
             "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
-            "blender": bpy.app.version_string}
+            "blender": bpy.app.version_string,
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
 
 def parse_args(argv):
@@ -449,8 +455,9 @@ def parse_args(argv):
     ap.add_argument("--sources", help="comma-separated source bodies (full mode)")
     ap.add_argument("--targets", help="comma-separated target bodies")
     ap.add_argument("--poses", help="comma-separated poses")
-    ap.add_argument("--paper", choices=("subset", "all", "none"), default="subset",
-                    help="cases for cst-paper: the quick cases / PAPER_PAIRS in full mode (subset), all, none")
+    ap.add_argument("--paper", choices=("subset", "all", "none"),
+                    help="cases for cst-paper: subset = the quick cases (default in full mode), "
+                         "all, none (default in quick mode)")
     ap.add_argument("--paper-frames", type=int,
                     help=f"cycle frames for cst-paper (default 0 quick, {PAPER_FRAMES} full)")
     ap.add_argument("--output", help="JSON path (default bench/results/<timestamp>.json and latest.json)")
@@ -473,8 +480,16 @@ def main(argv=None) -> int:
             return 2
         methods = [m for m in methods if m in wanted]
     frames = args.frames or (QUICK_FRAMES if args.quick else FULL_FRAMES)
+    if args.paper is None:
+        args.paper = "none" if args.quick else "subset"
     if args.paper_frames is None:
         args.paper_frames = 0 if args.quick else PAPER_FRAMES
+    if "cst-paper" in methods:
+        notes["paper"] = {
+            "none": "cst-paper left out (minutes a pose; --paper subset|all to include it)",
+            "subset": f"cst-paper only on {len(PAPER_CASES)} cases (the quick set), "
+                      f"{args.paper_frames} frames of cycles",
+            "all": f"cst-paper on every case, {args.paper_frames} frames of cycles"}[args.paper]
     split = lambda s: s.split(",") if s else None  # noqa: E731
     cases = build_cases(args.quick, split(args.sources) or SOURCES, split(args.targets), split(args.poses))
     for note in notes.values():
@@ -487,20 +502,19 @@ def main(argv=None) -> int:
     results = []
     settings_cache: dict = {}
     t_start = time.perf_counter()
+    load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     by_pair: dict = {}
     for case in cases:
         by_pair.setdefault(case[:2], []).append(case[2])
     for (source_name, target_name), poses in by_pair.items():
         source = bodies.setdefault(source_name, body_data.load_body(source_name))
         target = bodies.setdefault(target_name, body_data.load_body(target_name))
-        here = list(methods)
-        if "cst-paper" in here and (args.paper == "none" or (
-                args.paper == "subset" and not args.quick and (source_name, target_name) not in PAPER_PAIRS)):
-            here.remove("cst-paper")
-        rig = TargetRig(topo, source, target, here, notes)
+        rig = TargetRig(topo, source, target, methods, notes)
         try:
             for pose_name in poses:
                 t0 = time.perf_counter()
+                here = [m for m in methods if m != "cst-paper" or args.paper == "all" or (
+                    args.paper == "subset" and (source_name, target_name, pose_name) in PAPER_CASES)]
                 case = run_case(rig, source_name, target_name, pose_name, frames, here, notes, settings_cache,
                                 paper_frames=args.paper_frames)
                 if case is not None:
@@ -522,19 +536,21 @@ def main(argv=None) -> int:
         print()
     print("units: s per pose (per frame for cycles); PVE, depth (any part away from joints), d-far "
           "(non-adjacent parts), ground, gap (worst contact group's closest pair), shape in mm; "
-          "pen% of vertices; kept% of pose contacts within threshold; vol% worst part; "
+          "pen% of vertices; kept% of pose contact pairs within threshold (skept%: of their vertices "
+          "within threshold of the other part's surface; sgap: worst group's); vol% worst part; "
           "skate mm/frame; jitter mm/frame^2")
-    new_notes = [n for k, n in notes.items() if k != "cst"]
+    new_notes = [n for k, n in notes.items() if k not in ("cst", "paper")]
     for note in new_notes:
         print(f"note: {note}")
-    print(f"total {total:.1f} s")
+    load = f", load average {load_start[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end" if load_start else ""
+    print(f"total {total:.1f} s ({os.cpu_count()} cores{load})")
 
     report = {
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "mode": "quick" if args.quick else "full", "cycle_frames": frames, "methods": methods,
         "paper": {"cases": args.paper, "cycle_frames": args.paper_frames,
-                  "pairs": [list(p) for p in PAPER_PAIRS] if args.paper == "subset" and not args.quick else None},
-        "machine": machine_info(), "total_seconds": total, "notes": list(notes.values()),
+                  "subset": [list(p) for p in PAPER_CASES] if args.paper == "subset" else None},
+        "machine": machine_info(), "load_average_at_start": load_start, "total_seconds": total, "notes": list(notes.values()),
         "summary": summary, "cases": results,
     }
     if args.output:

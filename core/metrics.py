@@ -23,7 +23,12 @@ Definitions (kept in line with ``shared/notes/peers-and-metrics.md``):
   Separately, the largest depth below the ground plane.
 - Contacts: share of the given contact vertex pairs (i, j) whose distance in
   the result is within the threshold (kept), and the minimum gap (distance)
-  of the pairs, overall and per group.
+  of the pairs, overall and per group. The vertex pairs are strict: a hand
+  that touches the belly a few centimetres from where the source's did loses
+  them. So a surface variant is given too: the share of pairs (i, j) where i
+  is within the threshold of the closed surface of j's part or j of i's (in
+  contact with the part, anywhere), and the per-group minimum of those
+  distances.
 - Volume error: per part, signed volume of the closed part vs the target's
   rest, in percent of the target's.
 - Shape error: mean distance between the local-frame Laplacian offsets of the
@@ -266,6 +271,37 @@ def volume_error(layout, vertices: np.ndarray, target_rest: np.ndarray,
     }
 
 
+def surface_contacts(layout, vertices: np.ndarray, pairs, threshold: float, groups=None) -> dict:
+    """Contact with the other part's surface (see the module docstring).
+
+    ``pairs`` (k, 2): vertices i and j (on different parts) should touch;
+    ``threshold`` metres. A pair is kept if i is within the threshold of j's
+    closed part surface or j of i's (a hand on the belly anywhere keeps the
+    hand's side of the pairs even where the belly vertices it touched moved).
+    Returns ``kept_percent`` (None without pairs) and ``worst_group_gap_mm``:
+    the largest per-group minimum of those distances.
+    """
+    from .inside import build_tree
+    from .parts import closed_surface
+
+    vertices = _points("vertices", vertices, layout.n_vertices)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    contact_distances(vertices, pairs)  # index checks
+    if not len(pairs):
+        return {"kept_percent": None, "worst_group_gap_mm": None}
+    probe = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    other = layout.label[np.concatenate([pairs[:, 1], pairs[:, 0]])]
+    d = np.empty(len(probe))
+    for q in np.unique(other):
+        sel = np.flatnonzero(other == q)
+        tree = build_tree(*closed_surface(layout, vertices, int(q)))
+        d[sel] = [tree.find_nearest(vertices[i].tolist())[3] for i in probe[sel]]
+    d = np.minimum(d[: len(pairs)], d[len(pairs):])
+    groups = np.zeros(len(d), dtype=np.int64) if groups is None else np.asarray(groups)
+    worst = max(d[groups == g].min() for g in np.unique(groups))
+    return {"kept_percent": float(np.mean(d <= threshold) * 100.0), "worst_group_gap_mm": float(worst * MM)}
+
+
 class ShapeReference:
     """Local-frame Laplacian offsets of a reference shape (the target's rest).
 
@@ -352,9 +388,13 @@ class Evaluator:
         }
         c = contacts(v, np.zeros((0, 2), dtype=np.int64) if contact_pairs is None else contact_pairs,
                      threshold, contact_groups)
+        sc = surface_contacts(self.layout, v, np.zeros((0, 2), dtype=np.int64)
+                              if contact_pairs is None else contact_pairs, threshold, contact_groups)
         out.update({"contact_pairs": c["pairs"], "contacts_kept_percent": c["kept_percent"],
                     "contact_min_gap_mm": c["min_gap_mm"],
-                    "contact_worst_group_gap_mm": c["worst_group_gap_mm"]})
+                    "contact_worst_group_gap_mm": c["worst_group_gap_mm"],
+                    "contacts_surface_kept_percent": sc["kept_percent"],
+                    "contact_surface_worst_group_gap_mm": sc["worst_group_gap_mm"]})
         return out
 
 
@@ -376,7 +416,8 @@ def evaluate(result_vertices, target_rest, polygons, parts, root, ground_truth=N
     ``volume_error_mean_percent``, ``volume_worst_part``,
     ``volume_error_per_part``, ``shape_error_mm``, ``contact_threshold_mm``,
     ``contact_pairs``, ``contacts_kept_percent`` (None without pairs),
-    ``contact_min_gap_mm``, ``contact_worst_group_gap_mm``.
+    ``contact_min_gap_mm``, ``contact_worst_group_gap_mm``,
+    ``contacts_surface_kept_percent``, ``contact_surface_worst_group_gap_mm``.
     """
     return Evaluator(target_rest, polygons, parts, root, ground)(
         result_vertices, ground_truth, contact_pairs, threshold, contact_groups)

@@ -185,6 +185,24 @@ def test_a_point_outside_every_part_is_not_counted(bar):
     assert metrics.penetration(layout, moved)["count"] == 0
 
 
+def test_surface_contacts_count_contact_with_the_part_anywhere(bar):
+    v, quads, parts, layout = bar
+    # pair a p3 vertex with a p0 vertex; move the p3 vertex 5 mm above p0's top face
+    p3 = parts["p3"]
+    i = p3[np.argmax(v[p3, 0])]
+    moved = v.copy()
+    moved[i] = [0.5, 0.1, 0.505]
+    pairs = np.array([[i, 0]])                # vertex 0 is a p0 corner, ~0.7 m away
+    strict = metrics.contacts(moved, pairs, threshold=0.01)
+    surface = metrics.surface_contacts(layout, moved, pairs, threshold=0.01)
+    assert strict["kept_percent"] == 0.0
+    assert surface["kept_percent"] == 100.0
+    assert surface["worst_group_gap_mm"] == pytest.approx(5.0, abs=1e-3)  # BVHTree is float32
+    assert metrics.surface_contacts(layout, moved, pairs, threshold=0.004)["kept_percent"] == 0.0
+    # either side of a pair may be the one that touches
+    assert metrics.surface_contacts(layout, moved, pairs[:, ::-1], threshold=0.01)["kept_percent"] == 100.0
+
+
 # --- Shape error ---------------------------------------------------------------------------
 
 def _octahedron():
@@ -217,6 +235,8 @@ def test_evaluate_summary(bar):
     assert r["ground_depth_mm"] == pytest.approx(10.0)
     assert r["lowest_point_mm"] == pytest.approx(-10.0)
     assert r["contacts_kept_percent"] == pytest.approx(50.0)
+    # surface variant: cap[0] is <= 0.3 m deep in p0, cap[1] lies on p3's own surface
+    assert r["contacts_surface_kept_percent"] == pytest.approx(100.0)
     assert r["volume_worst_part"] == "p3" and r["volume_error_per_part"]["p0"] == pytest.approx(0.0)
     assert r["shape_error_mm"] > 0.0
     assert set(r) >= {"max_depth_mm", "penetration_percent", "volume_error_max_percent",
