@@ -31,7 +31,7 @@ def _contact_value(model, V, pen, s, no_attract=None, boost=None):
     return float(r @ r)
 
 
-def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None):
+def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_depth=None):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -70,8 +70,9 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None):
         M[-3:, :] *= 0.03
         M[:, -3:] *= 0.03
         accepted = False
-        for _try in range(4):
-            delta = -np.linalg.solve(H + lam * M + 1e-12 * np.eye(len(g)), g)
+        shrink = 1.0
+        for _try in range(5):
+            delta = -np.linalg.solve(H + lam * M + 1e-12 * np.eye(len(g)), g) * shrink
             # trust region: at most max_step_angle per part per step
             big = np.linalg.norm(delta[:-3].reshape(-1, 3), axis=1).max()
             if big > s.max_step_angle:
@@ -82,12 +83,16 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None):
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
             pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
             f1 = _contact_value(model, Vn, pn, s, no_attract, boost)
-            if f1 + lam * float(delta @ M @ delta) < f0:
+            deep = max_depth is not None and len(pn.depth) and pn.depth.max() > max_depth
+            if not deep and f1 + lam * float(delta @ M @ delta) < f0:
                 V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
                 lam = max(lam * 0.5, 0.05)
                 accepted = True
                 break
-            lam *= 10.0
+            if deep:
+                shrink *= 0.4   # the step sinks a vertex in: shorten it, same direction
+            else:
+                lam *= 10.0
         if not accepted or f1 < 1e-14:
             break
     if moved and exact:
@@ -156,6 +161,12 @@ def minimize(model, V0, settings, on_iteration=None):
             V, pen = contact_solve(model, V, s, 1, exact=True, attract=soft,
                                    boost=s.separation_boost if soft else None)
             changed = True
+        if s.reattach_steps and len(pen.vertex) == 0:
+            # then win back contacts where that creates no penetration deeper than 1 mm
+            V2, pen2 = contact_solve(model, V, s, s.reattach_steps, exact=True, max_depth=0.001,
+                                     boost=1.0)
+            if len(pen2.depth) == 0 or pen2.depth.max() <= 0.002:
+                V, pen = V2, pen2
     if changed:
         history.append(model.energies(V, pen))
     return V, history, it

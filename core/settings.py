@@ -41,6 +41,7 @@ class Settings:
     repulsion_boost: float = 1.0          # fast: repulsion weight factor in the rigid steps (no penetration wins)
     final_separation: bool = True         # fast: end with rigid steps that only repel
     separation_steps: int = 3
+    reattach_steps: int = 3               # fast: after the push-out, attract again without sinking in
     separation_boost: float = 0.0         # > 0: keep attracting in the final steps, repulsion x this
     inside_never_attract: bool = False    # fast: vertices inside another part do not attract
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
