@@ -63,7 +63,7 @@ QUICK_FRAMES = 5
 # PAPER_FRAMES frames; quick mode leaves it out unless --paper is given.
 PAPER_CASES = QUICK_CASES
 PAPER_FRAMES = 3
-FULL_FRAMES = 12
+FULL_FRAMES = 8
 BASE_METHODS = ("copy", "skeletal-copy", "deformation-transfer", "surface-deform")
 CST_METHODS = ("cst-fast", "cst-paper")
 REFERENCE = "ground-truth"
