@@ -40,8 +40,7 @@ Definitions (kept in line with ``shared/notes/peers-and-metrics.md``):
 
 from __future__ import annotations
 
-import math
-from typing import Iterable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
