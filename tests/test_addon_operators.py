@@ -239,3 +239,14 @@ def test_an_empty_frame_range_is_reported(demo_blend):
     with pytest.raises(mesh_io.MeshInputError, match="empty frame range: the bake's End 10 is before its Start 20"):
         frame_range(bpy.context.scene, settings)
     _run_expecting_error(lambda: bpy.ops.shape_transfer.detect_contacts(scope='RANGE'), "End 10 is before its Start 20")
+
+
+def test_segment_from_armature_on_the_demo_rewrites_the_same_parts(demo_blend):
+    settings = open_demo(demo_blend)
+    before = mesh_io.parts_from_vertex_groups(settings.source, [i.name for i in settings.parts if i.use])
+    settings.segmentation_preset = 'AUTO'
+    assert bpy.ops.shape_transfer.segment_from_armature() == {'FINISHED'}
+    after = mesh_io.parts_from_vertex_groups(settings.source, [i.name for i in settings.parts if i.use])
+    assert sorted(after) == sorted(before) and all(np.array_equal(after[p], before[p]) for p in before)
+    assert settings.root_part == "hips"
+    assert bpy.ops.shape_transfer.validate_segmentation() == {'FINISHED'} and settings.validation_ok

@@ -206,3 +206,19 @@ def test_bake_animation_keys_each_frame_and_reports_the_motion(demo_blend):
     lines = settings.report_lines.split("\n")
     assert "for 6 frames (3-8)" in lines[1] and any(l.startswith("Foot skating: ") for l in lines)
     assert settings.report_plot["cst_frame"] == 3
+
+
+def test_the_stored_keep_choices_reach_the_solver(demo_blend):
+    settings = _quick(open_demo(demo_blend))
+    bpy.context.scene.frame_set(10)
+    settings.contact_threshold = 3.0
+    bpy.ops.shape_transfer.detect_contacts(scope='CURRENT')
+    body = [item for item in settings.contacts if item.part_b != "ground"]
+    assert body
+    for item in body:
+        item.keep = item.driver == 'SHAPE'  # the opposite of the default
+    job = solver.TransferJob(bpy.context, 'POSE', [10])
+    job.run()
+    used = {(g.parts[0], g.parts[1], 'POSE' if g.pose_driven else 'SHAPE'): g.keep for g in job.results[0].contacts}
+    for item in settings.contacts:
+        assert used[(item.part_a, item.part_b, item.driver)] == item.keep
