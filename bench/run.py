@@ -33,6 +33,7 @@ import statistics
 import sys
 import tempfile
 import time
+import tracemalloc
 
 # Blender must not write into the home folder: isolate before bpy is imported.
 _BLENDER_HOME = tempfile.mkdtemp(prefix="cst-bench-blender-")
@@ -67,6 +68,7 @@ FULL_FRAMES = 8
 BASE_METHODS = ("copy", "skeletal-copy", "deformation-transfer", "surface-deform")
 CST_METHODS = ("cst-fast", "cst-paper")
 REFERENCE = "ground-truth"
+MEMORY_DONE: set = set()  # cst methods whose peak memory was measured (once, first call)
 # Repeat a method's run for the timing median while one run is cheaper than this (s).
 CHEAP = 0.5
 REPEATS = 3
@@ -127,6 +129,42 @@ def source_contacts(source_rest, source_posed, topo, layout, notes):
 
 # --- Methods ----------------------------------------------------------------------------------
 
+def _status_kb(field: str) -> int | None:
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def peak_memory_mb(fn) -> tuple[float, str]:
+    """(peak memory increase during one call in MB, how it was measured); not timed.
+
+    Linux: reset the resident-set high-water mark (/proc/self/clear_refs = 5) and
+    compare VmHWM after the call with VmRSS before: every allocation counts,
+    Blender's and SuperLU's too. Elsewhere: tracemalloc (Python/numpy only).
+    """
+    try:
+        with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
+            fh.write("5")
+        before = _status_kb("VmRSS")
+        fn()
+        after = _status_kb("VmHWM")
+        if before is not None and after is not None:
+            return (after - before) / 1024.0, "rss-high-water"
+    except OSError:
+        pass
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1] / 2 ** 20, "tracemalloc"
+    finally:
+        tracemalloc.stop()
+
+
 def _timed(fn, repeat: bool):
     """(result, median seconds); repeated while cheap so the median means something."""
     t0 = time.perf_counter()
@@ -160,6 +198,7 @@ class TargetRig:
             except SurfaceDeformRefused as exc:
                 notes[f"sd-{source.name}-{target.name}"] = f"Surface Deform refused: {exc}"
         self.anchor = topo.parts[topo.root]
+        self.memory = {}  # method -> (peak MB, how) of a first call measured here
 
     def close(self):
         if self.sd is not None:
@@ -182,6 +221,12 @@ class TargetRig:
         if method in CST_METHODS:
             settings = settings_cache.setdefault(
                 method, core.Settings(minimizer=method.split("-", 1)[1]))
+            if method not in MEMORY_DONE:
+                # the first call of the run (cold caches), measured apart from the timing
+                MEMORY_DONE.add(method)
+                self.memory[method] = peak_memory_mb(lambda: core.transfer_pose(
+                    rest, source_posed, self.target.rest, self.topo.polygons, self.topo.parts,
+                    self.topo.root, settings=settings, contacts=contacts))
             result, seconds = _timed(
                 lambda: core.transfer_pose(rest, source_posed, self.target.rest, self.topo.polygons,
                                            self.topo.parts, self.topo.root, settings=settings,
@@ -344,6 +389,7 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
                 extras.setdefault(method, []).append(rig.last_extra)
             per_frame[method].append(rig.evaluator(out, gt[f], pairs, threshold, labels))
         per_frame[REFERENCE].append(rig.evaluator(gt[f], gt[f], pairs, threshold, labels))
+    memory = {m: rig.memory.pop(m) for m in list(rig.memory)}
     for method in list(methods) + [REFERENCE]:
         if not per_frame[method]:
             continue
@@ -352,6 +398,8 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
                          seconds.get(method, [None]) if method != REFERENCE else [None])
         if method in rig.setup:
             row["setup_s"] = rig.setup[method]
+        if method in memory:
+            row["peak_memory_mb"], row["peak_memory_how"] = memory[method]
         if method in extras:
             row["iterations"] = float(np.mean([e["iterations"] for e in extras[method]]))
             row["final_energy"] = float(np.mean([e["final_energy"] for e in extras[method]]))
@@ -530,6 +578,11 @@ def main(argv=None) -> int:
     print()
     print(format_summary(summary))
     print()
+    for case in results:
+        for method, row in case["methods"].items():
+            if "peak_memory_mb" in row:
+                print(f"memory: {method} peak increase {row['peak_memory_mb']:.0f} MB during its first "
+                      f"transfer ({row['peak_memory_how']}; {case['source']}>{case['target']} {case['pose']})")
     versus = format_paper_vs_fast(results)
     if versus:
         print(versus)
