@@ -19,6 +19,10 @@ from .inside import build_tree, inside_mask_tree
 from .parts import closing_triangles
 
 
+# first search radius for the nearest surface point of a penetrating vertex (m)
+NEAR_SEARCH = 0.02
+
+
 @dataclass
 class Penetrations:
     """Vertices inside parts other than their own.
@@ -207,7 +211,10 @@ class CollisionModel:
             dist = np.empty(len(ins))
             fn = tree.find_nearest
             for k, pt in enumerate(P[inside].tolist()):
-                loc, _, _, d = fn(pt)
+                # a bounded search prunes the tree (penetrations are mostly shallow)
+                loc, _, _, d = fn(pt, NEAR_SEARCH)
+                if loc is None:
+                    loc, _, _, d = fn(pt)
                 near[k] = loc
                 dist[k] = d
             if R is not None:

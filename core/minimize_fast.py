@@ -151,15 +151,12 @@ def minimize(model, V0, settings, on_iteration=None):
         pen = model.collision.penetrations(V)  # an earlier iterate: exact penetrations
     if s.final_separation:
         # attraction and repulsion balance with a hand a few mm inside a rounder belly;
-        # no penetration wins: rigid push-out steps with the attraction off
-        # first with the attraction on and the repulsion boosted, then, if anything
-        # is still inside, with the attraction off
-        for k in range(2 * s.separation_steps):
+        # no penetration wins: rigid push-out steps with the attraction off (one step
+        # per call: each starts from fresh part surfaces)
+        for _ in range(s.separation_steps):
             if len(pen.vertex) == 0:
                 break
-            soft = k < s.separation_steps and s.separation_boost > 0
-            V, pen = contact_solve(model, V, s, 1, exact=True, attract=soft,
-                                   boost=s.separation_boost if soft else None)
+            V, pen = contact_solve(model, V, s, 1, exact=True, attract=False)
             changed = True
         if s.reattach_steps and len(pen.vertex) == 0:
             # then win back contacts where that creates no penetration deeper than 1 mm

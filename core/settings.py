@@ -31,7 +31,7 @@ class Settings:
     ground_height: float = 0.0            # metres (z of the ground plane)
     use_ground: bool = True               # repel from and attract to the ground
     joint_radius_factor: float = 1.5      # seam neighbours overlap within this many seam radii of their joint
-    max_iterations: int = None            # None: 500 for "paper", 6 for "fast"
+    max_iterations: int = None            # None: 500 for "paper", 5 for "fast"
     tolerance: float = 1e-4               # stop when |E_k - E_k-1| <= tolerance * E_k-1
     # fast minimizer
     proximal_weight: float = 0.05         # weight of the previous positions in the shape solve
@@ -42,7 +42,6 @@ class Settings:
     final_separation: bool = True         # fast: end with rigid steps that only repel
     separation_steps: int = 3
     reattach_steps: int = 3               # fast: after the push-out, attract again without sinking in
-    separation_boost: float = 0.0         # > 0: keep attracting in the final steps, repulsion x this
     inside_never_attract: bool = False    # fast: vertices inside another part do not attract
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
     motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
@@ -58,7 +57,7 @@ class Settings:
     def iterations(self):
         if self.max_iterations is not None:
             return int(self.max_iterations)
-        return 500 if self.minimizer == "paper" else 6
+        return 500 if self.minimizer == "paper" else 5
 
     def check(self):
         if self.minimizer not in MINIMIZERS:
