@@ -233,3 +233,33 @@ def test_demo_main_job_small(tmp_path):
     for name in ("walk_to_fat_male", "walk_to_child"):
         objs = bpy.data.collections[name].objects
         assert len(objs) == 2 and all(len(o.data.shape_keys.key_blocks) == 3 for o in objs)
+
+
+def test_fbx_and_gltf_imports_with_parts_from_another_object(demo_blend, tmp_path):
+    """Source from FBX, posed source from glTF (Blender's exporters write them here), parts
+    from the scene's target: the imported meshes carry no vertex groups."""
+    bpy.ops.wm.open_mainfile(filepath=str(demo_blend), load_ui=False)
+    scene = bpy.context.scene
+    source = bpy.data.objects["average_male"]
+    posed = bpy.data.meshes.new("posed")
+    posed.from_pydata(mesh_io.posed_vertices(source, frame=2).tolist(), [],
+                      body_data.load_topology().polygons.tolist())
+    posed.shade_smooth()  # flat faces would make glTF split every vertex (a clear error then)
+    posed_obj = bpy.data.objects.new("posed", posed)
+    scene.collection.objects.link(posed_obj)
+    rest = bpy.data.objects.new("rest", source.data.copy())
+    scene.collection.objects.link(rest)
+    for obj, path, export in ((rest, "source.fbx", lambda p: bpy.ops.export_scene.fbx(
+            filepath=p, use_selection=True, add_leaf_bones=False)),
+            (posed_obj, "posed.glb", lambda p: bpy.ops.export_scene.gltf(
+                filepath=p, use_selection=True, export_format='GLB'))):
+        for o in bpy.context.view_layer.objects:
+            o.select_set(o == obj)
+        export(str(tmp_path / path))
+    run = batch([demo_blend, "--import-source", tmp_path / "source.fbx", "--import-posed-source",
+                 tmp_path / "posed.glb", "--target", "fat_male", "--parts-from", "fat_male",
+                 "--max-iterations", 1, "--no-metrics", "--output", tmp_path / "r.blend"], tmp_path)
+    assert run.returncode == 0, run.stderr[-2000:]
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["inputs"]["segmentation"] == "vertex groups of 'fat_male'"
+    assert report["inputs"]["posed_source"] != report["inputs"]["source"]

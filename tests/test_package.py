@@ -92,12 +92,12 @@ INSTALL_SCRIPT = textwrap.dedent("""
     topo = bd.load_topology()
     src, tgt = bd.load_body("average_male"), bd.load_body("fat_male")
     posed = bd.skin(topo, src, bd.load_pose("average_male", "walk"), frames=[5])
-    if hasattr(core, "transfer_pose"):
-        r = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root)
-        v = r.vertices
-        out["transfer"] = {"shape": list(v.shape), "finite": bool((v == v).all()),
-                           "moved_from_target_rest": float(abs(v - tgt.rest).max()),
-                           "moved_from_posed_source": float(abs(v - posed).max())}
+    r = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root,
+                           core.Settings(max_iterations=3))
+    v = r.vertices
+    out["transfer"] = {"shape": list(v.shape), "finite": bool((v == v).all()),
+                       "moved_from_target_rest": float(abs(v - tgt.rest).max()),
+                       "moved_from_posed_source": float(abs(v - posed).max())}
     # The installed operators work on objects from the installed copy's data.
     scene = bpy.context.scene
     for role, verts in (("source", src.rest), ("posed_source", posed), ("target", tgt.rest)):
@@ -124,10 +124,13 @@ def test_installed_package_enables_and_works(package_zip, tmp_path):
     installed = pathlib.Path(out["file"]).resolve()
     assert installed.is_relative_to((tmp_path / "user").resolve())  # the copy, not the checkout
     assert out["check"] == ["FINISHED"]
-    if "transfer" in out:
-        t = out["transfer"]
-        assert t["shape"] == [13380, 3] and t["finite"]
-        assert t["moved_from_target_rest"] > 0.05 and t["moved_from_posed_source"] > 0.005
+    t = out["transfer"]  # core.transfer_pose ran inside the installed copy
+    assert t["shape"] == [13380, 3] and t["finite"]
+    assert t["moved_from_target_rest"] > 0.05 and t["moved_from_posed_source"] > 0.005
+    # The headless entry runs from the installed extension folder.
+    run = subprocess.run([sys.executable, str(installed.parent / "batch.py"), "--help"],
+                         capture_output=True, text=True, timeout=120, env=_env(tmp_path))
+    assert run.returncode == 0 and "--frames" in run.stdout, run.stderr
     # The bundled scipy wheel was unpacked and imports (with Blender's numpy) on its own.
     assert len(out["site"]) == 1
     site = out["site"][0]

@@ -40,7 +40,10 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 # Blender's user folders go to a temporary directory, never the home folder (before bpy).
 if "bpy" not in sys.modules:
+    import atexit
+    import shutil as _shutil
     _user = tempfile.mkdtemp(prefix="cst-demo-user-")
+    atexit.register(_shutil.rmtree, _user, True)
     os.environ.setdefault("BLENDER_USER_RESOURCES", os.path.join(_user, "resources"))
     os.environ.setdefault("XDG_CACHE_HOME", os.path.join(_user, "cache"))
 
@@ -255,7 +258,29 @@ def run_jobs(scene_path, jobs, work, parallel=2, log=print):
     running, done = [], {}
     queue = list(jobs)
     t0 = time.perf_counter()
+    shown = {}
+    try:
+        _poll(queue, running, done, shown, scene_path, work, env, parallel, t0, log)
+    finally:
+        for _name, proc, err in running:  # a failed job stops the others it started with
+            proc.kill()
+            proc.wait()
+            err.close()
+    return done
+
+
+def _relay(name, work, shown, log):
+    """Print the batch's new per-frame progress lines of one job."""
+    lines = [ln for ln in (work / f"{name}.log").read_text().splitlines() if ln.startswith("batch: frame")]
+    for ln in lines[shown.get(name, 0):]:
+        log(f"demo: {name:<26} {ln[len('batch: '):]}")
+    shown[name] = len(lines)
+
+
+def _poll(queue, running, done, shown, scene_path, work, env, parallel, t0, log):
     while queue or running:
+        for name, _proc, _err in running:
+            _relay(name, work, shown, log)
         while queue and len(running) < parallel:
             name, _pose, _target, args = queue.pop(0)
             cmd = [sys.executable, str(ROOT / "batch.py"), str(scene_path), *args,
@@ -270,6 +295,7 @@ def run_jobs(scene_path, jobs, work, parallel=2, log=print):
                 continue
             err.close()
             running.remove(item)
+            _relay(name, work, shown, log)
             text = (work / f"{name}.log").read_text()
             if proc.returncode != 0:
                 raise RuntimeError(f"batch job {name} failed: " + (text.strip().splitlines() or ["?"])[-1])
@@ -278,7 +304,6 @@ def run_jobs(scene_path, jobs, work, parallel=2, log=print):
             with np.load(work / f"{name}.npz") as z:
                 done[name] = {"frames": z["frames"].tolist(), "vertices": z["vertices"].astype(np.float64),
                               "report": json.loads(str(z["report"]))}
-    return done
 
 
 def baseline_metrics(topology, pose, target, frames, results, log=print):
@@ -471,6 +496,16 @@ def main(argv=None) -> int:
     out_dir = output.parent
     out_dir.mkdir(parents=True, exist_ok=True)
     work = pathlib.Path(tempfile.mkdtemp(prefix="cst-demo-jobs-"))
+    try:
+        return _main_job(args, made, output, out_dir, work, t0)
+    except RuntimeError as exc:
+        print(f"demo: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _main_job(args, made, output, out_dir, work, t0):
     scene_path = work / "scene.blend"
     save(scene_path)
     jobs = jobs_for(made)
@@ -507,7 +542,6 @@ def main(argv=None) -> int:
     print(f"demo: saved {output} ({len(jobs)} results + skeletal copies, one collection per job), "
           f"{output.stem}_report.json" + ("" if args.no_sheet else f", {sheet.name}")
           + f" in {time.perf_counter() - t0:.0f} s")
-    shutil.rmtree(work, ignore_errors=True)
     return 0
 
 
