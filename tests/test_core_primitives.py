@@ -140,3 +140,38 @@ def test_real_body_parts_close_watertight_and_volumes_add_up():
     assert np.all(vols > 0)
     assert np.isclose(vols.sum(), whole, rtol=1e-9)
     assert 0.055 < whole < 0.07  # the average male is about 63 L
+
+
+def test_volume_gradient_matches_finite_differences():
+    from bl_ext.user_default.contact_shape_transfer.core.volume import volume_gradient
+    v, polys, pts = tube.tube([0.2, 0.2], radius=0.05, ring_vertices=10, rings_per_part=4)
+    lay = core.part_layout(polys, pts, "p0")
+    rng = np.random.default_rng(5)
+    v = v + rng.normal(scale=0.003, size=v.shape)
+    G = volume_gradient(lay, v)
+    for i, k in [(3, 0), (17, 1), (40, 2), (len(v) - 1, 0)]:
+        d = np.zeros_like(v)
+        d[i, k] = 1e-6
+        fd = (core.part_volumes(lay, v + d) - core.part_volumes(lay, v - d)) / 2e-6
+        assert np.allclose(fd, G[:, i, k], atol=1e-9)
+
+
+def test_rigid_jacobian_and_motion_metric_match_finite_differences():
+    from bl_ext.user_default.contact_shape_transfer.core import rigid
+    v, polys, pts = tube.tube([0.2, 0.15, 0.1], radius=0.04, ring_vertices=10, rings_per_part=4)
+    lay = core.part_layout(polys, pts, "p0")
+    c = core.joints(lay, v)
+    rng = np.random.default_rng(2)
+    idx = rng.choice(len(v), 30)
+    u = rng.normal(size=(30, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    J = rigid.point_jacobian_rows(lay, v[idx], lay.label[idx], u, c)
+    H = rigid.motion_hessian(lay, v, c)
+    for k in range(J.shape[1]):
+        d = np.zeros(J.shape[1])
+        d[k] = 1e-7
+        moved = rigid.apply(lay, v, d[:-3].reshape(-1, 3), d[-3:], c)
+        assert np.allclose(np.sum((moved[idx] - v[idx]) * u, axis=1) / 1e-7, J[:, k], atol=1e-5)
+    d = rng.normal(size=J.shape[1]) * 1e-6
+    moved = rigid.apply(lay, v, d[:-3].reshape(-1, 3), d[-3:], c)
+    assert np.isclose(np.sum((moved - v) ** 2), d @ H @ d, rtol=1e-4)
