@@ -217,7 +217,10 @@ def solve_pose(topo, body, pose_name, base, rig, geo, targets, x_init=None):
     return rot, root, info, xs
 
 
-def pose_targets(topo, body, pose_name):
+CROSSED_FRACS = ((0.8, 0.45), (0.9, 0.55), (0.65, 0.4))   # tried in turn until clean
+
+
+def pose_targets(topo, body, pose_name, variant=0):
     """(base rotation builder, [(side, pick)]) for each contact pose."""
     P = topo.parts
     H = {n: i for i, n in enumerate(topo.bone_names)}
@@ -250,7 +253,8 @@ def pose_targets(topo, body, pose_name):
         return [("R", shoulder_pick)]
     if pose_name == "arms_crossed":
         # the right forearm crosses low (hand near the left elbow), the left one above it
-        return [("R", upperarm_pick("L", 0.8)), ("L", upperarm_pick("R", 0.45))]
+        fr, fl = CROSSED_FRACS[variant]
+        return [("R", upperarm_pick("L", fr)), ("L", upperarm_pick("R", fl))]
     if pose_name == "sitting":
         return [("L", thigh_pick("L")), ("R", thigh_pick("R"))]
     raise KeyError(pose_name)
@@ -286,7 +290,7 @@ def badness(info):
 
 
 def make_contact_poses(topo, bodies, rig, down, save_pose, geo, poses=None, log=print,
-                       drop=None):
+                       drop=None, crossed_first=0):
     """Solve, check and save each contact pose per body. ``drop(body, pose)`` is called for
     arms_crossed solutions that are not clean (they are not saved)."""
     poses = poses or ("hand_on_belly", "hand_on_shoulder", "arms_crossed", "sitting")
@@ -299,8 +303,9 @@ def make_contact_poses(topo, bodies, rig, down, save_pose, geo, poses=None, log=
             base = fp.arms_down(rig, down)
             if pname == "sitting":
                 base = fp.sitting_legs(rig, base)
+            v0 = crossed_first if pname == "arms_crossed" else 0
             rot, root, info, xs = solve_pose(topo, b, pname, base, rig, geo,
-                                             pose_targets(topo, b, pname), x_init=x_ref)
+                                             pose_targets(topo, b, pname, v0), x_init=x_ref)
             x_init_used = x_ref is not None
             if not x_init_used:
                 x_ref = xs
@@ -311,6 +316,16 @@ def make_contact_poses(topo, bodies, rig, down, save_pose, geo, poses=None, log=
                 if is_clean(info2) or badness(info2) < badness(info):
                     rot, root, info = rot2, root2, info2
                 clean = is_clean(info)
+            variant = v0 + 1
+            while not clean and pname == "arms_crossed" and variant < len(CROSSED_FRACS):
+                # other contact spots on the upper arms (nearer / farther from the elbows)
+                rot2, root2, info2, _ = solve_pose(topo, b, pname, base, rig, geo,
+                                                   pose_targets(topo, b, pname, variant))
+                log(f"  {pname} {b.name} variant {variant}: badness {badness(info2):.1f} mm")
+                if is_clean(info2) or badness(info2) < badness(info):
+                    rot, root, info = rot2, root2, info2
+                clean = is_clean(info)
+                variant += 1
             info["solve_seconds"] = time.time() - t
             results[(b.name, pname)] = dict(info, clean=clean)
             status = "clean" if clean else "NOT CLEAN"

@@ -179,6 +179,8 @@ def main(argv=None):
                     help="contact poses to solve (comma-separated); lets two processes split the work")
     ap.add_argument("--bodies", default=",".join(BODIES),
                     help="bodies whose contact poses are solved (comma-separated)")
+    ap.add_argument("--crossed-first", type=int, default=0,
+                    help="first arms_crossed target variant to try (fixtures_ik.CROSSED_FRACS)")
     args = ap.parse_args(argv)
     import fixtures_geometry as geo
 
@@ -201,7 +203,8 @@ def main(argv=None):
 
     solve_for = {n: bodies[n] for n in args.bodies.split(",")}
     results = fixtures_ik.make_contact_poses(topo, solve_for, rig, down, save_pose, geo,
-                                             poses=tuple(args.poses.split(",")), drop=drop)
+                                             poses=tuple(args.poses.split(",")), drop=drop,
+                                             crossed_first=args.crossed_first)
     record(results)
     print(f"all done in {time.time() - t0:.1f} s")
     return 0
