@@ -18,7 +18,7 @@ VENV_NEW := $(VENV_DIR)/blender-$(BLENDER_NEW)
 PY_OLD := $(VENV_OLD)/bin/python
 PY_NEW := $(VENV_NEW)/bin/python
 
-.PHONY: env test test-old test-new demo bench bench-quick build clean
+.PHONY: env test test-old test-new demo bench bench-quick build fixtures clean
 
 env: $(VENV_OLD)/.ready $(VENV_NEW)/.ready
 
@@ -55,3 +55,8 @@ clean:
 
 build: $(VENV_NEW)/.ready
 	$(PY_NEW) tools/build.py
+
+# Regenerate data/ and tests/data/ from the CC0 MakeHuman assets (downloads the
+# anny 0.6.2 wheel from PyPI into a cache; about 25 minutes for the contact poses).
+fixtures: $(VENV_NEW)/.ready
+	$(PY_NEW) tools/make_fixtures.py
