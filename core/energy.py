@@ -80,11 +80,12 @@ class EnergyModel:
         return e
 
     def contact_residuals(self, V, pen, attraction_margin=0.0, repulsion_margin=0.0,
-                          repulsion_scale=1.0, no_attract=None):
+                          repulsion_scale=1.0, no_attract=None, ground_scale=None):
         """Weighted contact residuals r (k,) and their Jacobian J (k, 3p + 3) w.r.t.
         per-part rotation increments about the current joints and the root translation.
         |r|^2 is the weighted contact energy (with the margins: a stricter one).
-        repulsion_scale multiplies the repulsion weights; no_attract: (n,) bool, pairs
+        repulsion_scale multiplies the repulsion weights (ground_scale, if given, the
+        ground repulsion's instead); no_attract: (n,) bool, pairs
         with a masked vertex do not attract (used for vertices already inside another
         part: the pull would only sink them deeper, a rigid hand cannot follow a
         rounder belly everywhere)."""
@@ -107,7 +108,7 @@ class EnergyModel:
         if w["ground_repulsion"] > 0:
             idx = np.flatnonzero(V[:, 2] < self.ground)
             if idx.size:
-                sw = np.sqrt(w["ground_repulsion"] * repulsion_scale)
+                sw = np.sqrt(w["ground_repulsion"] * (repulsion_scale if ground_scale is None else ground_scale))
                 rows_r.append(sw * (self.ground - V[idx, 2] + repulsion_margin))
                 rows_J.append(-sw * rigid.point_jacobian_rows(lay, V[idx], label[idx], np.tile(ez, (len(idx), 1)), c))
         t = self.threshold * (1.0 - attraction_margin)

@@ -25,13 +25,15 @@ from .mesh import vertex_normals
 from .volume import volume_correction
 
 
-def _contact_value(model, V, pen, s, no_attract=None, boost=None):
+def _contact_value(model, V, pen, s, no_attract=None, boost=None, ground_boost=None):
     r, _, _ = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin,
-                                      s.repulsion_boost if boost is None else boost, no_attract)
+                                      s.repulsion_boost if boost is None else boost, no_attract,
+                                      ground_boost)
     return float(r @ r)
 
 
-def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_depth=None):
+def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_depth=None,
+                  ground_boost=None):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -44,6 +46,7 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
     from .rigid import motion_hessian, part_transforms
 
     boost = s.repulsion_boost if boost is None else boost
+    ground_boost = s.ground_boost if ground_boost is None else ground_boost
 
     cm = model.collision
     snap = cm.snapshot(V)
@@ -59,7 +62,7 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
     lam = 1.0
     for _ in range(steps):
         r, J, c = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin,
-                                          boost, no_attract)
+                                          boost, no_attract, ground_boost)
         if len(r) == 0:
             break
         f0 = float(r @ r)
@@ -82,8 +85,9 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
             lab = model.layout.label
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
             pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
-            f1 = _contact_value(model, Vn, pn, s, no_attract, boost)
-            deep = max_depth is not None and len(pn.depth) and pn.depth.max() > max_depth
+            f1 = _contact_value(model, Vn, pn, s, no_attract, boost, ground_boost)
+            deep = max_depth is not None and ((len(pn.depth) and pn.depth.max() > max_depth)
+                                              or (s.use_ground and Vn[:, 2].min() < model.ground - max_depth))
             if not deep and f1 + lam * float(delta @ M @ delta) < f0:
                 V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
                 lam = max(lam * 0.5, 0.05)
@@ -153,16 +157,24 @@ def minimize(model, V0, settings, on_iteration=None):
         # attraction and repulsion balance with a hand a few mm inside a rounder belly;
         # no penetration wins: rigid push-out steps with the attraction off (one step
         # per call: each starts from fresh part surfaces)
+        def inside(V, pen):
+            # deeper than separation_depth inside a part or below the ground
+            below = s.use_ground and V[:, 2].min() < model.ground - s.separation_depth
+            return bool(len(pen.depth) and pen.depth.max() > s.separation_depth) or below
+
         for _ in range(s.separation_steps):
-            if len(pen.vertex) == 0:
+            if not inside(V, pen):
                 break
-            V, pen = contact_solve(model, V, s, 1, exact=True, attract=False)
+            # attraction off only if parts interpenetrate (ground alone: keep it)
+            deep = bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
+            V, pen = contact_solve(model, V, s, 1, exact=True, attract=not deep,
+                                   ground_boost=10 * s.ground_boost)
             changed = True
-        if s.reattach_steps and len(pen.vertex) == 0:
-            # then win back contacts where that creates no penetration deeper than 1 mm
-            V2, pen2 = contact_solve(model, V, s, s.reattach_steps, exact=True, max_depth=0.001,
-                                     boost=1.0)
-            if len(pen2.depth) == 0 or pen2.depth.max() <= 0.002:
+        if s.reattach_steps and not inside(V, pen):
+            # then win back contacts where that sinks nothing deeper than separation_depth
+            V2, pen2 = contact_solve(model, V, s, s.reattach_steps, exact=True,
+                                     max_depth=s.separation_depth, boost=1.0)
+            if not inside(V2, pen2):
                 V, pen = V2, pen2
     if changed:
         history.append(model.energies(V, pen))

@@ -41,6 +41,8 @@ class Settings:
     repulsion_boost: float = 1.0          # fast: repulsion weight factor in the rigid steps (no penetration wins)
     final_separation: bool = True         # fast: end with rigid steps that only repel
     separation_steps: int = 3
+    separation_depth: float = 0.001       # fast: push out only what is deeper than this (m)
+    ground_boost: float = 10.0            # fast: ground repulsion weight factor in the rigid steps (paper: 0.1)
     reattach_steps: int = 3               # fast: after the push-out, attract again without sinking in
     inside_never_attract: bool = False    # fast: vertices inside another part do not attract
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
