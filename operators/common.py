@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import mesh_io
+from .mesh_io import _article
 
 ROLES = ("Source", "Posed Source", "Target")
 
@@ -30,7 +31,7 @@ def input_problems(settings):
     present = {role: obj for role, obj in objects.items() if obj is not None}
     for role, obj in present.items():
         if obj.type != 'MESH':
-            problems.append(f"{role} '{obj.name}' is a {obj.type.lower()}, not a mesh")
+            problems.append(f"{role} '{obj.name}' is {_article(obj.type.lower())}, not a mesh")
     meshes = {role: obj for role, obj in present.items() if obj.type == 'MESH'}
     counts = {role: len(obj.data.vertices) for role, obj in meshes.items()}
     if len(set(counts.values())) > 1:

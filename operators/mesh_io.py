@@ -42,11 +42,15 @@ class MeshInputError(ValueError):
 
 # --- reading ---------------------------------------------------------------------------
 
+def _article(word):
+    return ("an " if word[:1] in "aeiou" else "a ") + word
+
+
 def _require_mesh(obj, role="Object"):
     if obj is None:
         raise MeshInputError(f"{role} is not set")
     if obj.type != 'MESH':
-        raise MeshInputError(f"{role} '{obj.name}' is a {obj.type.lower()}, not a mesh")
+        raise MeshInputError(f"{role} '{obj.name}' is {_article(obj.type.lower())}, not a mesh")
 
 
 def _to_world(local, matrix_world):

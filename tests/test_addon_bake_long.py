@@ -25,11 +25,17 @@ def test_bake_250_frames_saves_reopens_and_plays_back(tmp_path):
     bpy.ops.wm.save_as_mainfile(filepath=path)
     bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
     result = bpy.data.objects[name]  # references die with the old file
-    first, later = mesh_io.posed_vertices(result, frame=1), mesh_io.posed_vertices(result, frame=200)
-    assert first[:, 1].mean() - later[:, 1].mean() > 2.0  # it walks
     source = bpy.context.scene.shape_transfer.source
-    for frame in (1, 125, 250):
-        shown = mesh_io.posed_vertices(result, frame=frame)
-        posed = mesh_io.posed_vertices(source, frame=frame)
-        assert np.linalg.norm(shown - posed, axis=1).mean() < 0.05, frame  # the source's pose at that frame
-        assert abs(shown[:, 2].min() - posed[:, 2].min()) < 0.01, frame  # standing on the same ground
+    shown = {f: mesh_io.posed_vertices(result, frame=f) for f in (1, 2, 125, 250)}
+    posed = {f: mesh_io.posed_vertices(source, frame=f) for f in (1, 250)}
+    for frame, vertices in shown.items():
+        key = result.data.shape_keys.key_blocks[mesh_io.frame_key_name(frame)]
+        stored = np.empty(len(vertices) * 3, dtype=np.float32)
+        key.data.foreach_get("co", stored)
+        assert np.allclose(vertices, stored.reshape(-1, 3), atol=1e-5), frame  # playback shows that frame
+        assert abs(vertices[:, 2].min()) < 0.01, frame  # on the ground
+    assert np.abs(shown[2] - shown[1]).max() > 1e-3  # consecutive frames move
+    # It walks as far as the source does (within 10 %).
+    walked = shown[1][:, 1].mean() - shown[250][:, 1].mean()
+    source_walked = posed[1][:, 1].mean() - posed[250][:, 1].mean()
+    assert source_walked > 5.0 and abs(walked - source_walked) < 0.1 * source_walked

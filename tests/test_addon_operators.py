@@ -250,3 +250,11 @@ def test_segment_from_armature_on_the_demo_rewrites_the_same_parts(demo_blend):
     assert sorted(after) == sorted(before) and all(np.array_equal(after[p], before[p]) for p in before)
     assert settings.root_part == "hips"
     assert bpy.ops.shape_transfer.validate_segmentation() == {'FINISHED'} and settings.validation_ok
+
+
+def test_a_non_mesh_object_forced_into_a_picker_is_reported(demo_blend):
+    settings = open_demo(demo_blend)
+    empty = bpy.data.objects.new("Locator", None)
+    bpy.context.scene.collection.objects.link(empty)
+    settings.target = empty  # Python assignment skips the picker's mesh-only filter
+    _run_expecting_error(bpy.ops.shape_transfer.transfer_pose, "Target 'Locator' is an empty, not a mesh")
