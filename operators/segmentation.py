@@ -87,6 +87,16 @@ class CST_OT_segment_from_armature(SourcePoll, bpy.types.Operator):
     bl_label = "Segment from Armature Weights"
     bl_options = {'REGISTER', 'UNDO'}
 
+    @classmethod
+    def poll(cls, context):
+        if not super().poll(context):
+            return False
+        source = settings_of(context).source
+        if source.type != 'MESH' or mesh_io.armature_of(source) is None:
+            cls.poll_message_set(f"'{source.name}' has no Armature modifier or armature parent")
+            return False
+        return True
+
     @reports_errors
     def execute(self, context):
         settings = settings_of(context)

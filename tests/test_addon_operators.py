@@ -92,6 +92,10 @@ def test_validation_lists_problems_and_selects_the_offending_vertices():
 
 def test_segmentation_polls_say_why_they_are_disabled():
     assert not bpy.ops.shape_transfer.detect_parts.poll()
+    bpy.context.scene.shape_transfer.source = mesh_object("Plain", *tube())
+    assert bpy.ops.shape_transfer.detect_parts.poll()
+    assert not bpy.ops.shape_transfer.segment_from_armature.poll()  # no armature to read
+    bpy.context.scene.shape_transfer.source = None
     assert not bpy.ops.shape_transfer.transfer_pose.poll()
     assert not bpy.ops.shape_transfer.show_contacts.poll()
     assert not bpy.ops.shape_transfer.open_energy_plot.poll()
