@@ -470,7 +470,7 @@ class Batch:
             self.timings["metrics_seconds"] = time.perf_counter() - t
         for entry in per_frame:
             entry.pop("_groups", None)
-        return frames_out, per_frame_out, list(contacts_used.values()), tgt_rest, polygons
+        return frames_out, per_frame_out, list(contacts_used.values()), tgt_rest, polygons, out
 
     def _transfer_animation(self, src_rest, frames_v, tgt_rest, polygons, parts, root, settings,
                             progress, solved):
@@ -552,7 +552,7 @@ class Batch:
         self.log(f"{len(written)} frame(s) {written[0]}..{written[-1]}"
                  + (f", solving {solved[0]}..{solved[-1]}" if solved != written else "")
                  + f": '{posed.name}' -> '{target.name}', {len(parts)} parts, root {root}")
-        frames_out, per_frame, contacts, tgt_rest, polygons = self.solve(
+        frames_out, per_frame, contacts, tgt_rest, polygons, solved_out = self.solve(
             source, posed, target, parts, root, settings, written, solved, scene)
         report = self.report(source, posed, target, parts, root, settings, written, solved,
                              per_frame, contacts, frames_out)
@@ -560,6 +560,7 @@ class Batch:
         if a.chunk:
             chunk = {"format": CHUNK_FORMAT, "frames": np.asarray(written), "solved": np.asarray(solved),
                      "vertices": frames_out.astype(np.float32), "target": target.name,
+                     "solved_vertices": solved_out.astype(np.float32),
                      "report": json.dumps(report)}
         self.write_outputs(target, written, frames_out, report, chunk,
                            setup=self.mesh_io.setup_key('ANIMATION' if a.frames else 'POSE', source, posed,
@@ -687,13 +688,14 @@ class Batch:
         gaps = [f for f in range(frames[0], frames[-1] + 1) if f not in set(frames)]
         if gaps:
             raise BatchError(f"chunks leave {len(gaps)} frame(s) out, first {gaps[0]}")
-        vertices = np.concatenate([c["vertices"] for c in chunks]).astype(np.float64)
+        vertices, boundaries = stitch(chunks)
         reports = [json.loads(str(c["report"])) for c in chunks]
         self.mode = "merge"
         report = {"tool": "contact_shape_transfer batch", "versions": self.versions(), "mode": "merge",
                   "chunks": [{"file": os.path.basename(p), "frames": [int(c["frames"][0]), int(c["frames"][-1])],
                               "solved": [int(c["solved"][0]), int(c["solved"][-1])]}
                              for p, c in zip(paths, chunks)],
+                  "boundaries": boundaries,
                   "inputs": reports[0].get("inputs"), "settings": reports[0].get("settings"),
                   "frames": {"written": [frames[0], frames[-1]]},
                   "per_frame": [e for r in reports for e in r.get("per_frame", [])],
@@ -704,6 +706,46 @@ class Batch:
         self._rules = []
         self.write_outputs(target, frames, vertices, report, None, setup)
         return EXIT_OK
+
+
+def stitch(chunks):
+    """Join chunks (sorted, written frames tiling a range) into (f, n, 3) vertices.
+
+    A warm-started sequence carries history: where a planted foot landed decides where the
+    body is later. A chunk that started cold W frames early therefore agrees with its
+    predecessor up to a horizontal drift plus small local differences. At each boundary the
+    later chunk is shifted horizontally by the mean difference over its leading overlap
+    (frames the predecessor wrote), and over the predecessor's trailing overlap (frames the
+    later chunk writes) the two are cross-faded linearly. Without overlap frames nothing is
+    changed. Returns the vertices and, per boundary, the shift (mm) and frames used.
+    """
+    merged, boundaries = {}, []
+    prev_sol, prev_last = None, None
+    for c in chunks:
+        frames = [int(f) for f in c["frames"]]
+        if "solved_vertices" in c:
+            sol = {int(f): c["solved_vertices"][i].astype(np.float64) for i, f in enumerate(c["solved"])}
+        else:
+            sol = {f: c["vertices"][i].astype(np.float64) for i, f in enumerate(frames)}
+        if prev_sol is not None:
+            lead = [f for f in sorted(sol) if f < frames[0] and f in merged]
+            shift = np.zeros(3)
+            if lead:
+                shift = np.mean([(merged[f] - sol[f]).mean(axis=0) for f in lead], axis=0)
+                shift[2] = 0.0  # both stand on the same ground
+            for f in sol:
+                sol[f] = sol[f] + shift
+            tail = [f for f in sorted(prev_sol) if f > prev_last and f in frames]
+            for k, f in enumerate(tail):
+                w = (k + 1) / (len(tail) + 1)
+                sol[f] = (1.0 - w) * prev_sol[f] + w * sol[f]
+            boundaries.append({"frame": frames[0], "shift_mm": [float(x) * 1000.0 for x in shift],
+                               "aligned_on": len(lead), "cross_faded": len(tail)})
+        for f in frames:
+            merged[f] = sol[f]
+        prev_sol, prev_last = sol, frames[-1]
+    order = sorted(merged)
+    return np.stack([merged[f] for f in order]), boundaries
 
 
 def _json_default(o):
