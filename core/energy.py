@@ -17,6 +17,8 @@ Overlaps already present in the target's rest shape (vertex inside a part) are
 not repelled: they belong to the shape, not to the pose.
 """
 
+import hashlib
+
 import numpy as np
 
 from . import rigid
@@ -25,6 +27,8 @@ from .mesh import vertex_normals
 from .parts import joints
 from .shape import ShapeModel
 from .volume import part_volumes
+
+_TARGET_CACHE = {}
 
 TERMS = ("shape", "volume", "repulsion", "ground_repulsion", "attraction", "ground_attraction")
 
@@ -36,12 +40,25 @@ class EnergyModel:
                  shape_operator=None, collision=None):
         self.layout = layout
         self.settings = settings
-        self.shape = ShapeModel(polygons, layout.triangles, target_rest, shape_operator)
+        target = np.asarray(target_rest, dtype=np.float64)
         if collision is None or collision.joint_radius_factor != settings.joint_radius_factor:
             collision = CollisionModel(layout, settings.joint_radius_factor)
+        # the target's part of the model (offsets, volumes, rest overlaps) is kept for
+        # the next transfer onto the same target (animations, benchmarks)
+        key = (id(layout), id(shape_operator), collision.joint_radius_factor,
+               hashlib.blake2b(np.ascontiguousarray(target).tobytes(), digest_size=16).digest())
+        cached = _TARGET_CACHE.get(key)
+        if cached is None:
+            shape = ShapeModel(polygons, layout.triangles, target, shape_operator)
+            coll = collision.fresh()
+            coll.ignore_rest_overlaps(target)
+            cached = (shape.omega, coll.ignore, part_volumes(layout, target))
+            _TARGET_CACHE.clear()
+            _TARGET_CACHE[key] = cached
+        self.shape = ShapeModel(polygons, layout.triangles, target, shape_operator, omega=cached[0])
         self.collision = collision.fresh()
-        self.rest_overlaps = self.collision.ignore_rest_overlaps(np.asarray(target_rest, dtype=np.float64))
-        self.target_volumes = part_volumes(layout, target_rest)
+        self.collision.ignore = cached[1].copy()
+        self.target_volumes = cached[2]
         self.part_sizes = np.bincount(layout.label, minlength=layout.n_parts).astype(np.float64)
         self.pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         self.ground_vertices = np.asarray(ground_vertices, dtype=np.int64)

@@ -37,19 +37,22 @@ class ShapeModel:
     """Target shape representation on a shared topology.
 
     polygons: the shared polygons; triangles: their triangulation (for normals);
-    target_rest: (n, 3) metres; operator: a ShapeOperator of the same topology to reuse.
+    target_rest: (n, 3) metres; operator: a ShapeOperator of the same topology to reuse;
+    omega: the target's frame coordinates if already computed.
     """
 
-    def __init__(self, polygons, triangles, target_rest, operator=None):
+    def __init__(self, polygons, triangles, target_rest, operator=None, omega=None):
         target = np.asarray(target_rest, dtype=np.float64)
         self.n = len(target)
         self.op = operator if operator is not None else ShapeOperator(polygons, triangles, self.n)
         self.triangles = self.op.triangles
         self.L = self.op.L
         self.anchors = self.op.anchors
-        F = local_frames(target, self.triangles, self.anchors)
-        # omega[i, k] = coordinate of the target's Laplacian offset along frame row k
-        self.omega = np.einsum("nkj,nj->nk", F, self.L @ target)
+        if omega is None:
+            F = local_frames(target, self.triangles, self.anchors)
+            # omega[i, k] = coordinate of the target's Laplacian offset along frame row k
+            omega = np.einsum("nkj,nj->nk", F, self.L @ target)
+        self.omega = omega
 
     def frames(self, vertices):
         """Local frames of ``vertices``; the last array's are kept (callers never
