@@ -18,8 +18,8 @@ solve per frame, coherent over time. See docs/animation.md.
   above a visible slide), and only the horizontal distance counts (the
   height stays with the ground terms).
 - Ground clearance (not in the paper): a vertex off the ground in the source
-  (higher than its contact threshold) is kept at least ``clearance`` times the
-  target's threshold above it, so a swing foot that the shape change lowers
+  (higher than its contact threshold) is kept at least ``clearance`` (1.0)
+  times the target's threshold above it, so a swing foot that the shape change lowers
   does not scrape the floor (which reads as foot skating).
 - Contacts are detected per frame (part pairs every ``detect_every``-th frame
   with ``detect_contacts``, the ground every frame) and merged by part pair
@@ -346,17 +346,16 @@ def _pose_groups(groups, frame):
     return out
 
 
-def _unresolved(model, V, energies, depth):
-    """Whether V still goes deeper than ``depth`` metres below the ground or into
-    another part."""
-    if depth <= 0:
-        return False
-    if model.settings.use_ground and model.ground - V[:, 2].min() > depth:
-        return True
-    if energies["repulsion"] <= depth ** 2:   # a sum of squared depths: none is deeper
-        return False
-    pen = model.collision.penetrations(V)
-    return bool(len(pen.depth)) and float(pen.depth.max()) > depth
+def _deepest(model, V, energies, depth):
+    """The larger of V's depth below the ground and its deepest vertex inside another
+    part, metres; the part test is skipped when the repulsion energy (a sum of
+    squared depths) shows that no vertex is deeper than ``depth``."""
+    d = max(model.ground - float(V[:, 2].min()), 0.0) if model.settings.use_ground else 0.0
+    if energies["repulsion"] > depth ** 2:
+        pen = model.collision.penetrations(V)
+        if len(pen.depth):
+            d = max(d, float(pen.depth.max()))
+    return d
 
 
 def _cold_start(layout, source_rest, posed, target_rest, settings):
@@ -382,7 +381,7 @@ def _cached_operators(polygons, parts, root):
 
 def transfer_animation(source_rest, source_frames, target_rest, polygons, parts, root, settings=None,
                        contacts=None, progress=None, filter_strength=0.0, warm_iterations=1,
-                       warm_start=True, pin_weight=1.0, pin_tolerance=0.0005, clearance=0.5,
+                       warm_start=True, pin_weight=1.0, pin_tolerance=0.0005, clearance=1.0,
                        clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
                        never_attract=None):
     """Give every frame of the posed source the target's shape (see the module docstring).
@@ -402,7 +401,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     clearance_weight: vertices off the ground in the source (higher than its
     threshold) are kept at least that high (0 = off). resolve_depth (metres): a
     warm frame still deeper than this below the ground or inside another part
-    gets more iterations, one at a time, up to the settings' budget (0 = never).
+    gets more iterations, one at a time, while they reduce that depth by 10 %,
+    up to the settings' budget (0 = never).
     relax in [0, 1]: share of the carried rigid correction given back to the
     cold start per frame (0 = carry all), so a correction the energies no longer
     need fades instead of persisting. detect_every: contact
@@ -471,10 +471,15 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             V, history, it = run(model, V0, s_warm)
             # contacts the few warm iterations left unresolved (a foot landing) get
             # more, one at a time, up to the cold start's budget
-            while it < s.iterations() and _unresolved(model, V, history[-1], resolve_depth):
+            deep = _deepest(model, V, history[-1], resolve_depth) if resolve_depth > 0 else 0.0
+            while it < s.iterations() and deep > resolve_depth:
                 V, more, k = run(model, V, s_one)
                 history += more[1:]
                 it += k
+                now = _deepest(model, V, history[-1], resolve_depth)
+                if now > 0.9 * deep:    # no real progress: a rigid step cannot do better
+                    break
+                deep = now
             hist = {k: np.array([h[k] for h in history]) for k in ANIMATION_TERMS + ("total",)}
             pins = model.pin_vertices.copy()
         base_prev = base_now if t > 0 and warm_start else _cold_start(layout, src_rest, P[t], target, s)

@@ -71,9 +71,11 @@ class WarmStart:
     def align(self, vertices, R, b):
         """Vertices moved by the blended part alignments (n, 3)."""
         V = np.asarray(vertices, dtype=np.float64)
-        # per part x -> R x + b, blended per vertex with the diffused weights
-        moved = np.einsum("pij,nj->npi", R, V) + b[None]
-        return np.einsum("np,npi->ni", self.weights, moved)
+        # per part x -> R x + b, blended per vertex with the diffused weights: the
+        # blended (3, 4) matrices are one (n, p) @ (p, 12) product
+        T = np.concatenate([R, b[:, :, None]], axis=2).reshape(len(R), 12)
+        M = (self.weights @ T).reshape(-1, 3, 4)
+        return np.einsum("nij,nj->ni", M[:, :, :3], V) + M[:, :, 3]
 
     def __call__(self, prev_source, prev_result, source, relax=0.0):
         """Starting vertices (n, 3) for ``source`` (this frame's cold start),
