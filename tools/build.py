@@ -7,8 +7,8 @@ its platform (cp311 for Blender 4.2-5.0, cp313 for 5.1+). Steps:
 1. ``pip download --only-binary=:all: --no-deps`` the scipy wheels for each
    platform and Python version into a cache outside git (``build/wheels``);
    wheels already there are not fetched again.
-2. Copy the package (the repository root minus development folders) into a
-   staging folder and write a build copy of ``blender_manifest.toml`` with the
+2. Copy the package (in a git checkout: the tracked files, so work in progress
+   never ships; minus development folders) into a staging folder and write a build copy of ``blender_manifest.toml`` with the
    ``platforms`` and ``wheels`` lists (the committed manifest stays clean) and,
    if the committed manifest has none, the ``[permissions]`` the batch needs.
 3. Run Blender's own extension builder (``bl_pkg/cli/blender_ext.py``, shipped
@@ -131,6 +131,21 @@ def build_manifest_text(text: str, platforms, wheel_names) -> str:
     return out
 
 
+def package_files(skip) -> list[str]:
+    """Files of the package, relative to the root: in a git checkout the tracked files (so
+    work in progress never ships), else everything; minus the top-level names in ``skip``."""
+    files = None
+    if (ROOT / ".git").exists() and shutil.which("git"):
+        run = subprocess.run(["git", "-C", str(ROOT), "ls-files", "-z"], capture_output=True)
+        if run.returncode == 0:
+            files = [f for f in run.stdout.decode().split("\0") if f and (ROOT / f).is_file()]
+    if files is None:
+        files = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*") if p.is_file()]
+    return sorted(f for f in files
+                  if f.split("/")[0] not in skip and f != "blender_manifest.toml"
+                  and "__pycache__" not in f.split("/") and not f.endswith(".pyc"))
+
+
 def stage(stage_dir: pathlib.Path, wheels, platforms) -> None:
     manifest_path = ROOT / "blender_manifest.toml"
     text = manifest_path.read_text(encoding="utf-8")
@@ -140,14 +155,10 @@ def stage(stage_dir: pathlib.Path, wheels, platforms) -> None:
     if stage_dir.exists():
         shutil.rmtree(stage_dir)
     stage_dir.mkdir(parents=True)
-    for entry in sorted(ROOT.iterdir()):
-        if entry.name in skip or entry.name == "blender_manifest.toml":
-            continue
-        if entry.is_dir():
-            shutil.copytree(entry, stage_dir / entry.name,
-                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-        else:
-            shutil.copy2(entry, stage_dir / entry.name)
+    for rel in package_files(skip):
+        dest = stage_dir / rel
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / rel, dest)
     (stage_dir / "wheels").mkdir()
     for w in wheels:
         shutil.copy2(w, stage_dir / "wheels" / w.name)
