@@ -69,9 +69,10 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
         H = J.T @ J
         g = J.T @ r
         M = s.motion_weight * motion_hessian(model.layout, V, c)
-        # a translation deforms nothing: damp it only lightly
-        M[-3:, :] *= 0.03
-        M[:, -3:] *= 0.03
+        # no rotation-translation coupling in the damping: otherwise a large rotation
+        # of the whole body undone by a translation looks like a small motion
+        M[-3:, :-3] = 0.0
+        M[:-3, -3:] = 0.0
         accepted = False
         shrink = 1.0
         for _try in range(5):
@@ -123,6 +124,13 @@ def minimize(model, V0, settings, on_iteration=None):
     tris = model.layout.triangles
     V = np.array(V0, dtype=np.float64)
     history = [model.energies(V)]
+    # a deep start (a hand 5 cm inside a heavier belly) needs more rigid steps than one
+    # outer iteration gives: untangle first, a fresh surface snapshot per step
+    for _ in range(s.untangle_steps):
+        pen = model.collision.penetrations(V)
+        if not len(pen.depth) or pen.depth.max() <= s.untangle_depth:
+            break
+        V, _ = contact_solve(model, V, s, 1, exact=False)
     best = None
     it = 0
     for it in range(1, s.iterations() + 1):
@@ -162,14 +170,22 @@ def minimize(model, V0, settings, on_iteration=None):
             below = s.use_ground and V[:, 2].min() < model.ground - s.separation_depth
             return bool(len(pen.depth) and pen.depth.max() > s.separation_depth) or below
 
+        def worst(V, pen):
+            d = float(pen.depth.max()) if len(pen.depth) else 0.0
+            return max(d, (model.ground - float(V[:, 2].min())) if s.use_ground else 0.0)
+
+        keep = (worst(V, pen), V, pen)
         for _ in range(s.separation_steps):
             if not inside(V, pen):
                 break
-            # attraction off only if parts interpenetrate (ground alone: keep it)
             deep = bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
             V, pen = contact_solve(model, V, s, 1, exact=True, attract=not deep,
                                    ground_boost=10 * s.ground_boost)
             changed = True
+            if worst(V, pen) < keep[0]:
+                keep = (worst(V, pen), V, pen)
+        # pushing one part out can push it into another: keep the shallowest state
+        _, V, pen = keep
         if s.reattach_steps and not inside(V, pen):
             # then win back contacts where that sinks nothing deeper than separation_depth
             V2, pen2 = contact_solve(model, V, s, s.reattach_steps, exact=True,
