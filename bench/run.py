@@ -403,6 +403,7 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
         if method in extras:
             row["iterations"] = float(np.mean([e["iterations"] for e in extras[method]]))
             row["final_energy"] = float(np.mean([e["final_energy"] for e in extras[method]]))
+            row["final_energy_frames"] = [e["final_energy"] for e in extras[method]]
             row["final_energies"] = extras[method][-1]["final_energies"]
         rows[method] = row
     return {"source": source_name, "target": target_name, "pose": pose_name,
@@ -461,19 +462,25 @@ def format_summary(summary) -> str:
 
 
 def format_paper_vs_fast(cases) -> str | None:
-    """Time and final total energy of the two minimizers on the cases where both ran."""
+    """Time and final total energy of the two minimizers on the cases where both ran
+    (cycles: energies over the frames cst-paper ran; seconds are each one's mean per frame)."""
     lines = []
     for case in cases:
         fast, paper = case["methods"].get("cst-fast"), case["methods"].get("cst-paper")
         if not fast or not paper or fast.get("final_energy") is None or paper.get("final_energy") is None:
             continue
         name = f"{case['source']}>{case['target']} {case['pose']}"
+        fast_e = fast["final_energy"]
+        if case["frames"] > 1:  # compare energies over the frames both ran
+            k = paper["frames"]
+            fast_e = float(np.mean(fast["final_energy_frames"][:k]))
+            name += f" [{k}f]"
         lines.append(f"{name:<44} {fast['seconds']:>9.3f} {paper['seconds']:>9.3f} "
-                     f"{fast['final_energy']:>12.5g} {paper['final_energy']:>12.5g} "
+                     f"{fast_e:>12.5g} {paper['final_energy']:>12.5g} "
                      f"{fast.get('iterations', 0):>6.0f} {paper.get('iterations', 0):>6.0f}")
     if not lines:
         return None
-    head = (f"{'paper vs fast (static poses)':<44} {'fast s':>9} {'paper s':>9} "
+    head = (f"{'paper vs fast (s per pose or cycle frame)':<44} {'fast s':>9} {'paper s':>9} "
             f"{'fast E':>12} {'paper E':>12} {'it f':>6} {'it p':>6}")
     return "\n".join([head, "-" * len(head)] + lines)
 
