@@ -580,30 +580,36 @@ def main(argv=None) -> int:
     total = time.perf_counter() - t_start
 
     summary = summarize(results, methods)
-    print()
-    print(format_table(results, methods))
-    print()
-    print(format_summary(summary))
-    print()
+    printed: list = []
+
+    def say(text=""):
+        print(text)
+        printed.append(text)
+
+    say()
+    say(format_table(results, methods))
+    say()
+    say(format_summary(summary))
+    say()
     for case in results:
         for method, row in case["methods"].items():
             if "peak_memory_mb" in row:
-                print(f"memory: {method} peak increase {row['peak_memory_mb']:.0f} MB during its first "
+                say(f"memory: {method} peak increase {row['peak_memory_mb']:.0f} MB during its first "
                       f"transfer ({row['peak_memory_how']}; {case['source']}>{case['target']} {case['pose']})")
     versus = format_paper_vs_fast(results)
     if versus:
-        print(versus)
-        print()
-    print("units: s per pose (per frame for cycles); PVE, depth (any part away from joints), d-far "
+        say(versus)
+        say()
+    say("units: s per pose (per frame for cycles); PVE, depth (any part away from joints), d-far "
           "(non-adjacent parts), ground, gap (worst contact group's closest pair), shape in mm; "
           "pen% of vertices; kept% of pose contact pairs within threshold (skept%: of their vertices "
           "within threshold of the other part's surface; sgap: worst group's); vol% worst part; "
           "skate mm/frame; jitter mm/frame^2")
     new_notes = [n for k, n in notes.items() if k not in ("cst", "paper")]
     for note in new_notes:
-        print(f"note: {note}")
+        say(f"note: {note}")
     load = f", load average {load_start[0]:.1f} at start, {os.getloadavg()[0]:.1f} at end" if load_start else ""
-    print(f"total {total:.1f} s ({os.cpu_count()} cores{load})")
+    say(f"total {total:.1f} s ({os.cpu_count()} cores{load})")
 
     report = {
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -621,7 +627,8 @@ def main(argv=None) -> int:
         paths = [RESULTS / f"{stamp}{'-quick' if args.quick else ''}.json", RESULTS / "latest.json"]
     for path in paths:
         path.write_text(json.dumps(report, indent=1))
-    print(f"wrote {', '.join(str(p) for p in paths)}")
+        path.with_suffix(".txt").write_text("\n".join(printed) + "\n")
+    print(f"wrote {', '.join(str(p) for p in paths)} (+ .txt tables)")
     return 0
 
 
