@@ -80,6 +80,7 @@ SOURCE = "average_male"
 TARGETS = ("fat_male", "child")
 CONTACT_POSE = "hand_on_belly"
 SPACING = 1.0  # metres between characters along X
+DEEP = 0.002  # metres: penetration the contact sheet makes visible around the entry
 
 
 def bone_name(name: str, part_names) -> str:
@@ -381,6 +382,46 @@ def add_results(made, jobs, solved, copies, log=print):
     return placed
 
 
+def penetrating(layout, vertices):
+    """(n,) bool: vertices inside a non-adjacent part's closed surface (what the table's
+    depth column measures, by ray parity against each closed part) and, around those
+    deeper than ``DEEP`` (the project's 2 mm bound), the surface within 15 mm."""
+    parts_mod = import_module(PKG.__name__ + ".core.parts")
+    inside = import_module(PKG.__name__ + ".core.inside")
+    metrics = import_module(PKG.__name__ + ".core.metrics")
+    hit = np.zeros(len(vertices), dtype=bool)
+    deep = np.zeros(len(vertices), dtype=bool)
+    label = layout.label
+    for p in range(layout.n_parts):
+        sv, st = parts_mod.closed_surface(layout, vertices, p)
+        lo, hi = sv.min(axis=0), sv.max(axis=0)
+        cand = np.flatnonzero(np.all((vertices >= lo) & (vertices <= hi), axis=1) & (label != p)
+                              & ~layout.adjacent[p, label])
+        if not cand.size:
+            continue
+        tree = inside.build_tree(sv, st)
+        cand = cand[inside.inside_mask_tree(tree, vertices[cand], float(np.linalg.norm(hi - lo)))]
+        # deeper than the metrics' on-surface tolerance only, as the table counts them
+        depth = np.array([tree.find_nearest(vertices[i].tolist())[3] for i in cand])
+        hit[cand[depth > metrics.MIN_DEPTH]] = True
+        deep[cand[depth > DEEP]] = True
+    if deep.any():  # deeply sunk vertices are hidden: also mark the surface where they enter
+        from scipy.spatial import cKDTree
+        d, _ = cKDTree(vertices[deep]).query(vertices, distance_upper_bound=0.015)
+        hit |= np.isfinite(d)
+    return hit
+
+
+def _paint(obj, base, mask):
+    """A point colour attribute: ``base`` everywhere, red where ``mask``."""
+    mesh = obj.data
+    attr = mesh.color_attributes.get("cst_sheet") or mesh.color_attributes.new("cst_sheet", 'FLOAT_COLOR', 'POINT')
+    colours = np.tile(np.asarray(base, dtype=np.float32), (len(mesh.vertices), 1))
+    colours[mask] = (0.9, 0.05, 0.05, 1.0)
+    attr.data.foreach_set("color", colours.ravel())
+    mesh.color_attributes.active_color = attr
+
+
 def contact_sheet(path, made, jobs, placed, rows_frames, log=print):
     """Render rows (frames) x columns (source, per target: skeletal copy, ours) with Workbench."""
     t0 = time.perf_counter()
@@ -388,7 +429,11 @@ def contact_sheet(path, made, jobs, placed, rows_frames, log=print):
     scene = bpy.context.scene
     scene.render.engine = 'BLENDER_WORKBENCH'
     scene.display.shading.light = 'STUDIO'
-    scene.display.shading.color_type = 'OBJECT'
+    scene.display.shading.color_type = 'VERTEX'
+    topology = body_data.load_topology()
+    layout = import_module(PKG.__name__ + ".core.parts").part_layout(topology.polygons, topology.parts,
+                                                                    topology.root)
+    red = 0
     scene.render.resolution_x, scene.render.resolution_y = 1500, 520
     scene.render.film_transparent = False
     world = scene.world or bpy.data.worlds.new("demo")
@@ -419,9 +464,11 @@ def contact_sheet(path, made, jobs, placed, rows_frames, log=print):
         hi = np.full(3, -np.inf)
         for obj, kind, label in cells:
             obj.hide_render = False
-            obj.color = colours[kind]
             mover = obj.parent if obj.parent is not None else obj
             co = mesh_io.posed_vertices(obj, scene=scene)
+            mask = penetrating(layout, co)
+            red += int(mask.sum())
+            _paint(obj, colours[kind], mask)
             width = np.ptp(co[:, 0])
             shift = x - co[:, 0].min()
             mover.location.x += shift
@@ -475,8 +522,11 @@ def contact_sheet(path, made, jobs, placed, rows_frames, log=print):
     img.save()
     bpy.data.images.remove(img)
     bpy.data.objects.remove(cam)
+    for o in everything:  # the sheet's colours are not part of the scene
+        if o.type == 'MESH' and o.data.color_attributes.get("cst_sheet") is not None:
+            o.data.color_attributes.remove(o.data.color_attributes["cst_sheet"])
     log(f"demo: contact sheet {path} ({len(rows)} rows, rendered with Workbench in "
-        f"{time.perf_counter() - t0:.1f} s)")
+        f"{time.perf_counter() - t0:.1f} s; red: {red} vertices inside a non-adjacent part, or near one > 2 mm deep)")
 
 
 def main(argv=None) -> int:
