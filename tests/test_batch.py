@@ -123,7 +123,7 @@ def test_pose_with_imported_target_writes_blend_report_and_alembic(demo_blend, t
                           apply_modifiers=False)
     out = tmp_path / "result.blend"
     run = batch([demo_blend, "--source", "average_male", "--import-target", tmp_path / "child.obj",
-                 "--frame", 3, "--drop", "*:ground", *FAST, "--output", out,
+                 "--frame", 3, "--drop", "*:ground", "--segmentation", "auto", *FAST, "--output", out,
                  "--alembic", tmp_path / "result.abc"], tmp_path)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "frame 3 (1/1)" in run.stderr
@@ -131,6 +131,10 @@ def test_pose_with_imported_target_writes_blend_report_and_alembic(demo_blend, t
     assert report["versions"]["blender"] == bpy.app.version_string
     assert report["settings"]["max_iterations"] == 3
     assert report["frames"]["written"] == [3, 3]
+    # Parts from the rig's skin weights (MakeHuman preset) = the shipped segmentation.
+    assert report["inputs"]["segmentation"] == "MPFB"
+    topology = body_data.load_topology()
+    assert report["inputs"]["parts"] == {k: len(v) for k, v in topology.parts.items()}
     assert all(not c["keep"] for c in report["contacts"] if c["parts"][1] == "ground")
     frame = report["per_frame"][0]
     assert frame["iterations"] >= 1 and "total" in frame["energies_final"]
