@@ -35,7 +35,7 @@ class Settings:
     tolerance: float = 1e-4               # stop when |E_k - E_k-1| <= tolerance * E_k-1
     # fast minimizer
     proximal_weight: float = 0.05         # weight of the previous positions in the shape solve
-    max_step_angle: float = 0.1           # fast: trust region, radians per part per Gauss-Newton step
+    max_step_angle: float = 0.25          # fast: trust region, radians per part per Gauss-Newton step
     contact_steps: int = 2                # Gauss-Newton steps on the rotations per outer iteration
     attraction_margin: float = 0.3        # fast: pull kept pairs to (1 - margin) * threshold
     repulsion_boost: float = 1.0          # fast: repulsion weight factor in the rigid steps (no penetration wins)
