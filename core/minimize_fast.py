@@ -22,7 +22,7 @@ attraction and repulsion pull the same limb in opposite directions).
 import numpy as np
 
 from .mesh import vertex_normals
-from .volume import volume_correction
+from .volume import part_volumes, volume_correction
 
 
 def _contact_value(model, V, pen, s, no_attract=None, boost=None, ground_boost=None):
@@ -191,6 +191,25 @@ def minimize(model, V0, settings, on_iteration=None):
             V2, pen2 = contact_solve(model, V, s, s.reattach_steps, exact=True,
                                      max_depth=s.separation_depth, boost=1.0)
             if not inside(V2, pen2):
+                V, pen = V2, pen2
+    # big rigid turns shear the seams and change small parts' volumes: set them again,
+    # then push out whatever that moved inside
+    vol = part_volumes(model.layout, V)
+    if s.gamma_volume > 0 and np.max(np.abs(vol - model.target_volumes) / np.abs(model.target_volumes)) > 0.01:
+        nrm = vertex_normals(V, tris, return_area=True)
+        for _ in range(s.volume_steps):
+            V = V + volume_correction(model.layout, V, model.target_volumes, tris, normals=nrm)
+        pen = model.collision.penetrations(V)
+        changed = True
+        def worst(V, pen):
+            d = float(pen.depth.max()) if len(pen.depth) else 0.0
+            return max(d, (model.ground - float(V[:, 2].min())) if s.use_ground else 0.0)
+
+        if s.final_separation and worst(V, pen) > s.separation_depth:
+            deep = bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
+            V2, pen2 = contact_solve(model, V, s, 1, exact=True, attract=not deep,
+                                     ground_boost=10 * s.ground_boost)
+            if worst(V2, pen2) < worst(V, pen):
                 V, pen = V2, pen2
     if changed:
         history.append(model.energies(V, pen))
