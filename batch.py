@@ -543,6 +543,7 @@ class Batch:
             return self.run_merge()
         if not a.output:
             raise BatchError("give --output RESULT.blend", EXIT_USAGE)
+        self.check_output_folders()
         self.open_scene()
         scene = bpy.context.scene
         settings = self.settings()
@@ -610,6 +611,13 @@ class Batch:
             "per_frame": per_frame,
         }
 
+    def check_output_folders(self):
+        """Before any work: every output's folder must exist."""
+        a = self.args
+        for p in (a.output, a.report, a.alembic, a.chunk):
+            if p and not pathlib.Path(p).resolve().parent.is_dir():
+                raise BatchError(f"output folder '{pathlib.Path(p).resolve().parent}' does not exist")
+
     def write_outputs(self, target, frames, vertices, report, chunk, setup):
         a = self.args
         output = pathlib.Path(a.output).resolve()
@@ -659,6 +667,7 @@ class Batch:
         a = self.args
         if not a.output or not a.target:
             raise BatchError("--merge needs --output RESULT.blend and --target NAME (and the scene)", EXIT_USAGE)
+        self.check_output_folders()
         self.open_scene()
         target = bpy.data.objects.get(a.target)
         if target is None or target.type != 'MESH':

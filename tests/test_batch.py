@@ -93,6 +93,8 @@ def test_help_lists_inputs_settings_and_outputs(tmp_path):
     (["--source", "average_male", "--target", "child", "--gamma-shape", "-1"], 2, ["gamma_shape"]),
     (["--source", "average_male", "--target", "child", "--keep", "hand.L"], 2, ["part pair"]),
     (["--source", "average_male", "--target", "child", "--bogus"], 2, ["unrecognized arguments"]),
+    (["--source", "average_male", "--target", "child", "--alembic", "missing_dir/r.abc"], 1,
+     ["output folder", "does not exist"]),
 ])
 def test_bad_input_is_one_clear_line_and_no_output(demo_blend, tmp_path, args, code, words):
     out = tmp_path / "result.blend"
