@@ -120,9 +120,24 @@ ANIMATION_SKIP = {"source_rest", "source_frames", "target_rest", "polygons", "pa
                   "settings", "contacts", "progress", "never_attract"}
 
 
+def animation_api(core):
+    """(transfer_animation, detect_animation_contacts or None) of the core, or (None, None).
+    Taken from ``core.animation`` while the core package does not export them yet."""
+    fn = getattr(core, "transfer_animation", None)
+    detect = getattr(core, "detect_animation_contacts", None)
+    if fn is None:
+        try:
+            module = importlib.import_module(core.__name__ + ".animation")
+        except ImportError:
+            return None, None
+        fn = getattr(module, "transfer_animation", None)
+        detect = getattr(module, "detect_animation_contacts", None)
+    return fn, detect
+
+
 def _animation_options(core):
     """transfer_animation's own keyword options (filter, warm start, pins, ...) with defaults."""
-    fn = getattr(core, "transfer_animation", None)
+    fn = animation_api(core)[0]
     if fn is None:
         return {}
     import inspect
@@ -426,7 +441,7 @@ class Batch:
             return False
 
         t = time.perf_counter()
-        if hasattr(core, "transfer_animation") and len(solved) > 1 and not self.args.per_frame:
+        if animation_api(core)[0] is not None and len(solved) > 1 and not self.args.per_frame:
             mode = "animation"
             out[:], per_frame, contacts_used = self._transfer_animation(
                 src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress, solved)
@@ -479,7 +494,7 @@ class Batch:
         kwargs = {name: getattr(self.args, f"anim_{name}") for name in _animation_options(core)
                   if getattr(self.args, f"anim_{name}", None) is not None}
         groups = None
-        detect = getattr(core, "detect_animation_contacts", None)
+        transfer_animation, detect = animation_api(core)
         if detect is not None:  # contacts over the whole range; the rules decide per group
             extra = {"detect_every": kwargs["detect_every"]} if "detect_every" in kwargs else {}
             groups = detect(src_rest, frames_v, polygons, parts, root, settings, **extra)
@@ -494,7 +509,7 @@ class Batch:
             return False
 
         try:
-            r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
+            r = transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
                                         settings=settings, contacts=groups, progress=step, **kwargs)
         except core.TransferError as exc:
             raise BatchError(str(exc))
