@@ -25,8 +25,9 @@ solve per frame, coherent over time. See docs/animation.md.
   with ``detect_contacts``, the ground every frame) and merged by part pair
   across frames into ``AnimationContactGroup``s that carry their frames;
   keeping or dropping a group applies to all its frames.
-- A zero-phase low-pass post-pass (``core.temporal_filter``) on the correction
-  (result - posed source), holding planted vertices to their unfiltered result.
+- A zero-phase low-pass post-pass (``core.temporal_filter``, default strength
+  0.5) on the result frames, holding planted vertices (pinned at t or t+1) to
+  their unfiltered result, blended into their neighbours.
 """
 
 import copy
@@ -380,10 +381,10 @@ def _cached_operators(polygons, parts, root):
 
 
 def transfer_animation(source_rest, source_frames, target_rest, polygons, parts, root, settings=None,
-                       contacts=None, progress=None, filter_strength=0.0, warm_iterations=1,
+                       contacts=None, progress=None, filter_strength=0.5, warm_iterations=1,
                        warm_start=True, pin_weight=1.0, pin_tolerance=0.0005, clearance=1.0,
                        clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
-                       never_attract=None):
+                       never_attract=None, filter_hold=True, filter_target="result"):
     """Give every frame of the posed source the target's shape (see the module docstring).
 
     source_rest, target_rest (n, 3); source_frames (f, n, 3); metres, Z up.
@@ -393,7 +394,9 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     only kept groups attract. progress(frame_index, frame_count): called after
     each solved frame (0-based index); returning True or raising ``Cancelled``
     stops the run: the result then holds the frames done, partial=True.
-    filter_strength in [0, 1]: zero-phase low-pass post-pass, 0 = off.
+    filter_strength in [0, 1]: zero-phase low-pass post-pass, 0 = off;
+    filter_hold: keep pinned vertices at their unfiltered result; filter_target:
+    "result" (filter the frames) or "correction" (filter result - posed source).
     warm_iterations: outer iterations per frame after the first (the first
     uses the settings'). warm_start=False starts every frame from its posed
     source (cold; for comparison). pin_weight, pin_tolerance (metres): the
@@ -410,6 +413,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     """
     t_start = time.perf_counter()
     s = (settings or Settings()).check()
+    if filter_target not in ("result", "correction"):
+        raise errors.TransferError(f"filter_target must be 'result' or 'correction', got {filter_target!r}")
     if not (0.0 <= float(filter_strength) <= 1.0):
         raise errors.TransferError(f"filter_strength must be in [0, 1], got {filter_strength!r}")
     rest_arr = np.asarray(source_rest, dtype=np.float64)
@@ -503,14 +508,19 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     unfiltered = None
     if filter_strength > 0 and done >= 3:
         unfiltered = R
-        hold = np.zeros((done, layout.n_vertices), dtype=bool)
-        for t in range(done):
-            hold[t, pinned[t]] = True
-            if t + 1 < done:
-                hold[t, pinned[t + 1]] = True
-        from .mesh import uniform_laplacian
-        R = smooth_corrections(P[:done], R, filter_strength, hold,
-                               _hold_weights(uniform_laplacian(layout.n_vertices, polygons)))
+        hold, weights = None, None
+        if filter_hold:
+            hold = np.zeros((done, layout.n_vertices), dtype=bool)
+            for t in range(done):
+                hold[t, pinned[t]] = True
+                if t + 1 < done:
+                    hold[t, pinned[t + 1]] = True
+            from .mesh import uniform_laplacian
+            weights = _hold_weights(uniform_laplacian(layout.n_vertices, polygons))
+        # "correction": filter result - posed source (keeps the source's own
+        # accelerations); "result": filter the result itself
+        base = P[:done] if filter_target == "correction" else np.zeros_like(R)
+        R = smooth_corrections(base, R, filter_strength, hold, weights)
     met = frame_metrics(R, s.ground_height, frame_pairs, threshold, pinned)
     for t in range(done):
         met[t]["repulsion"] = float(energies[t]["repulsion"][-1])

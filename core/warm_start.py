@@ -80,13 +80,19 @@ class WarmStart:
     def __call__(self, prev_source, prev_result, source, relax=0.0):
         """Starting vertices (n, 3) for ``source`` (this frame's cold start),
         given the previous frame's cold start and result. relax in [0, 1]: blend
-        this share of the rigid alignment back to the identity (the cold start),
-        so that corrections fade unless the energies keep asking for them."""
+        this share of the rigid alignment back to the cold start (moved with the
+        corrected root), so that articulated corrections fade unless the
+        energies keep asking for them."""
         R, b = part_alignments(self.layout, prev_source, prev_result)
         A_prev = self.align(prev_source, R, b)
         A_now = self.align(source, R, b)
         if relax > 0:
-            A_now = (1.0 - relax) * A_now + relax * np.asarray(source, dtype=np.float64)
+            # relax the articulated correction, not the root's translation: that one
+            # is the target's own stride (a child's planted feet make it shorter)
+            S = np.asarray(source, dtype=np.float64)
+            root = self.layout.members[self.layout.root]
+            S = S + (A_now[root].mean(axis=0) - S[root].mean(axis=0))
+            A_now = (1.0 - relax) * A_now + relax * S
         offsets = np.asarray(prev_result, dtype=np.float64) - A_prev
         F_prev = local_frames(A_prev, self.triangles, self.anchors)
         F_now = local_frames(A_now, self.triangles, self.anchors)

@@ -72,7 +72,8 @@ def test_cancel_returns_the_frames_done_marked_partial():
         seen.append((i, n))
         return i == 1
 
-    res = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s, progress=stop_after_second)
+    res = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s, progress=stop_after_second,
+                                            filter_strength=0.0)
     assert seen == [(0, 5), (1, 5)]
     assert res.partial and res.frames_done == 2 and res.frame_count == 5
     assert res.frames.shape == (2, len(rest), 3) and len(res.seconds) == len(res.energies) == 2
@@ -81,12 +82,16 @@ def test_cancel_returns_the_frames_done_marked_partial():
         if i == 2:
             raise animation.Cancelled()
 
-    res2 = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s, progress=raise_at_third)
+    res2 = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s, progress=raise_at_third,
+                                             filter_strength=0.0)
     assert res2.partial and res2.frames_done == 3
     # the frames done are the real solutions (the same as in the run cancelled earlier)
     assert np.allclose(res2.frames[:2], res.frames, atol=1e-9)
-    full = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s)
+    full = core.animation.transfer_animation(rest, F, target, polys, parts, "p0", s, filter_strength=0.5)
     assert not full.partial and full.frames_done == 5 and full.frames.shape[0] == 5
+    # the filter ran as a post-pass over the solved frames
+    assert full.unfiltered is not None and np.allclose(full.unfiltered[:3], res2.frames, atol=1e-9)
+    assert not np.allclose(full.frames, full.unfiltered)
 
 
 # --- the filter ---------------------------------------------------------------------------
