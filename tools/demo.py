@@ -350,9 +350,9 @@ def summarise(name, rows, seconds):
 
 def print_table(summary):
     def f(v, fmt):
-        return "—" if v is None else format(v, fmt)
+        return "—".rjust(int(fmt.split(".")[0])) if v is None else format(v, fmt)
     head = f"{'job':<26} {'method':<14} {'s/frame':>8} {'pen %':>6} {'depth mm':>9} {'ground mm':>9} " \
-           f"{'contacts %':>10} {'vol err %':>9}"
+           f"{'contacts %':>10} {'vol err %':>9} {'skate mm/f':>10}"
     print(head)
     print("-" * len(head))
     for job, methods in summary.items():
@@ -360,9 +360,11 @@ def print_table(summary):
             print(f"{job:<26} {method:<14} {f(m['seconds_per_frame'], '8.3f')} "
                   f"{f(m['penetration_percent_max'], '6.2f')} {f(m['max_depth_nonadjacent_mm'], '9.1f')} "
                   f"{f(m['ground_depth_mm'], '9.1f')} {f(m['contacts_kept_percent_min'], '10.1f')} "
-                  f"{f(m['volume_error_max_percent'], '9.2f')}")
+                  f"{f(m['volume_error_max_percent'], '9.2f')} "
+                  f"{f(m.get('foot_skating_mm_per_frame'), '10.2f')}")
     print("pen %: vertices inside another part (worst frame); depth: deepest vertex inside a "
-          "non-adjacent part; contacts: the source's pose contacts kept (worst frame; — = none)")
+          "non-adjacent part; contacts: the source's pose contacts kept (worst frame; — = none); "
+          "skate: horizontal motion of ground-contact vertices per frame")
 
 
 def add_results(made, jobs, solved, copies, log=print):
@@ -571,6 +573,11 @@ def _main_job(args, made, output, out_dir, work, t0):
         reports[name] = report
         summary[name] = summarise(name, rows, {"skeletal copy": copy_seconds,
                                                "ours": report["summary"]["seconds_per_frame_mean"]})
+        if len(frames) > 2:  # foot skating over the motion (mm per frame), same definition
+            metrics = import_module(PKG.__name__ + ".core.metrics")
+            for method, verts in (("skeletal copy", copy[:len(frames)]), ("ours", solved[name]["vertices"])):
+                summary[name][method]["foot_skating_mm_per_frame"] = \
+                    metrics.sequence_metrics(verts)["foot_skating_mm_per_frame"]
     # Back in the scene: add the results, render the sheet, save.
     bpy.ops.wm.open_mainfile(filepath=str(scene_path), load_ui=False)
     placed = add_results(made, jobs, solved, copies)
