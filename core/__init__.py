@@ -15,3 +15,6 @@ from .settings import Settings
 from .contacts import ContactGroup, detect_contacts
 from .validate import validate
 from .transfer import TransferResult, transfer_pose
+from .animation import (AnimationContactGroup, AnimationResult, Cancelled,
+                        detect_animation_contacts, transfer_animation)
+from . import metrics, body_data
