@@ -119,6 +119,112 @@ def _shape_step(model, V, s):
     return V
 
 
+def local_contact_solve(model, V, s, pen=None):
+    """Non-rigid contact step: soft constraints solved with the shape term, locally.
+
+    A rigid hand on a rounder belly cannot keep all of a thinner source's vertex
+    pairs; real flesh gives a little. Each round pulls every kept pair farther than
+    (1 - local_attraction_margin) t to that distance (both vertices move), puts every
+    penetrating vertex just outside the surface it is inside (its nearest point plus
+    repulsion_margin) and lifts vertices below the ground, with weight
+    local_contact_weight, minimising those terms plus E_shape (frames fixed) and a
+    small proximal term over the constrained vertices and local_rings rings around
+    them; everything else stays put. Vertices constrained in an earlier round keep
+    their latest target, so fixing one contact does not undo another.
+    Of the input and the rounds' states, returns the one keeping most pairs within t
+    among those no deeper than local_max_depth (else the shallowest):
+    (V, penetrations of V).
+    """
+    import scipy.sparse as sp
+
+    cm = model.collision
+    n = len(V)
+    pen = cm.penetrations(V) if pen is None else pen
+
+    def worst_depth(V, pen):
+        d = float(pen.depth.max()) if len(pen.depth) else 0.0
+        return max(d, model.ground - float(V[:, 2].min())) if s.use_ground else d
+
+    def kept(V):
+        return float(np.mean(model.pair_distances(V) <= model.threshold)) if len(model.pairs) else 1.0
+
+    def rank(V, pen):
+        wd = worst_depth(V, pen)
+        return (wd <= s.local_max_depth, kept(V) if wd <= s.local_max_depth else 0.0, -wd)
+
+    best = (rank(V, pen), V, pen)
+    w = s.local_contact_weight
+    t = model.threshold * (1.0 - s.local_attraction_margin)
+    held = {}   # vertex -> target position of the latest push-out
+    rounds = s.local_contact_rounds
+    for rnd in range(rounds + s.local_repair_rounds):
+        repair = rnd >= rounds
+        if repair and worst_depth(V, pen) <= s.separation_depth:
+            break
+        rows_i, rows_j, tg, wt = [], [], [], []
+        if len(model.pairs) and model.weights["attraction"] > 0:
+            d = model.pair_distances(V)
+            # attraction rounds pull the pairs beyond (1 - margin) t in; repair rounds
+            # only push out, holding the pairs already within t as they are
+            sel = d <= model.threshold if repair else d > t
+            if len(pen.vertex):
+                # a vertex inside the other part touches it already: push, don't pull
+                inside = np.zeros(n, dtype=bool)
+                inside[pen.vertex] = True
+                sel &= ~(inside[model.pairs[:, 0]] | inside[model.pairs[:, 1]])
+            if np.any(sel):
+                i, j = model.pairs[sel, 0], model.pairs[sel, 1]
+                u = (V[i] - V[j]) / d[sel][:, None]
+                rows_i.append(i)
+                rows_j.append(j)
+                tg.append(V[i] - V[j] if repair else t * u)
+                wt.append(np.full(len(i), w))
+        if len(pen.vertex):
+            o = np.argsort(-pen.depth, kind="stable")
+            v, first = np.unique(pen.vertex[o], return_index=True)
+            k = o[first]
+            u = pen.nearest[k] - V[v]
+            ln = np.linalg.norm(u, axis=1, keepdims=True)
+            y = pen.nearest[k] + s.repulsion_margin * u / np.where(ln > 0, ln, 1.0)
+            held.update(zip(v.tolist(), y))
+        if s.use_ground:
+            below = np.flatnonzero(V[:, 2] < model.ground)
+            for b in below.tolist():
+                y = held.get(b, V[b]).copy()
+                y[2] = max(y[2], model.ground + s.repulsion_margin)
+                held[b] = y
+        if held:
+            hv = np.fromiter(held.keys(), dtype=np.int64, count=len(held))
+            rows_i.append(hv)
+            rows_j.append(np.full(len(hv), -1))
+            tg.append(np.array(list(held.values())))
+            wt.append(np.full(len(hv), w))
+        if not rows_i:
+            break
+        ri, rj = np.concatenate(rows_i), np.concatenate(rows_j)
+        k = len(ri)
+        pair = rj >= 0
+        r = np.concatenate([np.arange(k), np.flatnonzero(pair)])
+        c = np.concatenate([ri, rj[pair]])
+        val = np.concatenate([np.ones(k), -np.ones(int(pair.sum()))])
+        C = sp.csr_matrix((val, (r, c)), shape=(k, n))
+        seeds = np.zeros(n, dtype=bool)
+        seeds[ri] = True
+        seeds[rj[pair]] = True
+        free = model.shape.op.grow(seeds, s.local_rings)
+        V = model.shape.solve_local(V, free, s.local_proximal_weight, C, np.concatenate(wt), np.vstack(tg))
+        if s.gamma_volume > 0:
+            # the flesh that gave keeps its part's volume (the next round fixes what this moves)
+            tris = model.layout.triangles
+            V = V + volume_correction(model.layout, V, model.target_volumes, tris,
+                                      normals=vertex_normals(V, tris, return_area=True))
+        pen = cm.penetrations(V)
+        r = rank(V, pen)
+        if r > best[0]:
+            best = (r, V, pen)
+    return best[1], best[2]
+
+
 def minimize(model, V0, settings, on_iteration=None):
     s = settings
     tris = model.layout.triangles
@@ -211,6 +317,9 @@ def minimize(model, V0, settings, on_iteration=None):
                                      ground_boost=10 * s.ground_boost)
             if worst(V2, pen2) < worst(V, pen):
                 V, pen = V2, pen2
+    if s.local_contact_rounds:
+        V, pen = local_contact_solve(model, V, s, pen)
+        changed = True
     if changed:
         history.append(model.energies(V, pen))
     return V, history, it

@@ -24,6 +24,25 @@ class ShapeOperator:
         self.LT = self.L.T.tocsr()
         self.anchors = frame_anchors(self.n, polygons)
         self._factors = {}
+        self._LTL = None
+        self._adj = None
+
+    @property
+    def LTL(self):
+        if self._LTL is None:
+            self._LTL = (self.LT @ self.L).tocsr()
+        return self._LTL
+
+    def grow(self, mask, rings):
+        """(n,) bool: mask dilated by ``rings`` rings of polygon edges."""
+        if self._adj is None:
+            A = abs(self.L).tocsr()
+            A.data[:] = 1.0
+            self._adj = A
+        m = np.asarray(mask, dtype=bool)
+        for _ in range(int(rings)):
+            m = m | (self._adj @ m.astype(np.float64) > 0)
+        return m
 
     def factor(self, weight):
         f = self._factors.get(weight)
@@ -94,3 +113,31 @@ class ShapeModel:
         Y = V if anchor is None else np.asarray(anchor, dtype=np.float64)
         rhs = self.op.LT @ self.offsets(V) + weight * Y
         return self.op.factor(weight).solve(rhs)
+
+    def solve_local(self, vertices, free, weight, C=None, c_weight=None, c_target=None):
+        """Minimise |L X - D(V)|^2 + weight |X - V|^2 + sum_k w_k |(C X)_k - y_k|^2 over
+        the ``free`` vertices, the others staying at V (frames of V fixed).
+
+        free: (n,) bool; C: sparse (k, n) rows of soft linear constraints on vertex
+        positions (a vertex, or a difference of two); c_weight (k,); c_target (k, 3) metres.
+        A local solve: one small sparse factorisation of the free block. Returns X (n, 3).
+        """
+        import scipy.sparse as sp
+        V = np.asarray(vertices, dtype=np.float64)
+        A = self.op.LTL + weight * sp.identity(self.n, format="csr")
+        b = self.op.LT @ self.offsets(V) + weight * V
+        if C is not None and C.shape[0]:
+            W = sp.diags(np.asarray(c_weight, dtype=np.float64))
+            CtW = (C.T @ W).tocsr()
+            A = A + CtW @ C
+            b = b + CtW @ np.asarray(c_target, dtype=np.float64)
+        A = A.tocsr()
+        f = np.flatnonzero(free)
+        if f.size == 0:
+            return V.copy()
+        fixed = np.flatnonzero(~np.asarray(free, dtype=bool))
+        Aff = A[f][:, f].tocsc()
+        rhs = b[f] - A[f][:, fixed] @ V[fixed]
+        X = V.copy()
+        X[f] = spla.splu(Aff, permc_spec="MMD_AT_PLUS_A").solve(rhs)
+        return X

@@ -64,8 +64,11 @@ def test_average_to_fat_arms_down_pushes_the_arms_out(topo):
 
 
 def test_fat_to_thin_arms_down(topo):
-    res, m, _ = transfer(topo, "fat_male", "thin_tall_male", "arms_down")
+    res, m, copy = transfer(topo, "fat_male", "thin_tall_male", "arms_down")
     assert_bounds(m)
+    # the fat body's arm-trunk contacts are pose-driven: kept on the thin body
+    assert m["contacts_kept_percent"] >= 95.0, m
+    assert copy["contacts_kept_percent"] < 50.0, copy   # the skeletal copy loses them
     # without the fat body's arm-trunk contacts the pose is contact-free
     res, m, _ = transfer(topo, "fat_male", "thin_tall_male", "arms_down", drop_part_contacts=True)
     assert_bounds(m)
@@ -84,9 +87,10 @@ def test_thin_to_fat_hand_on_belly(topo):
     print("hand_on_belly kept %", m["contacts_kept_percent"], "copy", copy["contacts_kept_percent"])
     assert copy["max_depth_nonadjacent_mm"] > 20.0  # the copied hand sinks into the belly
     assert_bounds(m)
-    # NOT the 95 %: a rigid hand on the rounder belly keeps only part of the
-    # thin source's vertex pairs once it is pushed out (see the report)
-    assert m["contacts_kept_percent"] >= copy["contacts_kept_percent"], (m, copy)
+    # the rigid phase alone keeps ~30 %; the local contact step lets hand and belly give
+    assert m["contacts_kept_percent"] >= 95.0, (m, copy)
+    # ... a little: the shape stays close to the target's (mean offset error, mm)
+    assert m["shape_error_mm"] <= 0.5, m
 
 
 @pytest.mark.skipif(not _have("average_male", "hand_on_shoulder"), reason="hand_on_shoulder fixture not generated yet")

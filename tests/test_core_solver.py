@@ -132,3 +132,33 @@ def test_fast_reaches_the_paper_energy():
     # both lowered the energy a lot from the posed source
     for r in (fast, paper):
         assert r.energies["total"][-1] < 0.5 * r.energies["total"][0]
+
+
+def test_local_contact_step_closes_a_gap_locally_without_penetration():
+    from bl_ext.user_default.contact_shape_transfer.core import minimize_fast
+    from bl_ext.user_default.contact_shape_transfer.core.contacts import kept_pairs
+    from bl_ext.user_default.contact_shape_transfer.core.energy import EnergyModel
+    from bl_ext.user_default.contact_shape_transfer.core.initial import posed_by_parts
+
+    src, posed, tgt, polys, parts = _touching_case()
+    t = 0.02
+    s = core.Settings(contact_threshold=t, use_ground=False)
+    lay = core.part_layout(polys, parts, "p0")
+    groups = core.detect_contacts(src, posed, polys, parts, "p0", s)
+    pairs, ground = kept_pairs(groups, len(src))
+    model = EnergyModel(lay, polys, tgt, s, pairs, ground, t)
+    # the thin target posed with the source's joint angles: the tip floats above the trunk
+    V0 = posed_by_parts(lay, src, posed, tgt)
+    d0 = model.pair_distances(V0)
+    assert np.mean(d0 <= t) < 0.5
+    V, pen = minimize_fast.local_contact_solve(model, V0, s)
+    d = model.pair_distances(V)
+    assert np.mean(d <= t) >= 0.95
+    assert (pen.depth.max() if len(pen.depth) else 0.0) <= 0.002
+    assert max_depth_between(V, polys, parts, "p3", "p0") <= 0.002
+    # local: vertices far from every pair barely move (only the volume correction,
+    # which offsets whole parts along their normals)
+    moved = np.linalg.norm(V - V0, axis=1)
+    P = V0[np.unique(pairs)]
+    far = np.min(np.linalg.norm(V0[:, None, :] - P[None, :, :], axis=2), axis=1) > 0.25
+    assert far.sum() > 100 and moved[far].max() < 0.1 * moved.max()
