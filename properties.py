@@ -110,7 +110,7 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
     contacts_scope: bpy.props.StringProperty(
         name="Detected On", description="Where the listed contacts were detected (object and frames)")
 
-    # --- solver settings (defaults = core.Settings(); a test keeps them equal) ---------------
+    # --- solver settings (defaults = core.Settings() and transfer_animation's; tested) --------
     weight_shape: bpy.props.FloatProperty(
         name="Shape", default=1.0, min=0.0, soft_max=10.0,
         description="Weight of the shape term: keep the target's local surface detail (Laplacian offsets)")
@@ -148,7 +148,7 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         description=("Most iterations per frame (0: automatic, 12 for Fast, 500 for Paper); "
                      "the solver stops earlier when the energy stops changing"))
     warm_iterations: bpy.props.IntProperty(
-        name="Later Frames", default=2, min=1, soft_max=50,
+        name="Later Frames", default=1, min=1, soft_max=50,
         description=("Bake: iterations for each frame after the first; each starts from the previous "
                      "frame's solution, so few are needed (more: slower, closer to a full solve)"))
     step: bpy.props.FloatProperty(
@@ -158,7 +158,7 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         name="Tolerance", default=1e-4, min=0.0, soft_max=0.1, precision=6,
         description="Stop when the total energy changes by less than this fraction between iterations")
     filter_strength: bpy.props.FloatProperty(
-        name="Smoothing", default=0.0, min=0.0, max=1.0, subtype='FACTOR',
+        name="Smoothing", default=0.5, min=0.0, max=1.0, subtype='FACTOR',
         description="Strength of the zero-phase low-pass filter run over a baked animation (0: off)")
     use_scene_range: bpy.props.BoolProperty(
         name="Scene Range", default=True,

@@ -59,8 +59,22 @@ def frame_range(scene, settings):
     return list(range(start, end + 1))
 
 
+def animation_api():
+    """(transfer_animation, detect_animation_contacts), or None when the core has no
+    animation transfer. Taken from ``core.animation`` while the package does not export them."""
+    source = core if hasattr(core, "transfer_animation") else None
+    if source is None:
+        try:
+            from ..core import animation as source
+        except ImportError:
+            return None
+    if not hasattr(source, "transfer_animation"):
+        return None
+    return source.transfer_animation, source.detect_animation_contacts
+
+
 def animation_available():
-    return hasattr(core, "transfer_animation")
+    return animation_api() is not None
 
 
 class TransferJob:
@@ -219,14 +233,15 @@ class TransferJob:
         inp = self.inputs
         frames = np.stack(self.posed)
         t0 = time.perf_counter()
-        groups = self._apply_choices(core.detect_animation_contacts(
+        transfer_animation, detect_animation_contacts = animation_api()
+        groups = self._apply_choices(detect_animation_contacts(
             inp.source_rest, frames, inp.polygons, inp.parts, inp.root, self.settings))
 
         def progress(index, _count):
             self.frames_solved = index + 1
             return self.cancelled
 
-        result = core.transfer_animation(inp.source_rest, frames, inp.target_rest, inp.polygons, inp.parts,
+        result = transfer_animation(inp.source_rest, frames, inp.target_rest, inp.polygons, inp.parts,
                                          inp.root, self.settings, contacts=groups, progress=progress,
                                          filter_strength=self.filter_strength,
                                          warm_iterations=self.warm_iterations)

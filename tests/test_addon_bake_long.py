@@ -2,16 +2,14 @@
 """A 250-frame bake of the demo characters completes, saves, reopens and plays back.
 
 The slowest add-on test by far: its time is the solver's per-frame cost
-(measured ~0.5 s a frame on this machine with the in-progress core, ~130 s)."""
+(about 60-110 s on this 2-core machine, depending on its load)."""
 
 import bpy
 import numpy as np
 
 from bl_ext.user_default.contact_shape_transfer.operators import mesh_io
-from test_addon_transfer import needs_animation
 
 
-@needs_animation
 def test_bake_250_frames_saves_reopens_and_plays_back(tmp_path):
     bpy.ops.shape_transfer.add_demo_characters(frames=250)
     settings = bpy.context.scene.shape_transfer

@@ -115,10 +115,8 @@ def test_run_panel_shows_progress_while_running_and_problems_when_inputs_differ(
     settings.use_scene_range = False
     settings.frame_start, settings.frame_end = 9, 3
     shown = _shown(capfd, "CST_PT_run")
-    if solver.animation_available():
-        assert _has(shown["CST_PT_run"], "Empty frame range: End 3 is before Start 9")
-    else:
-        assert _has(shown["CST_PT_run"], "Bake unavailable: the solver has no animation transfer yet")
+    assert solver.animation_available()
+    assert _has(shown["CST_PT_run"], "Empty frame range: End 3 is before Start 9")
 
 
 @pytest.mark.parametrize("name", PANELS)

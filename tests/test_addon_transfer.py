@@ -183,11 +183,6 @@ def test_energy_plot_draws_every_term_survives_save_and_opens_in_an_image_editor
     assert area.spaces.active.image == image
 
 
-needs_animation = pytest.mark.skipif(not solver.animation_available(),
-                                     reason="core.transfer_animation is not there yet")
-
-
-@needs_animation
 def test_bake_animation_keys_each_frame_and_reports_the_motion(demo_blend):
     settings = _quick(open_demo(demo_blend))
     settings.warm_iterations = 1
