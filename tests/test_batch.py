@@ -16,7 +16,7 @@ from bl_ext.user_default.contact_shape_transfer.core import body_data
 from bl_ext.user_default.contact_shape_transfer.operators import mesh_io
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-DEMO_FRAMES = 6
+DEMO_FRAMES = 13
 
 
 def run_tool(args, tmp_path, timeout=300):
@@ -181,25 +181,27 @@ def result_frames(path):
     return out
 
 
-# Two chunks with the documented overlap, merged, equal one run within these (docs/batch.md):
-# frames solved independently (per-frame mode) merge exactly (float32 storage); a
-# warm-started animation carries history, so after stitching (horizontal alignment on the
-# leading overlap, cross-fade on the trailing one) the mean vertex distance per frame stays
-# within 2 mm, the largest within 25 mm (measured: 0.3 mm / 15 mm here, 1.3 / 24 mm over 16
-# frames with --overlap 3), and the boundary adds no jump.
+# Two chunks with the documented overlap, merged, equal one run within these (docs/batch.md).
+# Frames solved independently (--per-frame) would merge exactly; a warm-started, filtered
+# animation carries history, so after stitching (horizontal alignment on the leading
+# overlap, cross-fade on the trailing one) the mean vertex distance per frame stays within
+# 2.5 mm and the largest within 25 mm (measured over 16 frames, chunks of 8: mean 1.5 mm,
+# max 18.5 mm with --overlap 4; 2.3 / 24 mm with --overlap 2), and the boundary adds no jump.
 MERGE_EXACT_M = 1e-6
-MERGE_MEAN_M = 0.002
+MERGE_MEAN_M = 0.0025
 MERGE_MAX_M = 0.025
+OVERLAP = 3
 
 
 def test_two_chunks_merged_equal_one_run(demo_blend, tmp_path):
-    common = [demo_blend, "--source", "average_male", "--target", "fat_male", "--max-iterations", 2,
+    common = [demo_blend, "--source", "average_male", "--target", "fat_male", "--max-iterations", 3,
               "--no-metrics", "--quiet"]
+    # b starts cold at frame 4 (7 - OVERLAP), three frames after the single run did.
     jobs = {
-        "single": [*common, "--frames", "1:4", "--output", tmp_path / "single.blend"],
-        "a": [*common, "--frames", "1:2", "--overlap", 1, "--chunk", tmp_path / "a.npz",
+        "single": [*common, "--frames", "1:10", "--output", tmp_path / "single.blend"],
+        "a": [*common, "--frames", "1:6", "--overlap", OVERLAP, "--chunk", tmp_path / "a.npz",
               "--output", tmp_path / "a.blend"],
-        "b": [*common, "--frames", "3:4", "--overlap", 1, "--chunk", tmp_path / "b.npz",
+        "b": [*common, "--frames", "7:10", "--overlap", OVERLAP, "--chunk", tmp_path / "b.npz",
               "--output", tmp_path / "b.blend"],
     }
     env_dir = tmp_path
@@ -213,12 +215,12 @@ def test_two_chunks_merged_equal_one_run(demo_blend, tmp_path):
         assert p.returncode == 0, (k, err[-2000:])
         assert "frame" not in err  # --quiet
     chunk_a = json.loads((tmp_path / "a.json").read_text())
-    assert chunk_a["frames"] == {"written": [1, 2], "solved": [1, 3], "overlap": 1}
+    assert chunk_a["frames"] == {"written": [1, 6], "solved": [1, 9], "overlap": OVERLAP}
     run = batch([demo_blend, "--merge", tmp_path / "b.npz", tmp_path / "a.npz", "--target", "fat_male",
                  "--output", tmp_path / "merged.blend"], tmp_path)
     assert run.returncode == 0, run.stderr
     merged, single = result_frames(tmp_path / "merged.blend"), result_frames(tmp_path / "single.blend")
-    assert sorted(merged) == sorted(single) == [1, 2, 3, 4]
+    assert sorted(merged) == sorted(single) == list(range(1, 11))
     dist = {f: np.linalg.norm(merged[f] - single[f], axis=1) for f in single}
     if json.loads((tmp_path / "single.json").read_text())["mode"] == "per-frame":
         assert max(float(d.max()) for d in dist.values()) <= MERGE_EXACT_M
@@ -226,11 +228,12 @@ def test_two_chunks_merged_equal_one_run(demo_blend, tmp_path):
         assert max(float(d.mean()) for d in dist.values()) <= MERGE_MEAN_M
         assert max(float(d.max()) for d in dist.values()) <= MERGE_MAX_M
         step = lambda fr, f: float(np.linalg.norm(fr[f] - fr[f - 1], axis=1).max())  # noqa: E731
-        assert step(merged, 3) <= 1.25 * max(step(single, f) for f in (2, 3, 4))
+        assert step(merged, 7) <= 1.25 * max(step(single, f) for f in range(2, 11))
     report = json.loads((tmp_path / "merged.json").read_text())
-    assert [c["frames"] for c in report["chunks"]] == [[1, 2], [3, 4]]
-    assert [b["frame"] for b in report["boundaries"]] == [3]
-    assert report["boundaries"][0]["aligned_on"] == 1 and report["boundaries"][0]["cross_faded"] == 1
+    assert [c["frames"] for c in report["chunks"]] == [[1, 6], [7, 10]]
+    assert [b["frame"] for b in report["boundaries"]] == [7]
+    assert report["boundaries"][0]["aligned_on"] == OVERLAP
+    assert report["boundaries"][0]["cross_faded"] == OVERLAP
     # Overlapping written frames are refused.
     run = batch([demo_blend, "--merge", tmp_path / "a.npz", tmp_path / "a.npz", "--target", "fat_male",
                  "--output", tmp_path / "bad.blend"], tmp_path)
