@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inside import build_tree, inside_mask_tree
+from .inside import bvh_class, inside_mask_tree
 from .parts import closing_triangles
 
 
@@ -72,12 +72,14 @@ class CollisionModel:
         self._by_label = np.argsort(layout.label, kind="stable")
         counts = np.bincount(layout.label, minlength=layout.n_parts)
         self._label_starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._last = None   # the last fresh snapshot: its trees serve parts that did not move
 
     def fresh(self):
         """A copy sharing the topology's surfaces and seams, with nothing ignored."""
         import copy
         other = copy.copy(self)
         other.ignore = np.zeros_like(self.ignore)
+        other._last = None
         return other
 
     def ignore_rest_overlaps(self, rest_vertices):
@@ -121,7 +123,13 @@ class CollisionModel:
     def _tree(self, snap, q):
         tree = snap["trees"].get(q)
         if tree is None:
-            tree = snap["trees"][q] = build_tree(snap["sv"][q], self._surf[q][1])
+            last = snap.get("last")
+            if last is not None and q in last["trees"] and np.array_equal(last["sv"][q], snap["sv"][q]):
+                tree = last["trees"][q]   # local steps move a few parts: the others keep their trees
+            else:
+                # the triangle lists are kept as lists (faster to pass than arrays)
+                tree = bvh_class().FromPolygons(snap["sv"][q].tolist(), self._surf[q][1], all_triangles=True)
+            snap["trees"][q] = tree
         return tree
 
     def penetrations(self, vertices, parts=None, candidates=None, snap=None, transforms=None):
@@ -133,6 +141,10 @@ class CollisionModel:
         V = np.asarray(vertices, dtype=np.float64)
         if snap is None:
             snap = self.snapshot(V)
+            prev = self._last
+            if prev is not None:
+                prev.pop("last", None)   # keep one snapshot back, not a chain
+            snap["last"], self._last = prev, snap
             transforms = None
         label = lay.label
         seams = self.seam_joints(V)

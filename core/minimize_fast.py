@@ -214,10 +214,14 @@ def local_contact_solve(model, V, s, pen=None):
         free = model.shape.op.grow(seeds, s.local_rings)
         V = model.shape.solve_local(V, free, s.local_proximal_weight, C, np.concatenate(wt), np.vstack(tg))
         if s.gamma_volume > 0:
-            # the flesh that gave keeps its part's volume (the next round fixes what this moves)
+            # the flesh that gave keeps its part's volume (the next round fixes what this
+            # moves); parts the solve did not touch keep theirs, and their BVH trees
             tris = model.layout.triangles
-            V = V + volume_correction(model.layout, V, model.target_volumes, tris,
-                                      normals=vertex_normals(V, tris, return_area=True))
+            touched = np.zeros(model.layout.n_parts, dtype=bool)
+            touched[model.layout.label[free]] = True
+            dv = volume_correction(model.layout, V, model.target_volumes, tris,
+                                   normals=vertex_normals(V, tris, return_area=True))
+            V = V + dv * touched[model.layout.label][:, None]
         pen = cm.penetrations(V)
         r = rank(V, pen)
         if r > best[0]:
