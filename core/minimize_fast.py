@@ -159,8 +159,8 @@ def local_contact_solve(model, V, s, pen=None):
     rounds = s.local_contact_rounds
     for rnd in range(rounds + s.local_repair_rounds):
         repair = rnd >= rounds
-        if repair and worst_depth(V, pen) <= s.separation_depth:
-            break
+        if worst_depth(V, pen) <= s.separation_depth and (repair or kept(V) >= 1.0):
+            break   # nothing deep inside, and (attraction rounds) every pair within t
         rows_i, rows_j, tg, wt = [], [], [], []
         if len(model.pairs) and model.weights["attraction"] > 0:
             d = model.pair_distances(V)

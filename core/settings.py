@@ -51,7 +51,7 @@ class Settings:
     motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
     local_steps: int = 3                  # fast: paper-style shape steps after each solve
     local_step: float = 0.5               # fast: their step length (the paper's epsilon)
-    local_contact_rounds: int = 4         # fast: final non-rigid contact rounds (0: off)
+    local_contact_rounds: int = 6         # fast: final non-rigid contact rounds (0: off)
     local_repair_rounds: int = 2          # fast: then rounds that only push out (while deeper than separation_depth)
     local_max_depth: float = 0.0015       # fast: ... prefer their states no deeper than this inside (m)
     local_contact_weight: float = 10.0    # fast: weight of their soft position constraints (per m^2)
