@@ -9,8 +9,7 @@ its platform (cp311 for Blender 4.2-5.0, cp313 for 5.1+). Steps:
    wheels already there are not fetched again.
 2. Copy the package (in a git checkout: the tracked files, so work in progress
    never ships; minus development folders) into a staging folder and write a build copy of ``blender_manifest.toml`` with the
-   ``platforms`` and ``wheels`` lists (the committed manifest stays clean) and,
-   if the committed manifest has none, the ``[permissions]`` the batch needs.
+   ``platforms`` and ``wheels`` lists (the committed manifest stays clean).
 3. Run Blender's own extension builder (``bl_pkg/cli/blender_ext.py``, shipped
    in the ``bpy`` wheel; plain Python) with ``--split-platforms``: one zip per
    platform holding only that platform's wheels. numpy is not bundled.
@@ -41,8 +40,6 @@ PLATFORM_TAGS = {
     "macos-x64": "macosx_10_14_x86_64",
 }
 PYTHON_VERSIONS = ("3.11", "3.13")
-# What the batch writes; the manifest copy gets this only if the lead's manifest has no [permissions].
-FILES_PERMISSION = "Read scenes and meshes, write batch results, reports and caches"
 
 
 class BuildError(RuntimeError):
@@ -111,7 +108,7 @@ def _top_level_excludes(patterns) -> set[str]:
 
 
 def build_manifest_text(text: str, platforms, wheel_names) -> str:
-    """The committed manifest plus platforms, wheels and (if absent) permissions."""
+    """The committed manifest plus the platforms and wheels lists."""
     data = tomllib.loads(text)
     for key in ("platforms", "wheels"):
         if key in data:
@@ -125,8 +122,6 @@ def build_manifest_text(text: str, platforms, wheel_names) -> str:
     m = re.search(r"^\[", text, flags=re.M)
     head, tail = (text[:m.start()], text[m.start():]) if m else (text, "")
     out = head.rstrip("\n") + "\n\n" + "\n".join(lines) + "\n" + tail
-    if "permissions" not in data:
-        out = out.rstrip("\n") + f'\n\n[permissions]\nfiles = "{FILES_PERMISSION}"\n'
     tomllib.loads(out)  # still valid TOML
     return out
 
