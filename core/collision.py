@@ -19,6 +19,9 @@ from .inside import bvh_class, inside_mask_tree
 from .parts import closing_triangles
 
 
+# second ray direction for the parity test (unit, unrelated to inside.RAY_DIRECTION)
+SECOND_DIRECTION = np.array([-0.48, 0.21, -0.85]) / np.linalg.norm([-0.48, 0.21, -0.85])
+
 # first search radius for the nearest surface point of a penetrating vertex (m)
 NEAR_SEARCH = 0.02
 
@@ -216,6 +219,11 @@ class CollisionModel:
             extent = float(np.linalg.norm(hi - lo))
             P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
             inside = inside_mask_tree(tree, P, extent)
+            if inside.any():
+                # a ray grazing an edge or a vertex can count a crossing twice or not at
+                # all: confirm with a second, unrelated direction (few points get here)
+                k = np.flatnonzero(inside)
+                inside[k] = inside_mask_tree(tree, P[k], extent, SECOND_DIRECTION)
             ins = cand[inside]
             if ins.size == 0:
                 continue

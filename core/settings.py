@@ -39,13 +39,13 @@ class Settings:
     contact_steps: int = 2                # Gauss-Newton steps on the rotations per outer iteration
     attraction_margin: float = 0.3        # fast: pull kept pairs to (1 - margin) * threshold
     repulsion_boost: float = 1.0          # fast: repulsion weight factor in the rigid steps (no penetration wins)
-    untangle_steps: int = 8               # fast: rigid steps before the loop while a vertex is deep inside
+    untangle_steps: int = 4               # fast: rigid steps before the loop while a vertex is deep inside
     untangle_depth: float = 0.01          # fast: ... deeper than this (m)
     final_separation: bool = True         # fast: end with rigid steps that only repel
     separation_steps: int = 6
     separation_depth: float = 0.001       # fast: push out only what is deeper than this (m)
     ground_boost: float = 10.0            # fast: ground repulsion weight factor in the rigid steps (paper: 0.1)
-    reattach_steps: int = 3               # fast: after the push-out, attract again without sinking in
+    reattach_steps: int = 2               # fast: after the push-out, attract again without sinking in
     inside_never_attract: bool = False    # fast: vertices inside another part do not attract
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
     motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
