@@ -37,7 +37,8 @@ def _bone_name(name, part_names):
     return f"{stem}_bone.{side}" if dot and side in ("L", "R") else f"{name}_bone"
 
 
-def _body_mesh(name, topology, vertices, collection, x=0.0):
+def body_mesh(name, topology, vertices, collection, x=0.0):
+    """A mesh object of the shared topology with the 17 parts as vertex groups."""
     polys = np.asarray(topology.polygons, dtype=np.int64)
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(vertices))
@@ -138,29 +139,40 @@ def _key_motion(rig, topology, body, names, rotations, translation, first_frame)
     return int(frames[0]), int(frames[-1])
 
 
-def add_demo_characters(context, frames=None, first_frame=1):
-    """Build the demo into the current scene; returns (source, targets, (start, end)).
+def build_characters(context, frames=None, first_frame=1, collection=None):
+    """Build the demo bodies into ``collection`` (default: a new "Shape Transfer Demo"
+    collection of the scene); the add-on's settings are not touched, so a script or
+    tools/demo.py can use it without the add-on registered.
 
     ``frames``: length of the source's motion (default: one walk cycle, looped when longer).
+    Returns (source, rig, targets, (start, end)).
     """
     topology = body_data.load_topology()
     source_body = body_data.load_body(SOURCE)
     pose = body_data.load_pose(SOURCE, MOTION)
     rotations, translation = looped_motion(pose, frames or pose.frame_count)
     scene = context.scene
-    collection = bpy.data.collections.new(COLLECTION)
-    scene.collection.children.link(collection)
+    if collection is None:
+        collection = bpy.data.collections.new(COLLECTION)
+        scene.collection.children.link(collection)
 
     rig, names = _rig(f"{SOURCE}_rig", topology, source_body, collection, context)
-    source = _body_mesh(SOURCE, topology, source_body.rest, collection)
+    source = body_mesh(SOURCE, topology, source_body.rest, collection)
     _skin(source, topology, names).object = rig
     source.parent = rig
     start, end = _key_motion(rig, topology, source_body, names, rotations, translation, first_frame)
-    targets = [_body_mesh(name, topology, body_data.load_body(name).rest, collection, x=SPACING * (i + 1))
+    targets = [body_mesh(name, topology, body_data.load_body(name).rest, collection, x=SPACING * (i + 1))
                for i, name in enumerate(TARGETS)]
-
     scene.frame_start, scene.frame_end = start, end
     scene.frame_set(start)
+    return source, rig, targets, (start, end)
+
+
+def add_demo_characters(context, frames=None, first_frame=1):
+    """Build the demo into the current scene and pick it in the add-on's settings;
+    returns (source, targets, (start, end))."""
+    source, _rig_object, targets, (start, end) = build_characters(context, frames, first_frame)
+    topology = body_data.load_topology()
     settings = settings_of(context)
     settings.source = settings.posed_source = source
     settings.target = targets[0]

@@ -2,7 +2,8 @@
 """The demo main job (``make demo``): build the demo scene from the shipped data and
 retarget the average male's motion to the fat male and the child.
 
-Scene (``build_scene``), all from ``data/`` through ``core.body_data``:
+Scene (``build_scene``: the add-on's ``operators/demo_characters.build_characters``
+plus one contact pose), all from ``data/`` through ``core.body_data``:
   ``average_male``       the source mesh in its rest A-pose, deformed by the armature
                          ``average_male_rig`` (MakeHuman default rig, skin weights as
                          vertex groups) that plays the walk cycle as a keyed action
@@ -49,7 +50,6 @@ if "bpy" not in sys.modules:
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
-from mathutils import Matrix  # noqa: E402
 
 
 def _package():
@@ -75,114 +75,12 @@ PKG = _package()
 from importlib import import_module  # noqa: E402
 
 body_data = import_module(PKG.__name__ + ".core.body_data")
+demo_characters = import_module(PKG.__name__ + ".operators.demo_characters")
 
 SOURCE = "average_male"
-TARGETS = ("fat_male", "child")
 CONTACT_POSE = "hand_on_belly"
 SPACING = 1.0  # metres between characters along X
 DEEP = 0.002  # metres: penetration the contact sheet makes visible around the entry
-
-
-def bone_name(name: str, part_names) -> str:
-    """A bone name that is not also a part name (the part keeps the plain name)."""
-    if name not in part_names:
-        return name
-    stem, dot, side = name.rpartition(".")
-    if dot and side in ("L", "R"):
-        return f"{stem}_bone.{side}"
-    return f"{name}_bone"
-
-
-def _mesh_object(name, topology, vertices, collection):
-    polys = np.asarray(topology.polygons, dtype=np.int64)
-    mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(len(vertices))
-    mesh.vertices.foreach_set("co", np.asarray(vertices, dtype=np.float32).ravel())
-    mesh.loops.add(polys.size)
-    mesh.loops.foreach_set("vertex_index", polys.ravel().astype(np.int32))
-    mesh.polygons.add(len(polys))
-    mesh.polygons.foreach_set("loop_start", (np.arange(len(polys)) * polys.shape[1]).astype(np.int32))
-    mesh.update(calc_edges=True)
-    for poly in mesh.polygons:  # cheap for 13k quads and makes the bodies look smooth
-        poly.use_smooth = True
-    obj = bpy.data.objects.new(name, mesh)
-    collection.objects.link(obj)
-    for part in topology.part_names:  # the parts, in the project's naming
-        obj.vertex_groups.new(name=part).add(topology.parts[part].tolist(), 1.0, 'REPLACE')
-    return obj
-
-
-def _armature(name, topology, body, collection):
-    arm = bpy.data.armatures.new(name)
-    rig = bpy.data.objects.new(name, arm)
-    collection.objects.link(rig)
-    bpy.context.view_layer.objects.active = rig
-    bpy.ops.object.mode_set(mode='EDIT')
-    names = [bone_name(b, topology.part_names) for b in topology.bone_names]
-    edit = []
-    for j, bname in enumerate(names):
-        eb = arm.edit_bones.new(bname)
-        eb.head = body.bone_heads[j].tolist()
-        tail = body.bone_tails[j]
-        if np.linalg.norm(tail - body.bone_heads[j]) < 1e-4:  # zero-length bones are dropped
-            tail = body.bone_heads[j] + (0.0, 0.0, 0.01)
-        eb.tail = tail.tolist()
-        parent = topology.bone_parents[j]
-        if parent >= 0:
-            eb.parent = edit[parent]
-        edit.append(eb)
-    bpy.ops.object.mode_set(mode='OBJECT')
-    return rig, names
-
-
-def _skin_weights(obj, topology, names):
-    W = topology.weights.tocsc()
-    for j, bname in enumerate(names):
-        rows = W.indices[W.indptr[j]:W.indptr[j + 1]]
-        if not len(rows):
-            continue
-        vals = W.data[W.indptr[j]:W.indptr[j + 1]]
-        group = obj.vertex_groups.new(name=bname)
-        for i, w in zip(rows.tolist(), vals.tolist()):
-            group.add([i], w, 'REPLACE')
-
-
-def _key_action(rig, topology, body, pose, names, first_frame=1):
-    """Key the pose's frames on the rig: pose-bone basis = M_j^-1 (G_parent^-1 G_j) M_j,
-    where G are body_data's world transforms and M_j the bone's rest matrix."""
-    G = body_data.bone_transforms(topology.bone_parents, body.bone_heads,
-                                  pose.rotations, pose.root_translation)       # (f, b, 3, 4)
-    f, b = G.shape[:2]
-    G4 = np.zeros((f, b, 4, 4))
-    G4[..., :3, :] = G
-    G4[..., 3, 3] = 1.0
-    M = np.array([np.array(rig.data.bones[n].matrix_local) for n in names])     # (b, 4, 4)
-    Minv = np.linalg.inv(M)
-    parents = topology.bone_parents
-    rel = G4.copy()
-    child = parents >= 0
-    rel[:, child] = np.linalg.inv(G4[:, parents[child]]) @ G4[:, child]
-    basis = Minv[None] @ rel @ M[None]                                           # (f, b, 4, 4)
-    rig.animation_data_create()
-    rig.animation_data.action = bpy.data.actions.new(f"{rig.name} {pose.name}")
-    previous = {}
-    for pb in rig.pose.bones:
-        pb.rotation_mode = 'QUATERNION'
-    for k in range(f):
-        frame = first_frame + k
-        for j, bname in enumerate(names):
-            pb = rig.pose.bones[bname]
-            m = Matrix(basis[k, j].tolist())
-            q = m.to_quaternion()
-            if bname in previous and previous[bname].dot(q) < 0:  # shortest path between keys
-                q.negate()
-            previous[bname] = q
-            pb.rotation_quaternion = q
-            pb.keyframe_insert("rotation_quaternion", frame=frame)
-            if parents[j] < 0:
-                pb.location = m.to_translation()
-                pb.keyframe_insert("location", frame=frame)
-    return first_frame, first_frame + f - 1
 
 
 def build_scene(frames: int | None = None, log=print):
@@ -192,33 +90,19 @@ def build_scene(frames: int | None = None, log=print):
     scene = bpy.context.scene
     topology = body_data.load_topology()
     source = body_data.load_body(SOURCE)
-    walk = body_data.load_pose(SOURCE, "walk")
-    if frames is not None:
-        walk = body_data.Pose(walk.name, walk.body, walk.rotations[:frames],
-                              walk.root_translation[:frames], walk.contact, walk.info)
-    collection = scene.collection
-    rig, names = _armature(f"{SOURCE}_rig", topology, source, collection)
-    src = _mesh_object(SOURCE, topology, source.rest, collection)
-    _skin_weights(src, topology, names)
-    modifier = src.modifiers.new("Armature", 'ARMATURE')
-    modifier.object = rig
-    src.parent = rig
-    start, end = _key_action(rig, topology, source, walk, names)
-    scene.frame_start, scene.frame_end = start, end
-    scene.frame_set(start)
-    made = {"source": src.name, "rig": rig.name, "frames": (start, end), "targets": []}
+    # The same characters as the add-on's "Add Demo Characters" (without its settings).
+    src, rig, targets, (start, end) = demo_characters.build_characters(
+        bpy.context, frames=frames, collection=scene.collection)
+    made = {"source": src.name, "rig": rig.name, "frames": (start, end),
+            "targets": [obj.name for obj in targets]}
 
     if CONTACT_POSE in body_data.list_poses(SOURCE):
         posed = body_data.skin(topology, source, body_data.load_pose(SOURCE, CONTACT_POSE))
-        obj = _mesh_object(f"{SOURCE}_{CONTACT_POSE}", topology, posed, collection)
+        obj = demo_characters.body_mesh(f"{SOURCE}_{CONTACT_POSE}", topology, posed, scene.collection)
         obj.location.y = SPACING  # behind the walker; world space is what the batch reads
         made["contact_pose"] = obj.name
     else:
         made["contact_pose"] = None
-    for i, name in enumerate(TARGETS):
-        obj = _mesh_object(name, topology, body_data.load_body(name).rest, collection)
-        obj.location.x = SPACING * (i + 1)
-        made["targets"].append(obj.name)
     made["seconds"] = time.perf_counter() - t0
     log(f"demo: scene built in {made['seconds']:.1f} s: source '{src.name}' on rig '{rig.name}' "
         f"(walk, frames {start}-{end}), targets {', '.join(made['targets'])}"
