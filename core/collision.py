@@ -19,8 +19,9 @@ from .inside import bvh_class, inside_mask_tree
 from .parts import closing_triangles
 
 
-# second ray direction for the parity test (unit, unrelated to inside.RAY_DIRECTION)
+# second and third ray directions for the parity vote (unit, unrelated to inside.RAY_DIRECTION)
 SECOND_DIRECTION = np.array([-0.48, 0.21, -0.85]) / np.linalg.norm([-0.48, 0.21, -0.85])
+THIRD_DIRECTION = np.array([0.27, -0.91, 0.31]) / np.linalg.norm([0.27, -0.91, 0.31])
 
 # first search radius for the nearest surface point of a penetrating vertex (m)
 NEAR_SEARCH = 0.02
@@ -221,9 +222,14 @@ class CollisionModel:
             inside = inside_mask_tree(tree, P, extent)
             if inside.any():
                 # a ray grazing an edge or a vertex can count a crossing twice or not at
-                # all: confirm with a second, unrelated direction (few points get here)
+                # all: a point is inside if two of three unrelated directions say so
+                # (only the few points found inside are cast again)
                 k = np.flatnonzero(inside)
-                inside[k] = inside_mask_tree(tree, P[k], extent, SECOND_DIRECTION)
+                second = inside_mask_tree(tree, P[k], extent, SECOND_DIRECTION)
+                if not second.all():
+                    j = k[~second]
+                    second[~second] = inside_mask_tree(tree, P[j], extent, THIRD_DIRECTION)
+                inside[k] = second
             ins = cand[inside]
             if ins.size == 0:
                 continue

@@ -132,7 +132,8 @@ def local_contact_solve(model, V, s, pen=None):
     them; everything else stays put. Vertices constrained in an earlier round keep
     their latest target, so fixing one contact does not undo another.
     Of the input and the rounds' states, returns the one keeping most pairs within t
-    among those no deeper than local_max_depth (else the shallowest):
+    among those no deeper than local_max_depth (else among those within 2 mm, else
+    the shallowest):
     (V, penetrations of V).
     """
     import scipy.sparse as sp
@@ -149,8 +150,10 @@ def local_contact_solve(model, V, s, pen=None):
         return float(np.mean(model.pair_distances(V) <= model.threshold)) if len(model.pairs) else 1.0
 
     def rank(V, pen):
+        # no deeper than local_max_depth, else within the 2 mm bound, else the shallowest
         wd = worst_depth(V, pen)
-        return (wd <= s.local_max_depth, kept(V) if wd <= s.local_max_depth else 0.0, -wd)
+        tier = 2 if wd <= s.local_max_depth else 1 if wd <= 0.002 else 0
+        return (tier, kept(V) if tier else 0.0, -wd)
 
     best = (rank(V, pen), V, pen)
     w = s.local_contact_weight
