@@ -120,29 +120,11 @@ ANIMATION_SKIP = {"source_rest", "source_frames", "target_rest", "polygons", "pa
                   "settings", "contacts", "progress", "never_attract"}
 
 
-def animation_api(core):
-    """(transfer_animation, detect_animation_contacts or None) of the core, or (None, None).
-    Taken from ``core.animation`` while the core package does not export them yet."""
-    fn = getattr(core, "transfer_animation", None)
-    detect = getattr(core, "detect_animation_contacts", None)
-    if fn is None:
-        try:
-            module = importlib.import_module(core.__name__ + ".animation")
-        except ImportError:
-            return None, None
-        fn = getattr(module, "transfer_animation", None)
-        detect = getattr(module, "detect_animation_contacts", None)
-    return fn, detect
-
-
 def _animation_options(core):
     """transfer_animation's own keyword options (filter, warm start, pins, ...) with defaults."""
-    fn = animation_api(core)[0]
-    if fn is None:
-        return {}
     import inspect
     out = {}
-    for name, prm in inspect.signature(fn).parameters.items():
+    for name, prm in inspect.signature(core.transfer_animation).parameters.items():
         if name in ANIMATION_SKIP or prm.default is inspect.Parameter.empty:
             continue
         if isinstance(prm.default, (bool, int, float, str)):
@@ -441,12 +423,12 @@ class Batch:
             return False
 
         t = time.perf_counter()
-        if animation_api(core)[0] is not None and len(solved) > 1 and not self.args.per_frame:
+        if len(solved) > 1 and not self.args.per_frame:
             mode = "animation"
             out[:], per_frame, contacts_used = self._transfer_animation(
                 src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress, solved)
         else:
-            # One pose, or no animation solver: each frame on its own (no warm start, no filter).
+            # One pose, or --per-frame: each frame on its own (no warm start, no filter).
             mode = "per-frame"
             for i in range(n):
                 tf = time.perf_counter()
@@ -493,13 +475,11 @@ class Batch:
         core = self.core
         kwargs = {name: getattr(self.args, f"anim_{name}") for name in _animation_options(core)
                   if getattr(self.args, f"anim_{name}", None) is not None}
-        groups = None
-        transfer_animation, detect = animation_api(core)
-        if detect is not None:  # contacts over the whole range; the rules decide per group
-            extra = {"detect_every": kwargs["detect_every"]} if "detect_every" in kwargs else {}
-            groups = detect(src_rest, frames_v, polygons, parts, root, settings, **extra)
-            for gr in groups:
-                gr.keep = self.contact_rule(gr)
+        # Contacts over the whole range; the --keep/--drop rules decide per group.
+        extra = {"detect_every": kwargs["detect_every"]} if "detect_every" in kwargs else {}
+        groups = core.detect_animation_contacts(src_rest, frames_v, polygons, parts, root, settings, **extra)
+        for gr in groups:
+            gr.keep = self.contact_rule(gr)
         last = [time.perf_counter()]
 
         def step(i, count):
@@ -509,7 +489,7 @@ class Batch:
             return False
 
         try:
-            r = transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
+            r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
                                         settings=settings, contacts=groups, progress=step, **kwargs)
         except core.TransferError as exc:
             raise BatchError(str(exc))
@@ -517,7 +497,7 @@ class Batch:
         frames = np.asarray(r.frames)
         if len(frames) != len(solved):
             raise BatchError(f"the solver returned {len(frames)} of {len(solved)} frames")
-        used = list(getattr(r, "contacts", None) or groups or [])
+        used = list(r.contacts or groups)
         per = []
         for i in range(len(frames)):
             e = r.energies[i]

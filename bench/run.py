@@ -99,11 +99,8 @@ def log(msg: str) -> None:
 # --- Contacts on the source -----------------------------------------------------------------
 
 def contact_threshold(height: float) -> float:
-    """Contact threshold in metres for a body of this height: the solver's rule if it exists."""
-    settings_cls = getattr(core, "Settings", None)
-    if settings_cls is not None and hasattr(settings_cls, "threshold"):
-        return float(settings_cls().threshold(height))
-    return metrics.DEFAULT_THRESHOLD_FRACTION * height
+    """Contact threshold in metres for a body of this height: the solver's rule."""
+    return float(core.Settings().threshold(height))
 
 
 def source_contacts(source_rest, source_posed, topo, layout, notes):
@@ -113,12 +110,8 @@ def source_contacts(source_rest, source_posed, topo, layout, notes):
     ground groups) for the kept-contacts metric, and all groups (for the solver,
     which keeps its defaults: pose-driven and ground kept, shape-driven dropped).
     """
-    detect = getattr(core, "detect_contacts", None)
     empty = np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
-    if detect is None:
-        notes["no-detect"] = "core.detect_contacts not importable: contacts not measured"
-        return (*empty, None)
-    groups = detect(source_rest, source_posed, topo.polygons, topo.parts, topo.root, layout=layout)
+    groups = core.detect_contacts(source_rest, source_posed, topo.polygons, topo.parts, topo.root, layout=layout)
     pose = [g for g in groups if g.pose_driven and not g.is_ground]
     if not pose:
         return (*empty, groups)
@@ -297,24 +290,12 @@ def _aggregate(per_frame: list, frames_out: np.ndarray | None, seconds: list) ->
     return row
 
 
-def _transfer_animation():
-    """``core.transfer_animation`` if the solver has it (also before it is exported)."""
-    fn = getattr(core, "transfer_animation", None)
-    if fn is None:
-        try:
-            from contact_shape_transfer.core import animation
-            fn = getattr(animation, "transfer_animation", None)
-        except ImportError:
-            fn = None
-    return fn
-
-
 def _animate(rig, method, posed, settings_cache):
     """cst on a whole sequence with ``core.transfer_animation`` (warm starts, temporal terms):
     (frames (f, n, 3), seconds per frame, per-frame extras)."""
     settings = settings_cache.setdefault(method, core.Settings(minimizer=method.split("-", 1)[1]))
     t0 = time.perf_counter()
-    result = _transfer_animation()(rig.source.rest, posed, rig.target.rest, rig.topo.polygons,
+    result = core.transfer_animation(rig.source.rest, posed, rig.target.rest, rig.topo.polygons,
                                    rig.topo.parts, rig.topo.root, settings=settings)
     seconds = (time.perf_counter() - t0) / len(posed)
     extras = []
@@ -358,7 +339,7 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
     if is_cycle and "cst-paper" in limit and paper_frames is not None:
         limit["cst-paper"] = min(paper_frames, len(posed))
     animated = {}
-    if is_cycle and _transfer_animation() is not None:
+    if is_cycle:
         for method in (m for m in methods if m in CST_METHODS and limit[m] > 0):
             try:
                 animated[method] = _animate(rig, method, posed[: limit[method]], settings_cache)
@@ -523,10 +504,7 @@ def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     notes: dict = {}
     methods = list(BASE_METHODS)
-    if hasattr(core, "transfer_pose") and hasattr(core, "Settings"):
-        methods += list(CST_METHODS)
-    else:
-        notes["cst"] = "core.transfer_pose / core.Settings not importable yet: cst-fast, cst-paper skipped"
+    methods += list(CST_METHODS)
     if args.methods:
         wanted = args.methods.split(",")
         unknown = set(wanted) - set(BASE_METHODS) - set(CST_METHODS)

@@ -16,7 +16,7 @@ import numpy as np
 from .. import core
 from . import mesh_io
 from .common import ObjectsPoll, gather_inputs, reports_errors, select_vertices_in_edit_mode, settings_of
-from .solver import animation_api, core_settings
+from .solver import core_settings
 
 
 def group_key(parts, pose_driven):
@@ -105,10 +105,9 @@ class CST_OT_detect_contacts(ObjectsPoll, bpy.types.Operator):
             posed = [mesh_io.posed_vertices(inputs.posed_source, frame=frame, scene=scene) for frame in frames]
         finally:
             scene.frame_set(original)
-        api = animation_api()
-        if len(frames) > 1 and api is not None:
+        if len(frames) > 1:
             # The same merged groups the bake uses (frames are indices into the range).
-            groups = api[1](inputs.source_rest, np.stack(posed), inputs.polygons,
+            groups = core.detect_animation_contacts(inputs.source_rest, np.stack(posed), inputs.polygons,
                                                     inputs.parts, inputs.root, solver_settings, layout=layout)
             entries = merge_frames([])
             for group in groups:

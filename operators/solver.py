@@ -59,24 +59,6 @@ def frame_range(scene, settings):
     return list(range(start, end + 1))
 
 
-def animation_api():
-    """(transfer_animation, detect_animation_contacts), or None when the core has no
-    animation transfer. Taken from ``core.animation`` while the package does not export them."""
-    source = core if hasattr(core, "transfer_animation") else None
-    if source is None:
-        try:
-            from ..core import animation as source
-        except ImportError:
-            return None
-    if not hasattr(source, "transfer_animation"):
-        return None
-    return source.transfer_animation, source.detect_animation_contacts
-
-
-def animation_available():
-    return animation_api() is not None
-
-
 class TransferJob:
     """One transfer (one frame: kind 'POSE'; several: kind 'ANIMATION') in steps.
 
@@ -211,7 +193,7 @@ class TransferJob:
         return groups
 
     def _solve_all(self):
-        if self.kind == 'ANIMATION' and animation_available():
+        if self.kind == 'ANIMATION':
             self._solve_animation()
             return
         inp = self.inputs
@@ -233,15 +215,14 @@ class TransferJob:
         inp = self.inputs
         frames = np.stack(self.posed)
         t0 = time.perf_counter()
-        transfer_animation, detect_animation_contacts = animation_api()
-        groups = self._apply_choices(detect_animation_contacts(
+        groups = self._apply_choices(core.detect_animation_contacts(
             inp.source_rest, frames, inp.polygons, inp.parts, inp.root, self.settings))
 
         def progress(index, _count):
             self.frames_solved = index + 1
             return self.cancelled
 
-        result = transfer_animation(inp.source_rest, frames, inp.target_rest, inp.polygons, inp.parts,
+        result = core.transfer_animation(inp.source_rest, frames, inp.target_rest, inp.polygons, inp.parts,
                                          inp.root, self.settings, contacts=groups, progress=progress,
                                          filter_strength=self.filter_strength,
                                          warm_iterations=self.warm_iterations)

@@ -16,7 +16,7 @@ import time
 import bpy
 
 from .common import ObjectsPoll, reports_errors, settings_of
-from .solver import TransferJob, animation_available, frame_range
+from .solver import TransferJob, frame_range
 
 #: Seconds of main-thread work per modal tick (frames read back to back within it).
 TICK_BUDGET = 0.1
@@ -148,13 +148,6 @@ class CST_OT_bake_animation(_TransferOperator, bpy.types.Operator):
 
     bl_idname = "shape_transfer.bake_animation"
     bl_label = "Bake Animation"
-
-    @classmethod
-    def poll(cls, context):
-        if not animation_available():
-            cls.poll_message_set("Unavailable: this version's solver has no animation transfer yet")
-            return False
-        return super().poll(context)
 
     def make_job(self, context):
         return TransferJob(context, 'ANIMATION', frame_range(context.scene, settings_of(context)))

@@ -4,7 +4,6 @@ action is an operator, every value a scene property; nothing heavy runs in draw(
 
 import bpy
 
-from ..operators import solver
 from ..operators.check_inputs import CST_OT_check_inputs
 from ..operators.common import input_problems
 from ..operators.energy_plot import term_colours
@@ -188,14 +187,11 @@ class CST_PT_run(_Sidebar, bpy.types.Panel):
         column.label(text=f"Current frame {scene.frame_current} → a new result object")
         column = layout.column(align=True)
         column.operator("shape_transfer.bake_animation", icon='RENDER_ANIMATION')
-        if not solver.animation_available():
-            column.label(text="Bake unavailable: the solver has no animation transfer yet", icon='INFO')
-        else:
-            start, end = ((scene.frame_start, scene.frame_end) if settings.use_scene_range
-                          else (settings.frame_start, settings.frame_end))
-            text = (f"Frames {start}-{end} → one shape key per frame" if end >= start
-                    else f"Empty frame range: End {end} is before Start {start}")
-            column.label(text=text, icon='NONE' if end >= start else 'ERROR')
+        start, end = ((scene.frame_start, scene.frame_end) if settings.use_scene_range
+                      else (settings.frame_start, settings.frame_end))
+        text = (f"Frames {start}-{end} → one shape key per frame" if end >= start
+                else f"Empty frame range: End {end} is before Start {start}")
+        column.label(text=text, icon='NONE' if end >= start else 'ERROR')
 
 
 class CST_PT_report(_Sidebar, bpy.types.Panel):

@@ -7,7 +7,6 @@ from types import SimpleNamespace
 import bpy
 import pytest
 
-from bl_ext.user_default.contact_shape_transfer.operators import solver
 from test_addon_demo import demo_blend, open_demo  # noqa: F401 (fixture)
 from test_addon_mesh_io import mesh_object, tube
 
@@ -115,7 +114,6 @@ def test_run_panel_shows_progress_while_running_and_problems_when_inputs_differ(
     settings.use_scene_range = False
     settings.frame_start, settings.frame_end = 9, 3
     shown = _shown(capfd, "CST_PT_run")
-    assert solver.animation_available()
     assert _has(shown["CST_PT_run"], "Empty frame range: End 3 is before Start 9")
 
 

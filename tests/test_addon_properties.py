@@ -50,11 +50,9 @@ def test_a_file_saved_while_running_opens_ready(tmp_path):
 def test_bake_settings_default_to_transfer_animation_defaults():
     import inspect
 
-    from bl_ext.user_default.contact_shape_transfer.operators.solver import animation_api
+    from bl_ext.user_default.contact_shape_transfer import core
 
-    api = animation_api()
-    assert api is not None, "the core has an animation transfer"
-    defaults = inspect.signature(api[0]).parameters
+    defaults = inspect.signature(core.transfer_animation).parameters
     settings = bpy.context.scene.shape_transfer
     assert abs(settings.filter_strength - defaults["filter_strength"].default) < 1e-6
     assert settings.warm_iterations == defaults["warm_iterations"].default
