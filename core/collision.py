@@ -15,13 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inside import bvh_class, inside_mask_tree
+from .inside import bvh_class, inside_vote_tree
 from .parts import closing_triangles
 
-
-# second and third ray directions for the parity vote (unit, unrelated to inside.RAY_DIRECTION)
-SECOND_DIRECTION = np.array([-0.48, 0.21, -0.85]) / np.linalg.norm([-0.48, 0.21, -0.85])
-THIRD_DIRECTION = np.array([0.27, -0.91, 0.31]) / np.linalg.norm([0.27, -0.91, 0.31])
 
 # first search radius for the nearest surface point of a penetrating vertex (m)
 NEAR_SEARCH = 0.02
@@ -219,17 +215,7 @@ class CollisionModel:
             tree = self._tree(snap, q)
             extent = float(np.linalg.norm(hi - lo))
             P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
-            inside = inside_mask_tree(tree, P, extent)
-            if inside.any():
-                # a ray grazing an edge or a vertex can count a crossing twice or not at
-                # all: a point is inside if two of three unrelated directions say so
-                # (only the few points found inside are cast again)
-                k = np.flatnonzero(inside)
-                second = inside_mask_tree(tree, P[k], extent, SECOND_DIRECTION)
-                if not second.all():
-                    j = k[~second]
-                    second[~second] = inside_mask_tree(tree, P[j], extent, THIRD_DIRECTION)
-                inside[k] = second
+            inside = inside_vote_tree(tree, P, extent)
             ins = cand[inside]
             if ins.size == 0:
                 continue

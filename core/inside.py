@@ -12,6 +12,9 @@ from . import errors
 # A skewed ray direction: never parallel to axis-aligned faces or edges of
 # typical meshes, so grazing hits along edges are rare.
 RAY_DIRECTION = np.array([0.5390, 0.3176, 0.7801]) / np.linalg.norm([0.5390, 0.3176, 0.7801])
+# Second and third directions for the parity vote (unit, unrelated to the first).
+SECOND_DIRECTION = np.array([-0.48, 0.21, -0.85]) / np.linalg.norm([-0.48, 0.21, -0.85])
+THIRD_DIRECTION = np.array([0.27, -0.91, 0.31]) / np.linalg.norm([0.27, -0.91, 0.31])
 MAX_HITS = 64
 
 
@@ -57,12 +60,29 @@ def inside_mask_tree(tree, points, extent, direction=RAY_DIRECTION):
     return out
 
 
-def inside_mask(points, surf_vertices, surf_tris, direction=RAY_DIRECTION):
+def inside_vote_tree(tree, points, extent):
+    """Ray parity robust to grazing rays: a ray along an edge or through a vertex can
+    count a crossing twice or not at all, so a point is inside when two of three
+    unrelated directions say so. Only the points the first direction finds inside are
+    cast again (few, and a false inside would cost a push or a penetration report)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    inside = inside_mask_tree(tree, pts, extent)
+    k = np.flatnonzero(inside)
+    if k.size:
+        second = inside_mask_tree(tree, pts[k], extent, SECOND_DIRECTION)
+        if not second.all():
+            j = k[~second]
+            second[~second] = inside_mask_tree(tree, pts[j], extent, THIRD_DIRECTION)
+        inside[k] = second
+    return inside
+
+
+def inside_mask(points, surf_vertices, surf_tris):
     """(k,) bool: points strictly inside a closed, consistently oriented triangle surface
-    (coordinates in metres), by the parity of a ray's crossings along a skewed direction."""
+    (coordinates in metres), by the parity of ray crossings (2 of 3 directions)."""
     v = np.asarray(surf_vertices, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(pts) == 0 or len(surf_tris) == 0:
         return np.zeros(len(pts), dtype=bool)
     extent = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-    return inside_mask_tree(build_tree(v, surf_tris), pts, extent, direction)
+    return inside_vote_tree(build_tree(v, surf_tris), pts, extent)

@@ -199,7 +199,7 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
     that share no seam), ``ground_depth_mm``, and ``by_pair``:
     {"inner>outer": vertex count}.
     """
-    from .inside import build_tree, inside_mask_tree
+    from .inside import build_tree, inside_vote_tree
     from .parts import closed_surface
 
     vertices = _points("vertices", vertices, layout.n_vertices)
@@ -215,7 +215,7 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
         if not cand.size:
             continue
         tree = build_tree(sv, st)
-        cand = cand[inside_mask_tree(tree, vertices[cand], float(np.linalg.norm(hi - lo)))]
+        cand = cand[inside_vote_tree(tree, vertices[cand], float(np.linalg.norm(hi - lo)))]
         # Seam neighbours overlap around their joint after skinning: judge them
         # only away from it.
         keep = np.ones(len(cand), dtype=bool)

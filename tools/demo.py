@@ -286,7 +286,7 @@ def penetrating(layout, vertices):
         if not cand.size:
             continue
         tree = inside.build_tree(sv, st)
-        cand = cand[inside.inside_mask_tree(tree, vertices[cand], float(np.linalg.norm(hi - lo)))]
+        cand = cand[inside.inside_vote_tree(tree, vertices[cand], float(np.linalg.norm(hi - lo)))]
         # deeper than the metrics' on-surface tolerance only, as the table counts them
         depth = np.array([tree.find_nearest(vertices[i].tolist())[3] for i in cand])
         hit[cand[depth > metrics.MIN_DEPTH]] = True
