@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import errors, minimize_fast, minimize_paper, rigid, transfer
-from .contacts import GROUND, ContactGroup, body_height, detect_contacts
+from .contacts import GROUND, ContactGroup, body_height, detect_contacts, never_attract_mask
 from .energy import TERMS, EnergyModel
 from .mesh import frame_anchors
 from .metrics import GROUND_CONTACT_HEIGHT, MM, sequence_metrics
@@ -119,11 +119,7 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     k = int(detect_every)
     if k < 1:
         raise errors.TransferError(f"detect_every must be >= 1, got {detect_every!r}")
-    excl = None
-    if never_attract is not None:
-        excl = np.asarray(never_attract, dtype=bool).reshape(-1)
-        if excl.shape != (n,):
-            raise errors.ContactError(f"never_attract has {excl.size} entries, the mesh has {n} vertices")
+    excl = never_attract_mask(never_attract, n)
     t = s.threshold(body_height(rest))
     label = lay.label
     found = {}   # key -> {frame: pairs}

@@ -78,6 +78,16 @@ def _close_pairs(layout, vertices, t, exclude=None):
     return np.concatenate(rows) if rows else np.zeros((0, 2), dtype=np.int64)
 
 
+def never_attract_mask(never_attract, n):
+    """The (n,) bool mask of vertices that never attract, or None; checks its length."""
+    if never_attract is None:
+        return None
+    excl = np.asarray(never_attract, dtype=bool).reshape(-1)
+    if excl.shape != (n,):
+        raise errors.ContactError(f"never_attract has {excl.size} entries, the mesh has {n} vertices")
+    return excl
+
+
 def detect_contacts(source_rest, source_posed, polygons, parts, root, settings=None,
                     never_attract=None, layout=None):
     """Contact groups of the posed source (list of ContactGroup).
@@ -92,11 +102,7 @@ def detect_contacts(source_rest, source_posed, polygons, parts, root, settings=N
     rest = np.asarray(source_rest, dtype=np.float64)
     posed = np.asarray(source_posed, dtype=np.float64)
     n = lay.n_vertices
-    excl = None
-    if never_attract is not None:
-        excl = np.asarray(never_attract, dtype=bool).reshape(-1)
-        if excl.shape != (n,):
-            raise errors.ContactError(f"never_attract has {excl.size} entries, the mesh has {n} vertices")
+    excl = never_attract_mask(never_attract, n)
     t = s.threshold(body_height(rest))
     posed_pairs = _close_pairs(lay, posed, t, excl)
     rest_pairs = _close_pairs(lay, rest, t, excl)
