@@ -47,6 +47,7 @@ from .temporal_filter import smooth_corrections
 from .transfer import transfer_pose
 from .initial import posed_by_parts
 from .validate import validate
+from .volume import part_volumes, volume_correction
 from .warm_start import WarmStart
 
 ANIMATION_TERMS = TERMS + ("ground_pin", "ground_clearance")
@@ -330,6 +331,27 @@ def _hold_weights(L, steps=4):
     return weights
 
 
+def _restore_volumes(layout, frames, target_volumes, hold=None, tolerance=0.005, steps=3):
+    """Per frame, move parts whose volume is off by more than ``tolerance`` (relative)
+    along their normals back to the target's volume (m^3), leaving ``hold`` (f, n)
+    vertices where they are; Newton steps, as in the single-pose solver."""
+    out = np.array(frames, dtype=np.float64)
+    tv = np.asarray(target_volumes, dtype=np.float64)
+    for t in range(len(out)):
+        X = out[t]
+        for _ in range(steps):
+            vol = part_volumes(layout, X)
+            off = np.abs(vol / tv - 1.0) > tolerance
+            if not off.any():
+                break
+            d = volume_correction(layout, X, np.where(off, tv, vol), layout.triangles)
+            if hold is not None:
+                d[hold[t]] = 0.0
+            X = X + d
+        out[t] = X
+    return out
+
+
 def _pose_groups(groups, frame):
     """The groups occurring at ``frame`` as plain ContactGroups (for transfer_pose)."""
     out = []
@@ -517,6 +539,9 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
         # accelerations); "result": filter the result itself
         base = P[:done] if filter_target == "correction" else np.zeros_like(R)
         R = smooth_corrections(base, R, filter_strength, hold, weights)
+        # Held (planted) vertices keep their unfiltered place while their neighbours
+        # are filtered: at stance handovers that changed a foot's volume by up to 6 %.
+        R = _restore_volumes(layout, R, part_volumes(layout, target), hold)
     met = frame_metrics(R, s.ground_height, frame_pairs, threshold, pinned)
     for t in range(done):
         met[t]["repulsion"] = float(energies[t]["repulsion"][-1])

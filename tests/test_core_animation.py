@@ -169,3 +169,19 @@ def test_planted_feet_do_not_slide(walk_frames):
     for m in warm.metrics:
         assert m["ground_depth_mm"] <= 2.0
         assert m["skating_max_mm"] is None or m["skating_max_mm"] <= 4.0
+
+
+def test_filtered_run_keeps_part_volumes():
+    """Planted vertices hold their place while the filter moves their neighbours; at the
+    run's stance handover (frame 4) that once changed foot.L's volume by 6 %."""
+    topo = body_data.load_topology()
+    src = body_data.load_body("average_male")
+    tgt = body_data.load_body("child")
+    P = body_data.skin(topo, src, body_data.load_pose("average_male", "run"))[:7]
+    r = core.transfer_animation(src.rest, P, tgt.rest, topo.polygons, topo.parts, topo.root)
+    assert r.unfiltered is not None  # the filter ran
+    layout = core.part_layout(topo.polygons, topo.parts, topo.root)
+    target = core.part_volumes(layout, tgt.rest)
+    worst = max(np.abs(core.part_volumes(layout, frame) / target - 1).max() for frame in r.frames)
+    assert worst < 0.01, worst
+    assert r.sequence_metrics()["foot_skating_mm_per_frame"] < 2.0
