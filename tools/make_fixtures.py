@@ -187,12 +187,7 @@ def main(argv=None):
     t0 = time.time()
     if not args.contact_only:
         build_static(args, geo)
-    bd._TOPOLOGY_CACHE.clear()
-    bd.DATA_DIRS = (ROOT / "data", ROOT / "tests" / "data")
-    topo = bd.load_topology()
-    bodies = {n: bd.load_body(n) for n in BODIES}
-    ref = bodies[REFERENCE]
-    rig = fp.Rig(topo.bone_names, ref.bone_heads, ref.bone_tails)
+    topo, bodies, rig = load_written()
     down = float(np.load(bd._find(f"pose_{REFERENCE}_arms_down.npz"))["arm_down_angle"])
     if args.only_static:
         return 0
@@ -225,6 +220,16 @@ def record(results):
         path.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
 
 
+def load_written():
+    """(topology, bodies by name, reference rig) as just written to data/ and tests/data/."""
+    bd._TOPOLOGY_CACHE.clear()
+    bd.DATA_DIRS = (ROOT / "data", ROOT / "tests" / "data")
+    topo = bd.load_topology()
+    bodies = {n: bd.load_body(n) for n in BODIES}
+    ref = bodies[REFERENCE]
+    return topo, bodies, fp.Rig(topo.bone_names, ref.bone_heads, ref.bone_tails)
+
+
 def build_static(args, geo):
     t0 = time.time()
     mpfb = fa.fetch_assets(args.cache, args.wheel)
@@ -238,12 +243,7 @@ def build_static(args, geo):
               bone_heads=heads.astype(np.float32), bone_tails=tails.astype(np.float32),
               height=np.array(height), **{f"param_{k}": np.array(v) for k, v in factors.items()})
         print(f"body {name}: height {height:.3f} m")
-    bd._TOPOLOGY_CACHE.clear()
-    bd.DATA_DIRS = (ROOT / "data", ROOT / "tests" / "data")
-    topo = bd.load_topology()
-    bodies = {n: bd.load_body(n) for n in BODIES}
-    ref = bodies[REFERENCE]
-    rig = fp.Rig(topo.bone_names, ref.bone_heads, ref.bone_tails)
+    topo, bodies, rig = load_written()
 
     # arms_down: the largest shared angle that keeps every body's forearm/hand >= 8 mm clear
     a0 = fp.a_pose_angle(rig)
