@@ -117,8 +117,16 @@ class CollisionModel:
         V = np.asarray(vertices, dtype=np.float64)
         aug, _, _ = closing_triangles(self.layout, V)
         sv = [aug[used] for used, _ in self._surf]
-        return {"sv": sv, "trees": {}, "obb": [self._obb(x) for x in sv],
+        return {"V": V.copy(), "sv": sv, "trees": {}, "obb": [self._obb(x) for x in sv],
                 "aabb": np.array([[x.min(axis=0), x.max(axis=0)] for x in sv])}
+
+    def last_snapshot(self, vertices):
+        """The snapshot of the last fresh ``penetrations`` call if it was of these
+        vertices (its trees are reused), else None."""
+        last = self._last
+        if last is not None and np.array_equal(last["V"], vertices):
+            return last
+        return None
 
     def _tree(self, snap, q):
         tree = snap["trees"].get(q)

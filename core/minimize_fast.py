@@ -33,7 +33,7 @@ def _contact_value(model, V, pen, s, no_attract=None, boost=None, ground_boost=N
 
 
 def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_depth=None,
-                  ground_boost=None):
+                  ground_boost=None, pen=None):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -42,6 +42,7 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
     Trial configurations are tested against the part surfaces of the starting
     configuration moved rigidly (no BVH rebuild); the returned penetrations are
     recomputed on fresh surfaces if ``exact`` (else those of the moved surfaces).
+    pen: the exact penetrations of V if the caller has them (their surfaces are reused).
     """
     from .rigid import motion_hessian, part_transforms
 
@@ -49,10 +50,12 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
     ground_boost = s.ground_boost if ground_boost is None else ground_boost
 
     cm = model.collision
-    snap = cm.snapshot(V)
     p = model.layout.n_parts
     Rc, oc = np.tile(np.eye(3), (p, 1, 1)), np.zeros((p, 3))
-    pen = cm.penetrations(V, snap=snap, transforms=(Rc, oc))
+    snap = cm.last_snapshot(V) if pen is not None else None
+    if snap is None:
+        snap = cm.snapshot(V)
+        pen = cm.penetrations(V, snap=snap, transforms=(Rc, oc))
     # vertices inside another part at the start do not attract during these steps
     # (fixed for the steps, so the objective does not jump as they come out)
     no_attract = np.zeros(len(V), dtype=bool) if attract else np.ones(len(V), dtype=bool)
@@ -243,7 +246,7 @@ def minimize(model, V0, settings, on_iteration=None):
         pen = model.collision.penetrations(V)
         if not len(pen.depth) or pen.depth.max() <= s.untangle_depth:
             break
-        V, _ = contact_solve(model, V, s, 1, exact=False)
+        V, _ = contact_solve(model, V, s, 1, exact=False, pen=pen)
     best = None
     it = 0
     for it in range(1, s.iterations() + 1):
@@ -293,7 +296,7 @@ def minimize(model, V0, settings, on_iteration=None):
                 break
             deep = bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
             V, pen = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                   ground_boost=10 * s.ground_boost)
+                                   ground_boost=10 * s.ground_boost, pen=pen)
             changed = True
             if worst(V, pen) < keep[0]:
                 keep = (worst(V, pen), V, pen)
@@ -302,7 +305,7 @@ def minimize(model, V0, settings, on_iteration=None):
         if s.reattach_steps and not inside(V, pen):
             # then win back contacts where that sinks nothing deeper than separation_depth
             V2, pen2 = contact_solve(model, V, s, s.reattach_steps, exact=True,
-                                     max_depth=s.separation_depth, boost=1.0)
+                                     max_depth=s.separation_depth, boost=1.0, pen=pen)
             if not inside(V2, pen2):
                 V, pen = V2, pen2
     # big rigid turns shear the seams and change small parts' volumes: set them again,
@@ -321,7 +324,7 @@ def minimize(model, V0, settings, on_iteration=None):
         if s.final_separation and worst(V, pen) > s.separation_depth:
             deep = bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
             V2, pen2 = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                     ground_boost=10 * s.ground_boost)
+                                     ground_boost=10 * s.ground_boost, pen=pen)
             if worst(V2, pen2) < worst(V, pen):
                 V, pen = V2, pen2
     if s.local_contact_rounds:
