@@ -401,10 +401,12 @@ class Batch:
         t = time.perf_counter()
         src_rest = mio.rest_vertices(source)
         tgt_rest = mio.rest_vertices(target)
-        if posed is source:
-            frames_v = mio.frames_vertices(source, solved, scene=scene)
-        else:
-            frames_v = mio.frames_vertices(posed, solved, scene=scene)
+        moving = source if posed is source else posed
+        frames_v = mio.frames_vertices(moving, solved, scene=scene)
+        # root travel is scaled from the scene's first frame, so farmed chunks agree
+        first = frames_v[0] if solved[0] == scene.frame_start else \
+            mio.frames_vertices(moving, [scene.frame_start], scene=scene)[0]
+        self.root_origin = first[np.asarray(parts[root], dtype=np.int64)].mean(axis=0)
         self.timings["read_seconds"] = time.perf_counter() - t
         try:
             layout = core.validate(src_rest, frames_v[0], tgt_rest, polygons, parts, root, settings)
@@ -490,7 +492,8 @@ class Batch:
 
         try:
             r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
-                                        settings=settings, contacts=groups, progress=step, **kwargs)
+                                        settings=settings, contacts=groups, progress=step,
+                                        root_origin=self.root_origin, **kwargs)
         except core.TransferError as exc:
             raise BatchError(str(exc))
         self.animation_options = kwargs

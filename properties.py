@@ -145,7 +145,7 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         default='fast')
     iterations: bpy.props.IntProperty(
         name="Iterations", default=0, min=0, soft_max=1000,
-        description=("Most iterations per frame (0: automatic, 12 for Fast, 500 for Paper); "
+        description=("Most iterations per frame (0: automatic, 5 for Fast, 500 for Paper); "
                      "the solver stops earlier when the energy stops changing"))
     warm_iterations: bpy.props.IntProperty(
         name="Later Frames", default=1, min=1, soft_max=50,
@@ -160,6 +160,11 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
     filter_strength: bpy.props.FloatProperty(
         name="Smoothing", default=0.5, min=0.0, max=1.0, subtype='FACTOR',
         description="Strength of the zero-phase low-pass filter run over a baked animation (0: off)")
+    scale_root_motion: bpy.props.BoolProperty(
+        name="Scale Root Motion", default=True,
+        description=("Bake: scale the source's travel over the ground by the ratio of hip heights "
+                     "(target / source), so a smaller character takes shorter steps with its feet "
+                     "planted; off: follow the source's path exactly"))
     use_scene_range: bpy.props.BoolProperty(
         name="Scene Range", default=True,
         description="Bake the scene's frame range; off: use the frame range below")

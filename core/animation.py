@@ -377,13 +377,38 @@ def _deepest(model, V, energies, depth):
     return d
 
 
-def _cold_start(layout, source_rest, posed, target_rest, settings):
+def _cold_start(layout, source_rest, posed, target_rest, settings, weights=None, stride=None):
     """What transfer_pose starts one pose from: the target's rest posed part by part
-    (the fast minimizer's default) or the posed source."""
+    (the fast minimizer's default) or the posed source. stride: (3,) horizontal
+    offset added to the parts start (see ``_stride_offsets``)."""
     start = settings.start_from() if hasattr(settings, "start_from") else "source"
     if start == "source":
-        return posed
-    return posed_by_parts(layout, source_rest, posed, target_rest, settings.ground_height)
+        X = posed
+    else:
+        X = posed_by_parts(layout, source_rest, posed, target_rest, settings.ground_height, weights)
+    return X if stride is None else X + stride
+
+
+def _stride_offsets(layout, source_rest, frames, target_rest, origin=None):
+    """(f, 3) per-frame horizontal offsets that scale the source's root travel since
+    the first frame by the ratio of hip heights (target / source), as skeletal
+    retargeting does: a child takes shorter steps. Without it the cold starts
+    follow the adult's stride while the planted feet are pinned, and the legs
+    drift apart from the hips (85 mm by frame 7 of a run, adult to child).
+    origin: (3,) the source's root centroid the travel is measured from (metres;
+    default: the first frame's)."""
+    root = layout.members[layout.root]
+
+    def hip_height(X):
+        return float(X[root, 2].mean() - X[:, 2].min())
+
+    k = hip_height(np.asarray(target_rest, dtype=np.float64)) / max(
+        hip_height(np.asarray(source_rest, dtype=np.float64)), 1e-12)
+    c = frames[:, root, :].mean(axis=1)
+    c0 = c[0] if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+    out = (k - 1.0) * (c - c0)
+    out[:, 2] = 0.0
+    return out
 
 
 def _cached_operators(polygons, parts, root):
@@ -402,7 +427,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                        contacts=None, progress=None, filter_strength=0.5, warm_iterations=1,
                        warm_start=True, pin_weight=1.0, pin_tolerance=0.0005, clearance=1.0,
                        clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
-                       never_attract=None, filter_hold=True, filter_target="result"):
+                       never_attract=None, filter_hold=True, filter_target="result",
+                       scale_root_motion=True, root_origin=None):
     """Give every frame of the posed source the target's shape (see the module docstring).
 
     source_rest, target_rest (n, 3); source_frames (f, n, 3); metres, Z up.
@@ -427,7 +453,12 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     relax in [0, 1]: share of the carried rigid correction given back to the
     cold start per frame (0 = carry all), so a correction the energies no longer
     need fades instead of persisting. detect_every: contact
-    detection stride (frames).
+    detection stride (frames). scale_root_motion: the starts follow the source's
+    root travel scaled by the ratio of hip heights (target / source), as skeletal
+    retargeting does, so a child's planted feet do not have to keep up with an
+    adult's stride; False keeps the source's travel. root_origin: (3,) source
+    root centroid (metres) the travel is measured from (default: the first
+    frame's); farmed chunks of one range pass the same origin so they agree.
     """
     t_start = time.perf_counter()
     s = (settings or Settings()).check()
@@ -449,6 +480,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     if contacts is None:
         contacts = detect_animation_contacts(src_rest, P, polygons, parts, root, s, detect_every, na, layout)
     contacts = list(contacts)
+    if root_origin is not None and not (np.shape(root_origin) == (3,) and np.all(np.isfinite(root_origin))):
+        raise errors.TransferError(f"root_origin must be 3 finite numbers (metres), got {root_origin!r}")
     threshold = s.threshold(body_height(target))
     threshold_src = s.threshold(body_height(src_rest))
     model = None
@@ -458,6 +491,10 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     s_one = copy.copy(s)
     s_one.max_iterations = 1
     starter = WarmStart(layout, polygons, layout.triangles, frame_anchors(layout.n_vertices, polygons))
+    if scale_root_motion:
+        stride = _stride_offsets(layout, src_rest, P, target, root_origin)
+    else:
+        stride = np.zeros((len(P), 3))
 
     f = len(P)
     frames, energies, seconds, iters, pinned, frame_pairs = [], [], [], [], [], []
@@ -468,7 +505,9 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
         pairs, ground = _frame_contacts(contacts, t, layout.n_vertices, na)
         if t == 0 or not warm_start:
             # a first (or cold) frame is one pose: exactly what transfer_pose does
-            res = transfer_pose(src_rest, P[t], target, polygons, parts, root, s,
+            # shifted by the scaled root travel (the solve is translation-invariant
+            # along the ground)
+            res = transfer_pose(src_rest, P[t] + stride[t], target, polygons, parts, root, s,
                                 contacts=_pose_groups(contacts, t), never_attract=na)
             V, it = res.vertices, res.iterations
             hist = dict(res.energies)
@@ -489,7 +528,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             pv = np.intersect1d(prev_ground, ground)
             # where the planted vertex would be if it moved exactly as the source's does
             model.set_pins(pv, frames[-1][pv] + (P[t][pv] - P[t - 1][pv]))
-            base_now = _cold_start(layout, src_rest, P[t], target, s)
+            base_now = _cold_start(layout, src_rest, P[t], target, s, starter.weights, stride[t])
             V0 = starter(base_prev, frames[-1], base_now, relax)
             V, history, it = run(model, V0, s_warm)
             # contacts the few warm iterations left unresolved (a foot landing) get
@@ -505,7 +544,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                 deep = now
             hist = {k: np.array([h[k] for h in history]) for k in ANIMATION_TERMS + ("total",)}
             pins = model.pin_vertices.copy()
-        base_prev = base_now if t > 0 and warm_start else _cold_start(layout, src_rest, P[t], target, s)
+        base_prev = base_now if t > 0 and warm_start else _cold_start(layout, src_rest, P[t], target, s,
+                                                                      starter.weights, stride[t])
         frames.append(V)
         energies.append(hist)
         seconds.append(time.perf_counter() - t0)

@@ -9,8 +9,10 @@ number of iterations. The "parts" start poses the target's rest shape part by
 part instead: each part gets the rotation that best maps its source rest
 vertices onto its posed ones (Kabsch), applied about its joint, and the joints
 are chained down the part tree with the target's own joint positions
-(forward kinematics on the target's proportions). The seams are then healed by
-the shape term like any other shape difference.
+(forward kinematics on the target's proportions), each child offset from its
+parent at the joint as the source's is. The part motions are blended over a
+few edge rings across the seams; what remains is healed by the shape term like
+any other shape difference.
 """
 
 import numpy as np
@@ -32,34 +34,55 @@ def part_rotations(layout, source_rest, source_posed):
     return np.stack([kabsch(source_rest[m], source_posed[m]) for m in layout.members])
 
 
-def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height=None):
+def part_fits(layout, source_rest, source_posed):
+    """Best rigid motion of each part from the source's rest to its pose:
+    (R (p, 3, 3), b (p, 3)), x -> R x + b (metres)."""
+    R = part_rotations(layout, source_rest, source_posed)
+    b = np.stack([source_posed[m].mean(axis=0) - R[q] @ source_rest[m].mean(axis=0)
+                  for q, m in enumerate(layout.members)])
+    return R, b
+
+
+def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height=None, weights=None):
     """The target's rest shape posed part by part with the source's part rotations (n, 3).
 
-    The root part's centroid goes to the posed source's root centroid; if
-    ground_height is given, the result is shifted vertically so that its lowest
-    vertex is as high above the ground as the posed source's lowest vertex.
+    The root part's centroid goes to the posed source's root centroid; each child
+    part hangs from its joint as carried by its parent, offset as the source's
+    child is: a skinned source's parent and child fits disagree at the joint (a
+    bent knee by 1-3 cm), and chaining the target's parts exactly would shift whole
+    limbs by that much (run poses: 12.6 mm mean error vs 3.8 mm with the offsets).
+    The offsets are scaled by the ratio of body heights. weights: optional (n, p)
+    per-vertex blend of the part motions (``warm_start.blend_weights``), so seams
+    start closed instead of torn. If ground_height is given, the result is
+    shifted vertically so that its lowest vertex is as high above the ground as
+    the posed source's lowest vertex.
     """
     sr = np.asarray(source_rest, dtype=np.float64)
     sp = np.asarray(source_posed, dtype=np.float64)
     tr = np.asarray(target_rest, dtype=np.float64)
-    R = part_rotations(layout, sr, sp)
-    Jt = joints(layout, tr)
+    R, b = part_fits(layout, sr, sp)
+    Js, Jt = joints(layout, sr), joints(layout, tr)
+    scale = (tr[:, 2].max() - tr[:, 2].min()) / max(sr[:, 2].max() - sr[:, 2].min(), 1e-12)
     p = layout.n_parts
     A = np.zeros((p, 3, 3))   # world rotation of each part
     o = np.zeros((p, 3))      # x -> A x + o
     r = layout.root
     for q in layout.order:
+        A[q] = R[q]
         if q == r:
-            target_c = sp[layout.members[r]].mean(axis=0)
-            A[q] = R[q]
-            o[q] = target_c - R[q] @ Jt[q]
+            o[q] = sp[layout.members[r]].mean(axis=0) - R[q] @ Jt[q]
         else:
             par = layout.parent[q]
             jq = A[par] @ Jt[q] + o[par]     # the joint, carried by the parent
-            A[q] = R[q]
-            o[q] = jq - R[q] @ Jt[q]
-    lab = layout.label
-    X = np.einsum("nij,nj->ni", A[lab], tr) + o[lab]
+            # where the source's child puts its joint, relative to its parent's image
+            gap = (R[par] @ Js[q] + b[par]) - (R[q] @ Js[q] + b[q])
+            o[q] = jq - R[q] @ Jt[q] - scale * gap
+    if weights is None:
+        lab = layout.label
+        X = np.einsum("nij,nj->ni", A[lab], tr) + o[lab]
+    else:
+        M = (np.asarray(weights) @ np.concatenate([A, o[:, :, None]], axis=2).reshape(p, 12)).reshape(-1, 3, 4)
+        X = np.einsum("nij,nj->ni", M[:, :, :3], tr) + M[:, :, 3]
     if ground_height is not None:
         X[:, 2] += sp[:, 2].min() - X[:, 2].min()
     return X

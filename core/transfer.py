@@ -16,6 +16,7 @@ from .mesh import _polygon_arrays
 from .shape import ShapeOperator
 from .settings import Settings
 from .validate import validate
+from .warm_start import blend_weights
 
 
 # The last topology's validated layout, Laplacian factorisation and part surfaces:
@@ -81,7 +82,8 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
         _TOPOLOGY_CACHE.clear()
         cached = _TOPOLOGY_CACHE[key] = {
             "layout": layout, "shape": ShapeOperator(polygons, layout.triangles, layout.n_vertices),
-            "collision": CollisionModel(layout, s.joint_radius_factor)}
+            "collision": CollisionModel(layout, s.joint_radius_factor),
+            "blend": blend_weights(layout, polygons)}
     src_rest = np.asarray(source_rest, dtype=np.float64)
     posed = np.asarray(source_posed, dtype=np.float64)
     target = np.asarray(target_rest, dtype=np.float64)
@@ -92,7 +94,8 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     model = EnergyModel(layout, polygons, target, s, pairs, ground, threshold,
                         shape_operator=cached["shape"], collision=cached["collision"])
     run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
-    start = posed if s.start_from() == "source" else posed_by_parts(layout, src_rest, posed, target, s.ground_height)
+    start = posed if s.start_from() == "source" else posed_by_parts(
+        layout, src_rest, posed, target, s.ground_height, weights=cached["blend"])
     V, history, iterations = run(model, start, s, on_iteration)
     energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}
     return TransferResult(vertices=V, energies=energies, seconds=time.perf_counter() - t0,

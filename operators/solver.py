@@ -84,6 +84,7 @@ class TransferJob:
         self.settings = core_settings(settings).check()
         self.filter_strength = _decimal(settings.filter_strength)
         self.warm_iterations = settings.warm_iterations
+        self.scale_root_motion = bool(settings.scale_root_motion)
         self.choices = {item_key(item): item.keep for item in settings.contacts}
         inp = self.inputs
         # The core checks topology, parts, tree and closed part surfaces before any work.
@@ -225,7 +226,8 @@ class TransferJob:
         result = core.transfer_animation(inp.source_rest, frames, inp.target_rest, inp.polygons, inp.parts,
                                          inp.root, self.settings, contacts=groups, progress=progress,
                                          filter_strength=self.filter_strength,
-                                         warm_iterations=self.warm_iterations)
+                                         warm_iterations=self.warm_iterations,
+                                         scale_root_motion=self.scale_root_motion)
         self.solve_seconds = time.perf_counter() - t0
         self.animation = result
         self.solved = list(result.frames)

@@ -162,6 +162,7 @@ class CST_PT_settings(_Sidebar, bpy.types.Panel):
             column.prop(settings, "step")
         column = layout.column(align=True)
         column.prop(settings, "filter_strength")
+        column.prop(settings, "scale_root_motion")
         column.prop(settings, "use_scene_range")
         sub = column.column(align=True)
         sub.enabled = not settings.use_scene_range

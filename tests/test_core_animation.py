@@ -145,11 +145,12 @@ def test_warm_start_needs_fewer_iterations_than_cold(walk_frames):
     assert cold.iterations[1:].min() > warm.iterations[1:].max()
     for t in range(1, len(P)):
         ew, ec = warm.energies[t]["total"], cold.energies[t]["total"]
-        # the warm start is already far closer to a solution than the cold one ...
-        assert ew[0] < 0.2 * ec[0]
-        # ... and after its few iterations, as good as a cold start after those iterations
-        k = warm.iterations[t]
-        assert ew[-1] <= ec[min(k, len(ec) - 1)]
+        # the warm start is closer to a solution than the cold one, although its total also
+        # holds the animation terms (pins, clearance) that the cold frames do not have.
+        # (Once the cold start carried the source's joint offsets, it came within 2-5x of
+        # the warm one; the totals after iterations are not comparable: the clearance term
+        # lifts a swinging foot at some cost in shape energy, which the cold frames skip.)
+        assert ew[0] < ec[0]
 
 
 def test_planted_feet_do_not_slide(walk_frames):
@@ -185,3 +186,58 @@ def test_filtered_run_keeps_part_volumes():
     worst = max(np.abs(core.part_volumes(layout, frame) / target - 1).max() for frame in r.frames)
     assert worst < 0.01, worst
     assert r.sequence_metrics()["foot_skating_mm_per_frame"] < 2.0
+
+
+# --- the start and the root travel on real bodies --------------------------------------------
+
+def test_parts_start_keeps_the_sources_joint_offsets_on_a_run_frame():
+    """A skinned source's parent and child part fits disagree at the joint (a bent knee
+    by 1-3 cm); the start carries that offset, so limbs stay where the source put them.
+    Chaining the parts exactly at the joints gave 12.6 mm mean error here (3.8 mm now)."""
+    from bl_ext.user_default.contact_shape_transfer.core.initial import posed_by_parts
+    from bl_ext.user_default.contact_shape_transfer.core.warm_start import blend_weights
+
+    topo = body_data.load_topology()
+    src, tgt = body_data.load_body("average_male"), body_data.load_body("muscular_male")
+    P = body_data.skin(topo, src, body_data.load_pose("average_male", "run"))[:8:3]
+    gt = body_data.ground_truth(topo, "average_male", "muscular_male", "run")[:8:3]
+    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
+    W = blend_weights(lay, topo.polygons)
+    errs = [metrics.pve(posed_by_parts(lay, src.rest, P[f], tgt.rest, 0.0, W), gt[f]) for f in range(len(P))]
+    assert max(errs) < 6.0, errs
+    # the offsets do it, not the seam blending (which only closes the seams)
+    unblended = [metrics.pve(posed_by_parts(lay, src.rest, P[f], tgt.rest, 0.0), gt[f]) for f in range(len(P))]
+    assert max(unblended) < 6.0, unblended
+
+
+def test_root_travel_is_scaled_to_the_targets_hip_height():
+    topo = body_data.load_topology()
+    src, tgt = body_data.load_body("average_male"), body_data.load_body("child")
+    P = body_data.skin(topo, src, body_data.load_pose("average_male", "run"))[:7]
+    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
+    root = lay.members[lay.root]
+
+    def hip(X):
+        return X[root, 2].mean() - X[:, 2].min()
+
+    k = hip(tgt.rest) / hip(src.rest)
+    assert 0.5 < k < 0.8
+    args = (src.rest, P, tgt.rest, topo.polygons, topo.parts, topo.root)
+    opts = dict(filter_strength=0.0, warm_iterations=1)
+    scaled = animation.transfer_animation(*args, **opts)
+    kept = animation.transfer_animation(*args, scale_root_motion=False, **opts)
+    src_travel = P[-1][root, :2].mean(axis=0) - P[0][root, :2].mean(axis=0)
+    assert np.linalg.norm(src_travel) > 0.15   # a run covers ground
+    for res, factor in ((scaled, k), (kept, 1.0)):
+        F = np.asarray(res.frames)
+        travel = F[-1][root, :2].mean(axis=0) - F[0][root, :2].mean(axis=0)
+        assert np.linalg.norm(travel - factor * src_travel) < 0.1 * np.linalg.norm(src_travel), (travel, src_travel)
+    # a later chunk measured from the first chunk's origin lands where the single run does
+    origin = P[0][root].mean(axis=0)
+    tail = animation.transfer_animation(src.rest, P[3:], tgt.rest, topo.polygons, topo.parts, topo.root,
+                                        root_origin=origin, **opts)
+    c_single = np.asarray(scaled.frames)[3][root, :2].mean(axis=0)
+    c_tail = np.asarray(tail.frames)[0][root, :2].mean(axis=0)
+    assert np.linalg.norm(c_single - c_tail) < 0.02
+    with pytest.raises(core.TransferError, match="root_origin"):
+        animation.transfer_animation(*args, root_origin=(0.0, np.nan, 0.0), **opts)
