@@ -132,6 +132,12 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
     contact_threshold: bpy.props.FloatProperty(
         name="Contact Threshold", default=1.0, min=0.01, soft_max=5.0, subtype='PERCENTAGE', precision=2,
         description="Vertices of different parts closer than this (percent of the source's height) are in contact")
+    resting_contacts: bpy.props.FloatProperty(
+        name="Resting Contacts", default=15.0, min=0.0, soft_max=30.0, subtype='PERCENTAGE', precision=1,
+        description=("Contacts between arms, legs and trunk whose vertices were closer than this (percent "
+                     "of the source's height) in the standard pose are shape-driven, as a heavy body's "
+                     "arms resting on its belly (dropped by default); creases at a bent joint stay "
+                     "pose-driven. 0: only contacts present in the standard pose are shape-driven"))
     ground_height: bpy.props.FloatProperty(
         name="Ground Height", default=0.0, subtype='DISTANCE', unit='LENGTH',
         description="Height (world Z) of the ground the characters stand on")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .inside import bvh_class, inside_vote_tree
-from .parts import closing_triangles
+from .parts import closing_triangles, seam_joints, seam_vertices
 
 
 # first search radius for the nearest surface point of a penetrating vertex (m)
@@ -57,17 +57,7 @@ class CollisionModel:
             remap = np.full(len(aug), -1, dtype=np.int64)
             remap[used] = np.arange(len(used))
             self._surf.append((used, remap[t].tolist()))
-        # seam vertex sets between adjacent parts (both sides' loops)
-        self._seams = {}
-        p = layout.n_parts
-        for a in range(p):
-            for b in range(a + 1, p):
-                if not layout.adjacent[a, b]:
-                    continue
-                sel = [layout.loops[k] for k in range(len(layout.loops))
-                       if {int(layout.loop_part[k]), int(layout.loop_neighbor[k])} == {a, b}]
-                if sel:
-                    self._seams[(a, b)] = np.unique(np.concatenate(sel))
+        self._seams = seam_vertices(layout)
         self.ignore = np.zeros((layout.n_parts, n), dtype=bool)
         self._by_label = np.argsort(layout.label, kind="stable")
         counts = np.bincount(layout.label, minlength=layout.n_parts)
@@ -91,12 +81,8 @@ class CollisionModel:
         return pen
 
     def seam_joints(self, vertices):
-        """{(a, b): (joint (3,), radius)} for adjacent parts, a < b (metres)."""
-        out = {}
-        for key, idx in self._seams.items():
-            c = vertices[idx].mean(axis=0)
-            out[key] = (c, float(np.linalg.norm(vertices[idx] - c, axis=1).max()))
-        return out
+        """{(a, b): (joint (3,), radius)} for adjacent parts, either order (metres)."""
+        return seam_joints(vertices, self._seams)
 
     @staticmethod
     def _obb(pv):

@@ -5,8 +5,22 @@ A vertex closer than the threshold t to a vertex of another part is in contact
 with that part; the contact is the pair (vertex, its closest vertex there).
 Pairs are grouped by part pair and by origin: a vertex already in contact with
 the same part in the source's standard pose is shape-driven (e.g. heavy thighs
-touching), otherwise pose-driven (e.g. a hand on the belly). Default: keep
-pose-driven groups, drop shape-driven ones. Seam neighbours (parent and child)
+touching), otherwise pose-driven (e.g. a hand on the belly). A pair is also
+shape-driven if it is a *resting* contact: neither part is an end of the part
+tree (hands, feet, head: what a pose places on purpose), its two vertices were
+already closer than ``resting_contact_ratio`` x height in the standard pose,
+so little motion and the flesh in between made it (a heavy source's arms
+hanging against its belly), and it is not a flexion crease. A slimmer body in
+the same pose would not touch, and keeping the contact pulls a thin target's
+arms into its sides (the paper's fat-to-thin limitation). A crease is a pair
+whose two parts both border a third part and whose vertices both lie within
+``CREASE_RADII`` seam radii of those seams (belly on thigh and thigh on thigh
+when seated, across the hips): the pose makes it by bending that joint, and a
+seated target of any build has it. Measured on the 7 fixture bodies (median per
+group): resting pairs were 7-11 % of the height apart at rest, every hand
+contact, and every forearm laid on a belly or a thigh, 16 % or more; crease
+pairs lay 0.8-1.3 seam radii from the seams, a hanging upper arm's 2.0-2.1.
+Default: keep pose-driven groups, drop shape-driven ones. Seam neighbours (parent and child)
 are never in contact: they touch along their seam anyway, and around the joint
 (armpit, back of the knee) their closeness is the skinning's, which the shape
 term owns; pulling such pairs fights the repulsion of the same two parts.
@@ -21,17 +35,21 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import errors
-from .parts import part_layout
+from .parts import part_layout, seam_joints, seam_vertices
 from .settings import Settings
 
 GROUND = "ground"
+# a pair is a flexion crease if both vertices are within this many seam radii of the
+# seams their parts share with a common neighbour
+CREASE_RADII = 1.6
 
 
 @dataclass
 class ContactGroup:
     """parts: (name_a, name_b) (name_b may be "ground"); pairs: (k, 2) int vertex
-    pairs (a-vertex, b-vertex; -1 for the ground); pose_driven: absent in the
-    source's standard pose; keep: whether the solver attracts them."""
+    pairs (a-vertex, b-vertex; -1 for the ground); pose_driven: made by the pose
+    (absent in the source's standard pose, and not a resting contact: see the
+    module docstring); keep: whether the solver attracts them."""
 
     parts: tuple
     pairs: np.ndarray
@@ -78,6 +96,23 @@ def _close_pairs(layout, vertices, t, exclude=None):
     return np.concatenate(rows) if rows else np.zeros((0, 2), dtype=np.int64)
 
 
+def _creases(layout, rest, pairs, a, b):
+    """(k,) bool: pairs (i in part a, j in part b) lying at a joint both parts border:
+    some part c adjacent to both, with i within CREASE_RADII seam radii of the a-c
+    seam and j of the b-c seam (rest positions, metres)."""
+    seams = seam_joints(rest, seam_vertices(layout))
+    out = np.zeros(len(pairs), dtype=bool)
+    adj = layout.adjacent
+    for pa, pb in set(zip(a.tolist(), b.tolist())):
+        sel = np.flatnonzero((a == pa) & (b == pb))
+        for c in np.flatnonzero(adj[pa] & adj[pb]):
+            (ca, ra), (cb, rb) = seams[(pa, int(c))], seams[(pb, int(c))]
+            near = (np.linalg.norm(rest[pairs[sel, 0]] - ca, axis=1) <= CREASE_RADII * ra) & \
+                   (np.linalg.norm(rest[pairs[sel, 1]] - cb, axis=1) <= CREASE_RADII * rb)
+            out[sel[near]] = True
+    return out
+
+
 def never_attract_mask(never_attract, n):
     """The (n,) bool mask of vertices that never attract, or None; checks its length."""
     if never_attract is None:
@@ -109,10 +144,20 @@ def detect_contacts(source_rest, source_posed, polygons, parts, root, settings=N
     label = lay.label
     # (vertex, other part) already in contact at rest -> shape-driven
     rest_key = set((rest_pairs[:, 0] * lay.n_parts + label[rest_pairs[:, 1]]).tolist())
+    # ends of the part tree (hands, feet, head): their contacts are placed by the pose
+    leaf = np.ones(lay.n_parts, dtype=bool)
+    leaf[lay.parent[lay.parent >= 0]] = False
     groups = []
     if len(posed_pairs):
         a, b = label[posed_pairs[:, 0]], label[posed_pairs[:, 1]]
-        shape = np.array([k in rest_key for k in (posed_pairs[:, 0] * lay.n_parts + b).tolist()])
+        shape = np.array([k in rest_key for k in (posed_pairs[:, 0] * lay.n_parts + b).tolist()],
+                         dtype=bool).reshape(-1)
+        if s.resting_contact_ratio > 0:
+            gap = np.linalg.norm(rest[posed_pairs[:, 0]] - rest[posed_pairs[:, 1]], axis=1)
+            resting = ~leaf[a] & ~leaf[b] & (gap < s.resting_contact_ratio * body_height(rest))
+            if np.any(resting):
+                resting &= ~_creases(lay, rest, posed_pairs, a, b)
+            shape |= resting
         lo, hi = np.minimum(a, b), np.maximum(a, b)
         for (pa, pb, sd) in sorted(set(zip(lo.tolist(), hi.tolist(), shape.tolist()))):
             sel = (lo == pa) & (hi == pb) & (shape == sd)

@@ -45,6 +45,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .errors import TransferError
+from .parts import seam_joints, seam_vertices
 from .settings import Settings
 
 MM = 1000.0
@@ -166,26 +167,9 @@ def foot_skating(frames: np.ndarray, ground: float = 0.0,
 # --- Metrics that need the part structure -----------------------------------------------
 
 def _seam_joints(layout, vertices: np.ndarray) -> dict:
-    """For each pair of parts sharing a seam: (joint (3,), seam radius) in metres.
-
-    The joint is the centroid of the seam loops between the two parts (for a
-    parent and child this is the child's joint); the radius is the largest
-    distance of a seam vertex from it.
-    """
-    out = {}
-    for a in range(layout.n_parts):
-        for b in range(a + 1, layout.n_parts):
-            if not layout.adjacent[a, b]:
-                continue
-            sel = [layout.loops[k] for k in range(len(layout.loops))
-                   if {int(layout.loop_part[k]), int(layout.loop_neighbor[k])} == {a, b}]
-            if not sel:
-                continue
-            idx = np.unique(np.concatenate(sel))
-            joint = vertices[idx].mean(axis=0)
-            radius = float(np.linalg.norm(vertices[idx] - joint, axis=1).max())
-            out[(a, b)] = out[(b, a)] = (joint, radius)
-    return out
+    """For each pair of parts sharing a seam, either order: (joint (3,), seam radius),
+    metres (``core.parts.seam_joints``)."""
+    return seam_joints(vertices, seam_vertices(layout))
 
 
 def penetration(layout, vertices: np.ndarray, ground: float = 0.0,

@@ -383,3 +383,28 @@ def closed_surface(layout, vertices, part):
 def joints(layout, vertices):
     """(p, 3) joint per part in metres: centroid of the seam with its parent; root: its vertices' centroid."""
     return layout.joint_matrix @ np.asarray(vertices, dtype=np.float64)
+
+
+def seam_vertices(layout):
+    """{(a, b): vertex ids (both sides' loops)} for parts sharing a seam, a < b."""
+    out = {}
+    for a in range(layout.n_parts):
+        for b in range(a + 1, layout.n_parts):
+            if not layout.adjacent[a, b]:
+                continue
+            sel = [layout.loops[k] for k in range(len(layout.loops))
+                   if {int(layout.loop_part[k]), int(layout.loop_neighbor[k])} == {a, b}]
+            if sel:
+                out[(a, b)] = np.unique(np.concatenate(sel))
+    return out
+
+
+def seam_joints(vertices, seams):
+    """{(a, b) and (b, a): (joint (3,), radius)} in metres for the seams of
+    ``seam_vertices``: the centroid of the seam loops (for a parent and child,
+    the child's joint) and the largest distance of a seam vertex from it."""
+    out = {}
+    for (a, b), idx in seams.items():
+        c = vertices[idx].mean(axis=0)
+        out[(a, b)] = out[(b, a)] = (c, float(np.linalg.norm(vertices[idx] - c, axis=1).max()))
+    return out

@@ -27,6 +27,7 @@ class Settings:
     gamma_ground_attraction: float = 0.1
     epsilon: float = 0.3                  # paper: vertex step length
     threshold_ratio: float = 0.01         # contact threshold / body height
+    resting_contact_ratio: float = 0.15   # contacts of inner parts closer than this x height at rest are shape-driven (0: off)
     contact_threshold: float = None       # metres; overrides threshold_ratio
     ground_height: float = 0.0            # metres (z of the ground plane)
     use_ground: bool = True               # repel from and attract to the ground
@@ -78,7 +79,7 @@ class Settings:
             raise errors.TransferError(f"unknown start {self.start!r}; choose 'source' or 'parts'")
         for name in ("gamma_shape", "gamma_volume", "gamma_repulsion", "gamma_attraction",
                      "gamma_ground_repulsion", "gamma_ground_attraction", "epsilon", "threshold_ratio",
-                     "tolerance", "proximal_weight"):
+                     "tolerance", "proximal_weight", "resting_contact_ratio"):
             if not (getattr(self, name) >= 0):
                 raise errors.TransferError(f"setting {name} must be >= 0, got {getattr(self, name)!r}")
         return self

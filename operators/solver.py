@@ -42,6 +42,7 @@ def core_settings(settings) -> "core.Settings":
         gamma_ground_attraction=_decimal(settings.weight_ground_attraction),
         epsilon=_decimal(settings.step),
         threshold_ratio=_decimal(settings.contact_threshold) / 100.0,
+        resting_contact_ratio=_decimal(settings.resting_contacts) / 100.0,
         ground_height=_decimal(settings.ground_height),
         max_iterations=settings.iterations or None,
         tolerance=_decimal(settings.tolerance),

@@ -152,6 +152,7 @@ class CST_PT_settings(_Sidebar, bpy.types.Panel):
             column.prop(settings, name)
         column = layout.column(align=True)
         column.prop(settings, "contact_threshold")
+        column.prop(settings, "resting_contacts")
         column.prop(settings, "ground_height")
         column = layout.column(align=True)
         column.prop(settings, "minimizer")

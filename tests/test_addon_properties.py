@@ -12,18 +12,20 @@ def test_scene_settings_default_to_core_settings():
     theirs = core.Settings()
     for field in ("minimizer", "gamma_shape", "gamma_volume", "gamma_repulsion", "gamma_attraction",
                   "gamma_ground_repulsion", "gamma_ground_attraction", "epsilon", "threshold_ratio",
-                  "ground_height", "max_iterations", "tolerance"):
+                  "resting_contact_ratio", "ground_height", "max_iterations", "tolerance"):
         assert getattr(ours, field) == getattr(theirs, field), field
 
 
 def test_edited_settings_are_converted_to_core_units():
     settings = bpy.context.scene.shape_transfer
     settings.contact_threshold = 2.5  # percent of the height
+    settings.resting_contacts = 5.0
     settings.iterations = 7
     settings.minimizer = 'paper'
     settings.weight_attraction = 3.0
     ours = core_settings(settings)
     assert abs(ours.threshold_ratio - 0.025) < 1e-7
+    assert abs(ours.resting_contact_ratio - 0.05) < 1e-7
     assert ours.max_iterations == 7 and ours.iterations() == 7
     assert ours.minimizer == "paper" and ours.gamma_attraction == 3.0
     settings.iterations = 0

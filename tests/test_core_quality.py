@@ -27,14 +27,13 @@ def _have(body, pose):
     return pose in bd.list_poses(body)
 
 
-def transfer(topo, src, tgt, pose, drop_part_contacts=False):
+def transfer(topo, src, tgt, pose, drop_part_contacts=False, keep_part_contacts=False):
     S, T = bd.load_body(src), bd.load_body(tgt)
     posed = _frame0(bd.skin(topo, S, bd.load_pose(src, pose)))
     groups = core.detect_contacts(S.rest, posed, topo.polygons, topo.parts, topo.root)
-    if drop_part_contacts:
-        for g in groups:
-            if not g.is_ground:
-                g.keep = False
+    for g in groups:
+        if not g.is_ground and (drop_part_contacts or keep_part_contacts):
+            g.keep = keep_part_contacts
     res = core.transfer_pose(S.rest, posed, T.rest, topo.polygons, topo.parts, topo.root, contacts=groups)
     kept = [g.pairs for g in groups if g.keep and not g.is_ground]
     pairs = np.concatenate(kept) if kept else None
@@ -64,15 +63,45 @@ def test_average_to_fat_arms_down_pushes_the_arms_out(topo):
 
 
 def test_fat_to_thin_arms_down(topo):
-    res, m, copy = transfer(topo, "fat_male", "thin_tall_male", "arms_down")
-    assert_bounds(m)
-    # the fat body's arm-trunk contacts are pose-driven: kept on the thin body
-    assert m["contacts_kept_percent"] >= 95.0, m
-    assert copy["contacts_kept_percent"] < 50.0, copy   # the skeletal copy loses them
-    # without the fat body's arm-trunk contacts the pose is contact-free
-    res, m, _ = transfer(topo, "fat_male", "thin_tall_male", "arms_down", drop_part_contacts=True)
+    S = bd.load_body("fat_male")
+    posed = _frame0(bd.skin(topo, S, bd.load_pose("fat_male", "arms_down")))
+    groups = [g for g in core.detect_contacts(S.rest, posed, topo.polygons, topo.parts, topo.root)
+              if not g.is_ground]
+    # the heavy body's arms hang against its belly: resting contacts, shape-driven, dropped
+    assert {frozenset(g.parts) for g in groups} >= {frozenset(("belly", "upperarm.L")),
+                                                     frozenset(("belly", "upperarm.R"))}
+    assert groups and not any(g.pose_driven or g.keep for g in groups)
+    # so by default the thin body's arms hang free, as the source's angles put them
+    res, m, _ = transfer(topo, "fat_male", "thin_tall_male", "arms_down")
     assert_bounds(m)
     assert m["pve_mm"] <= 10.0, m
+    # an artist who keeps them gets them on the thin body; the skeletal copy loses them
+    res, m, copy = transfer(topo, "fat_male", "thin_tall_male", "arms_down", keep_part_contacts=True)
+    assert_bounds(m)
+    assert m["contacts_kept_percent"] >= 95.0, m
+    assert copy["contacts_kept_percent"] < 50.0, copy
+
+
+def test_seated_creases_stay_pose_driven(topo, monkeypatch):
+    """Belly on thighs and thigh on thigh when seated were close at rest too, but they are
+    flexion creases at the hips (the pose makes them), not resting contacts."""
+    from bl_ext.user_default.contact_shape_transfer.core import contacts
+
+    def pose_pairs(S, posed):
+        groups = core.detect_contacts(S.rest, posed, topo.polygons, topo.parts, topo.root)
+        return {frozenset(g.parts): len(g) for g in groups if g.pose_driven and not g.is_ground}
+
+    for body in ("average_male", "fat_male"):
+        S = bd.load_body(body)
+        posed = _frame0(bd.skin(topo, S, bd.load_pose(body, "sitting")))
+        pose = pose_pairs(S, posed)
+        for pair in (("belly", "thigh.L"), ("belly", "thigh.R"), ("thigh.L", "thigh.R")):
+            assert pose.get(frozenset(pair), 0) >= 10, (body, pair, pose)
+        # without the crease rule they would have been resting contacts, and dropped
+        with monkeypatch.context() as m:
+            m.setattr(contacts, "CREASE_RADII", 0.0)
+            no_crease = pose_pairs(S, posed)
+        assert no_crease.get(frozenset(("belly", "thigh.L")), 0) < pose[frozenset(("belly", "thigh.L"))] / 2
 
 
 def test_adult_to_child_walk(topo):
