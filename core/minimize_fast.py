@@ -239,14 +239,14 @@ def minimize(model, V0, settings, on_iteration=None):
     s = settings
     tris = model.layout.triangles
     V = np.array(V0, dtype=np.float64)
-    history = [model.energies(V)]
+    pen = model.collision.penetrations(V)
+    history = [model.energies(V, pen)]
     # a deep start (a hand 5 cm inside a heavier belly) needs more rigid steps than one
     # outer iteration gives: untangle first, a fresh surface snapshot per step
     for _ in range(s.untangle_steps):
-        pen = model.collision.penetrations(V)
         if not len(pen.depth) or pen.depth.max() <= s.untangle_depth:
             break
-        V, _ = contact_solve(model, V, s, 1, exact=False, pen=pen)
+        V, pen = contact_solve(model, V, s, 1, exact=True, pen=pen)
     best = None
     it = 0
     for it in range(1, s.iterations() + 1):

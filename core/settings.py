@@ -46,7 +46,7 @@ class Settings:
     separation_steps: int = 6
     separation_depth: float = 0.001       # fast: push out only what is deeper than this (m)
     ground_boost: float = 10.0            # fast: ground repulsion weight factor in the rigid steps (paper: 0.1)
-    reattach_steps: int = 2               # fast: after the push-out, attract again without sinking in
+    reattach_steps: int = 0               # fast: after the push-out, rigid steps that attract without sinking in (the local contact step does this; 0: off)
     inside_never_attract: bool = False    # fast: vertices inside another part do not attract
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
     motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
