@@ -127,7 +127,8 @@ def local_contact_solve(model, V, s, pen=None):
 
     A rigid hand on a rounder belly cannot keep all of a thinner source's vertex
     pairs; real flesh gives a little. Each round pulls every kept pair farther than
-    (1 - local_attraction_margin) t to that distance (both vertices move), puts every
+    (1 - local_attraction_margin) t, but not farther than t + local_reach, to that
+    distance (both vertices move), puts every
     penetrating vertex just outside the surface it is inside (its nearest point plus
     repulsion_margin) and lifts vertices below the ground, with weight
     local_contact_weight, minimising those terms plus E_shape (frames fixed) and a
@@ -161,6 +162,10 @@ def local_contact_solve(model, V, s, pen=None):
     best = (rank(V, pen), V, pen)
     w = s.local_contact_weight
     t = model.threshold * (1.0 - s.local_attraction_margin)
+    # flesh gives a little, not a limb's length: pairs the rigid phase left farther apart
+    # than this are not pulled (a heavy source's hands on its belly, seated, would drag
+    # a child's belly 10 cm out to meet them)
+    reach = model.threshold + s.local_reach
     held = {}   # vertex -> target position of the latest push-out
     rounds = s.local_contact_rounds
     for rnd in range(rounds + s.local_repair_rounds):
@@ -172,7 +177,7 @@ def local_contact_solve(model, V, s, pen=None):
             d = model.pair_distances(V)
             # attraction rounds pull the pairs beyond (1 - margin) t in; repair rounds
             # only push out, holding the pairs already within t as they are
-            sel = d <= model.threshold if repair else d > t
+            sel = d <= model.threshold if repair else (d > t) & (d <= reach)
             if len(pen.vertex):
                 # a vertex inside the other part touches it already: push, don't pull
                 inside = np.zeros(n, dtype=bool)
@@ -225,14 +230,39 @@ def local_contact_solve(model, V, s, pen=None):
             tris = model.layout.triangles
             touched = np.zeros(model.layout.n_parts, dtype=bool)
             touched[model.layout.label[free]] = True
-            dv = volume_correction(model.layout, V, model.target_volumes, tris,
-                                   normals=vertex_normals(V, tris, return_area=True))
-            V = V + dv * touched[model.layout.label][:, None]
+            W = getattr(model, "volume_weights", None)
+            vol = part_volumes(model.layout, V) if W is not None else None
+            target = model.target_volumes if W is None else np.where(touched, model.target_volumes, vol)
+            dv = volume_correction(model.layout, V, target, tris,
+                                   normals=vertex_normals(V, tris, return_area=True), weights=W)
+            V = V + (dv if W is not None else dv * touched[model.layout.label][:, None])
         pen = cm.penetrations(V)
         r = rank(V, pen)
         if r > best[0]:
             best = (r, V, pen)
     return best[1], best[2]
+
+
+def heal_seams(model, V_before, V, s, min_angle=np.radians(2.0)):
+    """Shape solve (frames of V fixed) over the seams whose parts turned relative to
+    each other by more than ``min_angle`` between V_before and V, and ``seam_rings``
+    rings around them; everything else stays put. Returns V itself if none did."""
+    from .warm_start import part_alignments
+
+    lay = model.layout
+    R, _ = part_alignments(lay, V_before, V)
+    seeds = np.zeros(lay.n_vertices, dtype=bool)
+    for k, loop in enumerate(lay.loops):
+        a, b = int(lay.loop_part[k]), int(lay.loop_neighbor[k])
+        if b < 0:
+            continue
+        rel = R[a].T @ R[b]
+        if np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0)) > min_angle:
+            seeds[loop] = True
+    if not seeds.any():
+        return V
+    free = model.shape.op.grow(seeds, s.seam_rings)
+    return model.shape.solve_local(V, free, s.local_proximal_weight)
 
 
 def minimize(model, V0, settings, on_iteration=None):
@@ -258,7 +288,8 @@ def minimize(model, V0, settings, on_iteration=None):
         if s.gamma_volume > 0:
             nrm = vertex_normals(X, tris, return_area=True)
             for _ in range(s.volume_steps):
-                X = X + volume_correction(model.layout, X, model.target_volumes, tris, normals=nrm)
+                X = X + volume_correction(model.layout, X, model.target_volumes, tris, normals=nrm,
+                                          weights=getattr(model, "volume_weights", None))
         last = it == s.iterations()
         V, pen = contact_solve(model, X, s, s.contact_steps, exact=last)
         e = model.energies(V, pen)
@@ -274,6 +305,7 @@ def minimize(model, V0, settings, on_iteration=None):
         if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300):
             break
     V, e, pen = best
+    V_loop = V
     changed = history[-1] is not e
     if changed:
         pen = model.collision.penetrations(V)  # an earlier iterate: exact penetrations
@@ -314,7 +346,8 @@ def minimize(model, V0, settings, on_iteration=None):
     if s.gamma_volume > 0 and np.max(np.abs(vol - model.target_volumes) / np.abs(model.target_volumes)) > 0.01:
         nrm = vertex_normals(V, tris, return_area=True)
         for _ in range(s.volume_steps):
-            V = V + volume_correction(model.layout, V, model.target_volumes, tris, normals=nrm)
+            V = V + volume_correction(model.layout, V, model.target_volumes, tris, normals=nrm,
+                                          weights=getattr(model, "volume_weights", None))
         pen = model.collision.penetrations(V)
         changed = True
         def worst(V, pen):
@@ -327,6 +360,18 @@ def minimize(model, V0, settings, on_iteration=None):
                                      ground_boost=10 * s.ground_boost, pen=pen)
             if worst(V2, pen2) < worst(V, pen):
                 V, pen = V2, pen2
+    if s.seam_rings and V is not V_loop:
+        # the final rigid steps ran without a shape step after them: heal the seams they
+        # turned (a seated hips part against the belly left a visible shelf); the local
+        # contact step then pushes out whatever this moves inside
+        V2 = heal_seams(model, V_loop, V, s)
+        if V2 is not V:
+            if s.gamma_volume > 0:
+                nrm = vertex_normals(V2, tris, return_area=True)
+                for _ in range(s.volume_steps):
+                    V2 = V2 + volume_correction(model.layout, V2, model.target_volumes, tris, normals=nrm,
+                                                weights=getattr(model, "volume_weights", None))
+            V, pen = V2, model.collision.penetrations(V2)
     if s.local_contact_rounds:
         V, pen = local_contact_solve(model, V, s, pen)
         changed = True

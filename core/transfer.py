@@ -93,6 +93,7 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     threshold = s.threshold(body_height(target))
     model = EnergyModel(layout, polygons, target, s, pairs, ground, threshold,
                         shape_operator=cached["shape"], collision=cached["collision"])
+    model.volume_weights = cached["blend"]   # volume corrections blend across seams
     run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
     start = posed if s.start_from() == "source" else posed_by_parts(
         layout, src_rest, posed, target, s.ground_height, weights=cached["blend"])

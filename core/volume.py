@@ -45,7 +45,7 @@ def volume_gradient(layout, vertices):
     return gv
 
 
-def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0, normals=None):
+def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0, normals=None, weights=None):
     """(n, 3) displacement along vertex normals that changes each part's volume by
     ``fraction`` of its gap to ``target_volumes`` (m^3), to first order.
 
@@ -54,12 +54,29 @@ def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0,
     s_P = fraction * (V_T,P - V_P) / A_P (metres), where A_P is the area of P's
     vertices (each vertex: a third of its triangles' area). normals: optional
     precomputed (normals, area) of a nearby configuration (Newton steps reuse them).
+
+    weights: optional (n, p) per-vertex blend of the parts (``warm_start.blend_weights``).
+    A per-part offset jumps at every seam and leaves a visible ridge where one part
+    needs much more than its neighbour (a seated hips part); with weights the offset
+    field is W s, smooth across seams, and s solves the (p, p) system
+    sum_{v in P} area_v (W s)_v = fraction * dV_P, so each part still gets its volume
+    to first order.
     """
     from .mesh import vertex_normals
 
     V = np.asarray(vertices, dtype=np.float64)
     normals, area = vertex_normals(V, triangles, return_area=True) if normals is None else normals
     vol = part_volumes(layout, V)
-    A = np.bincount(layout.label, weights=area, minlength=layout.n_parts)
-    s = fraction * (np.asarray(target_volumes) - vol) / np.where(A > 0, A, 1.0)
+    p = layout.n_parts
+    dV = fraction * (np.asarray(target_volumes) - vol)
+    if weights is not None:
+        import scipy.sparse as sp
+        W = np.asarray(weights, dtype=np.float64)
+        n = len(V)
+        onehot = sp.csr_matrix((area, (layout.label, np.arange(n))), shape=(p, n))
+        M = onehot @ W     # M[P, q] = sum over P's vertices of area * W[:, q]
+        s = np.linalg.solve(M + 1e-12 * np.eye(p), dV)
+        return normals * (W @ s)[:, None]
+    A = np.bincount(layout.label, weights=area, minlength=p)
+    s = dV / np.where(A > 0, A, 1.0)
     return normals * s[layout.label][:, None]

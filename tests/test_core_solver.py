@@ -162,3 +162,78 @@ def test_local_contact_step_closes_a_gap_locally_without_penetration():
     P = V0[np.unique(pairs)]
     far = np.min(np.linalg.norm(V0[:, None, :] - P[None, :, :], axis=2), axis=1) > 0.25
     assert far.sum() > 100 and moved[far].max() < 0.1 * moved.max()
+
+
+def test_local_contact_step_leaves_pairs_beyond_its_reach():
+    """Flesh gives a little, not a limb's length: pairs the rigid phase left farther apart
+    than threshold + local_reach are not pulled (they stay as the rigid phase left them)."""
+    from bl_ext.user_default.contact_shape_transfer.core import minimize_fast
+    from bl_ext.user_default.contact_shape_transfer.core.contacts import kept_pairs
+    from bl_ext.user_default.contact_shape_transfer.core.energy import EnergyModel
+    from bl_ext.user_default.contact_shape_transfer.core.initial import posed_by_parts
+
+    src, posed, tgt, polys, parts = _touching_case()
+    t = 0.02
+    lay = core.part_layout(polys, parts, "p0")
+    for reach in (0.0, core.Settings().local_reach):
+        s = core.Settings(contact_threshold=t, use_ground=False, local_reach=reach)
+        groups = core.detect_contacts(src, posed, polys, parts, "p0", s)
+        pairs, ground = kept_pairs(groups, len(src))
+        model = EnergyModel(lay, polys, tgt, s, pairs, ground, t)
+        V0 = posed_by_parts(lay, src, posed, tgt)
+        d0 = model.pair_distances(V0)
+        assert np.mean(d0 <= t) < 0.5 and d0.max() < t + core.Settings().local_reach
+        V, _ = minimize_fast.local_contact_solve(model, V0, s)
+        if reach == 0.0:
+            assert np.array_equal(V, V0)   # every pair is beyond reach: nothing is pulled
+        else:
+            assert np.mean(model.pair_distances(V) <= t) >= 0.95
+
+
+def test_blended_volume_correction_is_smooth_across_seams():
+    from bl_ext.user_default.contact_shape_transfer.core.mesh import unique_edges
+    from bl_ext.user_default.contact_shape_transfer.core.volume import part_volumes, volume_correction
+    from bl_ext.user_default.contact_shape_transfer.core.warm_start import blend_weights
+
+    rest, polys, parts = tube.tube((0.3, 0.3, 0.3), radius=0.05, ring_vertices=16, rings_per_part=8)
+    lay = core.part_layout(polys, parts, "p0")
+    target = part_volumes(lay, rest) * np.array([1.0, 1.15, 1.0])   # the middle part must grow
+    W = blend_weights(lay, polys)
+    edges = unique_edges(polys)
+    jumps = {}
+    for name, weights in (("per part", None), ("blended", W)):
+        X = rest.copy()
+        for _ in range(4):
+            X = X + volume_correction(lay, X, target, lay.triangles, weights=weights)
+        assert np.abs(part_volumes(lay, X) / target - 1).max() < 0.002, name
+        ax = int(np.argmax(np.ptp(rest, axis=0)))   # the tube's axis
+        c = rest.mean(axis=0)
+        r = np.linalg.norm(np.delete(X - c, ax, axis=1), axis=1)   # radius about it
+        side = np.linalg.norm(np.delete(rest - c, ax, axis=1), axis=1) > 0.04   # not the end caps
+        e = edges[side[edges[:, 0]] & side[edges[:, 1]]]
+        jumps[name] = np.abs(r[e[:, 0]] - r[e[:, 1]]).max()
+    # per part, the radius steps by ~3.5 mm across each seam; blended, it ramps
+    assert jumps["per part"] > 0.003
+    assert jumps["blended"] < 0.5 * jumps["per part"]   # measured 1.6 vs 4.1 mm
+
+
+def test_heal_seams_smooths_a_turned_joint_and_nothing_else():
+    from bl_ext.user_default.contact_shape_transfer.core import minimize_fast
+    from bl_ext.user_default.contact_shape_transfer.core.energy import EnergyModel
+
+    rest, polys, parts = tube.tube((0.3, 0.3, 0.3), radius=0.05, ring_vertices=16, rings_per_part=8)
+    lay = core.part_layout(polys, parts, "p0")
+    s = core.Settings(use_ground=False)
+    model = EnergyModel(lay, polys, rest, s, np.zeros((0, 2), int), np.zeros(0, int), 0.02)
+    # the last part turned rigidly by 25 degrees about its joint: a kink at that seam only
+    rv = np.zeros((3, 3))
+    rv[2] = np.radians([0.0, 25.0, 0.0])
+    V = rigid.apply(lay, rest, rv, np.zeros(3), core.joints(lay, rest))
+    H = minimize_fast.heal_seams(model, rest, V, s)
+    assert model.shape.energy(H) < 0.5 * model.shape.energy(V)
+    moved = np.linalg.norm(H - V, axis=1)
+    ax = int(np.argmax(np.ptp(rest, axis=0)))
+    far = np.abs(rest[:, ax] - rest[:, ax].min() - 0.3) < 0.1   # around the untouched first seam
+    assert moved[far].max() < 1e-9
+    # nothing turned: nothing to heal
+    assert minimize_fast.heal_seams(model, rest, rest, s) is rest
