@@ -59,7 +59,7 @@ class Settings:
     local_attraction_margin: float = 0.3  # fast: ... pulling kept pairs to (1 - margin) * threshold
     local_rings: int = 8                  # fast: ... free vertices: constrained ones and this many rings around
     seam_rings: int = 4                   # fast: after the final rigid steps, heal the seams they turned over this many rings (0: off)
-    local_reach: float = 0.02             # fast: ... pulling only pairs at most this much beyond the threshold (m)
+    local_reach: float = 0.10             # fast: ... pulling only pairs at most this much beyond the threshold (m)
     local_proximal_weight: float = 0.01   # fast: ... weight of the current positions there
     volume_steps: int = 3                 # Newton steps of the per-part volume correction
 
