@@ -154,7 +154,7 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         description=("Most iterations per frame (0: automatic, 5 for Fast, 500 for Paper); "
                      "the solver stops earlier when the energy stops changing"))
     warm_iterations: bpy.props.IntProperty(
-        name="Later Frames", default=2, min=1, soft_max=50,
+        name="Later Frames", default=1, min=1, soft_max=50,
         description=("Bake: iterations for each frame after the first; each starts from the previous "
                      "frame's solution, so few are needed (more: slower, closer to a full solve)"))
     step: bpy.props.FloatProperty(

@@ -424,7 +424,7 @@ def _cached_operators(polygons, parts, root):
 
 
 def transfer_animation(source_rest, source_frames, target_rest, polygons, parts, root, settings=None,
-                       contacts=None, progress=None, filter_strength=0.5, warm_iterations=2,
+                       contacts=None, progress=None, filter_strength=0.5, warm_iterations=1,
                        warm_start=True, pin_weight=1.0, pin_tolerance=0.0005, clearance=1.0,
                        clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
                        never_attract=None, filter_hold=True, filter_target="result",
