@@ -401,12 +401,7 @@ class Batch:
         t = time.perf_counter()
         src_rest = mio.rest_vertices(source)
         tgt_rest = mio.rest_vertices(target)
-        moving = source if posed is source else posed
-        frames_v = mio.frames_vertices(moving, solved, scene=scene)
-        # root travel is scaled from the scene's first frame, so farmed chunks agree
-        first = frames_v[0] if solved[0] == scene.frame_start else \
-            mio.frames_vertices(moving, [scene.frame_start], scene=scene)[0]
-        self.root_origin = first[np.asarray(parts[root], dtype=np.int64)].mean(axis=0)
+        frames_v = mio.frames_vertices(posed, solved, scene=scene)
         self.timings["read_seconds"] = time.perf_counter() - t
         try:
             layout = core.validate(src_rest, frames_v[0], tgt_rest, polygons, parts, root, settings)
@@ -427,8 +422,12 @@ class Batch:
         t = time.perf_counter()
         if len(solved) > 1 and not self.args.per_frame:
             mode = "animation"
+            # root travel is scaled from the scene's first frame, so farmed chunks agree
+            first = frames_v[0] if solved[0] == scene.frame_start else \
+                mio.frames_vertices(posed, [scene.frame_start], scene=scene)[0]
+            origin = first[np.asarray(parts[root], dtype=np.int64)].mean(axis=0)
             out[:], per_frame, contacts_used = self._transfer_animation(
-                src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress, solved)
+                src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress, solved, origin)
         else:
             # One pose, or --per-frame: each frame on its own (no warm start, no filter).
             mode = "per-frame"
@@ -472,7 +471,7 @@ class Batch:
         return frames_out, per_frame_out, list(contacts_used.values()), tgt_rest, polygons, out
 
     def _transfer_animation(self, src_rest, frames_v, tgt_rest, polygons, parts, root, settings,
-                            progress, solved):
+                            progress, solved, root_origin):
         """The whole range through core.transfer_animation (warm starts, planted feet, filter)."""
         core = self.core
         kwargs = {name: getattr(self.args, f"anim_{name}") for name in _animation_options(core)
@@ -493,7 +492,7 @@ class Batch:
         try:
             r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
                                         settings=settings, contacts=groups, progress=step,
-                                        root_origin=self.root_origin, **kwargs)
+                                        root_origin=root_origin, **kwargs)
         except core.TransferError as exc:
             raise BatchError(str(exc))
         self.animation_options = kwargs

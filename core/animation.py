@@ -518,9 +518,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             if model is None:
                 model = PinnedEnergyModel(layout, polygons, target, s, pairs, ground, threshold,
                                           pin_weight=pin_weight, pin_tolerance=pin_tolerance,
-                                          clearance_weight=clearance_weight,
+                                          clearance_weight=clearance_weight, volume_weights=starter.weights,
                                           **_cached_operators(polygons, parts, root))
-                model.volume_weights = starter.weights   # as transfer_pose: blend across seams
             model.pairs, model.ground_vertices = pairs, ground
             if clearance > 0 and s.use_ground:
                 off = P[t][:, 2] - s.ground_height > threshold_src

@@ -37,8 +37,10 @@ class EnergyModel:
     """Everything one transfer needs to evaluate Eq. 1 and its contact residuals."""
 
     def __init__(self, layout, polygons, target_rest, settings, pairs, ground_vertices, threshold,
-                 shape_operator=None, collision=None):
+                 shape_operator=None, collision=None, volume_weights=None):
         self.layout = layout
+        # optional (n, p) part blend for volume corrections (``volume.volume_correction``)
+        self.volume_weights = volume_weights
         self.settings = settings
         target = np.asarray(target_rest, dtype=np.float64)
         if collision is None or collision.joint_radius_factor != settings.joint_radius_factor:

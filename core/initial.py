@@ -18,29 +18,7 @@ any other shape difference.
 import numpy as np
 
 from .parts import joints
-
-
-def kabsch(a, b):
-    """Rotation R (3, 3) minimising |R (a - mean a) - (b - mean b)|^2."""
-    a0, b0 = a - a.mean(axis=0), b - b.mean(axis=0)
-    U, _, Vt = np.linalg.svd(a0.T @ b0)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    D = np.diag([1.0, 1.0, d])
-    return Vt.T @ D @ U.T
-
-
-def part_rotations(layout, source_rest, source_posed):
-    """(p, 3, 3) best rigid rotation of each part from the source's rest to its pose."""
-    return np.stack([kabsch(source_rest[m], source_posed[m]) for m in layout.members])
-
-
-def part_fits(layout, source_rest, source_posed):
-    """Best rigid motion of each part from the source's rest to its pose:
-    (R (p, 3, 3), b (p, 3)), x -> R x + b (metres)."""
-    R = part_rotations(layout, source_rest, source_posed)
-    b = np.stack([source_posed[m].mean(axis=0) - R[q] @ source_rest[m].mean(axis=0)
-                  for q, m in enumerate(layout.members)])
-    return R, b
+from .warm_start import blended_motion, part_alignments
 
 
 def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height=None, weights=None):
@@ -60,7 +38,7 @@ def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height
     sr = np.asarray(source_rest, dtype=np.float64)
     sp = np.asarray(source_posed, dtype=np.float64)
     tr = np.asarray(target_rest, dtype=np.float64)
-    R, b = part_fits(layout, sr, sp)
+    R, b = part_alignments(layout, sr, sp)   # x -> R x + b per part
     Js, Jt = joints(layout, sr), joints(layout, tr)
     scale = (tr[:, 2].max() - tr[:, 2].min()) / max(sr[:, 2].max() - sr[:, 2].min(), 1e-12)
     p = layout.n_parts
@@ -81,8 +59,7 @@ def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height
         lab = layout.label
         X = np.einsum("nij,nj->ni", A[lab], tr) + o[lab]
     else:
-        M = (np.asarray(weights) @ np.concatenate([A, o[:, :, None]], axis=2).reshape(p, 12)).reshape(-1, 3, 4)
-        X = np.einsum("nij,nj->ni", M[:, :, :3], tr) + M[:, :, 3]
+        X = blended_motion(weights, A, o, tr)
     if ground_height is not None:
         X[:, 2] += sp[:, 2].min() - X[:, 2].min()
     return X

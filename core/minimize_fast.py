@@ -32,6 +32,23 @@ def _contact_value(model, V, pen, s, no_attract=None, boost=None, ground_boost=N
     return float(r @ r)
 
 
+def _worst_depth(model, V, pen, s):
+    """Deepest penetration or depth below the ground (metres)."""
+    d = float(pen.depth.max()) if len(pen.depth) else 0.0
+    return max(d, model.ground - float(V[:, 2].min())) if s.use_ground else d
+
+
+def _set_volumes(model, X, s):
+    """X after ``volume_steps`` Newton steps of the per-part volume correction (normals
+    of X reused), blended across seams where the model has part weights."""
+    tris = model.layout.triangles
+    nrm = vertex_normals(X, tris, return_area=True)
+    for _ in range(s.volume_steps):
+        X = X + volume_correction(model.layout, X, model.target_volumes, tris, normals=nrm,
+                                  weights=model.volume_weights)
+    return X
+
+
 def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_depth=None,
                   ground_boost=None, pen=None):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
@@ -146,16 +163,12 @@ def local_contact_solve(model, V, s, pen=None):
     n = len(V)
     pen = cm.penetrations(V) if pen is None else pen
 
-    def worst_depth(V, pen):
-        d = float(pen.depth.max()) if len(pen.depth) else 0.0
-        return max(d, model.ground - float(V[:, 2].min())) if s.use_ground else d
-
     def kept(V):
         return float(np.mean(model.pair_distances(V) <= model.threshold)) if len(model.pairs) else 1.0
 
     def rank(V, pen):
         # no deeper than local_max_depth, else within the 2 mm bound, else the shallowest
-        wd = worst_depth(V, pen)
+        wd = _worst_depth(model, V, pen, s)
         tier = 2 if wd <= s.local_max_depth else 1 if wd <= 0.002 else 0
         return (tier, kept(V) if tier else 0.0, -wd)
 
@@ -170,7 +183,7 @@ def local_contact_solve(model, V, s, pen=None):
     rounds = s.local_contact_rounds
     for rnd in range(rounds + s.local_repair_rounds):
         repair = rnd >= rounds
-        if worst_depth(V, pen) <= s.separation_depth and (repair or kept(V) >= 1.0):
+        if _worst_depth(model, V, pen, s) <= s.separation_depth and (repair or kept(V) >= 1.0):
             break   # nothing deep inside, and (attraction rounds) every pair within t
         rows_i, rows_j, tg, wt = [], [], [], []
         if len(model.pairs) and model.weights["attraction"] > 0:
@@ -225,17 +238,16 @@ def local_contact_solve(model, V, s, pen=None):
         free = model.shape.op.grow(seeds, s.local_rings)
         V = model.shape.solve_local(V, free, s.local_proximal_weight, C, np.concatenate(wt), np.vstack(tg))
         if s.gamma_volume > 0:
-            # the flesh that gave keeps its part's volume (the next round fixes what this
-            # moves); parts the solve did not touch keep theirs, and their BVH trees
+            # the flesh that gave gets its part's volume back (the next round fixes what
+            # this moves); parts the solve did not touch keep their current volume (zero
+            # offset, unless blended in next to a touched seam)
             tris = model.layout.triangles
             touched = np.zeros(model.layout.n_parts, dtype=bool)
             touched[model.layout.label[free]] = True
-            W = getattr(model, "volume_weights", None)
-            vol = part_volumes(model.layout, V) if W is not None else None
-            target = model.target_volumes if W is None else np.where(touched, model.target_volumes, vol)
-            dv = volume_correction(model.layout, V, target, tris,
-                                   normals=vertex_normals(V, tris, return_area=True), weights=W)
-            V = V + (dv if W is not None else dv * touched[model.layout.label][:, None])
+            target = np.where(touched, model.target_volumes, part_volumes(model.layout, V))
+            V = V + volume_correction(model.layout, V, target, tris,
+                                      normals=vertex_normals(V, tris, return_area=True),
+                                      weights=model.volume_weights)
         pen = cm.penetrations(V)
         r = rank(V, pen)
         if r > best[0]:
@@ -267,8 +279,11 @@ def heal_seams(model, V_before, V, s, min_angle=np.radians(2.0)):
 
 def minimize(model, V0, settings, on_iteration=None):
     s = settings
-    tris = model.layout.triangles
     V = np.array(V0, dtype=np.float64)
+
+    def worst(V, pen):
+        return _worst_depth(model, V, pen, s)
+
     pen = model.collision.penetrations(V)
     history = [model.energies(V, pen)]
     # a deep start (a hand 5 cm inside a heavier belly) needs more rigid steps than one
@@ -286,10 +301,7 @@ def minimize(model, V0, settings, on_iteration=None):
         for _ in range(s.local_steps if s.gamma_shape > 0 else 0):
             X = X + s.local_step * (model.shape.desired(X) - X)
         if s.gamma_volume > 0:
-            nrm = vertex_normals(X, tris, return_area=True)
-            for _ in range(s.volume_steps):
-                X = X + volume_correction(model.layout, X, model.target_volumes, tris, normals=nrm,
-                                          weights=getattr(model, "volume_weights", None))
+            X = _set_volumes(model, X, s)
         last = it == s.iterations()
         V, pen = contact_solve(model, X, s, s.contact_steps, exact=last)
         e = model.energies(V, pen)
@@ -318,10 +330,6 @@ def minimize(model, V0, settings, on_iteration=None):
             below = s.use_ground and V[:, 2].min() < model.ground - s.separation_depth
             return bool(len(pen.depth) and pen.depth.max() > s.separation_depth) or below
 
-        def worst(V, pen):
-            d = float(pen.depth.max()) if len(pen.depth) else 0.0
-            return max(d, (model.ground - float(V[:, 2].min())) if s.use_ground else 0.0)
-
         keep = (worst(V, pen), V, pen)
         for _ in range(s.separation_steps):
             if not inside(V, pen):
@@ -344,16 +352,9 @@ def minimize(model, V0, settings, on_iteration=None):
     # then push out whatever that moved inside
     vol = part_volumes(model.layout, V)
     if s.gamma_volume > 0 and np.max(np.abs(vol - model.target_volumes) / np.abs(model.target_volumes)) > 0.01:
-        nrm = vertex_normals(V, tris, return_area=True)
-        for _ in range(s.volume_steps):
-            V = V + volume_correction(model.layout, V, model.target_volumes, tris, normals=nrm,
-                                          weights=getattr(model, "volume_weights", None))
+        V = _set_volumes(model, V, s)
         pen = model.collision.penetrations(V)
         changed = True
-        def worst(V, pen):
-            d = float(pen.depth.max()) if len(pen.depth) else 0.0
-            return max(d, (model.ground - float(V[:, 2].min())) if s.use_ground else 0.0)
-
         if s.final_separation and worst(V, pen) > s.separation_depth:
             deep = bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
             V2, pen2 = contact_solve(model, V, s, 1, exact=True, attract=not deep,
@@ -367,10 +368,7 @@ def minimize(model, V0, settings, on_iteration=None):
         V2 = heal_seams(model, V_loop, V, s)
         if V2 is not V:
             if s.gamma_volume > 0:
-                nrm = vertex_normals(V2, tris, return_area=True)
-                for _ in range(s.volume_steps):
-                    V2 = V2 + volume_correction(model.layout, V2, model.target_volumes, tris, normals=nrm,
-                                                weights=getattr(model, "volume_weights", None))
+                V2 = _set_volumes(model, V2, s)
             V, pen = V2, model.collision.penetrations(V2)
     if s.local_contact_rounds:
         V, pen = local_contact_solve(model, V, s, pen)

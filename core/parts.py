@@ -387,16 +387,12 @@ def joints(layout, vertices):
 
 def seam_vertices(layout):
     """{(a, b): vertex ids (both sides' loops)} for parts sharing a seam, a < b."""
-    out = {}
-    for a in range(layout.n_parts):
-        for b in range(a + 1, layout.n_parts):
-            if not layout.adjacent[a, b]:
-                continue
-            sel = [layout.loops[k] for k in range(len(layout.loops))
-                   if {int(layout.loop_part[k]), int(layout.loop_neighbor[k])} == {a, b}]
-            if sel:
-                out[(a, b)] = np.unique(np.concatenate(sel))
-    return out
+    groups = {}
+    for k, loop in enumerate(layout.loops):
+        a, b = int(layout.loop_part[k]), int(layout.loop_neighbor[k])
+        if b >= 0 and layout.adjacent[a, b]:
+            groups.setdefault((min(a, b), max(a, b)), []).append(loop)
+    return {key: np.unique(np.concatenate(groups[key])) for key in sorted(groups)}
 
 
 def seam_joints(vertices, seams):

@@ -92,8 +92,8 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     pairs, ground = kept_pairs(contacts, layout.n_vertices, never_attract)
     threshold = s.threshold(body_height(target))
     model = EnergyModel(layout, polygons, target, s, pairs, ground, threshold,
-                        shape_operator=cached["shape"], collision=cached["collision"])
-    model.volume_weights = cached["blend"]   # volume corrections blend across seams
+                        shape_operator=cached["shape"], collision=cached["collision"],
+                        volume_weights=cached["blend"])
     run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
     start = posed if s.start_from() == "source" else posed_by_parts(
         layout, src_rest, posed, target, s.ground_height, weights=cached["blend"])

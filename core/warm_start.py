@@ -59,6 +59,15 @@ def blend_weights(layout, polygons, smoothing_steps=6):
     return W / W.sum(axis=1, keepdims=True)
 
 
+def blended_motion(weights, R, b, vertices):
+    """Vertices (n, 3) moved by per-part motions x -> R x + b blended per vertex with
+    (n, p) weights: the blended (3, 4) matrices are one (n, p) @ (p, 12) product."""
+    V = np.asarray(vertices, dtype=np.float64)
+    T = np.concatenate([R, b[:, :, None]], axis=2).reshape(len(R), 12)
+    M = (np.asarray(weights) @ T).reshape(-1, 3, 4)
+    return np.einsum("nij,nj->ni", M[:, :, :3], V) + M[:, :, 3]
+
+
 class WarmStart:
     """Builds the starting vertices of frame t from the solved frame t-1."""
 
@@ -70,12 +79,7 @@ class WarmStart:
 
     def align(self, vertices, R, b):
         """Vertices moved by the blended part alignments (n, 3)."""
-        V = np.asarray(vertices, dtype=np.float64)
-        # per part x -> R x + b, blended per vertex with the diffused weights: the
-        # blended (3, 4) matrices are one (n, p) @ (p, 12) product
-        T = np.concatenate([R, b[:, :, None]], axis=2).reshape(len(R), 12)
-        M = (self.weights @ T).reshape(-1, 3, 4)
-        return np.einsum("nij,nj->ni", M[:, :, :3], V) + M[:, :, 3]
+        return blended_motion(self.weights, R, b, vertices)
 
     def __call__(self, prev_source, prev_result, source, relax=0.0):
         """Starting vertices (n, 3) for ``source`` (this frame's cold start),
