@@ -238,12 +238,15 @@ class PinnedEnergyModel(EnergyModel):
     def contact_residuals(self, V, pen, *args, **kw):
         # the base terms with whatever options the minimizer passes, then ours
         r, J, c = super().contact_residuals(V, pen, *args, **kw)
+        jac = J is not None
         low_idx, low = self._clearance_gaps(V)
         if len(low_idx):
             sw = np.sqrt(self.clearance_weight)
             ez = np.tile([0.0, 0.0, 1.0], (len(low_idx), 1))
             r = np.concatenate([r, sw * low])
-            J = np.vstack([J, -sw * rigid.point_jacobian_rows(self.layout, V[low_idx], self.layout.label[low_idx], ez, c)])
+            if jac:
+                J = np.vstack([J, -sw * rigid.point_jacobian_rows(self.layout, V[low_idx],
+                                                                  self.layout.label[low_idx], ez, c)])
         if not len(self.pin_vertices) or self.pin_weight <= 0:
             return r, J, c
         # Every pinned vertex gives two rows (x, y), zero inside the tolerance
@@ -255,10 +258,12 @@ class PinnedEnergyModel(EnergyModel):
         d = np.linalg.norm(x, axis=1)
         shrink = np.maximum(d - self.pin_tolerance, 0.0) / np.where(d > 0, d, 1.0)
         sw = np.sqrt(self.pin_weight)
+        rp = sw * (x * shrink[:, None]).T.reshape(-1)
+        if not jac:
+            return np.concatenate([r, rp]), None, c
         lab = self.layout.label[idx]
         rows = [sw * rigid.point_jacobian_rows(self.layout, V[idx], lab, np.tile(ax, (len(idx), 1)), c)
                 for ax in np.eye(3)[:2]]
-        rp = sw * (x * shrink[:, None]).T.reshape(-1)
         return np.concatenate([r, rp]), np.vstack([J] + rows), c
 
 

@@ -57,7 +57,25 @@ class CollisionModel:
             remap = np.full(len(aug), -1, dtype=np.int64)
             remap[used] = np.arange(len(used))
             self._surf.append((used, remap[t].tolist()))
+        # all parts' surface vertices in one array (indices into the augmented vertices),
+        # so a snapshot's boxes are a few reductions rather than a loop over parts
+        self._surf_index = np.concatenate([used for used, _ in self._surf])
+        sizes = np.array([len(used) for used, _ in self._surf], dtype=np.int64)
+        self._surf_sizes = sizes
+        self._surf_starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self._surf_part = np.repeat(np.arange(layout.n_parts), sizes)
         self._seams = seam_vertices(layout)
+        # the seams as flat arrays: joints and radii of all of them in two reductions
+        keys = list(self._seams)
+        self._seam_keys = keys
+        self._seam_of = np.full((layout.n_parts, layout.n_parts), -1, dtype=np.int64)
+        for k, (a, b) in enumerate(keys):
+            self._seam_of[a, b] = self._seam_of[b, a] = k
+        idx = [self._seams[key] for key in keys]
+        self._seam_idx = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+        sizes = np.array([len(i) for i in idx], dtype=np.int64)
+        self._seam_starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self._seam_sizes = sizes
         self.ignore = np.zeros((layout.n_parts, n), dtype=bool)
         self._by_label = np.argsort(layout.label, kind="stable")
         counts = np.bincount(layout.label, minlength=layout.n_parts)
@@ -84,27 +102,44 @@ class CollisionModel:
         """{(a, b): (joint (3,), radius)} for adjacent parts, either order (metres)."""
         return seam_joints(vertices, self._seams)
 
-    @staticmethod
-    def _obb(pv):
-        """Oriented box of pv from its principal axes: (centre, axes rows, lo, hi, corners (8, 3))."""
-        c = pv.mean(axis=0)
-        _, _, axes = np.linalg.svd(pv - c, full_matrices=False)
-        loc = (pv - c) @ axes.T
-        lo, hi = loc.min(axis=0), loc.max(axis=0)
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        return c, axes, lo, hi, corners @ axes + c
+    def _joint_arrays(self, V):
+        """Joints (s, 3) and radii (s,) of the seams, in the order of ``_seam_of`` (metres)."""
+        if not len(self._seam_sizes):
+            return np.zeros((0, 3)), np.zeros(0)
+        P = V[self._seam_idx]
+        C = np.add.reduceat(P, self._seam_starts, axis=0) / self._seam_sizes[:, None]
+        d = P - np.repeat(C, self._seam_sizes, axis=0)
+        rad = np.sqrt(np.maximum.reduceat(np.einsum("ij,ij->i", d, d), self._seam_starts))
+        return C, rad
 
     def snapshot(self, vertices):
         """Closed part surfaces of this configuration; their trees are built on first use.
 
-        Pass it to ``penetrations`` with per-part rigid transforms (relative to this
-        configuration) to test moved parts without rebuilding their trees.
+        Holds each part's surface vertices, its axis-aligned box and its oriented box
+        (principal axes of its surface vertices). Pass it to ``penetrations`` with
+        per-part rigid transforms (relative to this configuration) to test moved parts
+        without rebuilding their trees.
         """
+        lay = self.layout
         V = np.asarray(vertices, dtype=np.float64)
-        aug, _, _ = closing_triangles(self.layout, V)
-        sv = [aug[used] for used, _ in self._surf]
-        return {"V": V.copy(), "sv": sv, "trees": {}, "obb": [self._obb(x) for x in sv],
-                "aabb": np.array([[x.min(axis=0), x.max(axis=0)] for x in sv])}
+        cent = lay.centroid_matrix @ V
+        aug = np.vstack([V, cent]) if len(cent) else V
+        SV = aug[self._surf_index]
+        starts, sizes, part = self._surf_starts, self._surf_sizes, self._surf_part
+        c = np.add.reduceat(SV, starts, axis=0) / sizes[:, None]
+        d = SV - c[part]
+        scatter = np.add.reduceat(np.einsum("ti,tj->tij", d, d), starts, axis=0)
+        # principal axes (rows): eigenvectors of each part's 3x3 scatter
+        axes = np.linalg.eigh(scatter)[1].transpose(0, 2, 1)
+        loc = np.einsum("tij,tj->ti", axes[part], d)
+        lo = np.minimum.reduceat(loc, starts, axis=0)
+        hi = np.maximum.reduceat(loc, starts, axis=0)
+        pick = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=bool)
+        corners_loc = np.where(pick[None], hi[:, None, :], lo[:, None, :])       # (p, 8, 3)
+        corners = np.einsum("pkj,pji->pki", corners_loc, axes) + c[:, None, :]
+        aabb = np.stack([np.minimum.reduceat(SV, starts, axis=0), np.maximum.reduceat(SV, starts, axis=0)], axis=1)
+        return {"V": V.copy(), "sv": np.split(SV, starts[1:]), "trees": {},
+                "obb": (c, axes, lo, hi, corners), "aabb": aabb}
 
     def last_snapshot(self, vertices):
         """The snapshot of the last fresh ``penetrations`` call if it was of these
@@ -141,71 +176,51 @@ class CollisionModel:
             snap["last"], self._last = prev, snap
             transforms = None
         label = lay.label
-        seams = self.seam_joints(V)
-        out_v, out_p, out_n, out_d = [], [], [], []
         p = lay.n_parts
-        # the moved parts' boxes: axis-aligned box of the moved oriented box (the
-        # surface's own box when nothing moved), and the moved oriented box
-        obbs = []
-        box = snap["aabb"].copy()
-        for q in range(p):
-            c, axes, olo, ohi, corners = snap["obb"][q]
-            if transforms is not None:
-                R, o = transforms[0][q], transforms[1][q]
-                c, axes, corners = R @ c + o, axes @ R.T, corners @ R.T + o
-                box[q] = corners.min(axis=0), corners.max(axis=0)
-            obbs.append((c, axes, olo, ohi))
-        # the paper's box-box test on whole parts (vertex boxes against surface boxes),
-        # then the vertices of overlapping parts against the boxes they overlap
-        srt = V[self._by_label]
-        vlo = np.minimum.reduceat(srt, self._label_starts, axis=0)
-        vhi = np.maximum.reduceat(srt, self._label_starts, axis=0)
-        over = np.all((vlo[:, None, :] <= box[None, :, 1, :]) & (vhi[:, None, :] >= box[None, :, 0, :]), axis=2)
-        np.fill_diagonal(over, False)
-        lists = [[] for _ in range(p)]
-        cmask = None if candidates is None else np.asarray(candidates, dtype=bool)
-        for r in np.flatnonzero(over.any(axis=1)):
-            qs = np.flatnonzero(over[r])
-            mem = lay.members[r]
-            P = V[mem][:, None, :]
-            ib = np.all((P >= box[qs, 0][None]) & (P <= box[qs, 1][None]), axis=2)
-            for j, q in enumerate(qs):
-                sel = mem[ib[:, j]]
-                if sel.size:
-                    lists[q].append(sel)
-        for q in (range(p) if parts is None else parts):
-            if not lists[q]:
-                continue
-            cand = np.concatenate(lists[q])
-            cand = cand[~self.ignore[q, cand]]
-            if cmask is not None:
-                cand = cand[cmask[cand]]
-            if cand.size == 0:
-                continue
-            c, axes, olo, ohi = obbs[q]
-            loc = (V[cand] - c) @ axes.T
-            cand = cand[np.all((loc >= olo) & (loc <= ohi), axis=1)]
-            if cand.size == 0:
-                continue
+        # the moved parts' boxes: the moved oriented box, and its axis-aligned box
+        # (the surface's own box when nothing moved)
+        c, axes, olo, ohi, corners = snap["obb"]
+        box = snap["aabb"]
+        if transforms is not None:
+            R, o = transforms
+            c = np.einsum("pij,pj->pi", R, c) + o
+            axes = np.einsum("pkj,pij->pki", axes, R)          # rows R @ axis
+            corners = np.einsum("pkj,pij->pki", corners, R) + o[:, None, :]
+            box = np.stack([corners.min(axis=1), corners.max(axis=1)], axis=1)
+        # every vertex against every other part's axis-aligned box, at once (p, n)
+        # (comparisons written out per axis: np.all over a length-3 axis is slow)
+        mask = ~self.ignore
+        for k in range(3):
+            x = V[None, :, k]
+            mask &= (x >= box[:, 0, k, None]) & (x <= box[:, 1, k, None])
+        mask[label, np.arange(len(V))] = False
+        if candidates is not None:
+            mask &= np.asarray(candidates, dtype=bool)[None, :]
+        if parts is not None:
+            only = np.zeros(p, dtype=bool)
+            only[list(parts)] = True
+            mask &= only[:, None]
+        qi, vi = np.nonzero(mask)   # sorted by part
+        # then against the oriented boxes
+        loc = np.einsum("kij,kj->ki", axes[qi], V[vi] - c[qi])
+        ok = np.all((loc >= olo[qi]) & (loc <= ohi[qi]), axis=1)
+        # seam neighbours overlap near their joint after skinning: only away from it
+        sk = self._seam_of[qi, label[vi]]
+        at = np.flatnonzero(ok & (sk >= 0))
+        if at.size:
+            joint, joint_rad = self._joint_arrays(V)
+            d = V[vi[at]] - joint[sk[at]]
+            ok[at[np.einsum("ij,ij->i", d, d) <= (self.joint_radius_factor * joint_rad[sk[at]]) ** 2]] = False
+        qi, vi = qi[ok], vi[ok]
+        bounds = np.searchsorted(qi, np.arange(p + 1))
+        out_v, out_p, out_n, out_d = [], [], [], []
+        for q in np.flatnonzero(np.diff(bounds)):
+            cand = vi[bounds[q]:bounds[q + 1]]
             if transforms is None:
                 R, o = None, None
             else:
                 R, o = transforms[0][q], transforms[1][q]
             lo, hi = box[q]
-            # seam neighbours: only away from their joint
-            keep = np.ones(len(cand), dtype=bool)
-            for r in np.flatnonzero(lay.adjacent[q]):
-                key = (min(q, r), max(q, r))
-                if key not in seams:
-                    continue
-                c, rad = seams[key]
-                sel = label[cand] == r
-                if np.any(sel):
-                    near = np.linalg.norm(V[cand[sel]] - c, axis=1) <= self.joint_radius_factor * rad
-                    keep[np.flatnonzero(sel)[near]] = False
-            cand = cand[keep]
-            if cand.size == 0:
-                continue
             tree = self._tree(snap, q)
             extent = float(np.linalg.norm(hi - lo))
             P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame

@@ -99,7 +99,7 @@ class EnergyModel:
         return e
 
     def contact_residuals(self, V, pen, attraction_margin=0.0, repulsion_margin=0.0,
-                          repulsion_scale=1.0, no_attract=None, ground_scale=None):
+                          repulsion_scale=1.0, no_attract=None, ground_scale=None, jacobian=True):
         """Weighted contact residuals r (k,) and their Jacobian J (k, 3p + 3) w.r.t.
         per-part rotation increments about the current joints and the root translation.
         |r|^2 is the weighted contact energy (with the margins: a stricter one).
@@ -107,7 +107,7 @@ class EnergyModel:
         ground repulsion's instead); no_attract: (n,) bool, pairs
         with a masked vertex do not attract (used for vertices already inside another
         part: the pull would only sink them deeper, a rigid hand cannot follow a
-        rounder belly everywhere)."""
+        rounder belly everywhere). jacobian=False: J is None (a line search needs r only)."""
         lay = self.layout
         w = self.weights
         label = lay.label
@@ -120,16 +120,19 @@ class EnergyModel:
             ln = np.linalg.norm(u, axis=1, keepdims=True)
             u = u / np.where(ln > 0, ln, 1.0)
             sw = np.sqrt(w["repulsion"] * repulsion_scale)
-            Jv = rigid.point_jacobian_rows(lay, v, label[pen.vertex], u, c)
-            Jp = rigid.point_jacobian_rows(lay, pen.nearest, pen.part, u, c)
             rows_r.append(sw * (pen.depth + repulsion_margin))
-            rows_J.append(-sw * (Jv - Jp))
+            if jacobian:
+                Jv = rigid.point_jacobian_rows(lay, v, label[pen.vertex], u, c)
+                Jp = rigid.point_jacobian_rows(lay, pen.nearest, pen.part, u, c)
+                rows_J.append(-sw * (Jv - Jp))
         if w["ground_repulsion"] > 0:
             idx = np.flatnonzero(V[:, 2] < self.ground)
             if idx.size:
                 sw = np.sqrt(w["ground_repulsion"] * (repulsion_scale if ground_scale is None else ground_scale))
                 rows_r.append(sw * (self.ground - V[idx, 2] + repulsion_margin))
-                rows_J.append(-sw * rigid.point_jacobian_rows(lay, V[idx], label[idx], np.tile(ez, (len(idx), 1)), c))
+                if jacobian:
+                    rows_J.append(-sw * rigid.point_jacobian_rows(lay, V[idx], label[idx],
+                                                                  np.tile(ez, (len(idx), 1)), c))
         t = self.threshold * (1.0 - attraction_margin)
         if len(self.pairs) and w["attraction"] > 0:
             d = self.pair_distances(V)
@@ -141,8 +144,9 @@ class EnergyModel:
                 u = (V[i] - V[j]) / d[sel][:, None]
                 sw = np.sqrt(w["attraction"])
                 rows_r.append(sw * (d[sel] - t))
-                rows_J.append(sw * (rigid.point_jacobian_rows(lay, V[i], label[i], u, c)
-                                    - rigid.point_jacobian_rows(lay, V[j], label[j], u, c)))
+                if jacobian:
+                    rows_J.append(sw * (rigid.point_jacobian_rows(lay, V[i], label[i], u, c)
+                                        - rigid.point_jacobian_rows(lay, V[j], label[j], u, c)))
         if len(self.ground_vertices) and w["ground_attraction"] > 0:
             gv = self.ground_vertices
             h = V[gv, 2] - self.ground
@@ -152,10 +156,12 @@ class EnergyModel:
                 idx = gv[sel]
                 sw = np.sqrt(w["ground_attraction"])
                 rows_r.append(sw * (h[sel] - self.threshold))
-                rows_J.append(sw * rigid.point_jacobian_rows(lay, V[idx], label[idx], np.tile(ez, (len(idx), 1)), c))
+                if jacobian:
+                    rows_J.append(sw * rigid.point_jacobian_rows(lay, V[idx], label[idx],
+                                                                 np.tile(ez, (len(idx), 1)), c))
         if not rows_r:
-            return np.zeros(0), np.zeros((0, 3 * lay.n_parts + 3)), c
-        return np.concatenate(rows_r), np.vstack(rows_J), c
+            return np.zeros(0), (np.zeros((0, 3 * lay.n_parts + 3)) if jacobian else None), c
+        return np.concatenate(rows_r), (np.vstack(rows_J) if jacobian else None), c
 
     def apply_increment(self, V, delta, c):
         """Move V by the increment (3p rotation-vector entries, then 3 translation)."""

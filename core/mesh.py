@@ -87,8 +87,10 @@ def face_normals(vertices, triangles, normalize=True):
     """Per-triangle normals; unnormalized they are 2 * area * unit normal."""
     v = np.asarray(vertices, dtype=np.float64)
     t = np.asarray(triangles, dtype=np.int64)
-    a = v[t[:, 0]]
-    fn = cross(v[t[:, 1]] - a, v[t[:, 2]] - a)
+    # one gather of all corners (t, 3, 3): much faster than three strided column gathers
+    T = np.take(v, t, axis=0)
+    a = T[:, 0]
+    fn = cross(T[:, 1] - a, T[:, 2] - a)
     if normalize:
         ln = np.linalg.norm(fn, axis=1, keepdims=True)
         fn = fn / np.where(ln > 0, ln, 1.0)
@@ -106,15 +108,17 @@ def vertex_normals(vertices, triangles, return_area=False):
     t = np.asarray(triangles, dtype=np.int64)
     n = len(v)
     fn = face_normals(v, t, normalize=False)
-    acc = np.zeros((n, 3))
-    # bincount per coordinate is much faster than np.add.at
-    idx = t.reshape(-1)
+    acc = np.empty((n, 3))
+    # bincount per corner and coordinate is much faster than np.add.at
+    corners = [np.ascontiguousarray(t[:, j]) for j in range(3)]
     for c in range(3):
-        acc[:, c] = np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=n)
+        w = np.ascontiguousarray(fn[:, c])
+        acc[:, c] = sum(np.bincount(k, weights=w, minlength=n) for k in corners)
     ln = np.linalg.norm(acc, axis=1, keepdims=True)
     normals = acc / np.where(ln > 0, ln, 1.0)
     if return_area:
-        area = np.bincount(idx, weights=np.repeat(0.5 * np.linalg.norm(fn, axis=1), 3), minlength=n) / 3.0
+        w = 0.5 * np.sqrt(np.einsum("ij,ij->i", fn, fn))
+        area = sum(np.bincount(k, weights=w, minlength=n) for k in corners) / 3.0
         return normals, area
     return normals
 

@@ -28,7 +28,7 @@ from .volume import part_volumes, volume_correction
 def _contact_value(model, V, pen, s, no_attract=None, boost=None, ground_boost=None):
     r, _, _ = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin,
                                       s.repulsion_boost if boost is None else boost, no_attract,
-                                      ground_boost)
+                                      ground_boost, jacobian=False)
     return float(r @ r)
 
 

@@ -346,11 +346,16 @@ def closing_triangles(layout, vertices):
     n = len(v)
     cent = layout.centroid_matrix @ v
     aug = np.vstack([v, cent]) if len(cent) else v
-    fan = layout.fan
-    fan_tris = np.stack([fan[:, 0], fan[:, 1], n + fan[:, 2]], axis=1)
-    tris = np.vstack([layout.triangles, fan_tris, layout.caps[:, :3]])
-    part = np.concatenate([layout.tri_part, layout.loop_part[fan[:, 2]], layout.caps[:, 3]])
-    return aug, tris, part
+    closed = layout.extra.get("closed")
+    if closed is None:
+        # the triangles depend on the topology only: built once per layout
+        fan = layout.fan
+        fan_tris = np.stack([fan[:, 0], fan[:, 1], n + fan[:, 2]], axis=1)
+        tris = np.vstack([layout.triangles, fan_tris, layout.caps[:, :3]])
+        part = np.concatenate([layout.tri_part, layout.loop_part[fan[:, 2]], layout.caps[:, 3]])
+        tris.flags.writeable = part.flags.writeable = False
+        closed = layout.extra["closed"] = (tris, part)
+    return (aug,) + closed
 
 
 def closed_surface(layout, vertices, part):

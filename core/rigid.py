@@ -77,10 +77,10 @@ def point_jacobian_rows(layout, points, point_parts, directions, joint_positions
     k, p = len(pts), layout.n_parts
     J = np.zeros((k, 3 * p + 3))
     c = np.asarray(joint_positions, dtype=np.float64)
-    for q in range(p):
-        sel = layout.subtree[q, point_parts]
-        if np.any(sel):
-            J[sel, 3 * q:3 * q + 3] = cross(pts[sel] - c[q], u[sel])
+    # all parts at once, zero where the point's part is not in q's subtree
+    rot = cross(pts[:, None, :] - c[None, :, :], u[:, None, :])
+    rot *= layout.subtree[:, np.asarray(point_parts)].T[:, :, None]
+    J[:, :3 * p] = rot.reshape(k, 3 * p)
     if with_translation:
         J[:, 3 * p:] = u
     return J

@@ -19,8 +19,8 @@ def part_volumes(layout, vertices):
     """(p,) signed volume in m^3 of each closed part (positive for outward-oriented surfaces):
     the sum over the part's triangles and closing fans of det(a, b, c) / 6."""
     _, aug, tris, part = _terms(layout, vertices)
-    a, b, c = aug[tris[:, 0]], aug[tris[:, 1]], aug[tris[:, 2]]
-    vol = np.einsum("ij,ij->i", a, cross(b, c)) / 6.0
+    T = np.take(aug, tris, axis=0)
+    vol = np.einsum("ij,ij->i", T[:, 0], cross(T[:, 1], T[:, 2])) / 6.0
     return np.bincount(part, weights=vol, minlength=layout.n_parts)
 
 
