@@ -312,12 +312,11 @@ def minimize(model, V0, settings, on_iteration=None):
         if on_iteration is not None:
             on_iteration(it, V, e)
         if best is None or e["total"] < best[1]["total"]:
-            best = (V, e, pen)
+            best = (V, e, pen, X)
         prev = history[-2]["total"]
         if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300):
             break
-    V, e, pen = best
-    V_loop = V
+    V, e, pen, X_loop = best   # X_loop: that iteration's state before its rigid steps
     changed = history[-1] is not e
     if changed:
         pen = model.collision.penetrations(V)  # an earlier iterate: exact penetrations
@@ -361,11 +360,13 @@ def minimize(model, V0, settings, on_iteration=None):
                                      ground_boost=10 * s.ground_boost, pen=pen)
             if worst(V2, pen2) < worst(V, pen):
                 V, pen = V2, pen2
-    if s.seam_rings and V is not V_loop:
-        # the final rigid steps ran without a shape step after them: heal the seams they
-        # turned (a seated hips part against the belly left a visible shelf); the local
-        # contact step then pushes out whatever this moves inside
-        V2 = heal_seams(model, V_loop, V, s)
+    if s.seam_rings:
+        # the rigid steps since the last shape step (the best iteration's, and the final
+        # push-outs) ran without a shape step after them: heal the seams they turned (a
+        # seated hips part against the belly left a visible shelf; a warm animation
+        # frame's single iteration tripled its shape energy); the local contact step
+        # then pushes out whatever this moves inside
+        V2 = heal_seams(model, X_loop, V, s)
         if V2 is not V:
             if s.gamma_volume > 0:
                 V2 = _set_volumes(model, V2, s)
