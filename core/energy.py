@@ -54,11 +54,10 @@ class EnergyModel:
             shape = ShapeModel(polygons, layout.triangles, target, shape_operator)
             coll = collision.fresh()
             coll.ignore_rest_overlaps(target)
-            cached = (shape.omega, coll.ignore, part_volumes(layout, target), shape.anchors)
+            cached = (shape.omega, coll.ignore, part_volumes(layout, target))
             _TARGET_CACHE.clear()
             _TARGET_CACHE[key] = cached
-        self.shape = ShapeModel(polygons, layout.triangles, target, shape_operator, omega=cached[0],
-                                anchors=cached[3])
+        self.shape = ShapeModel(polygons, layout.triangles, target, shape_operator, omega=cached[0])
         self.collision = collision.fresh()
         self.collision.ignore = cached[1].copy()
         self.target_volumes = cached[2]

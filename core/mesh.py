@@ -138,33 +138,6 @@ def frame_anchors(n, polygons):
     return anchors
 
 
-def tangent_anchors(vertices, polygons, triangles):
-    """For each vertex, the polygon neighbour whose edge is closest to the tangent
-    plane in this shape (smallest |cos| with the vertex normal); -1 if isolated.
-
-    A frame's second axis is this edge projected on the tangent plane. With the
-    smallest-index neighbour some vertices of folds (the crotch) have an edge within
-    25 degrees of the normal once posed, and their frames then swing with every small
-    change: one local shape step could triple the shape energy. Chosen once, on the
-    target's rest shape, the neighbour stays fixed as the paper's frames need.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    n = len(v)
-    nrm = vertex_normals(v, triangles)
-    e = unique_edges(polygons)
-    both = np.concatenate([e, e[:, ::-1]])
-    d = v[both[:, 1]] - v[both[:, 0]]
-    ln = np.linalg.norm(d, axis=1)
-    cos = np.abs(np.einsum("ij,ij->i", d, nrm[both[:, 0]])) / np.where(ln > 0, ln, 1.0)
-    order = np.lexsort((cos, both[:, 0]))
-    both = both[order]
-    first = np.ones(len(both), dtype=bool)
-    first[1:] = both[1:, 0] != both[:-1, 0]
-    anchors = np.full(n, -1, dtype=np.int64)
-    anchors[both[first, 0]] = both[first, 1]
-    return anchors
-
-
 def local_frames(vertices, triangles, anchors, normals=None):
     """Per-vertex orthonormal frames (n, 3, 3); rows are f1 = unit normal, f2 = the
     projection of the fixed neighbour anchors[i] on the tangent plane (normalized),

@@ -288,11 +288,15 @@ def minimize(model, V0, settings, on_iteration=None):
     history = [model.energies(V, pen)]
     # a deep start (a hand 5 cm inside a heavier belly) needs more rigid steps than one
     # outer iteration gives: untangle first, a fresh surface snapshot per step
+    e = history[0]
     for _ in range(s.untangle_steps):
         if not len(pen.depth) or pen.depth.max() <= s.untangle_depth:
             break
         V, pen = contact_solve(model, V, s, 1, exact=True, pen=pen)
-    best = None
+        e = None
+    # the start competes too: a warm animation frame starts close to its solution, and
+    # one iteration's rigid steps can leave it worse than it started
+    best = (V, model.energies(V, pen) if e is None else e, pen, V)
     it = 0
     for it in range(1, s.iterations() + 1):
         X = _shape_step(model, V, s) if s.gamma_shape > 0 else V

@@ -55,7 +55,7 @@ class Settings:
     local_contact_rounds: int = 6         # fast: final non-rigid contact rounds (0: off)
     local_repair_rounds: int = 4          # fast: then rounds that only push out (while deeper than separation_depth)
     local_max_depth: float = 0.0015       # fast: ... prefer their states no deeper than this inside (m)
-    local_contact_weight: float = 30.0    # fast: weight of their soft position constraints (per m^2)
+    local_contact_weight: float = 10.0    # fast: weight of their soft position constraints (per m^2)
     local_attraction_margin: float = 0.3  # fast: ... pulling kept pairs to (1 - margin) * threshold
     local_rings: int = 8                  # fast: ... free vertices: constrained ones and this many rings around
     seam_rings: int = 4                   # fast: after the final rigid steps, heal the seams they turned over this many rings (0: off)

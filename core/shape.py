@@ -10,7 +10,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .mesh import local_frames, tangent_anchors, uniform_laplacian
+from .mesh import frame_anchors, local_frames, uniform_laplacian
 
 
 def factor_spd(A):
@@ -20,16 +20,17 @@ def factor_spd(A):
                      options={"SymmetricMode": True})
 
 
+
 class ShapeOperator:
-    """The topology's part of the shape term: Laplacian and the factorisations of
-    L^T L + w I (kept per weight, reused across transfers). The frame anchors
-    depend on the target's shape and live on ``ShapeModel``."""
+    """The topology's part of the shape term: Laplacian, frame anchors and the
+    factorisations of L^T L + w I (kept per weight, reused across transfers)."""
 
     def __init__(self, polygons, triangles, n):
         self.n = int(n)
         self.triangles = np.asarray(triangles, dtype=np.int64)
         self.L = uniform_laplacian(self.n, polygons)
         self.LT = self.L.T.tocsr()
+        self.anchors = frame_anchors(self.n, polygons)
         self._factors = {}
         self._LTL = None
         self._adj = None
@@ -63,20 +64,16 @@ class ShapeModel:
 
     polygons: the shared polygons; triangles: their triangulation (for normals);
     target_rest: (n, 3) metres; operator: a ShapeOperator of the same topology to reuse;
-    omega, anchors: the target's frame coordinates and frame anchors if already
-    computed (both, or neither). The frames' fixed neighbours are the target's most
-    tangent ones (``mesh.tangent_anchors``).
+    omega: the target's frame coordinates if already computed.
     """
 
-    def __init__(self, polygons, triangles, target_rest, operator=None, omega=None, anchors=None):
+    def __init__(self, polygons, triangles, target_rest, operator=None, omega=None):
         target = np.asarray(target_rest, dtype=np.float64)
         self.n = len(target)
         self.op = operator if operator is not None else ShapeOperator(polygons, triangles, self.n)
         self.triangles = self.op.triangles
         self.L = self.op.L
-        if (omega is None) != (anchors is None):
-            raise ValueError("pass omega and anchors together")
-        self.anchors = tangent_anchors(target, polygons, self.triangles) if anchors is None else anchors
+        self.anchors = self.op.anchors
         if omega is None:
             F = local_frames(target, self.triangles, self.anchors)
             # omega[i, k] = coordinate of the target's Laplacian offset along frame row k

@@ -153,6 +153,20 @@ def test_warm_start_needs_fewer_iterations_than_cold(walk_frames):
         assert ew[0] < ec[0]
 
 
+def test_a_warm_frame_does_not_end_far_worse_than_it_started():
+    # The fast minimizer returns its lowest-energy state, the start included: on walk
+    # frame 1 (average male -> fat male) one warm iteration's rigid steps took Eq. 1 from
+    # 2.8e-4 to 7.2e-4, and that was returned. The start is now a candidate; what follows
+    # it (push-outs of its shallow penetrations, the local contact step) may add a little.
+    topo = body_data.load_topology()
+    src, tgt = body_data.load_body("average_male"), body_data.load_body("fat_male")
+    P = body_data.skin(topo, src, body_data.load_pose("average_male", "walk"))[:2]
+    res = animation.transfer_animation(src.rest, P, tgt.rest, topo.polygons, topo.parts, topo.root,
+                                       filter_strength=0.0)
+    E = res.energies[1]["total"]
+    assert E[-1] <= 1.5 * E[0], E
+
+
 def test_planted_feet_do_not_slide(walk_frames):
     topo, P, warm, cold = walk_frames
     for t in range(1, len(P)):

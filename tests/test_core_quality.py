@@ -129,33 +129,3 @@ def test_adult_to_child_hand_on_shoulder(topo):
     assert_bounds(m)
     assert m["contacts_kept_percent"] >= 95.0, m
 
-
-def test_frame_anchors_stay_off_the_normal_in_posed_walk_frames(topo):
-    # The shape term's frames use a fixed neighbour projected on the tangent plane. With
-    # the smallest-index neighbour a few crotch vertices of the posed walk have that
-    # edge within 25 degrees of the normal, so their frames swing with small changes
-    # (one local shape step tripled E_shape); the target's most tangent neighbour
-    # stays well off the normal.
-    from bl_ext.user_default.contact_shape_transfer.core import mesh
-
-    tgt = bd.load_body("fat_male")
-    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
-    tangent = mesh.tangent_anchors(tgt.rest, topo.polygons, lay.triangles)
-    smallest = mesh.frame_anchors(len(tgt.rest), topo.polygons)
-    src = bd.load_body("average_male")
-    frames = bd.skin(topo, src, bd.load_pose("average_male", "walk"))[:3]
-
-    def worst_cos(V, anchors):
-        nrm = core.vertex_normals(V, lay.triangles)
-        d = V[anchors] - V
-        return float(np.max(np.abs(np.einsum("ij,ij->i", d, nrm)) / np.linalg.norm(d, axis=1)))
-
-    for F in frames:
-        assert worst_cos(F, smallest) > np.cos(np.radians(25))
-        assert worst_cos(F, tangent) < np.cos(np.radians(45))
-    # and the model uses them
-    from bl_ext.user_default.contact_shape_transfer.core.energy import EnergyModel
-
-    model = EnergyModel(lay, topo.polygons, tgt.rest, core.Settings(), np.zeros((0, 2), int),
-                                    np.zeros(0, int), 0.01)
-    assert np.array_equal(model.shape.anchors, tangent)
