@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .inside import bvh_class, inside_vote_tree
-from .parts import closing_triangles, seam_joints, seam_vertices
+from .parts import closing_triangles, seam_vertices
 
 
 # first search radius for the nearest surface point of a penetrating vertex (m)
@@ -67,7 +67,6 @@ class CollisionModel:
         self._seams = seam_vertices(layout)
         # the seams as flat arrays: joints and radii of all of them in two reductions
         keys = list(self._seams)
-        self._seam_keys = keys
         self._seam_of = np.full((layout.n_parts, layout.n_parts), -1, dtype=np.int64)
         for k, (a, b) in enumerate(keys):
             self._seam_of[a, b] = self._seam_of[b, a] = k
@@ -98,12 +97,9 @@ class CollisionModel:
         self.ignore[pen.part, pen.vertex] = True
         return pen
 
-    def seam_joints(self, vertices):
-        """{(a, b): (joint (3,), radius)} for adjacent parts, either order (metres)."""
-        return seam_joints(vertices, self._seams)
-
     def _joint_arrays(self, V):
-        """Joints (s, 3) and radii (s,) of the seams, in the order of ``_seam_of`` (metres)."""
+        """Joints (s, 3) and radii (s,) of the seams (indexed by ``_seam_of``), metres: as
+        ``parts.seam_joints``, in two reductions."""
         if not len(self._seam_sizes):
             return np.zeros((0, 3)), np.zeros(0)
         P = V[self._seam_idx]

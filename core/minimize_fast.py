@@ -15,8 +15,9 @@ Each outer iteration:
    the threshold and penetrating vertices pushed a margin outside, so the
    result lands strictly inside the paper's bounds (which only lowers Eq. 1).
 Stops on the relative change of the total energy, like the paper, and returns
-the iterate with the lowest total energy (the alternation is not monotone when
-attraction and repulsion pull the same limb in opposite directions).
+the iterate with the lowest total energy, the start included (the alternation is
+not monotone when attraction and repulsion pull the same limb in opposite
+directions, and a warm animation frame can start better than one iteration ends).
 """
 
 import numpy as np
@@ -315,7 +316,7 @@ def minimize(model, V0, settings, on_iteration=None):
         history.append(e)
         if on_iteration is not None:
             on_iteration(it, V, e)
-        if best is None or e["total"] < best[1]["total"]:
+        if e["total"] < best[1]["total"]:
             best = (V, e, pen, X)
         prev = history[-2]["total"]
         if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300):
@@ -367,9 +368,9 @@ def minimize(model, V0, settings, on_iteration=None):
     if s.seam_rings:
         # the rigid steps since the last shape step (the best iteration's, and the final
         # push-outs) ran without a shape step after them: heal the seams they turned (a
-        # seated hips part against the belly left a visible shelf; a warm animation
-        # frame's single iteration tripled its shape energy); the local contact step
-        # then pushes out whatever this moves inside
+        # seated hips part against the belly left a visible shelf; the rigid steps of a
+        # warm animation frame's single iteration raised its shape energy 2-4x); the
+        # local contact step then pushes out whatever this moves inside
         V2 = heal_seams(model, X_loop, V, s)
         if V2 is not V:
             if s.gamma_volume > 0:
