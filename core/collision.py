@@ -64,21 +64,17 @@ class CollisionModel:
         self._surf_sizes = sizes
         self._surf_starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         self._surf_part = np.repeat(np.arange(layout.n_parts), sizes)
-        self._seams = seam_vertices(layout)
         # the seams as flat arrays: joints and radii of all of them in two reductions
-        keys = list(self._seams)
+        seams = seam_vertices(layout)
         self._seam_of = np.full((layout.n_parts, layout.n_parts), -1, dtype=np.int64)
-        for k, (a, b) in enumerate(keys):
+        for k, (a, b) in enumerate(seams):
             self._seam_of[a, b] = self._seam_of[b, a] = k
-        idx = [self._seams[key] for key in keys]
+        idx = list(seams.values())
         self._seam_idx = np.concatenate(idx) if idx else np.zeros(0, np.int64)
         sizes = np.array([len(i) for i in idx], dtype=np.int64)
         self._seam_starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         self._seam_sizes = sizes
         self.ignore = np.zeros((layout.n_parts, n), dtype=bool)
-        self._by_label = np.argsort(layout.label, kind="stable")
-        counts = np.bincount(layout.label, minlength=layout.n_parts)
-        self._label_starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self._last = None   # the last fresh snapshot: its trees serve parts that did not move
 
     def fresh(self):
@@ -116,10 +112,8 @@ class CollisionModel:
         per-part rigid transforms (relative to this configuration) to test moved parts
         without rebuilding their trees.
         """
-        lay = self.layout
         V = np.asarray(vertices, dtype=np.float64)
-        cent = lay.centroid_matrix @ V
-        aug = np.vstack([V, cent]) if len(cent) else V
+        aug, _, _ = closing_triangles(self.layout, V)
         SV = aug[self._surf_index]
         starts, sizes, part = self._surf_starts, self._surf_sizes, self._surf_part
         c = np.add.reduceat(SV, starts, axis=0) / sizes[:, None]

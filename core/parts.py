@@ -343,14 +343,13 @@ def closing_triangles(layout, vertices):
     indices into aug, part (t + f,) owner part per triangle).
     """
     v = np.asarray(vertices, dtype=np.float64)
-    n = len(v)
     cent = layout.centroid_matrix @ v
     aug = np.vstack([v, cent]) if len(cent) else v
     closed = layout.extra.get("closed")
     if closed is None:
         # the triangles depend on the topology only: built once per layout
         fan = layout.fan
-        fan_tris = np.stack([fan[:, 0], fan[:, 1], n + fan[:, 2]], axis=1)
+        fan_tris = np.stack([fan[:, 0], fan[:, 1], layout.n_vertices + fan[:, 2]], axis=1)
         tris = np.vstack([layout.triangles, fan_tris, layout.caps[:, :3]])
         part = np.concatenate([layout.tri_part, layout.loop_part[fan[:, 2]], layout.caps[:, 3]])
         tris.flags.writeable = part.flags.writeable = False

@@ -20,7 +20,6 @@ def factor_spd(A):
                      options={"SymmetricMode": True})
 
 
-
 class ShapeOperator:
     """The topology's part of the shape term: Laplacian, frame anchors and the
     factorisations of L^T L + w I (kept per weight, reused across transfers)."""

@@ -128,4 +128,3 @@ def test_adult_to_child_hand_on_shoulder(topo):
     print("hand_on_shoulder kept %", m["contacts_kept_percent"], "copy", copy["contacts_kept_percent"])
     assert_bounds(m)
     assert m["contacts_kept_percent"] >= 95.0, m
-
