@@ -19,7 +19,8 @@ Writing
     ``write_parts(obj, parts)``       parts as vertex groups (weight 1)
     ``write_result(...)``             a result object: basis = target rest, one shape key
                                       per frame, keyed so each integer frame shows its key;
-                                      replaces the previous result of the same setup
+                                      replaces only the result this scene created for the
+                                      same setup (never a duplicate or a renamed copy)
 """
 
 from __future__ import annotations
@@ -34,6 +35,10 @@ import numpy as np
 SETUP_PROPERTY = "cst_setup"
 #: Custom property on a result object listing the frames its shape keys hold.
 FRAMES_PROPERTY = "cst_frames"
+#: Custom property on a result object and its mesh: the token of the scene's record that owns it.
+OWNER_PROPERTY = "cst_owner"
+#: Custom property on the scene: setup -> {"object": the result it created, "token", "name"}.
+RESULTS_PROPERTY = "cst_results"
 
 
 class MeshInputError(ValueError):
@@ -439,7 +444,7 @@ def write_parts(obj, parts):
 
 
 def setup_key(kind, source, posed_source, target, frame=None) -> str:
-    """The identity of a result: re-running the same setup replaces its result.
+    """The identity of a setup: re-running the same setup replaces the result it created.
 
     ``kind`` is 'POSE' (one frame; the frame is part of the key) or 'ANIMATION'.
     """
@@ -447,19 +452,67 @@ def setup_key(kind, source, posed_source, target, frame=None) -> str:
     return f"{kind}:{names}" + (f"@{int(frame)}" if frame is not None else "")
 
 
-def find_result(setup):
-    """The object holding the result of ``setup``, or None."""
-    for obj in bpy.data.objects:
-        if obj.get(SETUP_PROPERTY) == setup:
-            return obj
-    return None
+def _records(scene, create=False):
+    """The scene's ownership records: {key: {"setup", "object": Object, "token", "name"}}
+    (keyed by a hash of the setup: ID property names are limited to 63 bytes)."""
+    records = scene.get(RESULTS_PROPERTY)
+    if records is None and create:
+        scene[RESULTS_PROPERTY] = {}
+        records = scene[RESULTS_PROPERTY]
+    return records
+
+
+def _record_key(setup):
+    import hashlib
+
+    return hashlib.blake2b(setup.encode("utf-8"), digest_size=8).hexdigest()
+
+
+def find_result(setup, scene=None):
+    """The object this scene created for ``setup`` and still owns, or None.
+
+    Owned means: the scene's record points at this very object (a duplicate is another
+    object, whatever custom properties it copied), the object and its mesh carry the
+    record's token, the object still has the name it was given (a renamed result is
+    the user's), and it is linked into some collection (a deleted result that only the
+    record kept alive is not reused; see ``write_result``).
+    """
+    records = _records(scene or bpy.context.scene)
+    record = records.get(_record_key(setup)) if records is not None else None
+    if record is None or record.get("setup") != setup:
+        return None
+    obj = record.get("object")
+    token = record.get("token")
+    if (not isinstance(obj, bpy.types.Object) or not token or obj.get(OWNER_PROPERTY) != token
+            or obj.name != record.get("name") or not obj.users_collection):
+        return None
+    if obj.type != 'MESH' or obj.data.get(OWNER_PROPERTY) != token:
+        return None
+    return obj
+
+
+def _forget(scene, setup):
+    """Drop the record of ``setup``. Its object, if it is in no collection (deleted in
+    the UI, kept alive only by the scene's pointers to it), is removed with its mesh."""
+    records, key = _records(scene), _record_key(setup)
+    if records is None or key not in records:
+        return
+    obj = records[key].get("object")
+    token = records[key].get("token")
+    del records[key]
+    if (isinstance(obj, bpy.types.Object) and not obj.users_collection and not obj.use_fake_user
+            and obj.get(OWNER_PROPERTY) == token):
+        mesh = obj.data
+        bpy.data.objects.remove(obj)
+        if mesh is not None and mesh.users == 0 and mesh.get(OWNER_PROPERTY) == token:
+            bpy.data.meshes.remove(mesh)
 
 
 def frame_key_name(frame) -> str:
     return f"frame {int(frame):04d}"
 
 
-def write_result(target, frames, vertices, setup, name=None, collection=None):
+def write_result(target, frames, vertices, setup, name=None, collection=None, scene=None):
     """Write a result object and return it.
 
     ``vertices``: (f, n, 3) world-space metres, one row per entry of ``frames``.
@@ -468,10 +521,19 @@ def write_result(target, frames, vertices, setup, name=None, collection=None):
     come along) and it holds one shape key per frame. With several frames the
     keys are animated: at each frame of ``frames`` exactly that frame's key is 1
     (linear in between; the first and last hold outside the range). A single
-    frame's key is simply set to 1. An earlier result of the same ``setup`` is
-    reused: its mesh and animation are replaced, so re-baking does not pile up.
+    frame's key is simply set to 1.
+
+    Ownership: the scene (``scene``, default the context's) records the exact object
+    it created for ``setup`` and a fresh token, also stored on the object and its
+    mesh. A re-run reuses only that object (``find_result``): its mesh and animation
+    are replaced, so re-baking does not pile up. Duplicates, renamed results and
+    anything else are the user's and never touched; when the owned result is gone,
+    a new one is made.
     """
+    import uuid
+
     _require_mesh(target, "Target")
+    scene = scene or bpy.context.scene
     frames = [int(f) for f in frames]
     vertices = np.asarray(vertices, dtype=np.float64)
     n = len(target.data.vertices)
@@ -488,12 +550,22 @@ def write_result(target, frames, vertices, setup, name=None, collection=None):
     # (Mesh.copy() would copy the keys, and clearing them leaves an orphan Key).
     mesh = bpy.data.meshes.new_from_object(target, preserve_all_data_layers=True)
     mesh.transform(target.matrix_world)
-    obj = find_result(setup)
+    for key in (OWNER_PROPERTY, SETUP_PROPERTY, FRAMES_PROPERTY):
+        if key in mesh:  # the target may itself be a result
+            del mesh[key]
+    obj = find_result(setup, scene)
     if obj is None:
+        _forget(scene, setup)
+        token = uuid.uuid4().hex
         obj = bpy.data.objects.new(name or f"{target.name} transferred", mesh)
-        (collection or _collection_of(target)).objects.link(obj)
+        (collection or _collection_of(target, scene)).objects.link(obj)
+        obj[OWNER_PROPERTY] = token
+        _records(scene, create=True)[_record_key(setup)] = {
+            "setup": setup, "object": obj, "token": token, "name": obj.name}
     else:
-        _replace_mesh(obj, mesh)
+        token = obj[OWNER_PROPERTY]
+        _replace_mesh(obj, mesh, token)
+    mesh[OWNER_PROPERTY] = token
     mesh.name = obj.name
     obj.matrix_world = ((1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), (0, 0, 0, 1))
     obj[SETUP_PROPERTY] = setup
@@ -512,17 +584,19 @@ def write_result(target, frames, vertices, setup, name=None, collection=None):
     return obj
 
 
-def _collection_of(obj):
-    return obj.users_collection[0] if obj.users_collection else bpy.context.scene.collection
+def _collection_of(obj, scene):
+    return obj.users_collection[0] if obj.users_collection else scene.collection
 
 
-def _replace_mesh(obj, mesh):
+def _replace_mesh(obj, mesh, token):
+    """Give the owned ``obj`` the new ``mesh``; the old mesh is removed only if it is
+    ours (our token) and nothing else uses it (a linked duplicate keeps it)."""
     old = obj.data
     action = None
     if old.shape_keys is not None and old.shape_keys.animation_data is not None:
         action = old.shape_keys.animation_data.action
     obj.data = mesh
-    if old.users == 0:
+    if old.users == 0 and old.get(OWNER_PROPERTY) == token:
         bpy.data.meshes.remove(old)
     if action is not None and action.users == 0:
         bpy.data.actions.remove(action)

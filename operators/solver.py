@@ -60,6 +60,13 @@ def frame_range(scene, settings):
     return list(range(start, end + 1))
 
 
+def result_name(kind, posed_source, target, frame=None):
+    """A new result's name: the target, the posed source and (a pose) the frame,
+    e.g. "fat_male from average_male frame 12", "fat_male from walker animation"."""
+    what = f"frame {int(frame)}" if kind == 'POSE' else "animation"
+    return f"{target.name} from {posed_source.name} {what}"
+
+
 class TransferJob:
     """One transfer (one frame: kind 'POSE'; several: kind 'ANIMATION') in steps.
 
@@ -253,9 +260,8 @@ class TransferJob:
         frames = self.frames[:len(self.solved)]
         setup = mesh_io.setup_key(self.kind, source, posed, target,
                                   frame=frames[0] if self.kind == 'POSE' else None)
-        name = (f"{target.name} pose {frames[0]}" if self.kind == 'POSE'
-                else f"{target.name} animation")
-        obj = mesh_io.write_result(target, frames, np.stack(self.solved), setup, name=name)
+        obj = mesh_io.write_result(target, frames, np.stack(self.solved), setup, scene=scene,
+                                   name=result_name(self.kind, posed, target, frames[0]))
         self.result_name = obj.name
         self._report(scene, obj, frames)
 

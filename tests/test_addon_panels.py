@@ -93,7 +93,7 @@ def test_panels_on_the_demo_after_contacts_and_a_transfer(demo_blend, capfd):
     assert _has(options, "push vertices out of other body parts")  # tooltips say what each does
 
     report = shown["CST_PT_report"]
-    assert _has(report, "Result: fat_male pose 10") and _has(report, "Penetration: ")
+    assert _has(report, "Result: fat_male from average_male frame 10") and _has(report, "Penetration: ")
     assert _has(report, "Contacts kept: ") and _has(report, "Volume error: max ")
     assert _has(report, "blue: shape") and _has(report, "bpy.ops.shape_transfer.open_energy_plot()")
     run = shown["CST_PT_run"]

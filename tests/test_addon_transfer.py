@@ -29,7 +29,7 @@ def test_transfer_pose_writes_a_result_report_and_plot_and_rebake_replaces(demo_
     posed = mesh_io.posed_vertices(settings.source)
     assert bpy.ops.shape_transfer.transfer_pose() == {'FINISHED'}
     result = settings.report_result
-    assert result is not None and result.name == "fat_male pose 12"
+    assert result is not None and result.name == "fat_male from average_male frame 12"
     assert result.get(mesh_io.SETUP_PROPERTY) == "POSE:average_male|average_male|fat_male@12"
     keys = result.data.shape_keys.key_blocks
     assert [k.name for k in keys] == ["Basis", "frame 0012"] and keys["frame 0012"].value == 1.0
@@ -39,7 +39,7 @@ def test_transfer_pose_writes_a_result_report_and_plot_and_rebake_replaces(demo_
     assert np.abs(shown - posed).max() > 0.005
     assert np.allclose(mesh_io.rest_vertices(settings.target), target_rest)  # target untouched
     lines = settings.report_lines.split("\n")
-    assert lines[0] == "Result: fat_male pose 12"
+    assert lines[0] == "Result: fat_male from average_male frame 12"
     assert lines[1].startswith("Time: ") and "for frame 12" in lines[1]
     assert lines[2].startswith("Penetration: ") and lines[4].startswith("Volume error: max ")
     plot = settings.report_plot
@@ -66,7 +66,7 @@ def test_undo_after_a_transfer_restores_the_scene(demo_blend):
     settings = bpy.context.scene.shape_transfer
     assert settings.report_result is None and settings.report_lines == ""
     assert bpy.ops.ed.redo() == {'FINISHED'}
-    assert "fat_male pose 1" in bpy.data.objects
+    assert "fat_male from average_male frame 1" in bpy.data.objects
 
 
 class StandIn(transfer.TransferDriver):
@@ -106,8 +106,8 @@ def test_modal_driver_stepped_by_hand_shows_progress_and_finishes(demo_blend):
     progress = [p for _s, p in seen[:-1]]
     assert progress == sorted(progress) and 0 < progress[0] < 1
     assert not settings.running and settings.status == ""
-    assert driver.reports[-1][0] == 'INFO' and "fat_male pose 5" in driver.reports[-1][1]
-    assert "fat_male pose 5" in bpy.data.objects
+    assert driver.reports[-1][0] == 'INFO' and "fat_male from average_male frame 5" in driver.reports[-1][1]
+    assert "fat_male from average_male frame 5" in bpy.data.objects
 
 
 def test_esc_before_any_solved_frame_changes_nothing(demo_blend):
@@ -146,8 +146,8 @@ def test_esc_while_solving_keeps_the_frames_done(demo_blend):
     kept = len(job.solved)
     assert 1 <= kept < 4
     level, message = driver.reports[-1]
-    assert level == 'WARNING' and message.startswith(f"Cancelled: kept {kept} of 4 frames in 'fat_male animation'")
-    result = bpy.data.objects["fat_male animation"]
+    assert level == 'WARNING' and message.startswith(f"Cancelled: kept {kept} of 4 frames in 'fat_male from average_male animation'")
+    result = bpy.data.objects["fat_male from average_male animation"]
     assert mesh_io.shape_key_frames(result) == [1, 2, 3, 4][:kept]
     assert f"Cancelled: kept {kept} of 4 frames" in settings.report_lines
 
@@ -191,7 +191,7 @@ def test_bake_animation_keys_each_frame_and_reports_the_motion(demo_blend):
     posed = {f: mesh_io.posed_vertices(settings.source, frame=f) for f in (3, 8)}
     assert bpy.ops.shape_transfer.bake_animation() == {'FINISHED'}
     result = settings.report_result
-    assert result.name == "fat_male animation" and mesh_io.shape_key_frames(result) == list(range(3, 9))
+    assert result.name == "fat_male from average_male animation" and mesh_io.shape_key_frames(result) == list(range(3, 9))
     for frame in (3, 8):
         bpy.context.scene.frame_set(frame)
         values = {k.name: k.value for k in result.data.shape_keys.key_blocks[1:]}
