@@ -53,8 +53,8 @@ from .warm_start import WarmStart
 ANIMATION_TERMS = TERMS + ("ground_pin", "ground_clearance")
 
 
-class Cancelled(Exception):
-    """Raised by a ``progress`` callback to stop ``transfer_animation`` early."""
+# Raised by (or for) a ``progress`` callback to stop early; one class for the whole core.
+Cancelled = errors.Cancelled
 
 
 @dataclass
@@ -101,7 +101,7 @@ def _frames_array(name, frames, n=None):
 
 
 def detect_animation_contacts(source_rest, source_frames, polygons, parts, root, settings=None,
-                              detect_every=1, never_attract=None, layout=None):
+                              detect_every=1, never_attract=None, layout=None, progress=None):
     """Contact groups of a posed source sequence, merged across frames.
 
     source_rest (n, 3), source_frames (f, n, 3): metres. Pairs between parts are
@@ -110,7 +110,8 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     detected on every frame. Groups are merged by (part a, part b, shape- or
     pose-driven) as in ``core.detect_contacts``; ground groups by part.
     Returns a list of AnimationContactGroup (keep: pose-driven part pairs and all
-    ground contacts, as for one pose).
+    ground contacts, as for one pose). progress(frame_index, frame_count): optional,
+    called after each frame; returning True raises ``Cancelled`` (nothing is returned).
     """
     s = (settings or Settings()).check()
     lay = layout if layout is not None else part_layout(polygons, parts, root)
@@ -147,6 +148,8 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
                 idx = np.flatnonzero(near & (label == q))
                 found.setdefault((lay.names[q], GROUND, None), {})[fr] = np.stack(
                     [idx, np.full(len(idx), -1)], axis=1)
+        if progress is not None and progress(fr, nf):
+            raise Cancelled(f"contact detection cancelled after {fr + 1} of {nf} frames")
     at_rest = rest[:, 2] - s.ground_height <= t
     groups = []
     for key in sorted(found, key=lambda kk: (kk[1] == GROUND, kk[0], kk[1], bool(kk[2]))):

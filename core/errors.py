@@ -44,3 +44,7 @@ class ContactError(TransferError):
 
 class DependencyError(TransferError):
     """mathutils.bvhtree is not importable (import bpy before calling the solver)."""
+
+
+class Cancelled(Exception):
+    """A ``progress`` callback asked to stop (not an input error: nothing is returned)."""

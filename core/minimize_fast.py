@@ -22,6 +22,7 @@ directions, and a warm animation frame can start better than one iteration ends)
 
 import numpy as np
 
+from .errors import Cancelled
 from .mesh import vertex_normals
 from .volume import part_volumes, volume_correction
 
@@ -278,7 +279,9 @@ def heal_seams(model, V_before, V, s, min_angle=np.radians(2.0)):
     return model.shape.solve_local(V, free, s.local_proximal_weight)
 
 
-def minimize(model, V0, settings, on_iteration=None):
+def minimize(model, V0, settings, on_iteration=None, progress=None):
+    """Returns (V, history of energies, iterations run). progress(k, n): optional, called
+    before outer iteration k of at most n; returning True raises ``errors.Cancelled``."""
     s = settings
     V = np.array(V0, dtype=np.float64)
 
@@ -300,6 +303,8 @@ def minimize(model, V0, settings, on_iteration=None):
     best = (V, model.energies(V, pen) if e is None else e, pen, V)
     it = 0
     for it in range(1, s.iterations() + 1):
+        if progress is not None and progress(it, s.iterations()):
+            raise Cancelled(f"cancelled before iteration {it} of {s.iterations()}")
         X = _shape_step(model, V, s) if s.gamma_shape > 0 else V
         # a few of the paper's local steps (frames refreshed each time) smooth what the
         # global solve (frames fixed) leaves behind; then the volumes are set exactly

@@ -14,15 +14,20 @@ than ``tolerance`` relative to the previous iteration.
 
 import numpy as np
 
+from .errors import Cancelled
 from .volume import volume_correction
 
 
-def minimize(model, V0, settings, on_iteration=None):
+def minimize(model, V0, settings, on_iteration=None, progress=None):
+    """Returns (V, history of energies, iterations run). progress(k, n): optional, called
+    before iteration k of at most n; returning True raises ``errors.Cancelled``."""
     s = settings
     V = np.array(V0, dtype=np.float64)
     history = [model.energies(V)]
     it = 0
     for it in range(1, s.iterations() + 1):
+        if progress is not None and progress(it, s.iterations()):
+            raise Cancelled(f"cancelled before iteration {it} of {s.iterations()}")
         ds = model.shape.desired(V) - V
         dv = volume_correction(model.layout, V, model.target_volumes, model.layout.triangles)
         V = V + s.epsilon * (s.gamma_shape * ds + s.gamma_volume * dv)

@@ -60,7 +60,7 @@ class TransferResult:
 
 
 def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
-                  contacts=None, never_attract=None, on_iteration=None):
+                  contacts=None, never_attract=None, on_iteration=None, progress=None):
     """Give the posed source the target's shape, keeping its kept contacts, without
     interpenetration.
 
@@ -69,8 +69,10 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     mapping part name -> vertex indices (each vertex in one part); root: root part.
     contacts: list of ContactGroup (default: ``detect_contacts`` with its defaults;
     only groups with keep=True attract). never_attract: (n,) bool mask of vertices
-    that never attract. on_iteration(it, vertices, energies): optional progress hook.
-    Raises the typed errors of ``validate`` before any work.
+    that never attract. on_iteration(it, vertices, energies): optional hook after each
+    iteration. progress(k, n): optional, called before iteration k of at most n (any
+    thread; keep it cheap); returning True stops the transfer by raising
+    ``errors.Cancelled`` (no result). Raises the typed errors of ``validate`` before any work.
     """
     t0 = time.perf_counter()
     s = (settings or Settings()).check()
@@ -97,7 +99,7 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
     start = posed if s.start_from() == "source" else posed_by_parts(
         layout, src_rest, posed, target, s.ground_height, weights=cached["blend"])
-    V, history, iterations = run(model, start, s, on_iteration)
+    V, history, iterations = run(model, start, s, on_iteration, progress)
     energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}
     return TransferResult(vertices=V, energies=energies, seconds=time.perf_counter() - t0,
                           iterations=iterations, contacts=list(contacts), threshold=threshold,

@@ -83,6 +83,7 @@ class TransferJob:
         from .contacts import item_key  # (contacts imports this module)
 
         self.scene_name = context.scene.name
+        self.original_frame = context.scene.frame_current  # the playhead, restored after reading
         settings = context.scene.shape_transfer
         self.inputs = gather_inputs(settings)
         self.kind = kind
@@ -102,6 +103,8 @@ class TransferJob:
         self.posed = []
         self.solved = []
         self.frames_solved = 0  # advanced by the solver's progress callback (worker thread)
+        self.iteration = 0      # a pose: the iteration running (1-based) of at most ``iterations``
+        self.iterations = 0
         self.results = []
         self.animation = None
         self.phase = 'READ'
@@ -117,7 +120,10 @@ class TransferJob:
     @property
     def fraction(self):
         count = len(self.frames)
-        return (len(self.posed) + self.frames_solved + (self.phase == 'DONE')) / (2 * count + 1)
+        within = 0.0
+        if self.phase == 'SOLVE' and self.iterations and self.frames_solved < count:
+            within = (self.iteration - 1) / self.iterations  # share of the current frame's iterations done
+        return (len(self.posed) + self.frames_solved + within + (self.phase == 'DONE')) / (2 * count + 1)
 
     @property
     def status(self):
@@ -126,10 +132,19 @@ class TransferJob:
             return f"Reading frame {len(self.posed) + 1} of {count}"
         if self.phase == 'SOLVE':
             done = self.frames_solved
-            return f"Solving frame {min(done + 1, count)} of {count} ({self.frames[min(done, count - 1)]})"
+            text = f"Solving frame {min(done + 1, count)} of {count} ({self.frames[min(done, count - 1)]})"
+            if self.iterations and done < count:
+                text += f", iteration {self.iteration} of {self.iterations}"
+            return text
         if self.phase == 'WRITE':
             return "Writing the result"
         return "Cancelled" if self.cancelled else "Done"
+
+    @property
+    def cancel_status(self):
+        # a pose stops within its solve (no result); a bake after its current frame (kept)
+        return ("Cancelling after the current iteration…" if self.kind == 'POSE'
+                else "Cancelling after the current frame…")
 
     def cancel(self):
         self.cancelled = True
@@ -148,13 +163,18 @@ class TransferJob:
         scene = bpy.data.scenes[self.scene_name]
         if self.phase == 'READ':
             if self.cancelled:
+                self._restore_playhead(scene)
                 self.phase = 'DONE'
                 return True
             _source, posed, _target = self._objects()
             frame = self.frames[len(self.posed)]
-            self.posed.append(mesh_io.posed_vertices(posed, frame=frame, scene=scene))
+            try:
+                self.posed.append(mesh_io.posed_vertices(posed, frame=frame, scene=scene))
+            except Exception:
+                self._restore_playhead(scene)
+                raise
             if len(self.posed) == len(self.frames):
-                scene.frame_set(self.frames[0] if self.kind == 'ANIMATION' else self.frames[-1])
+                self._restore_playhead(scene)
                 self.phase = 'SOLVE'
             return False
         if self.phase == 'SOLVE':
@@ -181,6 +201,10 @@ class TransferJob:
             return True
         return True
 
+    def _restore_playhead(self, scene):
+        if scene.frame_current != self.original_frame:
+            scene.frame_set(self.original_frame)
+
     def run(self):
         """The synchronous driver (background mode, or not invoked)."""
         while not self.step():
@@ -206,14 +230,24 @@ class TransferJob:
             self._solve_animation()
             return
         inp = self.inputs
+
+        def progress(iteration, iterations):
+            self.iteration, self.iterations = iteration, iterations
+            return self.cancelled
+
         for posed in self.posed:
             if self.cancelled:
                 break
             t0 = time.perf_counter()
             groups = self._apply_choices(core.detect_contacts(
                 inp.source_rest, posed, inp.polygons, inp.parts, inp.root, self.settings))
-            result = core.transfer_pose(inp.source_rest, posed, inp.target_rest, inp.polygons, inp.parts,
-                                        inp.root, self.settings, contacts=groups)
+            try:
+                result = core.transfer_pose(inp.source_rest, posed, inp.target_rest, inp.polygons,
+                                            inp.parts, inp.root, self.settings, contacts=groups,
+                                            progress=progress)
+            except core.errors.Cancelled:
+                break  # Esc within the pose: this frame is dropped, nothing half-written
+            self.iteration = self.iterations = 0
             self.solve_seconds += time.perf_counter() - t0
             self.results.append(result)
             self.solved.append(result.vertices)

@@ -4,7 +4,8 @@
 In background mode, or when called without invoke (scripts, the batch), ``execute``
 runs the job synchronously. In the UI, ``invoke`` starts a modal timer: each tick
 reads frames or polls the solver's worker thread, the sidebar shows a progress bar
-and status text, and Esc cancels between frames. On cancel the frames already
+and status text, and Esc cancels: a bake between frames, a single pose between the
+iterations of its solve (its status says "iteration k of n"). On cancel the frames already
 solved are kept and written (a warning says how many); cancelling before any frame
 was solved changes nothing. Both operators have an undo step.
 """
@@ -49,7 +50,7 @@ class TransferDriver:
         settings = settings_of(context)
         if event.type == 'ESC':
             job.cancel()
-            settings.status = "Cancelling after the current frame…"
+            settings.status = getattr(job, "cancel_status", "Cancelling…")
             return {'RUNNING_MODAL'}
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}

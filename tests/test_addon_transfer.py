@@ -110,6 +110,39 @@ def test_modal_driver_stepped_by_hand_shows_progress_and_finishes(demo_blend):
     assert "fat_male from average_male frame 5" in bpy.data.objects
 
 
+def test_a_single_pose_shows_its_iterations_and_esc_stops_within_it(demo_blend):
+    settings = open_demo(demo_blend)
+    settings.iterations, settings.tolerance = 40, 0.0  # long enough to press Esc in the middle
+    bpy.context.scene.frame_set(5)
+    before = scene_census()
+    driver = StandIn('POSE', [5])
+    driver.start_job(bpy.context)
+    job = driver.job
+    seen = []
+    for _ in range(4000):
+        assert _tick(driver) == {'RUNNING_MODAL'}
+        seen.append((settings.status, settings.progress))
+        if job.iteration >= 3:
+            break
+        if job._thread is not None:
+            job._thread.join(0.05)
+    assert "Solving frame 1 of 1 (5), iteration 2 of 40" in [s for s, _p in seen]
+    solving = [p for s, p in seen if ", iteration " in s]
+    assert solving == sorted(solving) and solving[-1] > solving[0]  # the bar moves within the pose
+    assert _tick(driver, 'ESC') == {'RUNNING_MODAL'}
+    assert settings.status == "Cancelling after the current iteration…"
+    for _ in range(4000):
+        state = _tick(driver)
+        if state != {'RUNNING_MODAL'}:
+            break
+        if job._thread is not None:
+            job._thread.join(0.05)
+    assert state == {'CANCELLED'}
+    assert job.iteration < 40 and not job.solved  # stopped inside the pose, nothing half-written
+    assert driver.reports == [('WARNING', "Cancelled before any frame was solved: nothing changed")]
+    assert scene_census() == before and not settings.running
+
+
 def test_esc_before_any_solved_frame_changes_nothing(demo_blend):
     settings = _quick(open_demo(demo_blend))
     before = scene_census()
@@ -189,7 +222,9 @@ def test_bake_animation_keys_each_frame_and_reports_the_motion(demo_blend):
     settings.use_scene_range = False
     settings.frame_start, settings.frame_end = 3, 8
     posed = {f: mesh_io.posed_vertices(settings.source, frame=f) for f in (3, 8)}
+    bpy.context.scene.frame_set(20)
     assert bpy.ops.shape_transfer.bake_animation() == {'FINISHED'}
+    assert bpy.context.scene.frame_current == 20  # the playhead is where the user left it
     result = settings.report_result
     assert result.name == "fat_male from average_male animation" and mesh_io.shape_key_frames(result) == list(range(3, 9))
     for frame in (3, 8):

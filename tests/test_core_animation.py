@@ -255,3 +255,19 @@ def test_root_travel_is_scaled_to_the_targets_hip_height():
     assert np.linalg.norm(c_single - c_tail) < 0.02
     with pytest.raises(core.TransferError, match="root_origin"):
         animation.transfer_animation(*args, root_origin=(0.0, np.nan, 0.0), **opts)
+
+
+def test_contact_detection_over_frames_reports_progress_and_cancels():
+    rest, F, polys, parts, _ = bending_u(frames=5)
+    s = core.Settings(contact_threshold=0.025)
+    seen = []
+    groups = core.detect_animation_contacts(rest, F, polys, parts, "p0", s,
+                                            progress=lambda i, n: seen.append((i, n)) and False)
+    assert seen == [(i, 5) for i in range(5)]
+    plain = core.detect_animation_contacts(rest, F, polys, parts, "p0", s)
+    assert groups and [(g.parts, g.pairs.tolist()) for g in groups] == [(g.parts, g.pairs.tolist()) for g in plain]
+    calls = []
+    with pytest.raises(core.Cancelled):
+        core.detect_animation_contacts(rest, F, polys, parts, "p0", s,
+                                       progress=lambda i, n: calls.append(i) or i >= 1)
+    assert calls == [0, 1]

@@ -237,3 +237,21 @@ def test_heal_seams_smooths_a_turned_joint_and_nothing_else():
     assert moved[far].max() < 1e-9
     # nothing turned: nothing to heal
     assert minimize_fast.heal_seams(model, rest, rest, s) is rest
+
+
+@pytest.mark.parametrize("minimizer", ["fast", "paper"])
+def test_progress_reports_each_iteration_and_cancels_without_a_result(minimizer):
+    src, posed, tgt, polys, parts = u_tube(0.04, 0.09)
+    settings = core.Settings(minimizer=minimizer, max_iterations=4, tolerance=0.0)
+    plain = core.transfer_pose(src, posed, tgt, polys, parts, "p0", settings)
+    seen = []
+    watched = core.transfer_pose(src, posed, tgt, polys, parts, "p0", settings,
+                                 progress=lambda k, n: seen.append((k, n)) and False)
+    assert seen == [(k, 4) for k in range(1, plain.iterations + 1)]
+    assert np.array_equal(watched.vertices, plain.vertices)  # watching changes nothing
+    calls = []
+    with pytest.raises(core.errors.Cancelled):
+        core.transfer_pose(src, posed, tgt, polys, parts, "p0", settings,
+                           progress=lambda k, n: calls.append(k) or k >= 2)
+    assert calls == [1, 2]  # stopped before iteration 2 ran
+    assert core.Cancelled is core.errors.Cancelled  # one class for the whole core
