@@ -16,6 +16,11 @@ from .mesh_io import _article
 ROLES = ("Source", "Posed Source", "Target")
 
 
+def plural(count, singular, several=None):
+    """'1 vertex', '2 vertices', '0 contact groups': the count with the word agreeing."""
+    return f"{count} {singular if count == 1 else (several or singular + 's')}"
+
+
 def settings_of(context):
     return getattr(context.scene, "shape_transfer", None)
 
@@ -186,7 +191,7 @@ class ObjectsPoll:
             cls.poll_message_set(f"Pick {', '.join(missing)} first")
             return False
         if settings.running:
-            cls.poll_message_set("A bake is running (Esc cancels it)")
+            cls.poll_message_set("A transfer or contact detection is running (Esc cancels it)")
             return False
         if context.mode != 'OBJECT':
             cls.poll_message_set("Switch to Object Mode first")
@@ -204,6 +209,6 @@ class SourcePoll:
             cls.poll_message_set("Pick the Source first")
             return False
         if settings.running:
-            cls.poll_message_set("A bake is running (Esc cancels it)")
+            cls.poll_message_set("A transfer or contact detection is running (Esc cancels it)")
             return False
         return True

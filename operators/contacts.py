@@ -15,8 +15,10 @@ import numpy as np
 
 from .. import core
 from . import mesh_io
-from .common import ObjectsPoll, gather_inputs, reports_errors, select_vertices_in_edit_mode, settings_of
+from .common import (ObjectsPoll, gather_inputs, plural, reports_errors, select_vertices_in_edit_mode,
+                     settings_of)
 from .solver import core_settings
+from .transfer import TransferDriver
 
 
 def group_key(parts, pose_driven):
@@ -77,7 +79,153 @@ def store_groups(settings, entries, scope):
     settings.contacts_scope = scope
 
 
-class CST_OT_detect_contacts(ObjectsPoll, bpy.types.Operator):
+class DetectJob:
+    """Contact detection in steps, with the same interface as ``solver.TransferJob`` (the
+    modal driver of ``transfer.TransferDriver`` runs both): read one frame per step (main
+    thread), detect in a worker thread that touches no Blender data (progress per
+    frame), then store the groups in the list. ``cancel()`` stops after the current
+    frame and leaves the contact list as it was. Bad input raises from the constructor,
+    before anything changed; the playhead is restored after reading.
+    """
+
+    def __init__(self, context, frames):
+        scene = context.scene
+        settings = settings_of(context)
+        self.scene_name = scene.name
+        self.original_frame = scene.frame_current
+        self.inputs = gather_inputs(settings)
+        self.frames = [int(f) for f in frames]
+        self.settings = core_settings(settings).check()
+        self.layout = core.parts.part_layout(self.inputs.polygons, self.inputs.parts, self.inputs.root)
+        self.posed_name = self.inputs.posed_source.name
+        self.posed = []
+        self.detected = 0  # frames detected (worker thread)
+        self.entries = None
+        self.phase = 'READ'
+        self.cancelled = False
+        self.error = None
+        self.message = ""
+        self._thread = None
+
+    @property
+    def fraction(self):
+        count = len(self.frames)
+        return (len(self.posed) + self.detected + (self.phase == 'DONE')) / (2 * count + 1)
+
+    @property
+    def status(self):
+        count = len(self.frames)
+        if self.phase == 'READ':
+            return f"Reading frame {len(self.posed) + 1} of {count}"
+        if self.phase == 'SOLVE':
+            return f"Detecting contacts: frame {min(self.detected + 1, count)} of {count}"
+        if self.phase == 'WRITE':
+            return "Storing the contact groups"
+        return "Cancelled" if self.cancelled else "Done"
+
+    cancel_status = "Cancelling: the contact list stays as it was…"
+
+    def cancel(self):
+        self.cancelled = True
+
+    def _restore_playhead(self, scene):
+        if scene.frame_current != self.original_frame:
+            scene.frame_set(self.original_frame)
+
+    def step(self, threaded=False):
+        """One frame read, the detection (or a poll of its thread), or storing the list.
+        Returns True when the job is over. Worker errors are re-raised here."""
+        scene = bpy.data.scenes[self.scene_name]
+        if self.phase == 'READ':
+            if self.cancelled:
+                self._restore_playhead(scene)
+                self.phase = 'DONE'
+                return True
+            posed = bpy.data.objects.get(self.posed_name)
+            if posed is None:
+                self._restore_playhead(scene)
+                raise mesh_io.MeshInputError(f"object {self.posed_name} disappeared during the detection")
+            try:
+                self.posed.append(mesh_io.posed_vertices(posed, frame=self.frames[len(self.posed)], scene=scene))
+            except Exception:
+                self._restore_playhead(scene)
+                raise
+            if len(self.posed) == len(self.frames):
+                self._restore_playhead(scene)
+                self.phase = 'SOLVE'
+            return False
+        if self.phase == 'SOLVE':
+            if threaded:
+                if self._thread is None:
+                    import threading
+
+                    self._thread = threading.Thread(target=self._detect_guarded, daemon=True)
+                    self._thread.start()
+                    return False
+                if self._thread.is_alive():
+                    return False
+                self._thread = None
+            else:
+                self._detect_guarded()
+            if self.error is not None:
+                self.phase = 'DONE'
+                raise self.error
+            self.phase = 'DONE' if self.entries is None else 'WRITE'
+            return self.phase == 'DONE'
+        if self.phase == 'WRITE':
+            self._store(scene)
+            self.phase = 'DONE'
+            return True
+        return True
+
+    def run(self):
+        """The synchronous driver (background mode, a single frame, or not invoked)."""
+        while not self.step():
+            pass
+
+    def _detect_guarded(self):
+        try:
+            self.entries = self._detect()
+        except core.errors.Cancelled:
+            self.cancelled = True
+            self.entries = None
+        except Exception as error:  # noqa: BLE001 - re-raised on the main thread by step()
+            self.error = error
+
+    def _detect(self):
+        inp, frames = self.inputs, self.frames
+        if len(frames) == 1:
+            groups = core.detect_contacts(inp.source_rest, self.posed[0], inp.polygons, inp.parts, inp.root,
+                                          self.settings, layout=self.layout)
+            self.detected = 1
+            return merge_frames([(frames[0], groups)])
+
+        def progress(index, _count):
+            self.detected = index + 1
+            return self.cancelled
+
+        # The same merged groups the bake uses (frames are indices into the range).
+        groups = core.detect_animation_contacts(inp.source_rest, np.stack(self.posed), inp.polygons,
+                                                inp.parts, inp.root, self.settings, layout=self.layout,
+                                                progress=progress)
+        entries = []
+        for group in groups:
+            used = np.asarray(group.frames, dtype=np.int64)
+            entries.append({"parts": tuple(group.parts), "pose_driven": group.pose_driven,
+                            "keep": group.keep, "pairs": np.asarray(group.pairs).reshape(-1, 2),
+                            "first": frames[int(used.min())], "last": frames[int(used.max())]})
+        return entries
+
+    def _store(self, scene):
+        frames, entries = self.frames, self.entries
+        where = f"frame {frames[0]}" if len(frames) == 1 else f"frames {frames[0]}-{frames[-1]}"
+        store_groups(scene.shape_transfer, entries, f"'{self.posed_name}', {where}")
+        body = sum(1 for e in entries if e["parts"][1] != core.contacts.GROUND)
+        self.message = (f"{plural(len(entries), 'contact group')} on {where} ({body} between parts, "
+                        f"{len(entries) - body} with the ground)")
+
+
+class CST_OT_detect_contacts(TransferDriver, ObjectsPoll, bpy.types.Operator):
     """Find the contacts of the posed source (vertex pairs of different parts closer than the threshold)"""
 
     bl_idname = "shape_transfer.detect_contacts"
@@ -86,45 +234,56 @@ class CST_OT_detect_contacts(ObjectsPoll, bpy.types.Operator):
 
     scope: bpy.props.EnumProperty(
         name="Frames",
+        description="Which frames of the posed source to detect the contacts on",
         items=(('CURRENT', "Current Frame", "Contacts of the posed source at the current frame"),
                ('RANGE', "Frame Range", "Contacts at any frame of the bake's frame range (merged per part pair)")),
         default='CURRENT')
 
-    @reports_errors
-    def execute(self, context):
+    @classmethod
+    def description(cls, _context, properties):
+        if properties.scope == 'RANGE':
+            return ("Find the contacts at every frame of the bake's frame range, merged per part pair "
+                    "(shows progress; Esc cancels and leaves the list as it was)")
+        return ("Find the contacts of the posed source at the current frame: vertex pairs of "
+                "different parts closer than the contact threshold, and vertices on the ground")
+
+    def make_job(self, context):
         from .solver import frame_range
 
-        settings = settings_of(context)
-        inputs = gather_inputs(settings)
         scene = context.scene
-        frames = [scene.frame_current] if self.scope == 'CURRENT' else frame_range(scene, settings)
-        solver_settings = core_settings(settings)
-        layout = core.parts.part_layout(inputs.polygons, inputs.parts, inputs.root)
-        original = scene.frame_current
-        try:
-            posed = [mesh_io.posed_vertices(inputs.posed_source, frame=frame, scene=scene) for frame in frames]
-        finally:
-            scene.frame_set(original)
-        if len(frames) > 1:
-            # The same merged groups the bake uses (frames are indices into the range).
-            groups = core.detect_animation_contacts(inputs.source_rest, np.stack(posed), inputs.polygons,
-                                                    inputs.parts, inputs.root, solver_settings, layout=layout)
-            entries = merge_frames([])
-            for group in groups:
-                used = np.asarray(group.frames, dtype=np.int64)
-                entries.append({"parts": tuple(group.parts), "pose_driven": group.pose_driven,
-                                "keep": group.keep, "pairs": np.asarray(group.pairs).reshape(-1, 2),
-                                "first": frames[int(used.min())], "last": frames[int(used.max())]})
-        else:
-            entries = merge_frames([(frame, core.detect_contacts(
-                inputs.source_rest, p, inputs.polygons, inputs.parts, inputs.root, solver_settings, layout=layout))
-                for frame, p in zip(frames, posed)])
-        where = f"frame {frames[0]}" if len(frames) == 1 else f"frames {frames[0]}-{frames[-1]}"
-        store_groups(settings, entries, f"'{inputs.posed_source.name}', {where}")
-        body = [e for e in entries if e["parts"][1] != core.contacts.GROUND]
-        self.report({'INFO'}, f"{len(entries)} contact groups on {where} ({len(body)} between parts, "
-                              f"{len(entries) - len(body)} with the ground)")
+        frames = [scene.frame_current] if self.scope == 'CURRENT' else frame_range(scene, settings_of(context))
+        return DetectJob(context, frames)
+
+    def finish(self, _context, job):
+        if job.entries is None or job.phase != 'DONE' or not job.message:
+            self.report({'WARNING'}, f"Cancelled after {job.detected} of {len(job.frames)} frames: "
+                                     "the contact list is unchanged")
+            return {'CANCELLED'}
+        self.report({'INFO'}, job.message)
         return {'FINISHED'}
+
+    @reports_errors
+    def execute(self, context):
+        return self.run_sync(context)
+
+    @reports_errors
+    def invoke(self, context, _event):
+        if self.scope == 'CURRENT' or bpy.app.background or context.window is None:
+            return self.run_sync(context)
+        self.start_job(context)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.05, window=context.window)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def modal(self, context, event):
+        return self.modal_step(context, event)
+
+    def cancel(self, context):
+        # Blender ends the modal operator (file load, window closed): stop cleanly.
+        if self.job is not None:
+            self.job.cancel()
+        self.stop(context)
 
 
 class CST_OT_show_contacts(ObjectsPoll, bpy.types.Operator):
@@ -169,7 +328,8 @@ class CST_OT_show_contacts(ObjectsPoll, bpy.types.Operator):
             raise mesh_io.MeshInputError(
                 f"the contact list refers to vertex {vertices.max()} but '{obj.name}' has {n}: detect again")
         select_vertices_in_edit_mode(context, obj, vertices)
-        self.report({'INFO'}, f"Selected {len(vertices)} vertices of {len(items)} contact groups on '{obj.name}'")
+        self.report({'INFO'}, f"Selected {plural(len(vertices), 'vertex', 'vertices')} of "
+                              f"{plural(len(items), 'contact group')} on '{obj.name}'")
         return {'FINISHED'}
 
 

@@ -119,6 +119,8 @@ class CST_PT_contacts(_Sidebar, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("shape_transfer.detect_contacts", text="Detect: Current Frame").scope = 'CURRENT'
         row.operator("shape_transfer.detect_contacts", text="Frame Range").scope = 'RANGE'
+        if settings.running:  # a detection over the range (or a bake): the same bar as the Transfer panel
+            layout.progress(factor=settings.progress, type='BAR', text=settings.status or "Working…")
         if not len(settings.contacts):
             layout.label(text="No contacts listed: the transfer uses the defaults", icon='INFO')
             return

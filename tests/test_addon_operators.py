@@ -179,6 +179,88 @@ def test_detect_contacts_over_the_frame_range_and_show_contacts(demo_blend):
     bpy.ops.object.mode_set(mode='OBJECT')
 
 
+class DetectStandIn(contacts.CST_OT_detect_contacts.__mro__[1]):
+    """The detect operator's modal driver on a plain object (``report`` recorded)."""
+
+    def __init__(self, frames):
+        self.frames, self.reports = frames, []
+
+    def make_job(self, context):
+        return contacts.DetectJob(context, self.frames)
+
+    finish = contacts.CST_OT_detect_contacts.finish
+
+    def report(self, level, message):
+        self.reports.append((set(level).pop(), message))
+
+
+def _tick(driver, event_type='TIMER'):
+    from types import SimpleNamespace
+
+    return driver.modal_step(bpy.context, SimpleNamespace(type=event_type, value='PRESS'))
+
+
+def _run_modal(driver, until=None):
+    job = driver.job
+    seen = []
+    for _ in range(4000):
+        state = _tick(driver)
+        seen.append((bpy.context.scene.shape_transfer.status, bpy.context.scene.shape_transfer.progress))
+        if state != {'RUNNING_MODAL'} or (until is not None and until(job)):
+            return state, seen
+        if job._thread is not None:
+            job._thread.join(0.02)
+    raise AssertionError("the modal driver never finished")
+
+
+def test_detect_over_the_frame_range_runs_modally_with_progress_and_esc_leaves_the_list(demo_blend):
+    settings = open_demo(demo_blend)
+    bpy.ops.shape_transfer.detect_contacts(scope='CURRENT')
+    listed = [(i.name, i.driver, i.keep, i.pairs) for i in settings.contacts]
+    bpy.context.scene.frame_set(7)
+    frames = list(range(1, 49))
+    driver = DetectStandIn(frames)
+    driver.start_job(bpy.context)
+    assert settings.running and not bpy.ops.shape_transfer.transfer_pose.poll()
+    state, seen = _run_modal(driver, until=lambda job: job.detected >= 3)
+    assert state == {'RUNNING_MODAL'}
+    statuses = [s for s, _p in seen]
+    reading = [s for s in statuses if s.startswith("Reading frame ")]
+    assert len(reading) >= 2 and all(s.endswith(" of 48") for s in reading)  # a few frames a tick
+    assert any(s.startswith("Detecting contacts: frame ") and s.endswith(" of 48") for s in statuses)
+    progress = [p for _s, p in seen]
+    assert progress == sorted(progress) and progress[-1] > 0.5  # reading, then detecting
+    assert bpy.context.scene.frame_current == 7  # the playhead is back once the frames are read
+    assert _tick(driver, 'ESC') == {'RUNNING_MODAL'}
+    assert settings.status.startswith("Cancelling")
+    state, _seen = _run_modal(driver)
+    assert state == {'CANCELLED'} and driver.job.detected < 48
+    level, message = driver.reports[-1]
+    assert level == 'WARNING' and message.endswith("of 48 frames: the contact list is unchanged")
+    assert [(i.name, i.driver, i.keep, i.pairs) for i in settings.contacts] == listed
+    assert not settings.running and bpy.context.scene.frame_current == 7
+
+    # Uncancelled, the same driver stores the range's groups.
+    driver = DetectStandIn(list(range(1, 7)))
+    driver.start_job(bpy.context)
+    state, seen = _run_modal(driver)
+    assert state == {'FINISHED'} and settings.contacts_scope == "'average_male', frames 1-6"
+    assert driver.reports[-1][0] == 'INFO' and " on frames 1-6 (" in driver.reports[-1][1]
+    assert len(settings.contacts) and all(1 <= i.frame_start <= i.frame_end <= 6 for i in settings.contacts)
+
+
+def test_the_detect_buttons_have_their_own_tooltips():
+    op = contacts.CST_OT_detect_contacts
+    texts = {scope: op.description(bpy.context, _Props(scope)) for scope in ('CURRENT', 'RANGE')}
+    assert texts['CURRENT'] != texts['RANGE'] and "current frame" in texts['CURRENT']
+    assert "frame range" in texts['RANGE'] and "Esc" in texts['RANGE']
+
+
+class _Props:
+    def __init__(self, scope):
+        self.scope = scope
+
+
 # --- bad input ------------------------------------------------------------------------------
 
 def _run_expecting_error(operator, *fragments):
