@@ -180,8 +180,10 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
     Returns ``percent`` (of all n vertices), ``count``, ``max_depth_mm``
     (largest distance of a penetrating vertex to the surface it is inside),
     ``count_nonadjacent`` and ``max_depth_nonadjacent_mm`` (the same for parts
-    that share no seam), ``ground_depth_mm``, and ``by_pair``:
-    {"inner>outer": vertex count}.
+    that share no seam), ``ground_depth_mm``, ``by_pair``: {"inner>outer": vertex
+    count}, ``depth_by_pair_mm``: {"inner>outer": largest depth}, ``worst_pair``: the
+    "inner>outer" key of the largest depth (None without penetration), and
+    ``vertex_depth_m``: (n,) each vertex's depth inside another part, metres (0 outside).
     """
     from .inside import build_tree, inside_vote_tree
     from .parts import closed_surface
@@ -192,6 +194,7 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
     depth = np.zeros(len(vertices))
     depth_far = np.zeros(len(vertices))  # inside non-adjacent parts only
     by_pair: dict = {}
+    depth_by_pair: dict = {}
     for p in range(layout.n_parts):
         sv, st = closed_surface(layout, vertices, p)
         lo, hi = sv.min(axis=0), sv.max(axis=0)
@@ -220,6 +223,7 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
         depth_far[cand[far]] = np.maximum(depth_far[cand[far]], d[far])
         for q, c in zip(*np.unique(label[cand], return_counts=True)):
             by_pair[f"{layout.names[q]}>{layout.names[p]}"] = int(c)
+            depth_by_pair[f"{layout.names[q]}>{layout.names[p]}"] = float(d[label[cand] == q].max() * MM)
     hit = depth > 0
     return {
         "percent": float(hit.mean() * 100.0),
@@ -229,6 +233,9 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
         "max_depth_nonadjacent_mm": float(depth_far.max() * MM),
         "ground_depth_mm": ground_depth(vertices, ground),
         "by_pair": dict(sorted(by_pair.items(), key=lambda kv: -kv[1])),
+        "depth_by_pair_mm": dict(sorted(depth_by_pair.items(), key=lambda kv: -kv[1])),
+        "worst_pair": max(depth_by_pair, key=depth_by_pair.get) if depth_by_pair else None,
+        "vertex_depth_m": depth,
     }
 
 
@@ -345,8 +352,11 @@ class Evaluator:
         self.height = float(np.ptp(self.target_rest[:, 2]))
 
     def __call__(self, result_vertices, ground_truth=None, contact_pairs=None,
-                 threshold: float | None = None, contact_groups=None) -> dict:
-        """Metrics of one result (n, 3); see ``evaluate`` for the keys."""
+                 threshold: float | None = None, contact_groups=None, per_vertex: bool = False) -> dict:
+        """Metrics of one result (n, 3); see ``evaluate`` for the keys. With ``per_vertex``
+        also ``per_vertex``: {"inside_depth_mm": (n,) depth inside another part (0 outside),
+        "contact": (n,) int8, 1 where a contact pair of the vertex is within the threshold,
+        -1 where the vertex has pairs and none is, 0 where it has none}."""
         v = _points("result", result_vertices, len(self.target_rest))
         if threshold is None:
             threshold = DEFAULT_THRESHOLD_FRACTION * self.height
@@ -362,6 +372,9 @@ class Evaluator:
             "ground_depth_mm": pen["ground_depth_mm"],
             "lowest_point_mm": float((v[:, 2].min() - self.ground) * MM),
             "penetration_by_pair": pen["by_pair"],
+            "penetration_worst_pair": pen["worst_pair"],
+            "penetration_worst_pair_depth_mm": (pen["depth_by_pair_mm"][pen["worst_pair"]]
+                                                if pen["worst_pair"] else 0.0),
             "volume_error_max_percent": vol["max_abs_percent"],
             "volume_error_mean_percent": vol["mean_abs_percent"],
             "volume_worst_part": vol["worst_part"],
@@ -378,6 +391,15 @@ class Evaluator:
                     "contact_worst_group_gap_mm": c["worst_group_gap_mm"],
                     "contacts_surface_kept_percent": sc["kept_percent"],
                     "contact_surface_worst_group_gap_mm": sc["worst_group_gap_mm"]})
+        if per_vertex:
+            state = np.zeros(len(v), dtype=np.int8)
+            if contact_pairs is not None and len(contact_pairs):
+                pairs = np.asarray(contact_pairs, dtype=np.int64).reshape(-1, 2)
+                kept = contact_distances(v, pairs) <= threshold
+                state[pairs[~kept].ravel()] = -1
+                state[pairs[kept].ravel()] = 1   # a vertex with one kept pair touches
+            out["per_vertex"] = {"inside_depth_mm": (pen["vertex_depth_m"] * MM).astype(np.float32),
+                                 "contact": state}
         return out
 
 
@@ -395,7 +417,8 @@ def evaluate(result_vertices, target_rest, polygons, parts, root, ground_truth=N
     ``penetration_count``, ``max_depth_mm``, ``max_depth_nonadjacent_mm``,
     ``penetration_count_nonadjacent``, ``ground_depth_mm``, ``lowest_point_mm``
     (signed height of the lowest vertex above the ground),
-    ``penetration_by_pair``, ``volume_error_max_percent``,
+    ``penetration_by_pair``, ``penetration_worst_pair`` ("inner>outer" of the deepest
+    penetration, None without), ``penetration_worst_pair_depth_mm``, ``volume_error_max_percent``,
     ``volume_error_mean_percent``, ``volume_worst_part``,
     ``volume_error_per_part``, ``shape_error_mm``, ``contact_threshold_mm``,
     ``contact_pairs``, ``contacts_kept_percent`` (None without pairs),

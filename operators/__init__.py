@@ -7,9 +7,9 @@
 
 import bpy
 
-from . import check_inputs, contacts, demo_characters, energy_plot, segmentation, transfer
+from . import check_inputs, contacts, demo_characters, energy_plot, report_colours, segmentation, transfer
 
-_modules = (check_inputs, segmentation, contacts, transfer, energy_plot, demo_characters)
+_modules = (check_inputs, segmentation, contacts, transfer, energy_plot, report_colours, demo_characters)
 
 classes = tuple(cls for module in _modules for cls in module.classes)
 register, unregister = bpy.utils.register_classes_factory(classes)

@@ -3,7 +3,7 @@
 
 import bpy
 
-from .common import input_problems, settings_of
+from .common import input_problems, plural, settings_of
 
 __all__ = ("CST_OT_check_inputs", "input_problems")
 
@@ -30,7 +30,7 @@ class CST_OT_check_inputs(bpy.types.Operator):
             self.report({'ERROR'}, "; ".join(problems))
             return {'CANCELLED'}
         count = len(settings.source.data.vertices)
-        self.report({'INFO'}, f"Inputs match: {count} vertices each")
+        self.report({'INFO'}, f"Inputs match: {plural(count, 'vertex', 'vertices')} each")
         return {'FINISHED'}
 
 

@@ -11,14 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import mesh_io
-from .mesh_io import _article
+from .mesh_io import _article, plural  # noqa: F401 (plural: shared by the operators and panels)
 
 ROLES = ("Source", "Posed Source", "Target")
-
-
-def plural(count, singular, several=None):
-    """'1 vertex', '2 vertices', '0 contact groups': the count with the word agreeing."""
-    return f"{count} {singular if count == 1 else (several or singular + 's')}"
 
 
 def settings_of(context):

@@ -51,6 +51,11 @@ def _article(word):
     return ("an " if word[:1] in "aeiou" else "a ") + word
 
 
+def plural(count, singular, several=None):
+    """'1 vertex', '2 vertices', '0 contact groups': the count with the word agreeing."""
+    return f"{count} {singular if count == 1 else (several or singular + 's')}"
+
+
 def _require_mesh(obj, role="Object"):
     if obj is None:
         raise MeshInputError(f"{role} is not set")
@@ -217,14 +222,16 @@ class PartitionReport:
         if self.part_count == 0:
             lines.append("no parts chosen")
         if len(self.unassigned):
-            lines.append(f"{len(self.unassigned)} of {self.vertex_count} vertices are in no part")
+            k = len(self.unassigned)
+            lines.append(f"{k} of {self.vertex_count} vertices {'is' if k == 1 else 'are'} in no part")
         if len(self.overlapping):
-            lines.append(f"{len(self.overlapping)} vertices are in more than one part")
+            k = len(self.overlapping)
+            lines.append(f"{plural(k, 'vertex', 'vertices')} {'is' if k == 1 else 'are'} in more than one part")
         if self.empty_parts:
             lines.append(f"empty parts: {', '.join(self.empty_parts)}")
         if self.disconnected_parts:
             lines.append(
-                f"{len(self.disconnected_parts)} parts not connected to the root: "
+                f"{plural(len(self.disconnected_parts), 'part')} not connected to the root: "
                 f"{', '.join(self.disconnected_parts)}")
         return lines
 
@@ -539,7 +546,7 @@ def write_result(target, frames, vertices, setup, name=None, collection=None, sc
     n = len(target.data.vertices)
     if vertices.ndim != 3 or vertices.shape[1:] != (n, 3) or len(vertices) != len(frames):
         raise MeshInputError(
-            f"result of shape {vertices.shape} does not fit {len(frames)} frames of "
+            f"result of shape {vertices.shape} does not fit {plural(len(frames), 'frame')} of "
             f"Target '{target.name}' ({n} vertices)")
     if len(frames) == 0:
         raise MeshInputError("no frames to write")
@@ -660,6 +667,58 @@ def _key_frames(key, frames, action_name):
             points.append((sorted_frames[position + 1], 0.0))
         times, values = zip(*points)
         write_fcurve(new_curve, f'key_blocks["{frame_key_name(frame)}"].value', times, values)
+
+
+#: Result attributes of what the report counts, per vertex (see ``write_check_attributes``).
+INSIDE_ATTRIBUTE = "cst_inside_mm"
+CONTACT_ATTRIBUTE = "cst_contact"
+CHECK_COLOURS = "Shape Transfer Check"
+#: Depth (mm) inside another part at which the check colour is full red.
+CHECK_FULL_DEPTH_MM = 10.0
+CHECK_BASE = (0.8, 0.8, 0.8)
+CHECK_INSIDE = (0.9, 0.05, 0.05)
+CHECK_KEPT = (0.15, 0.75, 0.25)
+CHECK_LOST = (1.0, 0.6, 0.05)
+
+
+def check_colours(inside_mm, contact) -> np.ndarray:
+    """(n, 4) RGBA of the check: red inside another part (a quarter red at the smallest
+    depth, full at ``CHECK_FULL_DEPTH_MM``), else green for a kept contact, orange for a
+    lost one, light grey elsewhere."""
+    inside_mm = np.asarray(inside_mm, dtype=np.float64)
+    contact = np.asarray(contact)
+    rgb = np.tile(np.asarray(CHECK_BASE, dtype=np.float64), (len(inside_mm), 1))
+    rgb[contact > 0] = CHECK_KEPT
+    rgb[contact < 0] = CHECK_LOST
+    inside = inside_mm > 0
+    t = np.clip(inside_mm[inside] / CHECK_FULL_DEPTH_MM, 0.25, 1.0)[:, None]
+    rgb[inside] = (1.0 - t) * np.asarray(CHECK_BASE) + t * np.asarray(CHECK_INSIDE)
+    return np.concatenate([rgb, np.ones((len(rgb), 1))], axis=1).astype(np.float32)
+
+
+def write_check_attributes(obj, inside_mm, contact):
+    """Store on the result's mesh, per vertex: ``cst_inside_mm`` (float: depth inside
+    another part, mm, 0 outside), ``cst_contact`` (int: 1 kept contact, -1 lost, 0 none)
+    and the colour attribute "Shape Transfer Check" drawn from them (``check_colours``).
+    Earlier attributes of those names are replaced."""
+    mesh = obj.data
+    n = len(mesh.vertices)
+    inside_mm = np.asarray(inside_mm, dtype=np.float32).reshape(-1)
+    contact = np.asarray(contact, dtype=np.int32).reshape(-1)
+    if len(inside_mm) != n or len(contact) != n:
+        raise MeshInputError(f"check values for {len(inside_mm)} vertices, '{obj.name}' has {n}")
+    for name, kind, values in ((INSIDE_ATTRIBUTE, 'FLOAT', inside_mm), (CONTACT_ATTRIBUTE, 'INT', contact)):
+        old = mesh.attributes.get(name)
+        if old is not None:
+            mesh.attributes.remove(old)
+        mesh.attributes.new(name, kind, 'POINT').data.foreach_set("value", values)
+    old = mesh.color_attributes.get(CHECK_COLOURS)
+    if old is not None:
+        mesh.color_attributes.remove(old)
+    colours = mesh.color_attributes.new(CHECK_COLOURS, 'FLOAT_COLOR', 'POINT')
+    colours.data.foreach_set("color", check_colours(inside_mm, contact).ravel())
+    mesh.update()
+    return colours
 
 
 def shape_key_frames(obj):

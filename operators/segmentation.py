@@ -75,8 +75,9 @@ class CST_OT_detect_parts(SourcePoll, bpy.types.Operator):
                 f"Source '{source.name}' has no vertex groups: use Segment from Armature Weights "
                 "or add one vertex group per body part")
         used = fill_part_list(settings, source)
-        self.report({'INFO'}, f"{len(used)} of {len(source.vertex_groups)} vertex groups of "
-                              f"'{source.name}' are parts; root '{settings.root_part}'")
+        self.report({'INFO'}, f"{len(used)} of {mesh_io.plural(len(source.vertex_groups), 'vertex group')} of "
+                              f"'{source.name}' {'is a part' if len(used) == 1 else 'are parts'}; "
+                              f"root '{settings.root_part}'")
         return {'FINISHED'}
 
 
@@ -109,7 +110,7 @@ class CST_OT_segment_from_armature(SourcePoll, bpy.types.Operator):
         fill_part_list(settings, source, names=set(renamed.values()), root=renamed[root])
         label = mesh_io.SEGMENTATION_PRESETS.get(preset, ("bone chains",))[0]
         moved = [name for name, new in renamed.items() if new != name]
-        self.report({'INFO'}, f"{len(parts)} parts from the skin weights ({label}); root '{renamed[root]}'"
+        self.report({'INFO'}, f"{mesh_io.plural(len(parts), 'part')} from the skin weights ({label}); root '{renamed[root]}'"
                               + (f"; {len(moved)} renamed '_part' (bones of the same name)" if moved else ""))
         return {'FINISHED'}
 
@@ -170,7 +171,7 @@ class CST_OT_validate_segmentation(SourcePoll, bpy.types.Operator):
             self.report({'WARNING'}, f"Segmentation of '{settings.source.name}': " + "; ".join(lines))
         else:
             count = sum(1 for item in settings.parts if item.use)
-            self.report({'INFO'}, f"Segmentation OK: {count} parts, root '{settings.root_part}'")
+            self.report({'INFO'}, f"Segmentation OK: {mesh_io.plural(count, 'part')}, root '{settings.root_part}'")
         return {'FINISHED'}
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from .. import core
 from ..core import metrics
 from . import mesh_io
-from .common import gather_inputs
+from .common import gather_inputs, plural
 
 #: At most this many frames of a bake are evaluated for the report (metrics cost ~0.1 s a frame).
 REPORT_SAMPLE_FRAMES = 5
@@ -65,6 +65,18 @@ def result_name(kind, posed_source, target, frame=None):
     e.g. "fat_male from average_male frame 12", "fat_male from walker animation"."""
     what = f"frame {int(frame)}" if kind == 'POSE' else "animation"
     return f"{target.name} from {posed_source.name} {what}"
+
+
+def _worst_pair_line(row, frame=None):
+    """'Worst pair: hand.R inside belly, 12.3 mm deep (8 vertices)' from an Evaluator row."""
+    pair = row["penetration_worst_pair"]
+    if not pair:
+        return "Worst pair: no part inside another"
+    inner, outer = pair.split(">", 1)
+    count = row["penetration_by_pair"].get(pair, 0)
+    at = f", frame {frame}" if frame is not None else ""
+    return (f"Worst pair: {inner} inside {outer}, {row['penetration_worst_pair_depth_mm']:.1f} mm deep "
+            f"({plural(count, 'vertex', 'vertices')}{at})")
 
 
 class TransferJob:
@@ -310,8 +322,15 @@ class TransferJob:
         rows = []
         for i in sample:
             vertices, pairs, threshold, _energies = self._frame_view(i)
-            rows.append(evaluator(vertices, contact_pairs=pairs, threshold=threshold))
+            rows.append(evaluator(vertices, contact_pairs=pairs, threshold=threshold, per_vertex=True))
+        # What the artist sees on the result: the worst over the evaluated frames (deepest
+        # inside per vertex; a contact lost at any of them is lost).
+        inside = np.max([r["per_vertex"]["inside_depth_mm"] for r in rows], axis=0)
+        states = np.stack([r["per_vertex"]["contact"] for r in rows])
+        contact = np.where((states < 0).any(axis=0), -1, np.where((states > 0).any(axis=0), 1, 0))
+        mesh_io.write_check_attributes(obj, inside, contact)
         worst_pen = max(rows, key=lambda r: r["max_depth_nonadjacent_mm"])
+        worst_pair = max(zip(sample, rows), key=lambda fr: fr[1]["penetration_worst_pair_depth_mm"])
         kept_values = [r["contacts_kept_percent"] for r in rows if r["contacts_kept_percent"] is not None]
         pair_count = sum(r["contact_pairs"] for r in rows)
         worst_volume = max(rows, key=lambda r: r["volume_error_max_percent"])
@@ -323,10 +342,11 @@ class TransferJob:
             f"Penetration: {worst_pen['penetration_percent']:.2f} % of vertices, "
             f"deepest {worst_pen['max_depth_nonadjacent_mm']:.1f} mm (non-adjacent parts), "
             f"ground {worst_pen['ground_depth_mm']:.1f} mm",
-            ("Contacts kept: " + (f"{min(kept_values):.0f} % of {pair_count} pairs" if kept_values
+            ("Contacts kept: " + (f"{min(kept_values):.0f} % of {plural(pair_count, 'pair')}" if kept_values
                                   else "no kept contacts between parts")),
             f"Volume error: max {worst_volume['volume_error_max_percent']:.2f} % "
             f"({worst_volume['volume_worst_part']})",
+            _worst_pair_line(worst_pair[1], frames[worst_pair[0]] if count > 1 else None),
         ]
         if count > 1:
             lines.append(f"Metrics over {len(sample)} of {count} frames (worst shown)")

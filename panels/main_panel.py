@@ -5,7 +5,7 @@ action is an operator, every value a scene property; nothing heavy runs in draw(
 import bpy
 
 from ..operators.check_inputs import CST_OT_check_inputs
-from ..operators.common import input_problems
+from ..operators.common import input_problems, plural
 from ..operators.energy_plot import term_colours
 
 
@@ -49,7 +49,8 @@ class CST_PT_main(_Sidebar, bpy.types.Panel):
             for problem in problems:
                 layout.label(text=problem, icon='ERROR')
         else:
-            layout.label(text=f"{len(settings.source.data.vertices)} vertices each", icon='CHECKMARK')
+            layout.label(text=f"{plural(len(settings.source.data.vertices), 'vertex', 'vertices')} each",
+                         icon='CHECKMARK')
         row = layout.row(align=True)
         row.operator(CST_OT_check_inputs.bl_idname)
         row.operator("shape_transfer.add_demo_characters", icon='OUTLINER_OB_ARMATURE')
@@ -81,7 +82,8 @@ class CST_PT_segmentation(_Sidebar, bpy.types.Panel):
         if len(settings.parts):
             _draw_list(layout, context, CST_UL_parts, settings, "parts", "parts_index")
             chosen = sum(1 for item in settings.parts if item.use)
-            layout.label(text=f"{chosen} of {len(settings.parts)} vertex groups are parts")
+            layout.label(text=f"{chosen} of {plural(len(settings.parts), 'vertex group')} "
+                              f"{'is a part' if chosen == 1 else 'are parts'}")
         layout.prop_search(settings, "root_part", settings, "parts", icon='PIVOT_CURSOR')
         row = layout.row(align=True)
         row.operator("shape_transfer.validate_segmentation", icon='VIEWZOOM')
@@ -94,6 +96,17 @@ class CST_PT_segmentation(_Sidebar, bpy.types.Panel):
             layout.label(text="Segmentation valid", icon='CHECKMARK')
 
 
+def contact_cause(item):
+    """(short label, sentence) of a contact group's cause. Ground groups are their own
+    kind: kept by default, whether or not the feet touch the ground in the standard pose
+    (their stored cause is then 'SHAPE', which for part pairs means dropped by default)."""
+    if item.part_b == "ground":
+        return "Ground", "touches the ground (kept by default)"
+    if item.driver == 'POSE':
+        return "Pose", "appears with the pose (kept by default)"
+    return "Shape", "exists in the standard pose: shape-driven (dropped by default)"
+
+
 class CST_UL_contacts(bpy.types.UIList):
     """Contact groups of the posed source; the checkbox keeps a group in the next transfer."""
 
@@ -101,11 +114,11 @@ class CST_UL_contacts(bpy.types.UIList):
         row = layout.row(align=True)
         row.prop(item, "keep", text="")
         row.label(text=item.name, icon='SNAP_FACE' if item.part_b != "ground" else 'SNAP_GRID')
-        row.label(text=f"{item.pair_count} pairs")
+        row.label(text=plural(item.pair_count, "pair"))
         frames = (str(item.frame_start) if item.frame_start == item.frame_end
                   else f"{item.frame_start}-{item.frame_end}")
         row.label(text=frames)
-        row.label(text=item.driver.title())
+        row.label(text=contact_cause(item)[0])
 
 
 class CST_PT_contacts(_Sidebar, bpy.types.Panel):
@@ -127,12 +140,10 @@ class CST_PT_contacts(_Sidebar, bpy.types.Panel):
         layout.label(text=f"Detected on {settings.contacts_scope}")
         _draw_list(layout, context, CST_UL_contacts, settings, "contacts", "contacts_index")
         kept = sum(1 for item in settings.contacts if item.keep)
-        layout.label(text=f"{kept} of {len(settings.contacts)} groups kept")
+        layout.label(text=f"{kept} of {plural(len(settings.contacts), 'group')} kept")
         if 0 <= settings.contacts_index < len(settings.contacts):
             item = settings.contacts[settings.contacts_index]
-            cause = ("appears with the pose" if item.driver == 'POSE'
-                     else "exists in the standard pose (shape-driven)")
-            layout.label(text=f"{item.name}: {item.pair_count} pairs, {cause}")
+            layout.label(text=f"{item.name}: {plural(item.pair_count, 'pair')}, {contact_cause(item)[1]}")
         row = layout.row(align=True)
         row.operator("shape_transfer.show_contacts", text="Show Kept").which = 'KEPT'
         row.operator("shape_transfer.show_contacts", text="Show Active").which = 'ACTIVE'
@@ -216,6 +227,14 @@ class CST_PT_report(_Sidebar, bpy.types.Panel):
             box.label(text=line)
         if settings.report_result is not None:
             layout.prop(settings, "report_result")
+            row = layout.row(align=True)
+            row.operator("shape_transfer.show_problems", icon='VPAINT_HLT').show = True
+            row.operator("shape_transfer.show_problems", text="", icon='MATERIAL').show = False
+            column = layout.column(align=True)
+            column.label(text="red: inside another part (full at 10 mm)")
+            column.label(text="green: contact kept, orange: contact lost")
+            if len(settings.report_result.get("cst_frames", [])) > 1:
+                column.label(text="(worst over the evaluated frames)")
         plot = settings.report_plot
         if plot is not None:
             terms = list(plot.get("cst_terms", []))

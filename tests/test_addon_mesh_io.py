@@ -290,5 +290,5 @@ def test_write_result_single_frame_and_shape_errors():
     assert obj.data.shape_keys.key_blocks["frame 0007"].value == 1.0
     assert obj.data.shape_keys.animation_data is None
     assert np.allclose(_evaluated(obj), pose, atol=1e-6)
-    with pytest.raises(mesh_io.MeshInputError, match="does not fit 1 frames of Target 'Target' \\(48"):
+    with pytest.raises(mesh_io.MeshInputError, match="does not fit 1 frame of Target 'Target' \\(48"):
         mesh_io.write_result(target, [7], pose[None, :10], "POSE:x@7")

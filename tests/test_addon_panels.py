@@ -84,6 +84,13 @@ def test_panels_on_the_demo_after_contacts_and_a_transfer(demo_blend, capfd):
     kept = sum(1 for item in settings.contacts if item.keep)
     assert _has(con, f"{kept} of {len(settings.contacts)} groups kept")
     assert _has(con, "scope='RANGE'") and _has(con, "which='KEPT'")
+    # Ground contacts start ticked and say so: "Ground", not "Shape" (which starts unticked).
+    ground = [i for i in settings.contacts if i.part_b == "ground"]
+    assert ground and all(i.keep for i in ground) and any(i.driver == 'SHAPE' for i in ground)
+    assert con.count("Ground") == len(ground)
+    assert con.count("Shape") == sum(1 for i in settings.contacts if i.part_b != "ground" and i.driver == 'SHAPE')
+    settings.contacts_index = list(settings.contacts).index(ground[0])
+    assert _has(_shown(capfd, "CST_PT_contacts")["CST_PT_contacts"], "touches the ground (kept by default)")
 
     options = shown["CST_PT_settings"]
     for prop in ("weight_shape", "weight_volume", "weight_repulsion", "weight_attraction",
@@ -96,6 +103,8 @@ def test_panels_on_the_demo_after_contacts_and_a_transfer(demo_blend, capfd):
     assert _has(report, "Result: fat_male from average_male frame 10") and _has(report, "Penetration: ")
     assert _has(report, "Contacts kept: ") and _has(report, "Volume error: max ")
     assert _has(report, "blue: shape") and _has(report, "bpy.ops.shape_transfer.open_energy_plot()")
+    assert _has(report, "Worst pair: ") and _has(report, "bpy.ops.shape_transfer.show_problems(")
+    assert _has(report, "red: inside another part (full at 10 mm)")
     run = shown["CST_PT_run"]
     assert _has(run, "Current frame 10 → a new result object")
 

@@ -235,6 +235,18 @@ def test_bake_animation_keys_each_frame_and_reports_the_motion(demo_blend):
         assert np.linalg.norm(shown - posed[frame], axis=1).mean() < 0.05  # it follows the walk
     lines = settings.report_lines.split("\n")
     assert "for 6 frames (3-8)" in lines[1] and any(l.startswith("Foot skating: ") for l in lines)
+    # The check attributes: the worst over the evaluated frames (the first, the last and between).
+    inside = np.empty(len(result.data.vertices), dtype=np.float32)
+    result.data.attributes[mesh_io.INSIDE_ATTRIBUTE].data.foreach_get("value", inside)
+    inp = solver.gather_inputs(settings)
+    layout = core.part_layout(inp.polygons, inp.parts, inp.root)
+    per_frame = []
+    for frame in (3, 8):
+        key = result.data.shape_keys.key_blocks[mesh_io.frame_key_name(frame)]
+        co = np.empty(len(inside) * 3, dtype=np.float32)
+        key.data.foreach_get("co", co)
+        per_frame.append(core.metrics.penetration(layout, co.reshape(-1, 3).astype(np.float64))["vertex_depth_m"])
+    assert np.all(inside >= np.max(per_frame, axis=0) * 1000.0 - 0.01)
     assert settings.report_plot["cst_frame"] == 3
 
 
@@ -252,3 +264,79 @@ def test_the_stored_keep_choices_reach_the_solver(demo_blend):
     used = {(g.parts[0], g.parts[1], 'POSE' if g.pose_driven else 'SHAPE'): g.keep for g in job.results[0].contacts}
     for item in settings.contacts:
         assert used[(item.part_a, item.part_b, item.driver)] == item.keep
+
+
+def _attribute(mesh, name, dtype=np.float32):
+    values = np.empty(len(mesh.vertices), dtype=dtype)
+    mesh.attributes[name].data.foreach_get("value", values)
+    return values
+
+
+def _hand_in_the_belly(settings):
+    """A posed source whose right hand sits inside its belly (the forearm stretched)."""
+    source = settings.source
+    posed = source.copy()
+    posed.data = source.data.copy()
+    posed.name = posed.data.name = "hand in belly"
+    posed.modifiers.clear()
+    posed.parent = None
+    bpy.context.scene.collection.objects.link(posed)
+    rest = mesh_io.rest_vertices(source)
+    parts = mesh_io.parts_from_vertex_groups(source, ["hand.R", "belly"])
+    hand, belly = parts["hand.R"], parts["belly"]
+    moved = rest.copy()
+    moved[hand] += rest[belly].mean(axis=0) - rest[hand].mean(axis=0)
+    local = (moved - np.array(source.matrix_world)[:3, 3]) @ np.linalg.inv(np.array(source.matrix_world)[:3, :3]).T
+    posed.data.vertices.foreach_set("co", local.astype(np.float32).ravel())
+    posed.data.update()
+    settings.posed_source = posed
+    return posed
+
+
+def test_the_result_shows_where_the_report_counts_and_show_problems_colours_it(demo_blend):
+    settings = _quick(open_demo(demo_blend))
+    _hand_in_the_belly(settings)
+    settings.minimizer, settings.iterations = 'paper', 1  # one step of the paper's minimizer and
+    settings.weight_repulsion = 0.0                      # no repulsion: the hand stays inside
+    settings.contact_threshold = 3.0
+    bpy.ops.shape_transfer.detect_contacts(scope='CURRENT')
+    assert bpy.ops.shape_transfer.transfer_pose() == {'FINISHED'}
+    result = settings.report_result
+    mesh = result.data
+    inside = _attribute(mesh, mesh_io.INSIDE_ATTRIBUTE)
+    contact = _attribute(mesh, mesh_io.CONTACT_ATTRIBUTE, np.int32)
+    # The same numbers as the report: the vertices inside another part, where they are.
+    key = mesh.shape_keys.key_blocks[mesh_io.frame_key_name(bpy.context.scene.frame_current)]
+    shown = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    key.data.foreach_get("co", shown)
+    inp = solver.gather_inputs(settings)
+    layout = core.part_layout(inp.polygons, inp.parts, inp.root)
+    pen = core.metrics.penetration(layout, shown.reshape(-1, 3).astype(np.float64))
+    assert pen["count"] > 0
+    assert np.allclose(inside, pen["vertex_depth_m"] * 1000.0, atol=0.01)
+    lines = settings.report_lines.split("\n")
+    assert f"Penetration: {pen['percent']:.2f} % of vertices" in lines[2]
+    inner, outer = pen["worst_pair"].split(">")
+    assert f"Worst pair: {inner} inside {outer}, " in settings.report_lines
+    assert set(np.unique(contact)) <= {-1, 0, 1} and (contact != 0).any()  # the kept pairs' vertices
+    colours = np.empty(len(mesh.vertices) * 4, dtype=np.float32)
+    mesh.color_attributes[mesh_io.CHECK_COLOURS].data.foreach_get("color", colours)
+    colours = colours.reshape(-1, 4)
+    assert np.allclose(colours, mesh_io.check_colours(inside, contact), atol=1e-6)
+    assert np.allclose(colours[np.argmax(inside), :3], mesh_io.CHECK_INSIDE, atol=0.2)  # the deepest is red
+
+    # One click: the 3D View shows those colours; the second button goes back.
+    area = bpy.context.window.screen.areas[0]
+    area.type = 'VIEW_3D'
+    with bpy.context.temp_override(window=bpy.context.window, screen=bpy.context.window.screen):
+        assert bpy.ops.shape_transfer.show_problems() == {'FINISHED'}
+        shading = area.spaces.active.shading
+        assert (shading.type, shading.color_type) == ('SOLID', 'VERTEX')
+        assert mesh.color_attributes.active_color.name == mesh_io.CHECK_COLOURS
+        assert bpy.context.view_layer.objects.active == result
+        assert bpy.ops.shape_transfer.show_problems(show=False) == {'FINISHED'}
+        assert area.spaces.active.shading.color_type == 'MATERIAL'
+
+
+def test_show_problems_explains_when_there_is_nothing_to_show():
+    assert not bpy.ops.shape_transfer.show_problems.poll()

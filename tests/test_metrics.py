@@ -244,3 +244,26 @@ def test_evaluate_summary(bar):
     quiet = metrics.evaluate(v, v, quads, parts, "p1")
     assert quiet["pve_mm"] is None and quiet["contacts_kept_percent"] is None
     assert quiet["penetration_count"] == 0 and quiet["volume_error_max_percent"] == pytest.approx(0.0)
+
+
+def test_the_worst_part_pair_and_per_vertex_depth_and_contact_state(bar):
+    v, quads, parts, layout = bar
+    moved, cap = _push_cap(v, parts, 0.3)   # p3's cap 0.3 m into p0
+    p = metrics.penetration(layout, moved)
+    assert p["worst_pair"] == "p3>p0" and p["depth_by_pair_mm"]["p3>p0"] == pytest.approx(300.0, abs=1e-3)
+    depth = p["vertex_depth_m"]
+    assert depth.shape == (len(v),) and set(np.flatnonzero(depth > 0)) == set(cap)
+    assert depth.max() * 1000.0 == pytest.approx(p["max_depth_mm"])
+    assert metrics.penetration(layout, v)["worst_pair"] is None
+
+    pairs = np.array([[cap[0], 0], [cap[1], cap[2]]])   # cap[0]-0 far apart (lost), cap[1]-cap[2] close
+    r = metrics.Evaluator(v, quads, parts, "p1")(moved, contact_pairs=pairs, threshold=0.3, per_vertex=True)
+    assert r["penetration_worst_pair"] == "p3>p0"
+    assert r["penetration_worst_pair_depth_mm"] == pytest.approx(300.0, abs=1e-3)
+    per = r["per_vertex"]
+    assert np.allclose(per["inside_depth_mm"], depth * 1000.0, atol=1e-3)
+    expected = np.zeros(len(v), dtype=np.int8)
+    expected[[cap[0], 0]] = -1
+    expected[[cap[1], cap[2]]] = 1
+    assert np.array_equal(per["contact"], expected)
+    assert "per_vertex" not in metrics.Evaluator(v, quads, parts, "p1")(moved)  # only when asked
