@@ -289,16 +289,16 @@ class CST_OT_detect_contacts(TransferDriver, ObjectsPoll, bpy.types.Operator):
 class CST_OT_show_contacts(ObjectsPoll, bpy.types.Operator):
     """Select the vertices of contact groups on the Posed Source in Edit Mode"""
 
+    bl_idname = "shape_transfer.show_contacts"
+    bl_label = "Show Contacts"
+    bl_options = {'REGISTER', 'UNDO'}
+
     @classmethod
     def description(cls, _context, properties):
         return {'ACTIVE': "Select the vertices of the contact group selected in the list, on the Posed "
                           "Source in Edit Mode",
                 'KEPT': "Select the vertices of every contact group the next transfer keeps, on the "
                         "Posed Source in Edit Mode"}.get(properties.which, cls.__doc__)
-
-    bl_idname = "shape_transfer.show_contacts"
-    bl_label = "Show Contacts"
-    bl_options = {'REGISTER', 'UNDO'}
 
     which: bpy.props.EnumProperty(
         name="Groups",
