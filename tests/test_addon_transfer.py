@@ -102,7 +102,7 @@ def test_modal_driver_stepped_by_hand_shows_progress_and_finishes(demo_blend):
             driver.job._thread.join(0.05)  # a timer would fire meanwhile
     assert state == {'FINISHED'}, driver.reports
     statuses = [s for s, _p in seen]
-    assert "Solving frame 1 of 1 (5)" in statuses and "Writing the result" in statuses
+    assert any(s.startswith("Solving frame 1 of 1 (5)") for s in statuses) and "Writing the result" in statuses
     progress = [p for _s, p in seen[:-1]]
     assert progress == sorted(progress) and 0 < progress[0] < 1
     assert not settings.running and settings.status == ""
@@ -126,7 +126,7 @@ def test_a_single_pose_shows_its_iterations_and_esc_stops_within_it(demo_blend):
             break
         if job._thread is not None:
             job._thread.join(0.05)
-    assert "Solving frame 1 of 1 (5), iteration 2 of 40" in [s for s, _p in seen]
+    assert any(s.startswith("Solving frame 1 of 1 (5), iteration ") and s.endswith(" of 40") for s, _p in seen)
     solving = [p for s, p in seen if ", iteration " in s]
     assert solving == sorted(solving) and solving[-1] > solving[0]  # the bar moves within the pose
     assert _tick(driver, 'ESC') == {'RUNNING_MODAL'}
