@@ -6,7 +6,7 @@ import bpy
 import numpy as np
 import pytest
 
-from bl_ext.user_default.contact_shape_transfer.operators import contacts, mesh_io
+from bl_ext.user_default.contact_shape_transfer.operators import contacts, mesh_io, transfer
 from test_addon_demo import demo_blend, open_demo, scene_census  # noqa: F401 (fixture)
 from test_addon_mesh_io import mesh_object, skinned_tube, tube
 
@@ -179,7 +179,7 @@ def test_detect_contacts_over_the_frame_range_and_show_contacts(demo_blend):
     bpy.ops.object.mode_set(mode='OBJECT')
 
 
-class DetectStandIn(contacts.CST_OT_detect_contacts.__mro__[1]):
+class DetectStandIn(transfer.TransferDriver):
     """The detect operator's modal driver on a plain object (``report`` recorded)."""
 
     def __init__(self, frames):
