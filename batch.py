@@ -147,6 +147,10 @@ def build_parser(core) -> argparse.ArgumentParser:
     for role in ("source", "posed-source", "target"):
         g.add_argument(f"--import-{role}", metavar="FILE",
                        help=f"import the {role.replace('-', ' ')} from an OBJ, FBX or glTF file")
+    g.add_argument("--motion", metavar="CLIP.bvh",
+                   help="first load this BVH clip onto the posed source's armature (Load Motion: "
+                        "bone names mapped by preset, scaled, resampled to the scene's rate, "
+                        "grounded; the scene's frame range becomes the clip's)")
     g = ap.add_argument_group("parts")
     g.add_argument("--parts", help="comma-separated vertex groups that are the parts "
                    "(default: the 17 standard part names found on the parts object)")
@@ -262,6 +266,22 @@ class Batch:
                              + (f" ({', '.join(o.name for o in meshes)})" if meshes else "")
                              + "; it must hold exactly one")
         return meshes[0]
+
+    def load_motion(self, posed):
+        """--motion: the clip onto the posed source's armature (operators.motion.load_motion)."""
+        motion = importlib.import_module(self.pkg.__name__ + ".operators.motion")
+        if not pathlib.Path(self.args.motion).is_file():
+            raise BatchError(f"--motion: no file '{self.args.motion}'")
+        try:
+            out = motion.load_motion(bpy.context, posed, self.args.motion)
+        except motion.MotionError as error:
+            raise BatchError(f"--motion: {error}")
+        start, end = out["frames"]
+        self.log(f"motion '{out['clip'].name}' on '{out['armature'].name}': frames {start}..{end}, "
+                 f"{len(out['map'])} of {len(out['clip'].joints)} joints mapped"
+                 + (f", not used: {', '.join(out['map'].unknown)}" if out["map"].unknown else ""))
+        for warning in out["warnings"]:
+            self.log(f"warning: {warning}")
 
     def objects(self):
         a = self.args
@@ -545,6 +565,8 @@ class Batch:
         scene = bpy.context.scene
         settings = self.settings()
         source, posed, target = self.objects()
+        if a.motion:
+            self.load_motion(posed)
         parts, root = self.parts(source)
         written, solved = self.frames(scene)
         self.log(f"{len(written)} frame(s) {written[0]}..{written[-1]}"

@@ -7,9 +7,11 @@
 
 import bpy
 
-from . import check_inputs, contacts, demo_characters, energy_plot, report_colours, segmentation, transfer
+from . import (check_inputs, contacts, demo_characters, energy_plot, motion, report_colours,
+               segmentation, transfer)
 
-_modules = (check_inputs, segmentation, contacts, transfer, energy_plot, report_colours, demo_characters)
+_modules = (check_inputs, segmentation, contacts, transfer, energy_plot, report_colours, demo_characters,
+            motion)
 
 classes = tuple(cls for module in _modules for cls in module.classes)
 register, unregister = bpy.utils.register_classes_factory(classes)

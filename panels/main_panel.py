@@ -54,6 +54,7 @@ class CST_PT_main(_Sidebar, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator(CST_OT_check_inputs.bl_idname)
         row.operator("shape_transfer.add_demo_characters", icon='OUTLINER_OB_ARMATURE')
+        layout.operator("shape_transfer.load_motion", icon='ARMATURE_DATA')
 
 
 class CST_UL_parts(bpy.types.UIList):

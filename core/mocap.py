@@ -1,0 +1,358 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Motion capture onto a rig: BVH forward kinematics and rotation retargeting (no bpy).
+
+Units and axes: a clip is in its own length unit (BVH has none; CMU's conversion is not
+metres) with Y up, as in the file; ``forward_kinematics`` turns it to Z up (x, y, z) ->
+(x, -z, y), so a clip facing +Z faces -Y like Blender characters. A rig is in its
+armature space, metres, Z up.
+
+The retarget (``retarget``), per bone, in world space:
+  D_j(t) = W_j(t) W_j(rest)^T      the clip joint's rotation away from the clip's rest
+  A_j                              the smallest rotation taking the rig bone's rest segment
+                                   onto the clip's rest segment (so an A-pose rig follows a
+                                   T-pose clip: "match the rests")
+  R_bone(t) = D_j(t) A_j           the rig bone's world rotation away from its rest
+Rig bones with no clip joint keep their rest orientation relative to their parent. The
+result is in ``body_data``'s pose convention (rotation vectors in rest world axes about
+each bone's rest head, plus a root translation), so ``body_data.bone_transforms`` and
+``skin_vertices`` pose a body with it. The clip's root travel is scaled by the ratio of
+leg lengths (rig / clip, hip to knee to ankle), its height above the clip's floor (y = 0)
+likewise; ``ground`` then shifts the whole clip vertically so the lowest sole point of its
+lowest frame is on the ground.
+
+The clip's rest is its first frame when that frame is a calibration pose (CMU's T-pose:
+it differs from the second frame by far more than any later frame from the next, and is
+then dropped from the motion), else the skeleton's zero-rotation pose. Frames are
+resampled from the clip's rate to ``fps`` (rotations by normalised quaternion
+interpolation, positions linearly).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import body_data
+from .bone_maps import BoneMap
+from .errors import TransferError
+
+
+class MotionError(TransferError):
+    """A motion clip that cannot be used (not a BVH, no known joints, a rig without the bones)."""
+
+
+# Y up (BVH) -> Z up (Blender): (x, y, z) -> (x, -z, y)
+Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+@dataclass
+class Clip:
+    """A BVH clip as read from the file (clip units, Y up, radians)."""
+    name: str
+    joints: tuple                      # joint names, parents precede children
+    parents: np.ndarray                # (b,) int, -1 = root
+    offsets: np.ndarray                # (b, 3) rest offset from the parent (the root: its rest position)
+    end_sites: np.ndarray              # (b, 3) end-site offset, NaN where the joint has none
+    rot_orders: tuple                  # channel order per joint, e.g. 'ZYX': M = Rz Ry Rx
+    has_location: np.ndarray           # (b,) bool: the joint has position channels
+    locations: np.ndarray              # (f, b, 3) position channels (clip units)
+    angles: np.ndarray                 # (f, b, 3) rotation channels about x, y, z (radians)
+    frame_time: float                  # seconds per frame
+
+    @property
+    def frame_count(self) -> int:
+        return self.angles.shape[0]
+
+    @property
+    def fps(self) -> float:
+        return 1.0 / self.frame_time
+
+
+@dataclass
+class Rig:
+    """A target skeleton: armature space, metres, Z up; parents precede children."""
+    names: tuple
+    parents: np.ndarray                # (b,) int, -1 = root
+    heads: np.ndarray                  # (b, 3)
+    tails: np.ndarray                  # (b, 3)
+
+
+@dataclass
+class Motion:
+    """A clip retargeted onto a rig (``body_data`` pose convention, armature space)."""
+    rotations: np.ndarray              # (f, b, 3) rotation vectors, rest world axes, radians
+    root_translation: np.ndarray       # (f, 3) metres
+    fps: float                         # frames per second of the result
+    scale: float                       # metres per clip unit (ratio of leg lengths)
+    rest: str                          # 'FIRST_FRAME' or 'SKELETON'
+    clip_frames: np.ndarray            # (f,) fractional clip frame index of each result frame
+    floor_gap: float = 0.0             # lowest joint of the clip over its frames, in clip leg lengths
+    ground_shift: float = 0.0          # metres the clip was moved up by ``ground``
+    info: dict = field(default_factory=dict)
+
+    @property
+    def frame_count(self) -> int:
+        return self.rotations.shape[0]
+
+
+# --- Rotations --------------------------------------------------------------------------
+
+def _axis_rotation(axis: str, angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.zeros(angle.shape + (3, 3))
+    i = "XYZ".index(axis)
+    j, k = (i + 1) % 3, (i + 2) % 3
+    R[..., i, i] = 1.0
+    R[..., j, j], R[..., j, k] = c, -s
+    R[..., k, j], R[..., k, k] = s, c
+    return R
+
+
+def euler_matrices(angles: np.ndarray, order: str) -> np.ndarray:
+    """(..., 3) angles about x, y, z (radians) -> (..., 3, 3): the product of the axis
+    rotations in channel ``order`` (BVH 'ZYX': Rz @ Ry @ Rx)."""
+    angles = np.asarray(angles, dtype=np.float64)
+    out = np.broadcast_to(np.eye(3), angles.shape[:-1] + (3, 3)).copy()
+    for axis in order:
+        out = out @ _axis_rotation(axis, angles[..., "XYZ".index(axis)])
+    return out
+
+
+def forward_kinematics(clip: Clip, angles=None, locations=None):
+    """World rotations (f, b, 3, 3) and joint positions (f, b, 3) of the clip's frames
+    (or of the given channels), Z up, clip units."""
+    angles = clip.angles if angles is None else angles
+    locations = clip.locations if locations is None else locations
+    f, b = angles.shape[:2]
+    C = Y_UP_TO_Z_UP
+    W = np.empty((f, b, 3, 3))
+    P = np.empty((f, b, 3))
+    for j, p in enumerate(clip.parents):
+        local = euler_matrices(angles[:, j], clip.rot_orders[j] or "XYZ")
+        if p < 0:
+            W[:, j] = local
+            P[:, j] = locations[:, j] if clip.has_location[j] else clip.offsets[j]
+        else:
+            W[:, j] = W[:, p] @ local
+            # Position channels of a non-root joint replace its offset (as Blender's importer).
+            offset = locations[:, j] if clip.has_location[j] else np.broadcast_to(clip.offsets[j], (f, 3))
+            P[:, j] = P[:, p] + np.einsum("fik,fk->fi", W[:, p], offset)
+    return C @ W @ C.T, P @ C.T
+
+
+def _quats(R: np.ndarray) -> np.ndarray:
+    """(f, b, 3, 3) -> (f, b, 4) quaternions, sign-continuous along f."""
+    f, b = R.shape[:2]
+    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(f, b, 4)
+    for i in range(1, f):
+        flip = np.sum(q[i] * q[i - 1], axis=-1) < 0
+        q[i, flip] *= -1
+    return q
+
+
+def calibration_first_frame(clip: Clip, window: int = 240) -> bool:
+    """True when the first frame is a calibration pose (CMU's T-pose): its largest joint
+    rotation change to the second frame is > 5 degrees and > 4x the 99th percentile of the
+    largest change between later consecutive frames."""
+    f = min(clip.frame_count, window)
+    if f < 4:
+        return False
+    W, _ = forward_kinematics(clip, clip.angles[:f], clip.locations[:f])
+    q = _quats(W)
+    dots = np.clip(np.abs(np.sum(q[1:] * q[:-1], axis=-1)), 0.0, 1.0)
+    step = 2.0 * np.arccos(dots).max(axis=1)                 # (f-1,) radians
+    later = np.percentile(step[1:], 99)
+    return bool(step[0] > np.radians(5.0) and step[0] > 4.0 * later)
+
+
+def _smallest_rotation(u: np.ndarray, c: np.ndarray) -> np.ndarray:
+    u = u / np.linalg.norm(u)
+    c = c / np.linalg.norm(c)
+    axis = np.cross(u, c)
+    s, cos = np.linalg.norm(axis), float(np.dot(u, c))
+    if s < 1e-9:
+        if cos > 0:
+            return np.eye(3)
+        perp = np.cross(u, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(u, [0.0, 1.0, 0.0])
+        return Rotation.from_rotvec(perp / np.linalg.norm(perp) * np.pi).as_matrix()
+    return Rotation.from_rotvec(axis / s * np.arctan2(s, cos)).as_matrix()
+
+
+def _leg_length(points_of, names) -> float:
+    lengths = []
+    for side in ("Left", "Right"):
+        p = [points_of(f"{side}{j}") for j in ("UpLeg", "Leg", "Foot")]
+        if any(x is None for x in p):
+            continue
+        lengths.append(np.linalg.norm(p[1] - p[0]) + np.linalg.norm(p[2] - p[1]))
+    if not lengths:
+        raise MotionError(f"no leg to scale by: {', '.join(names)} need UpLeg, Leg and Foot joints")
+    return float(np.mean(lengths))
+
+
+# --- Retarget ---------------------------------------------------------------------------
+
+def retarget(clip: Clip, rig: Rig, bone_map: BoneMap, fps: float, rest: str = "AUTO") -> Motion:
+    """The clip on the rig at ``fps`` frames per second (see the module docstring).
+
+    ``rest``: 'AUTO' (first frame if it is a calibration pose), 'FIRST_FRAME' or 'SKELETON'.
+    Raises MotionError when the rig lacks the bones of the root and the legs.
+    """
+    if bone_map.missing:
+        raise MotionError(f"the rig has no bone for the clip's {', '.join(bone_map.missing)} "
+                          f"(mapped {len(bone_map)} of {len(clip.joints)} joints)")
+    if clip.frame_count < 1:
+        raise MotionError(f"clip '{clip.name}' has no frames")
+    if rest == "AUTO":
+        rest = "FIRST_FRAME" if calibration_first_frame(clip) else "SKELETON"
+    first = 1 if rest == "FIRST_FRAME" and clip.frame_count > 1 else 0
+    W_all, P_all = forward_kinematics(clip)
+    if rest == "FIRST_FRAME":
+        W0, P0 = W_all[0], P_all[0]
+    else:
+        W0, P0 = forward_kinematics(clip, np.zeros((1,) + clip.angles.shape[1:]),
+                                    np.zeros((1,) + clip.locations.shape[1:]))
+        W0, P0 = W0[0], P0[0]
+        P0 = P0 + (P_all[0, 0] - P0[0])                     # the rest where the clip starts
+
+    # Resample: result frame i at time i / fps from the clip's first motion frame.
+    n_clip = clip.frame_count - first
+    duration = (n_clip - 1) * clip.frame_time
+    count = int(np.floor(duration * fps + 1e-6)) + 1
+    x = first + np.arange(count) / fps / clip.frame_time
+    k0 = np.clip(np.floor(x).astype(int), first, clip.frame_count - 1)
+    k1 = np.minimum(k0 + 1, clip.frame_count - 1)
+    a = (x - k0)[:, None]
+    q = _quats(W_all)
+    qi = q[k0] * (1 - a[..., None]) + q[k1] * a[..., None]
+    qi /= np.linalg.norm(qi, axis=-1, keepdims=True)
+    W = Rotation.from_quat(qi.reshape(-1, 4)).as_matrix().reshape(count, -1, 3, 3)
+    P = P_all[k0] * (1 - a[..., None]) + P_all[k1] * a[..., None]
+
+    joint_index = {n: i for i, n in enumerate(clip.joints)}
+    bone_index = {n: i for i, n in enumerate(rig.names)}
+    canon = {c: j for j, c in bone_map.canonical.items()}   # canonical -> clip joint name
+
+    def clip_point(c):
+        return P0[joint_index[canon[c]]] if c in canon else None
+
+    def rig_point(c):
+        return rig.heads[bone_index[bone_map.pairs[canon[c]][0]]] if c in canon else None
+
+    scale = _leg_length(rig_point, rig.names) / _leg_length(clip_point, clip.joints)
+
+    # Rest alignment per clip joint (parents first): its longest mapped child segment.
+    children = [[] for _ in clip.joints]
+    for j, p in enumerate(clip.parents):
+        if p >= 0:
+            children[p].append(j)
+    A = np.tile(np.eye(3), (len(clip.joints), 1, 1))
+    for j, name in enumerate(clip.joints):
+        p = clip.parents[j]
+        A[j] = A[p] if p >= 0 else np.eye(3)
+        if name not in bone_map.pairs:
+            continue
+        head = rig.heads[bone_index[bone_map.pairs[name][0]]]
+        best = None
+        for c in children[j]:
+            if clip.joints[c] not in bone_map.pairs:
+                continue
+            seg = P0[c] - P0[j]
+            if best is None or np.linalg.norm(seg) > np.linalg.norm(best[0]):
+                best = (seg, rig.heads[bone_index[bone_map.pairs[clip.joints[c]][0]]] - head)
+        if best is not None and np.linalg.norm(best[0]) > 1e-6 and np.linalg.norm(best[1]) > 1e-6:
+            A[j] = _smallest_rotation(best[1], best[0])
+        elif p < 0:
+            # The root: its segments are often zero (CMU's hip joints start at the hips);
+            # align the heading with the left-to-right hip vector about Z instead.
+            cl, cr, rl, rr = (clip_point("LeftUpLeg"), clip_point("RightUpLeg"),
+                              rig_point("LeftUpLeg"), rig_point("RightUpLeg"))
+            if all(v is not None for v in (cl, cr, rl, rr)):
+                u, c = (rr - rl) * [1, 1, 0], (cr - cl) * [1, 1, 0]
+                if np.linalg.norm(u) > 1e-6 and np.linalg.norm(c) > 1e-6:
+                    A[j] = _smallest_rotation(u, c)
+
+    D = W @ np.swapaxes(W0, -1, -2)[None]                    # (f, b, 3, 3)
+    b = len(rig.names)
+    R_world = np.empty((count, b, 3, 3))
+    source = {}
+    for name, bones in bone_map.pairs.items():
+        for bone in bones:
+            source.setdefault(bone_index[bone], joint_index[name])
+    for m, p in enumerate(rig.parents):
+        if m in source:
+            j = source[m]
+            R_world[:, m] = D[:, j] @ A[j]
+        else:
+            R_world[:, m] = R_world[:, p] if p >= 0 else np.eye(3)
+    local = R_world.copy()
+    child = rig.parents >= 0
+    local[:, child] = np.swapaxes(R_world[:, rig.parents[child]], -1, -2) @ R_world[:, child]
+    rotations = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_rotvec().reshape(count, b, 3)
+
+    # Root: the hips travel as the clip's, scaled; heights above the clip's floor scaled.
+    hips_clip = joint_index[canon["Hips"]]
+    hips_rig = bone_index[bone_map.pairs[canon["Hips"]][0]]
+    G = body_data.bone_transforms(rig.parents, rig.heads, rotations, np.zeros((count, 3)))
+    posed = np.einsum("fij,j->fi", G[:, hips_rig, :, :3], rig.heads[hips_rig]) + G[:, hips_rig, :, 3]
+    desired = np.empty((count, 3))
+    desired[:, :2] = scale * (P[:, hips_clip, :2] - P[0, hips_clip, :2]) + rig.heads[hips_rig, :2]
+    desired[:, 2] = scale * P[:, hips_clip, 2]
+    clip_leg = _leg_length(clip_point, clip.joints)
+    floor_gap = float(P_all[first:, :, 2].min() / clip_leg)
+    return Motion(rotations=rotations, root_translation=desired - posed, fps=float(fps),
+                  scale=float(scale), rest=rest, clip_frames=x, floor_gap=floor_gap,
+                  info={"mapped": len(bone_map), "clip_joints": len(clip.joints),
+                        "unknown": list(bone_map.unknown)})
+
+
+def pose_points(rig: Rig, motion: Motion, points: np.ndarray, weights) -> np.ndarray:
+    """Points (k, 3, armature space) skinned by ``weights`` (k, b; rows sum to 1) on every
+    frame of the motion: (f, k, 3) metres."""
+    G = body_data.bone_transforms(rig.parents, rig.heads, motion.rotations, motion.root_translation)
+    return body_data.skin_vertices(weights, np.asarray(points, dtype=np.float64), G)
+
+
+def _floor_plane(low: np.ndarray, xy: np.ndarray, min_travel: float = 0.3) -> np.ndarray:
+    """Height (f,) of a plane fitted under the per-frame lowest points ``low`` (f,) at the
+    horizontal positions ``xy`` (f, 2): least squares on the lower half of the residuals,
+    repeated (the lower envelope: planted feet, not swing or flight). Directions travelled
+    less than ``min_travel`` metres get no slope."""
+    cols = [np.ones_like(low)] + [xy[:, k] - xy[:, k].mean() for k in range(2)
+                                  if np.ptp(xy[:, k]) >= min_travel]
+    A = np.stack(cols, axis=1)
+    mask = np.ones(len(low), dtype=bool)
+    for _ in range(4):
+        coef = np.linalg.lstsq(A[mask], low[mask], rcond=None)[0]
+        residual = low - A @ coef
+        mask = residual <= np.median(residual)
+    return A[:, 1:] @ coef[1:]
+
+
+def ground(rig: Rig, motion: Motion, points: np.ndarray, weights,
+           matrix_world=None, height: float = 0.0, level: bool = True) -> Motion:
+    """Shift the motion vertically (in place, and return it) so that the lowest of
+    ``points`` (the soles, armature space) over all frames is at world z = ``height``.
+
+    ``level``: first remove the tilt of the clip's floor (mocap floors are rarely level with
+    the capture axes: CMU 12_01's toes sink 0.45 units over its 4.5 m): a plane fitted under
+    the per-frame lowest sole points, as a function of where the feet are, is subtracted.
+    ``matrix_world``: the armature object's 4x4 world matrix (default identity)."""
+    M = np.eye(4) if matrix_world is None else np.asarray(matrix_world, dtype=np.float64)
+    posed = pose_points(rig, motion, points, weights)
+    world = np.einsum("ij,fkj->fki", M[:3, :3], posed) + M[:3, 3]
+    low = world[..., 2].min(axis=1)
+    shift = np.zeros(len(low))
+    if level and len(low) >= 8:
+        shift = -_floor_plane(low, world[..., :2].mean(axis=1))
+    shift += height - float((low + shift).min())
+    delta = np.linalg.solve(M[:3, :3], np.stack([np.zeros_like(shift), np.zeros_like(shift), shift]))
+    motion.root_translation = motion.root_translation + delta.T
+    motion.ground_shift = float(shift.mean())
+    motion.info["floor_tilt_mm"] = float(np.ptp(shift) * 1000.0)
+    motion.info["lowest_per_frame"] = low + shift
+    return motion

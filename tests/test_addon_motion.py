@@ -1,0 +1,221 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Load Motion (BVH): the shipped CMU walk on the demo Source, bad files, and a short bake."""
+
+import pathlib
+import re
+
+import bpy
+import numpy as np
+import pytest
+
+from bl_ext.user_default.contact_shape_transfer import core
+from bl_ext.user_default.contact_shape_transfer.core import body_data, bone_maps, mocap
+from bl_ext.user_default.contact_shape_transfer.operators import mesh_io, motion
+from bl_ext.user_default.contact_shape_transfer.operators.demo_characters import _bone_name
+
+from test_addon_demo import demo_blend, open_demo, scene_census  # noqa: F401  (fixture)
+
+CLIP = pathlib.Path(__file__).resolve().parent.parent / "data" / "mocap" / "cmu_12_01_walk.bvh"
+FPS = 30
+
+
+def _load(path=CLIP, undo=False, **props):
+    return bpy.ops.shape_transfer.load_motion('EXEC_DEFAULT', undo, filepath=str(path), **props)
+
+
+@pytest.fixture(scope="module")
+def loaded_blend(demo_blend, tmp_path_factory):  # noqa: F811
+    """The demo with the CMU walk loaded at 30 fps, saved: (path, evaluated frames (f, n, 3))."""
+    settings = open_demo(demo_blend)
+    bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = FPS, 1.0
+    source = settings.posed_source
+    rest_before = mesh_io.rest_vertices(source)
+    assert _load() == {'FINISHED'}
+    scene = bpy.context.scene
+    frames = list(range(scene.frame_start, scene.frame_end + 1))
+    V = mesh_io.frames_vertices(source, frames)
+    assert np.array_equal(mesh_io.rest_vertices(source), rest_before)  # the mesh is untouched
+    path = tmp_path_factory.mktemp("motion") / "walk.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    return str(path), V
+
+
+@pytest.fixture
+def loaded(loaded_blend):
+    """(source, rig, evaluated frames) in the reopened file."""
+    path, V = loaded_blend
+    settings = open_demo(path)
+    return settings.posed_source, mesh_io.armature_of(settings.posed_source), V
+
+
+def test_the_cmu_walk_is_mapped_resampled_and_keeps_the_previous_action(loaded):
+    source, rig, V = loaded
+    clip = motion.read_clip(CLIP)
+    assert clip.frame_count == 524 and round(clip.fps) == 120
+    # First frame is CMU's calibration T-pose: dropped, then 523 frames at 120 fps -> 30 fps.
+    assert mocap.calibration_first_frame(clip)
+    expected = int(np.floor((clip.frame_count - 2) / clip.fps * FPS + 1e-6)) + 1
+    assert expected == 131 and len(V) == expected
+    scene = bpy.context.scene
+    assert (scene.frame_start, scene.frame_end) == (1, expected)
+    action = rig.animation_data.action
+    assert action.name == f"{rig.name} cmu_12_01_walk"
+    previous = bpy.data.actions[f"{rig.name} walk"]
+    assert previous.use_fake_user and previous != action
+    mapping = bone_maps.map_bones(clip.joints, rig.data.bones.keys())
+    assert (mapping.clip_preset, mapping.rig_preset) == ("CMU", "MPFB_DEFAULT")
+    assert sorted(mapping.unknown) == ["LeftFingerBase", "LeftHandIndex1", "RightFingerBase", "RightHandIndex1"]
+    assert len(mapping) == 27 and not mapping.missing
+
+
+def test_the_evaluated_source_walks_forward_on_the_ground(loaded):
+    source, rig, V = loaded
+    centroid = V.mean(axis=1)
+    travel = centroid[-1, :2] - centroid[0, :2]
+    # The actor walks 68 units along -Z (BVH), i.e. -Y here; scaled by the ratio of leg lengths.
+    clip = motion.read_clip(CLIP)
+    _W, P = mocap.forward_kinematics(clip)
+    scale = mocap.retarget(clip, motion.rig_of(rig), bone_maps.map_bones(clip.joints, rig.data.bones.keys()),
+                           FPS).scale
+    clip_travel = np.linalg.norm(P[-1, 0, :2] - P[1, 0, :2]) * scale
+    assert travel[1] < -3.5 and abs(np.linalg.norm(travel) / clip_travel - 1) < 0.05, (travel, clip_travel)
+    height = np.ptp(V[0, :, 2])
+    assert abs(height - np.ptp(mesh_io.rest_vertices(source)[:, 2])) < 0.1  # upright all along
+    low = V[:, :, 2].min(axis=1)
+    assert abs(low.min()) < 1e-3                        # the lowest frame stands on z = 0
+    assert low.max() < 0.040                            # a walk: a foot is always down
+    assert (low < 0.010).mean() > 0.3, np.round(low * 1000)  # planted frames near the floor
+
+
+def test_blender_plays_exactly_the_retargeted_pose(loaded):
+    """The keyed action reproduces core.mocap's pose: Blender's armature deformation equals
+    body_data's linear blend skinning of the motion (the demo's weights and rest)."""
+    source, rig, V = loaded
+    topology = body_data.load_topology()
+    body = body_data.load_body("average_male")
+    clip = motion.read_clip(CLIP)
+    r = motion.rig_of(rig)
+    m = mocap.retarget(clip, r, bone_maps.map_bones(clip.joints, r.names), FPS)
+    points, weights = motion.sole_points(source, rig, r)
+    mocap.ground(r, m, points, weights, np.array(rig.matrix_world))
+    # The demo's bones are the topology's, some renamed ('foot.L' -> 'foot_bone.L').
+    index = {n: i for i, n in enumerate(r.names)}
+    perm = [index[_bone_name(n, topology.part_names)] for n in topology.bone_names]
+    for frame in (0, 40, 100):
+        G = body_data.bone_transforms(r.parents, r.heads, m.rotations[frame:frame + 1],
+                                      m.root_translation[frame:frame + 1])
+        expected = body_data.skin_vertices(topology.weights, body.rest, G[:, perm])[0]
+        assert np.abs(V[frame] - expected).max() < 1e-4, frame
+
+
+def test_load_motion_is_undoable(demo_blend):  # noqa: F811
+    open_demo(demo_blend)
+    rig = bpy.data.objects["average_male_rig"]
+    before = rig.animation_data.action.name
+    bpy.ops.ed.undo_push(message="before")
+    assert _load(undo=True) == {'FINISHED'}
+    assert bpy.data.objects["average_male_rig"].animation_data.action.name != before
+    bpy.ops.ed.undo()
+    assert bpy.data.objects["average_male_rig"].animation_data.action.name == before
+
+
+def _run_expecting_error(*fragments, **props):
+    census = scene_census()
+    action = bpy.data.objects["average_male_rig"].animation_data.action.name
+    with pytest.raises(RuntimeError) as error:
+        _load(**props)
+    for fragment in fragments:
+        assert fragment in str(error.value), str(error.value)
+    assert scene_census() == census
+    assert bpy.data.objects["average_male_rig"].animation_data.action.name == action
+
+
+def test_bad_files_are_reported_and_change_nothing(demo_blend, tmp_path):  # noqa: F811
+    open_demo(demo_blend)
+    text = tmp_path / "notes.bvh"
+    text.write_text("MOTION\nnot a skeleton\n")
+    _run_expecting_error("'notes.bvh' is not a BVH file", path=text)
+    _run_expecting_error("does not exist", path=tmp_path / "missing.bvh")
+    # Joints renamed J0, J1, ...: nothing is guessed.
+    names = iter(range(100))
+    renamed = re.sub(r"^(\s*(?:ROOT|JOINT)\s+)\S+", lambda m: f"{m.group(1)}J{next(names)}",
+                     CLIP.read_text(), flags=re.M)
+    (tmp_path / "anon.bvh").write_text(renamed)
+    _run_expecting_error("no joint of 'anon'", "31 joints", "J0", path=tmp_path / "anon.bvh")
+    # A clip whose skeleton has no legs for this rig: the missing joints are named.
+    legless = CLIP.read_text().replace("LeftUpLeg", "LeftThing").replace("RightLeg", "RightThing")
+    (tmp_path / "legless.bvh").write_text(legless)
+    _run_expecting_error("has no bone for the clip's LeftUpLeg, RightLeg", path=tmp_path / "legless.bvh")
+    # Truncated motion data.
+    lines = CLIP.read_text().splitlines()
+    (tmp_path / "short.bvh").write_text("\n".join(lines[:200]) + "\n")
+    _run_expecting_error("declares 524 frames but holds", path=tmp_path / "short.bvh")
+
+
+def test_a_rig_without_the_bones_is_reported(demo_blend):  # noqa: F811
+    open_demo(demo_blend)
+    rig = bpy.data.objects["average_male_rig"]
+    rig.data.bones["lowerleg01.L"].name = "knee_thing.L"
+    _run_expecting_error("armature 'average_male_rig' has no bone for the clip's LeftLeg")
+
+
+def test_a_clip_that_never_touches_its_floor_is_grounded_with_a_warning(demo_blend, tmp_path, capsys):  # noqa: F811
+    open_demo(demo_blend)
+    lines = CLIP.read_text().splitlines()
+    start = lines.index("MOTION") + 3
+    for i in range(start, len(lines)):       # the root 60 units up: a clip floating in the air
+        values = lines[i].split()
+        values[1] = f"{float(values[1]) + 60.0:.4f}"
+        lines[i] = " ".join(values)
+    (tmp_path / "floating.bvh").write_text("\n".join(lines) + "\n")
+    assert _load(path=tmp_path / "floating.bvh") == {'FINISHED'}
+    assert "never touches its floor" in capsys.readouterr().out
+    V = mesh_io.frames_vertices(bpy.data.objects["average_male"], [1, 30, 60])
+    assert abs(V[..., 2].min()) < 0.03
+
+
+def test_the_2008_and_mixamo_spellings_map_to_the_same_joints():
+    clip = list(bone_maps.CANONICAL)
+    old = [{"LeftHandIndex1": "LFingers", "RightHandIndex1": "RFingers"}.get(n, n) for n in clip]
+    mpfb_cmu = [{"LeftHandIndex1": "LeftHandFinger1", "RightHandIndex1": "RightHandFinger1"}.get(n, n)
+                for n in clip]
+    m = bone_maps.map_bones(old, mpfb_cmu)
+    assert (m.clip_preset, m.rig_preset) == ("CMU_2008", "MPFB_CMU_MB")
+    assert m.pairs["LFingers"] == ("LeftHandFinger1",) and len(m) == 31 and not m.unknown
+    mixamo = ["mixamorig:" + n for n in ("Hips", "Spine", "Spine1", "Spine2", "Neck", "Head",
+                                         "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
+                                         "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase",
+                                         "LeftArm", "RightArm", "LeftHandThumb1")]
+    m = bone_maps.map_bones(clip, mixamo)
+    assert m.rig_preset == "MIXAMO"
+    assert m.pairs["LowerBack"] == ("mixamorig:Spine",) and m.pairs["Spine"] == ("mixamorig:Spine1",)
+    assert m.pairs["LThumb"] == ("mixamorig:LeftHandThumb1",)
+    assert "LHipJoint" in m.unknown and not m.missing
+
+
+def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
+    """10 frames of the CMU walk (posed in numpy exactly as Blender plays it, see above) onto
+    the fat male, every frame measured: depth <= 2 mm, part volumes within 2 % of the
+    target's (core.volume.part_volumes), foot skating <= 2 mm/frame on planted feet."""
+    topology = body_data.load_topology()
+    source, target = body_data.load_body("average_male"), body_data.load_body("fat_male")
+    rig = mocap.Rig(topology.bone_names, topology.bone_parents, source.bone_heads, source.bone_tails)
+    clip = motion.read_clip(CLIP)
+    m = mocap.retarget(clip, rig, bone_maps.map_bones(clip.joints, rig.names), 24)
+    soles = np.flatnonzero(source.rest[:, 2] < 0.02)
+    W = topology.weights[soles].toarray()
+    mocap.ground(rig, m, source.rest[soles], W)
+    frames = mocap.pose_points(rig, m, source.rest, topology.weights)[20:30]
+    res = core.transfer_animation(source.rest, frames, target.rest, topology.polygons, topology.parts,
+                                  topology.root)
+    assert res.frames_done == 10
+    evaluate = core.metrics.Evaluator(target.rest, topology.polygons, topology.parts, topology.root)
+    worst_depth = worst_volume = 0.0
+    for frame in res.frames:
+        e = evaluate(frame)
+        worst_depth = max(worst_depth, e["max_depth_mm"], e["ground_depth_mm"])
+        worst_volume = max(worst_volume, e["volume_error_max_percent"])
+    skating = res.sequence_metrics()["foot_skating_mm_per_frame"]
+    assert worst_depth <= 2.0, worst_depth
+    assert worst_volume <= 2.0, worst_volume
+    assert skating is not None and skating <= 2.0, skating
