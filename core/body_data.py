@@ -5,6 +5,8 @@ Files (written by ``tools/make_fixtures.py``, found in any of ``DATA_DIRS``):
   ``topology.npz``            quads, 17-part labels, bones, top-8 skin weights
   ``body_<name>.npz``         rest vertices and bone heads/tails (metres, Z up, feet on z = 0)
   ``pose_<body>_<pose>.npz``  pose PARAMETERS: per-frame bone rotations and root translation
+  ``rig_<name>.npz``          another MPFB2 rig (``cmu_mb``: the CMU BVH joint names): bones,
+                              skin weights, heads/tails per body (``load_rig``)
 
 Pose convention: ``rotations[f, j]`` is a rotation vector (axis * angle, radians) expressed
 in the REST world axes, applied about bone j's rest head h_j; world transforms compose
@@ -164,6 +166,33 @@ def load_pose(body_name: str, pose_name: str) -> Pose:
     return Pose(name=pose_name, body=body_name, rotations=z["rotations"].astype(np.float64),
                 root_translation=z["root_translation"].astype(np.float64),
                 contact=bool(z["contact"]), info=info)
+
+
+@dataclass
+class RigData:
+    """A second rig of the shared topology (e.g. MPFB2's ``cmu_mb``), metres, Z up."""
+    name: str
+    bone_names: tuple
+    bone_parents: np.ndarray             # (b,) int, -1 = root; parents precede children
+    weights: sp.csr_matrix               # (n, b), rows sum to 1
+    heads: dict                          # body name -> (b, 3)
+    tails: dict                          # body name -> (b, 3)
+
+
+def load_rig(name: str = "cmu_mb") -> RigData:
+    z = np.load(_find(f"rig_{name}.npz"))
+    idx = z["weight_bones"].astype(np.int64)
+    val = z["weight_values"].astype(np.float64)
+    n, b = idx.shape[0], len(z["bone_names"])
+    keep = val > 0
+    rows = np.repeat(np.arange(n), idx.shape[1])[keep.ravel()]
+    W = sp.csr_matrix((val[keep], (rows, idx[keep])), shape=(n, b))
+    W = sp.diags(1.0 / np.asarray(W.sum(axis=1)).ravel()) @ W
+    bodies = [k[len("heads_"):] for k in z.files if k.startswith("heads_")]
+    return RigData(name=name, bone_names=tuple(str(s) for s in z["bone_names"]),
+                   bone_parents=z["bone_parents"].astype(np.int64), weights=W.tocsr(),
+                   heads={k: z[f"heads_{k}"].astype(np.float64) for k in bodies},
+                   tails={k: z[f"tails_{k}"].astype(np.float64) for k in bodies})
 
 
 # --- Kinematics ----------------------------------------------------------------------

@@ -28,6 +28,14 @@ CANONICAL = (
 # Joints a retarget needs: the root and both legs (grounding and root scaling use them).
 REQUIRED = ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot")
 
+# Joints whose rest needs no matching: both skeletons stand upright on flat feet in their
+# rest, but where mocap bones point there is a convention of the capture (CMU's ankle-to-toe
+# bone is horizontal in its T-pose, its neck vertical; aligned onto them, MakeHuman's feet
+# pointed up and its neck lost 24 % of its volume). Only the limbs are aligned (the arms:
+# T-pose against A-pose).
+SAME_REST = ("Hips", "LowerBack", "Spine", "Spine1", "Neck", "Neck1",
+             "Head", "LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase")
+
 _CMU = {name: (name,) for name in CANONICAL}
 
 

@@ -17,8 +17,8 @@ result is in ``body_data``'s pose convention (rotation vectors in rest world axe
 each bone's rest head, plus a root translation), so ``body_data.bone_transforms`` and
 ``skin_vertices`` pose a body with it. The clip's root travel is scaled by the ratio of
 leg lengths (rig / clip, hip to knee to ankle), its height above the clip's floor (y = 0)
-likewise; ``ground`` then shifts the whole clip vertically so the lowest sole point of its
-lowest frame is on the ground.
+likewise; ``ground`` then levels the clip's floor, puts it on the ground and keeps the
+stance foot from sliding.
 
 The clip's rest is its first frame when that frame is a calibration pose (CMU's T-pose:
 it differs from the second frame by far more than any later frame from the next, and is
@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import body_data
-from .bone_maps import BoneMap
+from .bone_maps import SAME_REST, BoneMap
 from .errors import TransferError
 
 
@@ -196,10 +196,13 @@ def _leg_length(points_of, names) -> float:
 
 # --- Retarget ---------------------------------------------------------------------------
 
-def retarget(clip: Clip, rig: Rig, bone_map: BoneMap, fps: float, rest: str = "AUTO") -> Motion:
+def retarget(clip: Clip, rig: Rig, bone_map: BoneMap, fps: float, rest: str = "AUTO",
+             leg_ik: bool = True) -> Motion:
     """The clip on the rig at ``fps`` frames per second (see the module docstring).
 
     ``rest``: 'AUTO' (first frame if it is a calibration pose), 'FIRST_FRAME' or 'SKELETON'.
+    ``leg_ik``: place the ankles where the clip's are relative to its hips, scaled (thigh
+    and shin turned by a two-bone IK; see ``_leg_ik``), instead of copying their angles.
     Raises MotionError when the rig lacks the bones of the root and the legs.
     """
     if bone_map.missing:
@@ -254,6 +257,9 @@ def retarget(clip: Clip, rig: Rig, bone_map: BoneMap, fps: float, rest: str = "A
     for j, name in enumerate(clip.joints):
         p = clip.parents[j]
         A[j] = A[p] if p >= 0 else np.eye(3)
+        if bone_map.canonical.get(name) in SAME_REST and p >= 0:
+            A[j] = np.eye(3)                                 # upright on flat feet in both rests
+            continue
         if name not in bone_map.pairs:
             continue
         head = rig.heads[bone_index[bone_map.pairs[name][0]]]
@@ -283,31 +289,116 @@ def retarget(clip: Clip, rig: Rig, bone_map: BoneMap, fps: float, rest: str = "A
     for name, bones in bone_map.pairs.items():
         for bone in bones:
             source.setdefault(bone_index[bone], joint_index[name])
-    for m, p in enumerate(rig.parents):
-        if m in source:
-            j = source[m]
-            R_world[:, m] = D[:, j] @ A[j]
-        else:
-            R_world[:, m] = R_world[:, p] if p >= 0 else np.eye(3)
-    local = R_world.copy()
-    child = rig.parents >= 0
-    local[:, child] = np.swapaxes(R_world[:, rig.parents[child]], -1, -2) @ R_world[:, child]
-    rotations = Rotation.from_matrix(local.reshape(-1, 3, 3)).as_rotvec().reshape(count, b, 3)
+    for m in source:
+        R_world[:, m] = D[:, source[m]] @ A[source[m]]
+    _inherit(R_world, rig.parents, source)
 
     # Root: the hips travel as the clip's, scaled; heights above the clip's floor scaled.
     hips_clip = joint_index[canon["Hips"]]
     hips_rig = bone_index[bone_map.pairs[canon["Hips"]][0]]
+    rotations = _local_rotvecs(R_world, rig.parents)
     G = body_data.bone_transforms(rig.parents, rig.heads, rotations, np.zeros((count, 3)))
     posed = np.einsum("fij,j->fi", G[:, hips_rig, :, :3], rig.heads[hips_rig]) + G[:, hips_rig, :, 3]
     desired = np.empty((count, 3))
     desired[:, :2] = scale * (P[:, hips_clip, :2] - P[0, hips_clip, :2]) + rig.heads[hips_rig, :2]
     desired[:, 2] = scale * P[:, hips_clip, 2]
+    translation = desired - posed
+    if leg_ik:
+        G = body_data.bone_transforms(rig.parents, rig.heads, rotations, translation)
+        for side in ("Left", "Right"):
+            joints = [canon[f"{side}{n}"] for n in ("UpLeg", "Leg", "Foot")]
+            bones = [bone_index[bone_map.pairs[n][0]] for n in joints]
+            clip_pos = [P[:, joint_index[n]] for n in joints]
+            _leg_ik(R_world, G, rig, bones, clip_pos, P[:, hips_clip], W[:, hips_clip],
+                    G[:, hips_rig], hips_rig, scale)
+        _inherit(R_world, rig.parents, source)
+        rotations = _local_rotvecs(R_world, rig.parents)
     clip_leg = _leg_length(clip_point, clip.joints)
     floor_gap = float(P_all[first:, :, 2].min() / clip_leg)
-    return Motion(rotations=rotations, root_translation=desired - posed, fps=float(fps),
+    return Motion(rotations=rotations, root_translation=translation, fps=float(fps),
                   scale=float(scale), rest=rest, clip_frames=x, floor_gap=floor_gap,
                   info={"mapped": len(bone_map), "clip_joints": len(clip.joints),
                         "unknown": list(bone_map.unknown)})
+
+
+def _inherit(R_world, parents, driven):
+    """Bones not in ``driven`` keep their rest orientation relative to their parent."""
+    for m, p in enumerate(parents):
+        if m not in driven:
+            R_world[:, m] = R_world[:, p] if p >= 0 else np.eye(3)
+
+
+def _local_rotvecs(R_world, parents):
+    f, b = R_world.shape[:2]
+    local = R_world.copy()
+    child = parents >= 0
+    local[:, child] = np.swapaxes(R_world[:, parents[child]], -1, -2) @ R_world[:, child]
+    return Rotation.from_matrix(local.reshape(-1, 3, 3)).as_rotvec().reshape(f, b, 3)
+
+
+def _align(R, have, want):
+    """R (f, 3, 3) turned by the smallest rotations taking the vectors ``have`` onto ``want``."""
+    u = have / np.linalg.norm(have, axis=1, keepdims=True)
+    c = want / np.linalg.norm(want, axis=1, keepdims=True)
+    axis = np.cross(u, c)
+    s = np.linalg.norm(axis, axis=1, keepdims=True)
+    angle = np.arctan2(s[:, 0], np.sum(u * c, axis=1))
+    rotvec = np.where(s > 1e-12, axis / np.maximum(s, 1e-12), 0.0) * angle[:, None]
+    return Rotation.from_rotvec(rotvec).as_matrix() @ R
+
+
+def _leg_ik(R_world, G, rig, bones, clip_pos, clip_hips, clip_pelvis, rig_pelvis_G, hips_rig, scale):
+    """Two-bone IK of one leg (in place on R_world): the ankle goes where the clip's ankle is
+    relative to the clip's hips, scaled (in the pelvis frame), the knee bends towards the
+    clip's knee; the foot keeps its world orientation. Copied hip and knee angles would
+    put the feet where the clip's hip joints (CMU's: 24 cm apart on the average male's
+    scale, its femoral heads 15.5 cm) place them: the thighs crossed by up to 6 cm."""
+    hip_b, knee_b, ankle_b = bones
+    heads = rig.heads
+    L1 = np.linalg.norm(heads[knee_b] - heads[hip_b])
+    L2 = np.linalg.norm(heads[ankle_b] - heads[knee_b])
+
+    def world(j):
+        return np.einsum("fij,j->fi", G[:, j, :, :3], heads[j]) + G[:, j, :, 3]
+
+    H = world(hip_b)
+    pelvis = world(hips_rig)
+    R_rig = rig_pelvis_G[:, :, :3]
+    # the clip's ankle and knee relative to its hips, in its pelvis frame, onto the rig's
+    to_rig = R_rig @ np.swapaxes(clip_pelvis, -1, -2)
+    # Height and stride relative to the hip joint (the rig's hip joints sit elsewhere under
+    # its hips than the clip's); sideways relative to the hips (not to hip joints that are
+    # 24 cm apart in the clip and 15.5 cm in the rig).
+    T = H + scale * np.einsum("fij,fj->fi", to_rig, clip_pos[2] - clip_pos[0])
+    side = pelvis + scale * np.einsum("fij,fj->fi", to_rig, clip_pos[2] - clip_hips)
+    lateral = R_rig[:, :, 0]
+    T = T + np.sum((side - T) * lateral, axis=1, keepdims=True) * lateral
+    knee_clip = np.einsum("fij,fj->fi", to_rig, clip_pos[1] - clip_pos[0])
+    leg_clip = np.einsum("fij,fj->fi", to_rig, clip_pos[2] - clip_pos[0])
+    v = T - H
+    d = np.clip(np.linalg.norm(v, axis=1), abs(L1 - L2) + 1e-6, (L1 + L2) * 0.9999)
+    u = v / np.linalg.norm(v, axis=1, keepdims=True)
+    pole = knee_clip - np.sum(knee_clip * u, axis=1, keepdims=True) * u
+    # a straight clip leg: bend towards where the copied knee points
+    copied = np.einsum("fij,j->fi", R_world[:, hip_b], heads[knee_b] - heads[hip_b])
+    fallback = copied - np.sum(copied * u, axis=1, keepdims=True) * u
+    weak = np.linalg.norm(pole, axis=1) < 1e-3 * np.linalg.norm(leg_clip, axis=1)
+    pole[weak] = fallback[weak]
+    # no knock-knee: the clip's knees point inwards from its wide hip joints; on narrower
+    # hips that turned into thighs crossing. Only an outward sideways part is kept.
+    out = lateral * np.sign(np.sum((heads[hip_b] - heads[hips_rig]) * [1.0, 0.0, 0.0]) or 1.0)
+    inward = np.minimum(np.sum(pole * out, axis=1, keepdims=True), 0.0)
+    pole = pole - inward * out
+    pole = pole - np.sum(pole * u, axis=1, keepdims=True) * u
+    pole /= np.maximum(np.linalg.norm(pole, axis=1, keepdims=True), 1e-12)
+    a = (L1 ** 2 - L2 ** 2 + d ** 2) / (2 * d)
+    h = np.sqrt(np.maximum(L1 ** 2 - a ** 2, 0.0))
+    K = H + u * a[:, None] + pole * h[:, None]
+    T = H + u * d[:, None]
+    thigh = np.einsum("fij,j->fi", R_world[:, hip_b], heads[knee_b] - heads[hip_b])
+    R_world[:, hip_b] = _align(R_world[:, hip_b], thigh, K - H)
+    shin = np.einsum("fij,j->fi", R_world[:, knee_b], heads[ankle_b] - heads[knee_b])
+    R_world[:, knee_b] = _align(R_world[:, knee_b], shin, T - K)
 
 
 def pose_points(rig: Rig, motion: Motion, points: np.ndarray, weights) -> np.ndarray:
@@ -333,26 +424,77 @@ def _floor_plane(low: np.ndarray, xy: np.ndarray, min_travel: float = 0.3) -> np
     return A[:, 1:] @ coef[1:]
 
 
-def ground(rig: Rig, motion: Motion, points: np.ndarray, weights,
-           matrix_world=None, height: float = 0.0, level: bool = True) -> Motion:
-    """Shift the motion vertically (in place, and return it) so that the lowest of
-    ``points`` (the soles, armature space) over all frames is at world z = ``height``.
+def _feet(points: np.ndarray) -> list:
+    """The sole points split into the two feet: by the sign of x about their median in the
+    rest (left and right feet of a standing rest, whichever way the rig faces)."""
+    x = points[:, 0] - np.median(points[:, 0])
+    return [np.flatnonzero(x >= 0), np.flatnonzero(x < 0)]
 
-    ``level``: first remove the tilt of the clip's floor (mocap floors are rarely level with
-    the capture axes: CMU 12_01's toes sink 0.45 units over its 4.5 m): a plane fitted under
-    the per-frame lowest sole points, as a function of where the feet are, is subtracted.
+
+def ground(rig: Rig, motion: Motion, points: np.ndarray, weights,
+           matrix_world=None, height: float = 0.0, level: bool = True,
+           band: float = 0.03, lock_feet: bool = True) -> Motion:
+    """Put the motion on the ground (in place, and return it). ``points`` are the soles
+    (armature space, at rest; ``weights`` (k, b) their skin weights).
+
+    1. ``level``: remove the tilt of the clip's floor (mocap floors are rarely level with the
+       capture axes: CMU 12_01's toes sink 0.45 units over its 4.5 m): a plane fitted under
+       the per-frame lowest sole points, as a function of where the feet are, is subtracted.
+    2. The lowest sole point of the lowest frame goes to z = ``height``.
+    3. Frames whose lowest sole point is within ``band`` metres of the ground are moved
+       down (or up) to touch it (faded out between ``band`` and 2 ``band``): a stance foot
+       stands on the floor, flight phases keep their height. (Rotations copied onto other
+       proportions leave one foot 2-3 cm up in stance: CMU 12_01's left ankle stands
+       6-10 mm higher than its right.)
+    4. ``lock_feet``: the root's horizontal travel is corrected so the stance foot (the one
+       whose lowest patch moves least, while within 2 ``band`` of the ground; not the lower
+       one: a swing toe passes lower than a stance foot left 2 cm up) does not slide: its contact patch (within 1 cm of
+       its lowest point) moves by the negated slide, accumulated (the rule of
+       ``body_data.ground_root_translation``; copied rotations on other leg proportions
+       otherwise skate the planted foot). In the air the clip's own travel goes on.
     ``matrix_world``: the armature object's 4x4 world matrix (default identity)."""
     M = np.eye(4) if matrix_world is None else np.asarray(matrix_world, dtype=np.float64)
-    posed = pose_points(rig, motion, points, weights)
-    world = np.einsum("ij,fkj->fki", M[:3, :3], posed) + M[:3, 3]
+    Minv = np.linalg.inv(M[:3, :3])
+
+    def posed_world():
+        p = pose_points(rig, motion, points, weights)
+        return np.einsum("ij,fkj->fki", M[:3, :3], p) + M[:3, 3]
+
+    def move(world_delta):
+        motion.root_translation = motion.root_translation + world_delta @ Minv.T
+
+    world = posed_world()
     low = world[..., 2].min(axis=1)
     shift = np.zeros(len(low))
     if level and len(low) >= 8:
         shift = -_floor_plane(low, world[..., :2].mean(axis=1))
     shift += height - float((low + shift).min())
-    delta = np.linalg.solve(M[:3, :3], np.stack([np.zeros_like(shift), np.zeros_like(shift), shift]))
-    motion.root_translation = motion.root_translation + delta.T
+    low = low + shift
+    over = low - height
+    fade = np.clip(2.0 - over / band, 0.0, 1.0) if band > 0 else np.zeros_like(over)
+    snap = -over * fade
+    move(np.stack([np.zeros_like(shift), np.zeros_like(shift), shift + snap], axis=1))
     motion.ground_shift = float(shift.mean())
     motion.info["floor_tilt_mm"] = float(np.ptp(shift) * 1000.0)
-    motion.info["lowest_per_frame"] = low + shift
+    motion.info["snap_max_mm"] = float(np.abs(snap).max() * 1000.0)
+    if lock_feet and len(low) > 1:
+        world = posed_world()
+        feet = _feet(points)
+        correction = np.zeros((len(low), 3))
+        for i in range(1, len(low)):
+            slides, patches = [], []
+            for f in feet:
+                z = world[i, f, 2]
+                patch = f[z < z.min() + 0.01]
+                patches.append(patch)
+                slides.append((world[i, patch, :2] - world[i - 1, patch, :2]).mean(axis=0))
+            k = int(np.argmin([np.linalg.norm(v) for v in slides]))
+            if world[i, patches[k], 2].min() - height <= 2.0 * band:
+                correction[i, :2] = correction[i - 1, :2] - slides[k]
+            else:
+                correction[i, :2] = correction[i - 1, :2]
+        move(correction)
+        motion.info["foot_lock_travel_change_mm"] = float(np.linalg.norm(correction[-1, :2]) * 1000.0)
+    world = posed_world()
+    motion.info["lowest_per_frame"] = world[..., 2].min(axis=1)
     return motion

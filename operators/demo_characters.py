@@ -10,18 +10,27 @@ Builds, in a new collection "Shape Transfer Demo":
 Every mesh carries the 17 parts as vertex groups. Bones named like a part (``head``,
 ``foot.L``, ``foot.R``) get a ``_bone`` suffix: a vertex group is a part or a bone's
 weights, never both. The scene settings are filled in (objects, parts, root, frame range).
+
+``motion='CMU'``: the source is skinned to MPFB2's ``cmu_mb`` rig instead (31 bones named
+like the CMU BVH joints; ``data/rig_cmu_mb.npz``) and the shipped CMU walk
+(``data/mocap/cmu_12_01_walk.bvh``) is loaded onto it with Load Motion.
 """
 
 from __future__ import annotations
+
+from types import SimpleNamespace
 
 import bpy
 import numpy as np
 from mathutils import Matrix
 
 from ..core import body_data
+from ..core.mocap import MotionError
 from . import mesh_io
 from .common import settings_of
 from .segmentation import fill_part_list
+
+CMU_CLIP = body_data._PKG / "data" / "mocap" / "cmu_12_01_walk.bvh"
 
 SOURCE = "average_male"
 TARGETS = ("fat_male", "child")
@@ -56,10 +65,16 @@ def body_mesh(name, topology, vertices, collection, x=0.0):
     return obj
 
 
-def _rig(name, topology, body, collection, context):
+def _rig(name, topology, body, collection, context, rig_data=None):
+    """The armature of ``topology``'s bones at ``body``'s joints, or of ``rig_data``'s
+    (a ``body_data.RigData``) when given."""
     armature = bpy.data.armatures.new(name)
     rig = bpy.data.objects.new(name, armature)
     collection.objects.link(rig)
+    if rig_data is not None:
+        topology = SimpleNamespace(bone_names=rig_data.bone_names, bone_parents=rig_data.bone_parents,
+                                   part_names=topology.part_names)
+        body = SimpleNamespace(bone_heads=rig_data.heads[body.name], bone_tails=rig_data.tails[body.name])
     names = [_bone_name(b, topology.part_names) for b in topology.bone_names]
     context.view_layer.objects.active = rig
     with context.temp_override(active_object=rig, object=rig, selected_objects=[rig]):
@@ -78,9 +93,9 @@ def _rig(name, topology, body, collection, context):
     return rig, names
 
 
-def _skin(obj, topology, names):
+def _skin(obj, topology, names, weights=None):
     """Skin weights as one vertex group per bone (one add() per distinct weight)."""
-    weights = topology.weights.tocsc()
+    weights = (topology.weights if weights is None else weights).tocsc()
     for j, bone in enumerate(names):
         rows = weights.indices[weights.indptr[j]:weights.indptr[j + 1]]
         if not len(rows):
@@ -139,28 +154,38 @@ def _key_motion(rig, topology, body, names, rotations, translation, first_frame)
     return int(frames[0]), int(frames[-1])
 
 
-def build_characters(context, frames=None, first_frame=1, collection=None):
+def build_characters(context, frames=None, first_frame=1, collection=None, motion='WALK'):
     """Build the demo bodies into ``collection`` (default: a new "Shape Transfer Demo"
     collection of the scene); the add-on's settings are not touched, so a script or
     tools/demo.py can use it without the add-on registered.
 
-    ``frames``: length of the source's motion (default: one walk cycle, looped when longer).
+    ``frames``: length of the source's motion (default: one walk cycle, looped when longer;
+    ignored for ``motion='CMU'``, the whole clip at the scene's frame rate).
+    ``motion``: 'WALK' (the default rig and the synthetic walk cycle) or 'CMU' (the
+    ``cmu_mb`` rig and the shipped CMU walk).
     Returns (source, rig, targets, (start, end)).
     """
     topology = body_data.load_topology()
     source_body = body_data.load_body(SOURCE)
-    pose = body_data.load_pose(SOURCE, MOTION)
-    rotations, translation = looped_motion(pose, frames or pose.frame_count)
     scene = context.scene
     if collection is None:
         collection = bpy.data.collections.new(COLLECTION)
         scene.collection.children.link(collection)
 
-    rig, names = _rig(f"{SOURCE}_rig", topology, source_body, collection, context)
+    rig_data = body_data.load_rig("cmu_mb") if motion == 'CMU' else None
+    rig, names = _rig(f"{SOURCE}_rig", topology, source_body, collection, context, rig_data)
     source = body_mesh(SOURCE, topology, source_body.rest, collection)
-    _skin(source, topology, names).object = rig
+    _skin(source, topology, names, None if rig_data is None else rig_data.weights).object = rig
     source.parent = rig
-    start, end = _key_motion(rig, topology, source_body, names, rotations, translation, first_frame)
+    if motion == 'CMU':
+        from .motion import load_motion
+
+        scene.frame_start = first_frame
+        start, end = load_motion(context, source, CMU_CLIP, first_frame=first_frame)["frames"]
+    else:
+        pose = body_data.load_pose(SOURCE, MOTION)
+        rotations, translation = looped_motion(pose, frames or pose.frame_count)
+        start, end = _key_motion(rig, topology, source_body, names, rotations, translation, first_frame)
     targets = [body_mesh(name, topology, body_data.load_body(name).rest, collection, x=SPACING * (i + 1))
                for i, name in enumerate(TARGETS)]
     scene.frame_start, scene.frame_end = start, end
@@ -168,10 +193,11 @@ def build_characters(context, frames=None, first_frame=1, collection=None):
     return source, rig, targets, (start, end)
 
 
-def add_demo_characters(context, frames=None, first_frame=1):
+def add_demo_characters(context, frames=None, first_frame=1, motion='WALK'):
     """Build the demo into the current scene and pick it in the add-on's settings;
     returns (source, targets, (start, end))."""
-    source, _rig_object, targets, (start, end) = build_characters(context, frames, first_frame)
+    source, _rig_object, targets, (start, end) = build_characters(context, frames, first_frame,
+                                                                  motion=motion)
     topology = body_data.load_topology()
     settings = settings_of(context)
     settings.source = settings.posed_source = source
@@ -196,6 +222,12 @@ class CST_OT_add_demo_characters(bpy.types.Operator):
     frames: bpy.props.IntProperty(
         name="Frames", default=0, min=0, soft_max=500,
         description="Length of the source's walk (0: one cycle; longer walks loop the cycle)")
+    motion: bpy.props.EnumProperty(
+        name="Motion", default='WALK',
+        items=[('WALK', "Walk Cycle", "MakeHuman's default rig playing the shipped synthetic walk cycle"),
+               ('CMU', "CMU Motion Capture", "MPFB2's cmu_mb rig playing the shipped CMU walk "
+                                             "(subject 12, trial 1), loaded with Load Motion")],
+        description="The source's rig and motion")
 
     @classmethod
     def poll(cls, context):
@@ -209,8 +241,9 @@ class CST_OT_add_demo_characters(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            source, targets, (start, end) = add_demo_characters(context, frames=self.frames or None)
-        except body_data.BodyDataError as error:
+            source, targets, (start, end) = add_demo_characters(context, frames=self.frames or None,
+                                                                motion=self.motion)
+        except (body_data.BodyDataError, MotionError) as error:
             self.report({'ERROR'}, f"The demo data is missing from this installation: {error}")
             return {'CANCELLED'}
         self.report({'INFO'}, f"Added '{source.name}' walking (frames {start}-{end}) and targets "

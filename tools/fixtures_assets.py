@@ -157,10 +157,11 @@ def morph(mpfb: pathlib.Path, base: np.ndarray, **factors) -> np.ndarray:
 
 # --- Rig and weights ------------------------------------------------------------------
 
-def read_rig(mpfb: pathlib.Path, obj: Obj):
+def read_rig(mpfb: pathlib.Path, obj: Obj, rig_name: str = "default"):
     """Bones in parent-before-child order: names, parent indices, and a function
-    mapping morphed vertices (all 19158) to (heads, tails)."""
-    rig = json.load(open(mpfb / "rigs" / "standard" / "rig.default.json"))
+    mapping morphed vertices (all 19158) to (heads, tails). ``rig_name``: the
+    ``rig.<name>.json`` of MPFB2's standard rigs (default, cmu_mb, ...)."""
+    rig = json.load(open(mpfb / "rigs" / "standard" / f"rig.{rig_name}.json"))
     order: list[str] = []
     placed = set()
 
@@ -199,9 +200,10 @@ def read_rig(mpfb: pathlib.Path, obj: Obj):
     return tuple(order), parents, joints
 
 
-def read_weights(mpfb: pathlib.Path, bone_names, n: int = SKIN_VERTS) -> np.ndarray:
-    """Dense (n, b) skin weights of the default rig for the skin vertices (not normalised)."""
-    data = json.load(open(mpfb / "rigs" / "standard" / "weights.default.json"))
+def read_weights(mpfb: pathlib.Path, bone_names, n: int = SKIN_VERTS,
+                 rig_name: str = "default") -> np.ndarray:
+    """Dense (n, b) skin weights of a standard rig for the skin vertices (not normalised)."""
+    data = json.load(open(mpfb / "rigs" / "standard" / f"weights.{rig_name}.json"))
     index = {b: i for i, b in enumerate(bone_names)}
     W = np.zeros((n, len(bone_names)))
     for bone, pairs in data["weights"].items():

@@ -243,6 +243,8 @@ def build_static(args, geo):
               bone_heads=heads.astype(np.float32), bone_tails=tails.astype(np.float32),
               height=np.array(height), **{f"param_{k}": np.array(v) for k, v in factors.items()})
         print(f"body {name}: height {height:.3f} m")
+    import fixtures_cmu
+    fixtures_cmu.build(mpfb, obj, BODIES)   # data/rig_cmu_mb.npz: the rig a CMU clip drives
     topo, bodies, rig = load_written()
 
     # arms_down: the largest shared angle that keeps every body's forearm/hand >= 8 mm clear
