@@ -481,6 +481,93 @@ def machine_info() -> dict:
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
 
 
+# --- Motion capture: the shipped CMU walk (Load Motion's retarget) onto bodies -------------
+
+MOCAP_CLIP = pathlib.Path(__file__).resolve().parent.parent / "data" / "mocap" / "cmu_12_01_walk.bvh"
+MOCAP_SOURCE = "average_male"
+MOCAP_TARGETS = ("fat_male", "child", "fat_female")
+MOCAP_FPS = 30
+
+
+def mocap_frames(clip, body, fps):
+    """The clip on ``body``'s MPFB2 cmu_mb rig, as Load Motion puts it (leg IK, levelled,
+    grounded, stance foot locked): (f, n, 3) vertices and seconds."""
+    from contact_shape_transfer.core import bone_maps, mocap
+
+    t0 = time.perf_counter()
+    data = body_data.load_rig("cmu_mb")
+    rig = mocap.Rig(data.bone_names, data.bone_parents, data.heads[body.name], data.tails[body.name])
+    m = mocap.retarget(clip, rig, bone_maps.map_bones(clip.joints, rig.names), fps)
+    soles = np.flatnonzero(body.rest[:, 2] < body.rest[:, 2].min() + 0.02)
+    mocap.ground(rig, m, body.rest[soles], data.weights[soles].toarray())
+    frames = mocap.pose_points(rig, m, body.rest, data.weights)
+    return frames, time.perf_counter() - t0
+
+
+def _mocap_row(evaluator, frames, source_jitter, seconds):
+    worst = {"max_depth_mm": 0.0, "max_depth_nonadjacent_mm": 0.0, "ground_depth_mm": 0.0,
+             "volume_error_max_percent": 0.0}
+    part = None
+    over = 0
+    for frame in frames:                                     # every frame, not a sample
+        e = evaluator(frame)
+        for k in worst:
+            worst[k] = max(worst[k], e[k])
+        if e["volume_error_max_percent"] >= worst["volume_error_max_percent"]:
+            part = e["volume_worst_part"]
+        over += e["volume_error_max_percent"] > 2.0 or e["max_depth_mm"] > 2.0
+    seq = metrics.sequence_metrics(frames)
+    return {"s_per_frame": seconds, **worst, "volume_worst_part": part,
+            "frames_over_bounds": int(over), "frames": len(frames), **seq,
+            "jitter_ratio": seq["jitter_mm_per_frame2"] / source_jitter if source_jitter else None}
+
+
+def run_mocap(fps=MOCAP_FPS, frame_limit=None, targets=MOCAP_TARGETS):
+    """cst-fast (core.transfer_animation) and skeletal copy (the clip retargeted onto the
+    target's own cmu_mb rig) of the CMU walk, every frame measured."""
+    from contact_shape_transfer.operators.motion import read_clip
+
+    clip = read_clip(MOCAP_CLIP)
+    topo = body_data.load_topology()
+    source = body_data.load_body(MOCAP_SOURCE)
+    posed, _ = mocap_frames(clip, source, fps)
+    posed = posed[:frame_limit] if frame_limit else posed
+    source_jitter = metrics.jitter(posed)
+    rows = []
+    for name in targets:
+        target = body_data.load_body(name)
+        evaluator = metrics.Evaluator(target.rest, topo.polygons, topo.parts, topo.root)
+        skeletal, seconds = mocap_frames(clip, target, fps)
+        per_frame = seconds / len(skeletal)                  # the whole clip is retargeted
+        skeletal = skeletal[:len(posed)]
+        rows.append({"target": name, "method": "skeletal-copy",
+                     **_mocap_row(evaluator, skeletal, source_jitter, per_frame)})
+        res = core.transfer_animation(source.rest, posed, target.rest, topo.polygons, topo.parts, topo.root)
+        rows.append({"target": name, "method": "cst-fast",
+                     **_mocap_row(evaluator, res.frames, source_jitter, float(np.median(res.seconds)))})
+        log(f"  mocap > {name}: {len(posed)} frames, cst {np.median(res.seconds):.3f} s/frame (median)")
+    return {"clip": clip.name, "fps": fps, "frames": len(posed), "source": MOCAP_SOURCE,
+            "source_jitter_mm_per_frame2": source_jitter,
+            "source_skating_mm_per_frame": metrics.foot_skating(posed), "rows": rows}
+
+
+def format_mocap(section) -> str:
+    head = ("| target | method | s/frame | skate | jitter | jitter ratio | depth | d-far | ground "
+            "| vol% (part) | frames over 2 mm / 2 % |")
+    lines = [f"mocap: {section['clip']} on {section['source']} ({section['frames']} frames at "
+             f"{section['fps']} fps; source skating {section['source_skating_mm_per_frame']:.2f} mm/frame, "
+             f"jitter {section['source_jitter_mm_per_frame2']:.2f} mm/frame^2), every frame measured",
+             head, "|---" * 11 + "|"]
+    for r in section["rows"]:
+        skate = r["foot_skating_mm_per_frame"]
+        lines.append(f"| {r['target']} | {r['method']} | {r['s_per_frame']:.3f} | "
+                     f"{'-' if skate is None else f'{skate:.2f}'} | {r['jitter_mm_per_frame2']:.2f} | "
+                     f"{r['jitter_ratio']:.2f} | {r['max_depth_mm']:.1f} | {r['max_depth_nonadjacent_mm']:.1f} | "
+                     f"{r['ground_depth_mm']:.1f} | {r['volume_error_max_percent']:.2f} ({r['volume_worst_part']}) | "
+                     f"{r['frames_over_bounds']} of {r['frames']} |")
+    return "\n".join(lines)
+
+
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -497,6 +584,10 @@ def parse_args(argv):
     ap.add_argument("--paper-frames", type=int,
                     help=f"cycle frames for cst-paper (default 0 quick, {PAPER_FRAMES} full)")
     ap.add_argument("--output", help="JSON path (default bench/results/<timestamp>.json and latest.json)")
+    ap.add_argument("--mocap", choices=("with", "only", "none"), default=None,
+                    help="the motion-capture section (CMU walk onto fat male, child, fat female): "
+                         "after the cases (default in full mode), alone, or not (default --quick)")
+    ap.add_argument("--mocap-frames", type=int, help="first N frames of the clip (default: all)")
     return ap.parse_args(argv)
 
 
@@ -525,6 +616,10 @@ def main(argv=None) -> int:
             "all": f"cst-paper on every case, {args.paper_frames} frames of cycles"}[args.paper]
     split = lambda s: s.split(",") if s else None  # noqa: E731
     cases = build_cases(args.quick, split(args.sources) or SOURCES, split(args.targets), split(args.poses))
+    if args.mocap is None:
+        args.mocap = "none" if args.quick else "with"
+    if args.mocap == "only":
+        cases = []
     for note in notes.values():
         print(f"note: {note}")
     log(f"{len(cases)} cases x {len(methods)} methods, cycles: {frames} frames")
@@ -555,6 +650,7 @@ def main(argv=None) -> int:
                 log(f"  {source_name} > {target_name} {pose_name}: {time.perf_counter() - t0:.1f} s")
         finally:
             rig.close()
+    mocap_section = run_mocap(frame_limit=args.mocap_frames) if args.mocap != "none" else None
     total = time.perf_counter() - t_start
 
     summary = summarize(results, methods)
@@ -574,6 +670,9 @@ def main(argv=None) -> int:
             if "peak_memory_mb" in row:
                 say(f"memory: {method} peak increase {row['peak_memory_mb']:.0f} MB during its first "
                       f"transfer ({row['peak_memory_how']}; {case['source']}>{case['target']} {case['pose']})")
+    if mocap_section is not None:
+        say(format_mocap(mocap_section))
+        say()
     versus = format_paper_vs_fast(results)
     if versus:
         say(versus)
@@ -595,7 +694,7 @@ def main(argv=None) -> int:
         "paper": {"cases": args.paper, "cycle_frames": args.paper_frames,
                   "subset": [list(p) for p in PAPER_CASES] if args.paper == "subset" else None},
         "machine": machine_info(), "load_average_at_start": load_start, "total_seconds": total, "notes": list(notes.values()),
-        "summary": summary, "cases": results,
+        "summary": summary, "cases": results, "mocap": mocap_section,
     }
     if args.output:
         paths = [pathlib.Path(args.output)]

@@ -31,10 +31,12 @@ REQUIRED = ("Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg"
 # Joints whose rest needs no matching: both skeletons stand upright on flat feet in their
 # rest, but where mocap bones point there is a convention of the capture (CMU's ankle-to-toe
 # bone is horizontal in its T-pose, its neck vertical; aligned onto them, MakeHuman's feet
-# pointed up and its neck lost 24 % of its volume). Only the limbs are aligned (the arms:
-# T-pose against A-pose).
-SAME_REST = ("Hips", "LowerBack", "Spine", "Spine1", "Neck", "Neck1",
-             "Head", "LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase")
+# pointed up; CMU's hip-joint bones turned MakeHuman's pelvis bones by 44 degrees and its
+# clavicles by 20, and the neck lost 21-24 % of its volume). Only the limbs are aligned
+# (the arms: T-pose against A-pose; the legs are placed by IK).
+SAME_REST = ("Hips", "LHipJoint", "RHipJoint", "LowerBack", "Spine", "Spine1", "Neck", "Neck1",
+             "Head", "LeftShoulder", "RightShoulder",
+             "LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase")
 
 _CMU = {name: (name,) for name in CANONICAL}
 
