@@ -79,6 +79,16 @@ def _worst_pair_line(row, frame=None):
             f"({plural(count, 'vertex', 'vertices')}{at})")
 
 
+def _duration(seconds):
+    """'45 s', '3 min 20 s', '1 h 05 min'."""
+    seconds = int(round(seconds))
+    if seconds < 60:
+        return f"{seconds} s"
+    if seconds < 3600:
+        return f"{seconds // 60} min {seconds % 60:02d} s"
+    return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
+
+
 class TransferJob:
     """One transfer (one frame: kind 'POSE'; several: kind 'ANIMATION') in steps.
 
@@ -122,6 +132,7 @@ class TransferJob:
         self.phase = 'READ'
         self.cancelled = False
         self.started = time.perf_counter()
+        self.solve_started = None  # set when solving starts (the time left is measured from it)
         self.solve_seconds = 0.0
         self.result_name = None
         self.report = []
@@ -147,6 +158,9 @@ class TransferJob:
             text = f"Solving frame {min(done + 1, count)} of {count} ({self.frames[min(done, count - 1)]})"
             if self.iterations and done < count:
                 text += f", iteration {self.iteration} of {self.iterations}"
+            if done and self.solve_started is not None and count > 1:
+                per_frame = (time.perf_counter() - self.solve_started) / done
+                text += f", {per_frame:.2f} s a frame, about {_duration(per_frame * (count - done))} left"
             return text
         if self.phase == 'WRITE':
             return "Writing the result"
@@ -238,6 +252,7 @@ class TransferJob:
         return groups
 
     def _solve_all(self):
+        self.solve_started = time.perf_counter()
         if self.kind == 'ANIMATION':
             self._solve_animation()
             return

@@ -275,3 +275,19 @@ def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
     assert worst["volume"] <= 2.0 and worst["ground"] <= 2.0, worst
     assert skating is not None and skating <= 2.0, skating
     assert worst["depth"] <= 6.0, worst
+
+
+def test_a_long_bake_shows_the_frame_count_and_the_time_left():
+    from types import SimpleNamespace
+    import time
+
+    from bl_ext.user_default.contact_shape_transfer.operators.solver import TransferJob, _duration
+
+    job = SimpleNamespace(frames=list(range(1, 132)), phase='SOLVE', frames_solved=10, posed=[], iterations=0,
+                          solve_started=time.perf_counter() - 5.0)
+    status = TransferJob.status.fget(job)
+    assert status.startswith("Solving frame 11 of 131 (11), 0.50 s a frame, about 1 min ")
+    assert status.endswith(" left")
+    job.frames_solved = 0
+    assert TransferJob.status.fget(job) == "Solving frame 1 of 131 (1)"
+    assert (_duration(42), _duration(200), _duration(3900)) == ("42 s", "3 min 20 s", "1 h 05 min")
