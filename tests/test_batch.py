@@ -95,6 +95,8 @@ def test_help_lists_inputs_settings_and_outputs(tmp_path):
     (["--source", "average_male", "--target", "child", "--bogus"], 2, ["unrecognized arguments"]),
     (["--source", "average_male", "--target", "child", "--alembic", "missing_dir/r.abc"], 1,
      ["output folder", "does not exist"]),
+    (["--source", "average_male", "--target", "child", "--motion", "missing.bvh"], 1,
+     ["--motion: no file 'missing.bvh'"]),
 ])
 def test_bad_input_is_one_clear_line_and_no_output(demo_blend, tmp_path, args, code, words):
     out = tmp_path / "result.blend"
@@ -106,6 +108,19 @@ def test_bad_input_is_one_clear_line_and_no_output(demo_blend, tmp_path, args, c
     for w in words:
         assert w in lines[0]
     assert not list(tmp_path.glob("*.blend")) and not list(tmp_path.glob("*.json"))
+
+
+def test_motion_loads_a_bvh_clip_onto_the_source_before_solving(demo_blend, tmp_path):
+    out = tmp_path / "result.blend"
+    clip = ROOT / "data" / "mocap" / "cmu_12_01_walk.bvh"
+    run = batch([demo_blend, "--source", "average_male", "--target", "child", "--motion", clip,
+                 "--frame", 60, *FAST, "--no-metrics", "--output", out], tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "motion 'cmu_12_01_walk' on 'average_male_rig': frames 1..105, 27 of 31 joints mapped" in run.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(out), load_ui=False)
+    rig = bpy.data.objects["average_male_rig"]
+    assert rig.animation_data.action.name == "average_male_rig cmu_12_01_walk"
+    assert (bpy.context.scene.frame_start, bpy.context.scene.frame_end) == (1, 105)
 
 
 def test_missing_scene_file_fails_cleanly(tmp_path):
