@@ -349,6 +349,13 @@ class TransferJob:
         kept_values = [r["contacts_kept_percent"] for r in rows if r["contacts_kept_percent"] is not None]
         pair_count = sum(r["contact_pairs"] for r in rows)
         worst_volume = max(rows, key=lambda r: r["volume_error_max_percent"])
+        # Part volumes are cheap (a few ms a frame): held on every frame, not on the sample.
+        from ..core.volume import part_volumes
+
+        target_volumes = evaluator.target_volumes
+        volume_errors = np.array([np.abs((part_volumes(evaluator.layout, vertices) - target_volumes)
+                                         / np.abs(target_volumes)) for vertices in self.solved[:count]]) * 100.0
+        worst_frame, worst_part = np.unravel_index(np.argmax(volume_errors), volume_errors.shape)
         seconds = time.perf_counter() - self.started
         where = f"frame {frames[0]}" if count == 1 else f"{count} frames ({frames[0]}-{frames[-1]})"
         lines = [
@@ -359,12 +366,14 @@ class TransferJob:
             f"ground {worst_pen['ground_depth_mm']:.1f} mm",
             ("Contacts kept: " + (f"{min(kept_values):.0f} % of {plural(pair_count, 'pair')}" if kept_values
                                   else "no kept contacts between parts")),
-            f"Volume error: max {worst_volume['volume_error_max_percent']:.2f} % "
-            f"({worst_volume['volume_worst_part']})",
+            (f"Volume error: max {worst_volume['volume_error_max_percent']:.2f} % "
+             f"({worst_volume['volume_worst_part']})" if count == 1 else
+             f"Volume error: max {volume_errors.max():.2f} % ({evaluator.layout.names[worst_part]}, "
+             f"frame {frames[worst_frame]}; every frame)"),
             _worst_pair_line(worst_pair[1], frames[worst_pair[0]] if count > 1 else None),
         ]
         if count > 1:
-            lines.append(f"Metrics over {len(sample)} of {count} frames (worst shown)")
+            lines.append(f"Penetration and contacts over {len(sample)} of {count} frames (worst shown)")
         if self.animation is not None and count > 1:
             motion = self.animation.sequence_metrics()
             skating = motion.get("foot_skating_mm_per_frame")
