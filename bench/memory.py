@@ -2,6 +2,7 @@
 """Peak memory of a long bake: ``transfer_animation`` of N frames in a fresh process.
 
     python -m bench.memory 100 1000      (one child process per N; prints a table)
+    python -m bench.memory --postpass N  (only the post-pass on N frames; JSON line)
 
 The motion is the demo walk looped (average male -> fat male, 13,380 vertices). Reported:
 peak RSS (``ru_maxrss``) after loading the inputs and after the run, the size of the
@@ -46,9 +47,46 @@ def child(n: int) -> dict:
             "s_per_frame": seconds / n}
 
 
+def postpass(n: int) -> dict:
+    """Only the animation's post-pass (temporal filter with held feet, volume restoration)
+    on n frames, as ``transfer_animation`` runs it in the checkout on sys.path: its peak
+    RSS above the frames themselves (the full run of 1,000 frames takes ~25 min here)."""
+    import inspect
+
+    import numpy as np
+    import bpy  # noqa: F401
+    from contact_shape_transfer.core import animation, body_data, mesh, temporal_filter, volume
+
+    topo = body_data.load_topology()
+    src, tgt = body_data.load_body("average_male"), body_data.load_body("fat_male")
+    pose = body_data.load_pose("average_male", "walk")
+    rot = pose.rotations[np.arange(n) % pose.frame_count]
+    G = body_data.bone_transforms(topo.bone_parents, tgt.bone_heads, rot, pose.root_translation[np.arange(n) % pose.frame_count])
+    R = np.empty((n, len(tgt.rest), 3))
+    for i in range(0, n, 50):                                # skinned in pieces: small temporaries
+        R[i:i + 50] = body_data.skin_vertices(topo.weights, tgt.rest, G[i:i + 50])
+    from contact_shape_transfer.core.parts import part_layout
+    layout = part_layout(topo.polygons, topo.parts, topo.root)
+    hold = np.zeros((n, len(tgt.rest)), dtype=bool)
+    hold[:, topo.parts["foot.L"][:50]] = True
+    weights = animation._hold_weights(mesh.uniform_laplacian(len(tgt.rest), topo.polygons))
+    before = _rss_mb()
+    t = time.perf_counter()
+    new = "copy" in inspect.signature(animation._restore_volumes).parameters
+    base = None if new else np.zeros_like(R)
+    out = temporal_filter.smooth_corrections(base, R, 0.5, hold, weights)
+    tv = volume.part_volumes(layout, tgt.rest)
+    out = animation._restore_volumes(layout, out, tv, hold, **({"copy": False} if new else {}))
+    return {"frames": n, "rss_frames_mb": before, "rss_peak_mb": _rss_mb(),
+            "result_mb": R.nbytes / 2**20, "seconds": time.perf_counter() - t}
+
+
 def main(argv) -> int:
     if argv and argv[0] == "--child":
         print(json.dumps(child(int(argv[1]))))
+        return 0
+    if argv and argv[0] == "--postpass":
+        print(json.dumps(postpass(int(argv[1]))))
         return 0
     rows = []
     for n in (int(a) for a in (argv or ["100", "1000"])):

@@ -339,11 +339,12 @@ def _hold_weights(L, steps=4):
     return weights
 
 
-def _restore_volumes(layout, frames, target_volumes, hold=None, tolerance=0.005, steps=3):
+def _restore_volumes(layout, frames, target_volumes, hold=None, tolerance=0.005, steps=3, copy=True):
     """Per frame, move parts whose volume is off by more than ``tolerance`` (relative)
     along their normals back to the target's volume (m^3), leaving ``hold`` (f, n)
-    vertices where they are; Newton steps, as in the single-pose solver."""
-    out = np.array(frames, dtype=np.float64)
+    vertices where they are; Newton steps, as in the single-pose solver. ``copy=False``
+    works in place on a float64 array (the filter's fresh output)."""
+    out = np.array(frames, dtype=np.float64, copy=copy)
     tv = np.asarray(target_volumes, dtype=np.float64)
     for t in range(len(out)):
         X = out[t]
@@ -570,6 +571,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                 partial = t < f - 1
                 break
     R = np.stack(frames)
+    frames.clear()  # R holds them: long clips keep one copy, not two
     done = len(R)
     unfiltered = None
     if filter_strength > 0 and done >= 3:
@@ -585,11 +587,11 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             weights = _hold_weights(uniform_laplacian(layout.n_vertices, polygons))
         # "correction": filter result - posed source (keeps the source's own
         # accelerations); "result": filter the result itself
-        base = P[:done] if filter_target == "correction" else np.zeros_like(R)
+        base = P[:done] if filter_target == "correction" else None
         R = smooth_corrections(base, R, filter_strength, hold, weights)
         # Held (planted) vertices keep their unfiltered place while their neighbours
         # are filtered: at stance handovers that changed a foot's volume by up to 6 %.
-        R = _restore_volumes(layout, R, part_volumes(layout, target), hold)
+        R = _restore_volumes(layout, R, part_volumes(layout, target), hold, copy=False)
     met = frame_metrics(R, s.ground_height, frame_pairs, threshold, pinned)
     for t in range(done):
         met[t]["repulsion"] = float(energies[t]["repulsion"][-1])

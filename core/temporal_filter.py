@@ -20,6 +20,7 @@ import numpy as np
 from . import errors
 
 MIN_CUTOFF = 0.1  # fraction of Nyquist at strength 1
+BLOCK_VALUES = 1 << 21  # frames x columns filtered per filtfilt call (16 MB of float64)
 
 
 def cutoff(strength):
@@ -44,27 +45,38 @@ def lowpass(frames, strength):
     # filtfilt needs more frames than its padding; short sequences pad less
     pad = min(3 * max(len(a), len(b)), len(X) - 1)
     shape = X.shape
-    Y = filtfilt(b, a, X.reshape(len(X), -1), axis=0, padlen=pad, padtype="odd")
+    flat = X.reshape(len(X), -1)
+    # Column blocks into one output: the same numbers as one call, but filtfilt's padded
+    # copies and intermediate passes are a block's size, not the whole clip's (1,000
+    # frames of 13,380 vertices are 306 MB each).
+    Y = np.empty_like(flat)
+    block = max(1, BLOCK_VALUES // max(1, len(X)))
+    for c in range(0, flat.shape[1], block):
+        Y[:, c:c + block] = filtfilt(b, a, flat[:, c:c + block], axis=0, padlen=pad, padtype="odd")
     return Y.reshape(shape)
 
 
 def smooth_corrections(source_frames, result_frames, strength, hold=None, hold_weights=None):
     """Low-pass the correction result - source over time and add it back.
 
-    source_frames, result_frames: (f, n, 3) metres. hold: optional (f, n) bool,
+    source_frames, result_frames: (f, n, 3) metres (source_frames None: zero, i.e. the
+    result itself is filtered, without allocating zeros). hold: optional (f, n) bool,
     vertices whose unfiltered result is kept at that frame (planted feet);
     hold_weights: optional function mapping an (n,) 0/1 array to (n,) weights in
     [0, 1] (a smooth falloff around the held vertices; default: the mask itself).
     Returns the filtered (f, n, 3) frames.
     """
-    P = np.asarray(source_frames, dtype=np.float64)
     R = np.asarray(result_frames, dtype=np.float64)
-    if P.shape != R.shape:
+    P = None if source_frames is None else np.asarray(source_frames, dtype=np.float64)
+    if P is not None and P.shape != R.shape:
         raise errors.TransferError(f"source frames {P.shape} and result frames {R.shape} differ")
     if float(strength) == 0.0 or len(R) < 3:
         return R.copy()
-    D = R - P
-    out = P + lowpass(D, strength)
+    if P is None:
+        out = lowpass(R, strength)
+    else:
+        out = lowpass(R - P, strength)
+        out += P
     if hold is not None:
         H = np.asarray(hold, dtype=bool)
         for t in range(len(R)):
