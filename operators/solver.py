@@ -284,6 +284,7 @@ class TransferJob:
         """The whole range in one core call: warm starts, planted feet, the temporal filter."""
         inp = self.inputs
         frames = np.stack(self.posed)
+        self.posed = list(frames)  # views of the stacked copy: long clips hold the input once
         t0 = time.perf_counter()
         groups = self._apply_choices(core.detect_animation_contacts(
             inp.source_rest, frames, inp.polygons, inp.parts, inp.root, self.settings))
