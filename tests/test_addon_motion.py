@@ -291,3 +291,17 @@ def test_a_long_bake_shows_the_frame_count_and_the_time_left():
     job.frames_solved = 0
     assert TransferJob.status.fget(job) == "Solving frame 1 of 131 (1)"
     assert (_duration(42), _duration(200), _duration(3900)) == ("42 s", "3 min 20 s", "1 h 05 min")
+
+
+def test_a_moved_and_turned_rig_walks_from_where_it_stands_and_on_the_ground(demo_blend):  # noqa: F811
+    open_demo(demo_blend)
+    rig = bpy.data.objects["average_male_rig"]
+    rig.location = (2.0, 1.0, 0.5)
+    rig.rotation_euler = (0.0, 0.0, np.pi / 2)               # facing +X now
+    start = mesh_io.posed_vertices(bpy.data.objects["average_male"], frame=1)
+    assert _load() == {'FINISHED'}
+    V = mesh_io.frames_vertices(bpy.data.objects["average_male"], [1, 50, 100])
+    assert np.abs(V[..., 2].min(axis=1)).max() < 0.002       # world z = 0, not the rig's 0.5
+    travel = V[-1].mean(0) - V[0].mean(0)
+    assert travel[0] > 2.5 and abs(travel[1]) < 0.3          # the clip's -Y is the rig's: world +X
+    assert np.linalg.norm(V[0].mean(0)[:2] - start.mean(0)[:2]) < 0.2   # starts where it stood
