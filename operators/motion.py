@@ -215,10 +215,10 @@ def load_motion(context, mesh_object, filepath, clip_preset=None, rig_preset=Non
     rig = rig_of(armature_object)
     bone_map = bone_maps.map_bones(clip.joints, rig.names, clip_preset, rig_preset)
     if not bone_map.pairs:
-        raise MotionError(f"no joint of '{clip.name}' ({len(clip.joints)} joints: "
+        raise MotionError(f"no joint of '{clip.name}' ({mesh_io.plural(len(clip.joints), 'joint')}: "
                           f"{', '.join(clip.joints[:6])}{', ...' if len(clip.joints) > 6 else ''}) "
                           f"has a known name for armature '{armature_object.name}' "
-                          f"({len(rig.names)} bones); presets: {', '.join(bone_maps.PRESETS)}")
+                          f"({mesh_io.plural(len(rig.names), 'bone')}); presets: {', '.join(bone_maps.PRESETS)}")
     if bone_map.missing:
         raise MotionError(f"armature '{armature_object.name}' has no bone for the clip's "
                           f"{', '.join(bone_map.missing)} (preset "
@@ -261,8 +261,10 @@ class CST_OT_load_motion(bpy.types.Operator):
     bl_label = "Load Motion (BVH)…"
     bl_options = {'REGISTER', 'UNDO'}
 
-    filepath: bpy.props.StringProperty(name="File", subtype='FILE_PATH', options={'SKIP_SAVE'})
-    filter_glob: bpy.props.StringProperty(default="*.bvh", options={'HIDDEN'})
+    filepath: bpy.props.StringProperty(name="File", subtype='FILE_PATH', options={'SKIP_SAVE'},
+                                       description="The BVH file to load")
+    filter_glob: bpy.props.StringProperty(default="*.bvh", options={'HIDDEN'},
+                                          description="Files shown in the file browser")
     clip_preset: bpy.props.EnumProperty(name="Clip Names", items=PRESET_ITEMS, default='AUTO',
                                         description="Bone-name convention of the clip")
     rig_preset: bpy.props.EnumProperty(name="Rig Names", items=PRESET_ITEMS, default='AUTO',
@@ -321,8 +323,8 @@ class CST_OT_load_motion(bpy.types.Operator):
             text += f"; previous action '{out['previous'].name}' kept"
         self.report({'INFO'}, text)
         if bone_map.unknown:
-            self.report({'WARNING'}, f"{len(bone_map.unknown)} joints not used (no bone on "
-                                     f"'{out['armature'].name}'): {', '.join(bone_map.unknown)}")
+            self.report({'WARNING'}, f"{mesh_io.plural(len(bone_map.unknown), 'joint')} not used (no bone "
+                                     f"on '{out['armature'].name}'): {', '.join(bone_map.unknown)}")
         for warning in out["warnings"]:
             self.report({'WARNING'}, warning)
         return {'FINISHED'}
