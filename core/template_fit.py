@@ -1,0 +1,387 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Fit a template mesh (the source's topology) onto a character mesh of any topology.
+
+The template is a body of the source's topology with its part labels (the source's own
+rest mesh); the character is any humanoid rest mesh (metres, Z up, standing on its
+feet, in a pose close to the template's). Three steps:
+
+1. Similarity alignment (``align``): scale by height, yaw by the principal horizontal
+   axis (two candidates 180 deg apart, the one with the smaller mean nearest distance),
+   feet on the character's lowest point, horizontal centres matched.
+2. Optional landmarks: joint positions of the template and the character (e.g. bone
+   heads of both armatures) enter the first stages as soft point constraints on the
+   template vertices nearest to each template joint (barycentric weights of the
+   ``landmark_rows``), a coarse per-part pre-pose.
+3. Non-rigid ICP with a stiffness schedule (Amberg, Romdhani, Vetter 2007, "Optimal
+   step nonrigid ICP"): one affine transform X_i (4 x 3) per template vertex; the
+   energy is  alpha^2 ||(M (x) G) X||^2  (neighbouring transforms alike; M the edge
+   incidence, G = diag(1, 1, 1, gamma))  +  ||W (D X - U)||^2  (template vertex i at
+   its correspondence u_i)  +  ||W_b (B X - C)||^2  (the back term: each character
+   vertex at its nearest template point, a barycentric row)  +  landmarks.  For each
+   alpha (from stiff to soft) the correspondences are recomputed and the sparse
+   normal equations solved (scipy splu, one factorisation for the three columns)
+   until the transforms settle.
+
+Matching within parts: after the alignment, and again after every stage, each
+character vertex takes the part label of its nearest template vertex; a template
+vertex then looks for its correspondence only on the character triangles of its own
+part (one BVHTree per part), and a character vertex only on its own part of the
+template. Correspondences are rejected when the normals differ by more than
+``max_normal_angle`` or the distance exceeds the stage's limit. This keeps an arm from
+matching the flank it hangs next to and limits sliding between parts.
+
+Units: metres in, metres out; reported distances in millimetres. No bpy: mathutils'
+BVHTree (``core.inside.bvh_class``) for nearest-point queries, scipy for the rest.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from .errors import TransferError
+from .inside import bvh_class
+from .mesh import cross, triangulate, unique_edges, vertex_normals
+
+MM = 1000.0
+
+
+class FitError(TransferError):
+    """The template cannot be fitted onto the character (bad input or a failed fit)."""
+
+
+@dataclass
+class FitSettings:
+    """Stiffness schedule and rejection rules (metres, radians).
+
+    stiffness: alpha per stage, stiff to soft; iterations: ICP iterations per stage
+    (a stage also stops when the largest vertex motion is below ``tolerance``);
+    gamma: weight of the translation column in the stiffness term (template scale
+    ~1 m); back_weight: weight of the character-to-template term; max_back_points:
+    character vertices used by the back term (a regular subsample beyond it);
+    max_distance: per stage distance limit as a fraction of the template height at
+    the first stage, shrinking geometrically to ``min_distance`` metres at the last;
+    max_normal_angle: largest angle between matched normals; landmark_weight:
+    weight of landmark constraints (only in the stages where alpha >= landmark_until).
+    """
+
+    stiffness: tuple = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.25)
+    iterations: int = 3
+    tolerance: float = 2e-4
+    gamma: float = 1.0
+    back_weight: float = 1.0
+    max_back_points: int = 20000
+    max_distance: float = 0.08
+    min_distance: float = 0.02
+    max_normal_angle: float = np.radians(60.0)
+    landmark_weight: float = 5.0
+    landmark_until: float = 5.0
+
+
+@dataclass
+class FitResult:
+    """vertices: (n, 3) fitted template, metres. character_labels: (m,) part id per
+    character vertex (nearest fitted template vertex). alignment: (scale, R (3, 3),
+    t (3,)) mapping template rest to the aligned start, x -> scale R x + t.
+    stages: per stage dict alpha, iterations, matched (share of template vertices
+    with a correspondence), mean_mm (mean template-to-character distance of the
+    matches). seconds: wall time."""
+
+    vertices: np.ndarray
+    character_labels: np.ndarray
+    alignment: tuple
+    stages: list = field(default_factory=list)
+    seconds: float = 0.0
+
+
+# --- geometry helpers -----------------------------------------------------------------
+
+def _tree(vertices, tris):
+    BVHTree = bvh_class()
+    return BVHTree.FromPolygons(np.asarray(vertices, dtype=np.float64).tolist(),
+                                np.asarray(tris, dtype=np.int64).tolist(), all_triangles=True)
+
+
+def _nearest(tree, points, limit):
+    """(k,) hit mask, (k, 3) location, (k, 3) face normal, (k,) triangle index, (k,) distance."""
+    k = len(points)
+    loc = np.zeros((k, 3))
+    nor = np.zeros((k, 3))
+    idx = np.full(k, -1, dtype=np.int64)
+    dist = np.full(k, np.inf)
+    fn = tree.find_nearest
+    lim = float(limit)
+    for i, p in enumerate(np.asarray(points, dtype=np.float64).tolist()):
+        r = fn(p, lim)
+        if r[0] is not None:
+            loc[i], nor[i], idx[i], dist[i] = r[0], r[1], r[2], r[3]
+    return idx >= 0, loc, nor, idx, dist
+
+
+def barycentric(points, a, b, c):
+    """Barycentric coordinates (k, 3) of points (k, 3) in triangles (a, b, c) (k, 3 each),
+    of the points' projection on the triangles' planes."""
+    v0, v1, v2 = b - a, c - a, points - a
+    d00 = np.einsum("ij,ij->i", v0, v0)
+    d01 = np.einsum("ij,ij->i", v0, v1)
+    d11 = np.einsum("ij,ij->i", v1, v1)
+    d20 = np.einsum("ij,ij->i", v2, v0)
+    d21 = np.einsum("ij,ij->i", v2, v1)
+    den = d00 * d11 - d01 * d01
+    den = np.where(np.abs(den) > 1e-30, den, 1e-30)
+    w1 = (d11 * d20 - d01 * d21) / den
+    w2 = (d00 * d21 - d01 * d20) / den
+    return np.stack([1.0 - w1 - w2, w1, w2], axis=1)
+
+
+def triangle_labels(tris, labels):
+    """Part per triangle: the majority of its corners' labels (the first corner on a tie)."""
+    l = labels[tris]
+    out = l[:, 0].copy()
+    out[(l[:, 1] == l[:, 2]) & (l[:, 1] != l[:, 0])] = l[(l[:, 1] == l[:, 2]) & (l[:, 1] != l[:, 0]), 1]
+    return out
+
+
+def surface_distances(points, vertices, tris):
+    """(k,) distance in metres from each point to the triangle surface (vertices, tris)."""
+    tree = _tree(vertices, tris)
+    return _nearest(tree, points, 1e9)[4]
+
+
+def fit_distance(fitted, template_tris, character, character_tris):
+    """Mean surface distance (mm) both ways: character vertices to the fitted template's
+    surface, and fitted template vertices to the character's surface; and their
+    95th percentiles. Returns a dict."""
+    a = surface_distances(character, fitted, template_tris)
+    b = surface_distances(fitted, character, character_tris)
+    return {"character_to_template_mm": float(a.mean() * MM),
+            "template_to_character_mm": float(b.mean() * MM),
+            "mean_mm": float(0.5 * (a.mean() + b.mean()) * MM),
+            "p95_character_mm": float(np.percentile(a, 95) * MM),
+            "p95_template_mm": float(np.percentile(b, 95) * MM)}
+
+
+# --- alignment ------------------------------------------------------------------------
+
+def _yaw(points):
+    xy = points[:, :2] - points[:, :2].mean(0)
+    w, v = np.linalg.eigh(xy.T @ xy)
+    major = v[:, np.argmax(w)]
+    return np.arctan2(major[1], major[0])
+
+
+def _rot_z(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def align(template, character):
+    """Similarity (scale, R, t) putting the template on the character: Z up assumed
+    for both (the project's convention), scale by height, yaw by the principal
+    horizontal axis (the better of two opposite facings), lowest points and the
+    horizontal bounding-box centres matched."""
+    T = np.asarray(template, dtype=np.float64)
+    C = np.asarray(character, dtype=np.float64)
+    h_t, h_c = np.ptp(T[:, 2]), np.ptp(C[:, 2])
+    if h_t <= 0 or h_c <= 0:
+        raise FitError(f"flat mesh: template height {h_t:.4f} m, character height {h_c:.4f} m")
+    s = h_c / h_t
+    base = _yaw(C) - _yaw(T)
+    sub = C[:: max(1, len(C) // 5000)]
+    kd = cKDTree(sub)
+    best = None
+    for theta in (base, base + np.pi):
+        R = _rot_z(theta)
+        X = s * T @ R.T
+        t = np.zeros(3)
+        t[:2] = 0.5 * (C[:, :2].min(0) + C[:, :2].max(0)) - 0.5 * (X[:, :2].min(0) + X[:, :2].max(0))
+        t[2] = C[:, 2].min() - X[:, 2].min()
+        d = kd.query(X[:: max(1, len(X) // 5000)] + t)[0].mean()
+        if best is None or d < best[0]:
+            best = (d, s, R, t)
+    return best[1], best[2], best[3]
+
+
+# --- the non-rigid ICP --------------------------------------------------------------
+
+def _stiffness_matrix(n, edges, gamma):
+    """(M (x) G)^T (M (x) G) for the edge incidence M and G = diag(1, 1, 1, gamma): (4n, 4n)."""
+    e = len(edges)
+    M = sp.csr_matrix((np.concatenate([-np.ones(e), np.ones(e)]),
+                       (np.tile(np.arange(e), 2), np.concatenate([edges[:, 0], edges[:, 1]]))),
+                      shape=(e, n))
+    G = sp.diags([1.0, 1.0, 1.0, gamma])
+    MG = sp.kron(M, G, format="csr")
+    return (MG.T @ MG).tocsc()
+
+
+def _point_rows(vertex_ids, weights, rest_h, n):
+    """Sparse (k, 4n) rows: row r = sum_c weights[r, c] [x_v, 1] in block v = vertex_ids[r, c]."""
+    k, c = vertex_ids.shape
+    rows = np.repeat(np.arange(k), 4 * c)
+    cols = (4 * vertex_ids[:, :, None] + np.arange(4)[None, None, :]).reshape(-1)
+    vals = (weights[:, :, None] * rest_h[vertex_ids]).reshape(-1)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(k, 4 * n))
+
+
+def _labels_from_template(template_pts, template_labels, character):
+    """Part per character vertex: the label of its nearest template vertex."""
+    return template_labels[cKDTree(template_pts).query(character)[1]]
+
+
+def fit_template(template_rest, template_polygons, template_labels, character_rest,
+                 character_polygons, settings: FitSettings | None = None,
+                 template_landmarks=None, character_landmarks=None, on_stage=None,
+                 should_stop=None) -> FitResult:
+    """Fit the template (n vertices, its polygons and (n,) part labels) onto the
+    character (m vertices, its polygons). Optional landmarks: (k, 3) template and
+    character positions of the same joints (metres). on_stage(index, count, info):
+    progress hook; should_stop(): returns True to cancel (raises FitError).
+    Returns a FitResult (see the module docstring for the method)."""
+    t0 = time.perf_counter()
+    s = settings or FitSettings()
+    T0 = np.asarray(template_rest, dtype=np.float64)
+    C = np.asarray(character_rest, dtype=np.float64)
+    labels = np.asarray(template_labels, dtype=np.int64)
+    n, m = len(T0), len(C)
+    if labels.shape != (n,):
+        raise FitError(f"template has {n} vertices but {labels.size} part labels")
+    if n < 4 or m < 4:
+        raise FitError(f"too few vertices: template {n}, character {m}")
+    for name, a in (("template", T0), ("character", C)):
+        if not np.all(np.isfinite(a)):
+            raise FitError(f"{name} has non-finite coordinates")
+    t_tris = triangulate(template_polygons)
+    c_tris = triangulate(character_polygons)
+    if t_tris.max() >= n or c_tris.max() >= m:
+        raise FitError(f"polygons index vertices that do not exist (template {t_tris.max()} >= {n} "
+                       f"or character {c_tris.max()} >= {m})")
+    n_parts = int(labels.max()) + 1
+    scale, R, t = align(T0, C)
+    rest = scale * T0 @ R.T + t                                # aligned template, the ICP's rest
+    rest_h = np.hstack([rest, np.ones((n, 1))])
+    height = np.ptp(C[:, 2])
+    c_normals = vertex_normals(C, c_tris)
+
+    edges = unique_edges(template_polygons)
+    K_stiff = _stiffness_matrix(n, edges, s.gamma)
+    D = _point_rows(np.arange(n)[:, None], np.ones((n, 1)), rest_h, n)
+    back = np.arange(m) if m <= s.max_back_points else np.linspace(0, m - 1, s.max_back_points).astype(np.int64)
+
+    lm_rows = lm_targets = None
+    if template_landmarks is not None and character_landmarks is not None:
+        tl = scale * np.asarray(template_landmarks, dtype=np.float64) @ R.T + t
+        cl = np.asarray(character_landmarks, dtype=np.float64)
+        if tl.shape != cl.shape:
+            raise FitError(f"{len(tl)} template landmarks but {len(cl)} character landmarks")
+        # each landmark: the 8 nearest template vertices, inverse-distance weights (the
+        # joint is inside the body: the constraint moves that ring like the joint)
+        d, nb = cKDTree(rest).query(tl, k=8)
+        w = 1.0 / np.maximum(d, 1e-6)
+        w /= w.sum(1, keepdims=True)
+        lm_rows = _point_rows(nb, w, rest_h, n)
+        lm_targets = cl - tl + (w[:, :, None] * rest[nb]).sum(1)   # the ring moves by the joint's offset
+
+    X = np.zeros((4 * n, 3))
+    X[0::4, 0] = X[1::4, 1] = X[2::4, 2] = 1.0                 # identity transforms
+    cur = rest.copy()
+    c_label = _labels_from_template(cur, labels, C)
+    stages = []
+    cos_max = np.cos(s.max_normal_angle)
+    n_stage = len(s.stiffness)
+    for k, alpha in enumerate(s.stiffness):
+        frac = k / max(n_stage - 1, 1)
+        limit = (s.max_distance * height) ** (1 - frac) * s.min_distance ** frac
+        # per-part character surfaces (labels from the current template)
+        c_tri_label = triangle_labels(c_tris, c_label)
+        c_trees = {}
+        for p in range(n_parts):
+            sel = c_tris[c_tri_label == p]
+            if len(sel):
+                c_trees[p] = _tree(C, sel)
+        it_done = 0
+        for it in range(s.iterations):
+            if should_stop is not None and should_stop():
+                raise FitError("fit cancelled")
+            t_normals = vertex_normals(cur, t_tris)
+            # template -> character, within parts
+            U = np.zeros((n, 3))
+            w = np.zeros(n)
+            for p, tree in c_trees.items():
+                ids = np.flatnonzero(labels == p)
+                hit, loc, nor, _, dist = _nearest(tree, cur[ids], limit)
+                ok = hit & (np.einsum("ij,ij->i", nor, t_normals[ids]) >= cos_max)
+                U[ids[ok]] = loc[ok]
+                w[ids[ok]] = 1.0
+            # character -> template, within parts
+            t_tri_label = triangle_labels(t_tris, labels)
+            bv = np.zeros((len(back), 3), dtype=np.int64)
+            bw = np.zeros((len(back), 3))
+            bok = np.zeros(len(back), dtype=bool)
+            for p in range(n_parts):
+                sel_t = np.flatnonzero(t_tri_label == p)
+                ids = np.flatnonzero(c_label[back] == p)
+                if not len(sel_t) or not len(ids):
+                    continue
+                tree = _tree(cur, t_tris[sel_t])
+                hit, loc, nor, tri, dist = _nearest(tree, C[back[ids]], limit)
+                ok = hit & (np.einsum("ij,ij->i", nor, c_normals[back[ids]]) >= cos_max)
+                tri_g = t_tris[sel_t[np.maximum(tri, 0)]]
+                bary = barycentric(loc, cur[tri_g[:, 0]], cur[tri_g[:, 1]], cur[tri_g[:, 2]])
+                bv[ids] = tri_g
+                bw[ids] = np.clip(bary, 0.0, 1.0) / np.maximum(np.clip(bary, 0.0, 1.0).sum(1, keepdims=True), 1e-12)
+                bok[ids] = ok
+            B = _point_rows(bv[bok], bw[bok], rest_h, n)
+            Wd = sp.diags(w)
+            # back weights scaled to the template's vertex count, so both terms weigh alike
+            wb = s.back_weight * n / max(len(back), 1)
+            A = alpha ** 2 * K_stiff + (D.T @ Wd @ D) + wb * (B.T @ B)
+            rhs = D.T @ (w[:, None] * U) + wb * (B.T @ C[back[bok]])
+            if lm_rows is not None and alpha >= s.landmark_until:
+                A = A + s.landmark_weight * (lm_rows.T @ lm_rows)
+                rhs = rhs + s.landmark_weight * (lm_rows.T @ lm_targets)
+            # a tiny pull toward the current transforms keeps unmatched regions defined
+            A = A + 1e-8 * sp.identity(4 * n, format="csc")
+            rhs = rhs + 1e-8 * X
+            # symmetric positive definite: symmetric-mode LU keeps the fill-reducing order
+            lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})
+            X = lu.solve(np.asarray(rhs))
+            new = np.einsum("nj,njk->nk", rest_h, X.reshape(n, 4, 3))
+            step = np.linalg.norm(new - cur, axis=1).max()
+            cur = new
+            it_done = it + 1
+            if step < s.tolerance:
+                break
+        c_label = _labels_from_template(cur, labels, C)
+        matched = w > 0
+        info = {"alpha": float(alpha), "iterations": it_done, "matched": float(matched.mean()),
+                "limit_mm": float(limit * MM),
+                "mean_mm": float(np.linalg.norm(cur[matched] - U[matched], axis=1).mean() * MM)
+                if matched.any() else None,
+                "seconds": time.perf_counter() - t0}
+        stages.append(info)
+        if on_stage is not None:
+            on_stage(k, n_stage, info)
+    return FitResult(vertices=cur, character_labels=c_label, alignment=(scale, R, t),
+                     stages=stages, seconds=time.perf_counter() - t0)
+
+
+def correspondence_error(fitted, template_polygons, original, character):
+    """Per character vertex (metres): distance between the vertex and the point of the
+    fitted template with the barycentric coordinates of the vertex's projection on
+    ``original`` (the character's own mesh in the template's topology, when known:
+    the remeshed fixtures). Measures sliding as well as surface distance."""
+    tris = triangulate(template_polygons)
+    O = np.asarray(original, dtype=np.float64)
+    hit, loc, _, tri, _ = _nearest(_tree(O, tris), np.asarray(character, dtype=np.float64), 1e9)
+    tv = tris[tri]
+    bary = barycentric(loc, O[tv[:, 0]], O[tv[:, 1]], O[tv[:, 2]])
+    F = np.asarray(fitted, dtype=np.float64)
+    point = np.einsum("kc,kcj->kj", bary, F[tv])
+    return np.linalg.norm(point - np.asarray(character, dtype=np.float64), axis=1)
