@@ -18,3 +18,4 @@ from .transfer import TransferResult, transfer_pose
 from .animation import (AnimationContactGroup, AnimationResult, Cancelled,
                         detect_animation_contacts, transfer_animation)
 from . import metrics, body_data
+from . import template_fit, binding

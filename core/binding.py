@@ -23,9 +23,10 @@ Units: metres. No bpy; numpy, scipy and mathutils' BVHTree.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from .errors import TransferError
 from .inside import bvh_class
@@ -55,6 +56,7 @@ class Binding:
     template_triangles: np.ndarray
     template_rest: np.ndarray
     template_labels: np.ndarray
+    _operators: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def n_vertices(self):
@@ -126,14 +128,35 @@ def _part_motions(rest, posed, labels, parts):
     return out
 
 
+def _operators(binding: Binding):
+    """Sparse (m, n) barycentric and first-edge matrices (built once per binding)."""
+    ops = binding._operators
+    if not ops:
+        m, n = binding.n_vertices, len(binding.template_rest)
+        rows = np.repeat(np.arange(m), 3)
+        ops["W"] = sp.csr_matrix((binding.weights.ravel(), (rows, binding.triangles.ravel())), shape=(m, n))
+        rows2 = np.repeat(np.arange(m), 2)
+        ops["E"] = sp.csr_matrix((np.tile([-1.0, 1.0], m), (rows2, binding.triangles[:, :2].ravel())),
+                                 shape=(m, n))
+    return ops
+
+
 def evaluate(binding: Binding, template_posed) -> np.ndarray:
     """Character vertices (m, 3) for a deformed template (n, 3), metres."""
     V = np.asarray(template_posed, dtype=np.float64)
     if V.shape != binding.template_rest.shape:
         raise BindingError(f"the binding was made on a template of {len(binding.template_rest)} "
                            f"vertices, got {len(V)}")
-    q, F = _frames(V, vertex_normals(V, binding.template_triangles), binding.triangles, binding.weights)
-    out = q + np.einsum("mij,mi->mj", F, binding.offsets)
+    ops = _operators(binding)
+    N = vertex_normals(V, binding.template_triangles)
+    q = ops["W"] @ V
+    nrm = ops["W"] @ N
+    nrm /= np.maximum(np.sqrt(np.einsum("ij,ij->i", nrm, nrm)), 1e-12)[:, None]
+    tan = ops["E"] @ V
+    tan -= np.einsum("ij,ij->i", tan, nrm)[:, None] * nrm
+    tan /= np.maximum(np.sqrt(np.einsum("ij,ij->i", tan, tan)), 1e-12)[:, None]
+    o = binding.offsets
+    out = q + o[:, 0:1] * tan + o[:, 1:2] * cross(nrm, tan) + o[:, 2:3] * nrm
     if binding.far.any():
         far_labels = binding.labels[binding.far]
         motions = _part_motions(binding.template_rest, V, binding.template_labels, np.unique(far_labels))
@@ -152,22 +175,37 @@ def parts_of(binding: Binding, part_names):
 
 
 def flipped_faces(character_polygons, character_rest, character_posed, binding: Binding,
-                  template_posed) -> int:
+                  template_posed) -> dict:
     """Character triangles whose normal turned against the bound template normal: the
     triangle agreed with the interpolated template normal at its corners at rest and
-    disagrees after the deformation (what the binding introduced)."""
+    disagrees after the deformation. ``count``: all of them; ``template_flips``: the
+    template's own triangles that turned against their interpolated vertex normals (the
+    solver's folds); ``introduced``: the character's flips none of whose corners is
+    bound to a template triangle sharing a vertex with a template flip, i.e. the flips
+    the binding introduced rather than carried through."""
     tris = triangulate(character_polygons)
+    ttri = binding.template_triangles
 
     def side(P, V):
         P = np.asarray(P, dtype=np.float64)
         V = np.asarray(V, dtype=np.float64)
         fn = cross(P[tris[:, 1]] - P[tris[:, 0]], P[tris[:, 2]] - P[tris[:, 0]])
-        _, F = _frames(V, vertex_normals(V, binding.template_triangles), binding.triangles,
-                       binding.weights)
+        _, F = _frames(V, vertex_normals(V, ttri), binding.triangles, binding.weights)
         nrm = F[:, 2]
         tn = nrm[tris[:, 0]] + nrm[tris[:, 1]] + nrm[tris[:, 2]]
         return np.einsum("ij,ij->i", fn, tn)
 
-    before = side(character_rest, binding.template_rest)
-    after = side(character_posed, template_posed)
-    return int(np.sum((before > 0) & (after <= 0)))
+    def template_side(V):
+        V = np.asarray(V, dtype=np.float64)
+        fn = cross(V[ttri[:, 1]] - V[ttri[:, 0]], V[ttri[:, 2]] - V[ttri[:, 0]])
+        return np.einsum("ij,ij->i", fn, vertex_normals(V, ttri)[ttri].sum(1))
+
+    flipped = (side(character_rest, binding.template_rest) > 0) & (side(character_posed, template_posed) <= 0)
+    t_flip = (template_side(binding.template_rest) > 0) & (template_side(template_posed) <= 0)
+    # a character vertex bound to a template triangle touching a flipped one moves with the fold
+    fold = np.zeros(len(binding.template_rest), dtype=bool)
+    fold[ttri[t_flip].ravel()] = True
+    bad_vertex = fold[binding.triangles].any(axis=1)
+    carried = bad_vertex[tris].any(axis=1)
+    return {"count": int(flipped.sum()), "introduced": int((flipped & ~carried).sum()),
+            "template_flips": int(t_flip.sum())}

@@ -315,3 +315,29 @@ def skeletal_copy(topology: Topology, source_name: str, target_name: str,
     T[:, :2] = src.root_translation[:, :2] * (_leg_length(topology, target)
                                               / _leg_length(topology, source))
     return skin(topology, target, Pose(pose_name, target_name, src.rotations, T, src.contact))
+
+
+# --- Remeshed bodies (other topologies, issue #13) -------------------------------------
+
+@dataclass
+class Remeshed:
+    name: str
+    body: str                            # the body it was remeshed from (same rest shape)
+    vertices: np.ndarray                 # (m, 3) float64, metres
+    polygons: list                       # n-gons: list of (k,) int arrays
+    modifiers: str                       # the Blender modifier stack that made it
+
+
+def list_remeshed() -> list[str]:
+    return sorted({p.stem[len("remesh_"):] for d in DATA_DIRS for p in d.glob("remesh_*.npz")})
+
+
+def load_remeshed(name: str) -> Remeshed:
+    """A body remeshed by ``tools/make_topology_fixtures.py``."""
+    z = np.load(_find(f"remesh_{name}.npz"))
+    sizes = z["polygon_sizes"].astype(np.int64)
+    corners = z["polygons"].astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    polys = [corners[a:a + k] for a, k in zip(starts, sizes)]
+    return Remeshed(name=name, body=_str(z["body"]), vertices=z["vertices"].astype(np.float64),
+                    polygons=polys, modifiers=_str(z["modifiers"]))

@@ -90,13 +90,15 @@ class FitResult:
     t (3,)) mapping template rest to the aligned start, x -> scale R x + t.
     stages: per stage dict alpha, iterations, matched (share of template vertices
     with a correspondence), mean_mm (mean template-to-character distance of the
-    matches). seconds: wall time."""
+    matches). seconds: wall time; cpu_seconds: this process's CPU time (the wall
+    time on an unloaded machine, since the solves are single-threaded)."""
 
     vertices: np.ndarray
     character_labels: np.ndarray
     alignment: tuple
     stages: list = field(default_factory=list)
     seconds: float = 0.0
+    cpu_seconds: float = 0.0
 
 
 # --- geometry helpers -----------------------------------------------------------------
@@ -243,7 +245,7 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     character positions of the same joints (metres). on_stage(index, count, info):
     progress hook; should_stop(): returns True to cancel (raises FitError).
     Returns a FitResult (see the module docstring for the method)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     s = settings or FitSettings()
     T0 = np.asarray(template_rest, dtype=np.float64)
     C = np.asarray(character_rest, dtype=np.float64)
@@ -369,7 +371,8 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
         if on_stage is not None:
             on_stage(k, n_stage, info)
     return FitResult(vertices=cur, character_labels=c_label, alignment=(scale, R, t),
-                     stages=stages, seconds=time.perf_counter() - t0)
+                     stages=stages, seconds=time.perf_counter() - t0,
+                     cpu_seconds=time.process_time() - c0)
 
 
 def correspondence_error(fitted, template_polygons, original, character):
