@@ -71,7 +71,7 @@ class FitSettings:
     """
 
     stiffness: tuple = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.25)
-    iterations: int = 3
+    iterations: int = 2
     tolerance: float = 2e-4
     gamma: float = 1.0
     back_weight: float = 1.0
@@ -104,9 +104,13 @@ class FitResult:
 # --- geometry helpers -----------------------------------------------------------------
 
 def _tree(vertices, tris):
+    """BVHTree over the triangles ``tris`` (indices into ``vertices``), built from the
+    vertices they use only; its polygon indices are rows of ``tris``."""
     BVHTree = bvh_class()
-    return BVHTree.FromPolygons(np.asarray(vertices, dtype=np.float64).tolist(),
-                                np.asarray(tris, dtype=np.int64).tolist(), all_triangles=True)
+    tris = np.asarray(tris, dtype=np.int64)
+    used, local = np.unique(tris, return_inverse=True)
+    return BVHTree.FromPolygons(np.asarray(vertices, dtype=np.float64)[used].tolist(),
+                                local.reshape(-1, 3).tolist(), all_triangles=True)
 
 
 def _nearest(tree, points, limit):
