@@ -86,7 +86,7 @@ def pose_case(topo, source, ch, fit, b, layout, rest_volumes, near, evaluator, p
             "surface_kept_percent": metrics.surface_contacts(layout, out, cp, r.threshold)["kept_percent"]
             if len(cp) else None,
             "volume_max_percent": vol["max_abs_percent"], "volume_worst_part": vol["worst_part"],
-            "flips": bn.flipped_faces(ch.polygons, ch.vertices, out, b, r.vertices),
+            "flips": bn.flipped_faces(ch.polygons, ch.vertices, out, b, r.vertices, topo.polygons),
             "template": {"depth_nonadjacent_mm": own["max_depth_nonadjacent_mm"],
                          "ground_depth_mm": own["ground_depth_mm"], "kept_percent": own["contacts_kept_percent"],
                          "volume_max_percent": own["volume_error_max_percent"]}}

@@ -174,38 +174,57 @@ def parts_of(binding: Binding, part_names):
     return {name: np.flatnonzero(binding.labels == k) for k, name in enumerate(part_names)}
 
 
+def _polygon_normals(P, polygons):
+    """(m, 3) Newell normals (unnormalised, twice the area vector) of the polygons."""
+    from .mesh import _polygon_arrays
+    corners, starts, sizes = _polygon_arrays(polygons)
+    poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
+    nxt = starts[poly] + (np.arange(len(corners)) - starts[poly] + 1) % sizes[poly]
+    a, b = P[corners], P[corners[nxt]]
+    c = cross(a, b)
+    return np.stack([np.bincount(poly, weights=c[:, k], minlength=len(sizes)) for k in range(3)], axis=1)
+
+
 def flipped_faces(character_polygons, character_rest, character_posed, binding: Binding,
-                  template_posed) -> dict:
-    """Character triangles whose normal turned against the bound template normal: the
-    triangle agreed with the interpolated template normal at its corners at rest and
-    disagrees after the deformation. ``count``: all of them; ``template_flips``: the
-    template's own triangles that turned against their interpolated vertex normals (the
-    solver's folds); ``introduced``: the character's flips none of whose corners is
-    bound to a template triangle sharing a vertex with a template flip, i.e. the flips
-    the binding introduced rather than carried through."""
-    tris = triangulate(character_polygons)
+                  template_posed, template_polygons=None) -> dict:
+    """Character polygons whose normal (Newell's, as Blender shades the face) turned
+    against the bound template normal: the face agreed with the interpolated template
+    normals at its corners at rest and disagrees after the deformation. ``count``: all
+    of them; ``template_flips``: the template's own polygons (``template_polygons``,
+    else its triangles) that turned against their interpolated vertex normals (the
+    solver's folds); ``introduced``: the character's
+    flips none of whose corners is bound to a template triangle sharing a vertex with a
+    template flip, i.e. the flips the binding introduced rather than carried through."""
+    from .mesh import _polygon_arrays
+    corners, starts, sizes = _polygon_arrays(character_polygons)
+    poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
     ttri = binding.template_triangles
 
     def side(P, V):
         P = np.asarray(P, dtype=np.float64)
         V = np.asarray(V, dtype=np.float64)
-        fn = cross(P[tris[:, 1]] - P[tris[:, 0]], P[tris[:, 2]] - P[tris[:, 0]])
+        fn = _polygon_normals(P, character_polygons)
         _, F = _frames(V, vertex_normals(V, ttri), binding.triangles, binding.weights)
-        nrm = F[:, 2]
-        tn = nrm[tris[:, 0]] + nrm[tris[:, 1]] + nrm[tris[:, 2]]
+        nrm = F[:, 2][corners]
+        tn = np.stack([np.bincount(poly, weights=nrm[:, k], minlength=len(sizes)) for k in range(3)], axis=1)
         return np.einsum("ij,ij->i", fn, tn)
+
+    tpolys = ttri if template_polygons is None else template_polygons
+    tc, _, tsizes = _polygon_arrays(tpolys)
+    tpoly = np.repeat(np.arange(len(tsizes), dtype=np.int64), tsizes)
 
     def template_side(V):
         V = np.asarray(V, dtype=np.float64)
-        fn = cross(V[ttri[:, 1]] - V[ttri[:, 0]], V[ttri[:, 2]] - V[ttri[:, 0]])
-        return np.einsum("ij,ij->i", fn, vertex_normals(V, ttri)[ttri].sum(1))
+        vn = vertex_normals(V, ttri)[tc]
+        tn = np.stack([np.bincount(tpoly, weights=vn[:, k], minlength=len(tsizes)) for k in range(3)], axis=1)
+        return np.einsum("ij,ij->i", _polygon_normals(V, tpolys), tn)
 
     flipped = (side(character_rest, binding.template_rest) > 0) & (side(character_posed, template_posed) <= 0)
     t_flip = (template_side(binding.template_rest) > 0) & (template_side(template_posed) <= 0)
     # a character vertex bound to a template triangle touching a flipped one moves with the fold
     fold = np.zeros(len(binding.template_rest), dtype=bool)
-    fold[ttri[t_flip].ravel()] = True
+    fold[tc[t_flip[tpoly]]] = True
     bad_vertex = fold[binding.triangles].any(axis=1)
-    carried = bad_vertex[tris].any(axis=1)
+    carried = np.bincount(poly, weights=bad_vertex[corners].astype(float), minlength=len(sizes)) > 0
     return {"count": int(flipped.sum()), "introduced": int((flipped & ~carried).sum()),
             "template_flips": int(t_flip.sum())}

@@ -171,7 +171,7 @@ def test_transfer_onto_the_characters_own_mesh(topo, source, subdiv_fit, pose):
     from scipy.spatial import cKDTree
     near = cKDTree(ch.vertices).query(fit.vertices)[1]
     kept = metrics.contacts(out, near[pairs], result.threshold)["kept_percent"]
-    flips = bn.flipped_faces(ch.polygons, ch.vertices, out, b, result.vertices)
+    flips = bn.flipped_faces(ch.polygons, ch.vertices, out, b, result.vertices, topo.polygons)
     print(pose, b.far_count, pen["max_depth_nonadjacent_mm"], pen["ground_depth_mm"], kept,
           vol["max_abs_percent"], flips)
     assert b.far_count == 0
@@ -179,7 +179,7 @@ def test_transfer_onto_the_characters_own_mesh(topo, source, subdiv_fit, pose):
     assert pen["ground_depth_mm"] <= 2.0
     assert kept >= 95.0
     assert vol["max_abs_percent"] <= 3.0
-    # Issue #13 asks for no flip introduced by the binding; measured: 4 of 107,024 character
-    # triangles on both poses (docs/topology.md), next to template folds. Bound the count here
-    # so a regression shows; the target of 0 is not met yet.
+    # Issue #13 asks for no flip introduced by the binding; measured 4-5 of the 53,512
+    # character faces on these poses (docs/topology.md), in creases the solver crushes
+    # (armpit, palm, groin). Bound the count so a regression shows; the target of 0 is not met.
     assert flips["introduced"] <= 10
