@@ -172,6 +172,41 @@ def fit_distance(fitted, template_tris, character, character_tris):
             "p95_template_mm": float(np.percentile(b, 95) * MM)}
 
 
+def fit_report(fitted, template_polygons, template_labels, character, character_polygons,
+               character_labels, part_names, limit_mm: float = 1.5) -> dict:
+    """Per-part surface distances of a fit, mm: for each part the mean and largest
+    distance of its character vertices to the fitted template and of its template
+    vertices to the character. ``bad``: the parts whose mean either way exceeds
+    ``limit_mm`` (worst first); ``worst``: (part, mean mm) of the worst part; ``text``:
+    a one-line summary naming the worst part and how far (for a report)."""
+    t_tris = triangulate(template_polygons)
+    c_tris = triangulate(character_polygons)
+    a = surface_distances(character, fitted, t_tris) * MM
+    b = surface_distances(fitted, character, c_tris) * MM
+    tl = np.asarray(template_labels)
+    cl = np.asarray(character_labels)
+    parts = {}
+    for k, name in enumerate(part_names):
+        ca, tb = a[cl == k], b[tl == k]
+        parts[name] = {"character_mean_mm": float(ca.mean()) if ca.size else None,
+                       "character_max_mm": float(ca.max()) if ca.size else None,
+                       "template_mean_mm": float(tb.mean()) if tb.size else None,
+                       "template_max_mm": float(tb.max()) if tb.size else None}
+    score = {n: max(v for v in (d["character_mean_mm"], d["template_mean_mm"]) if v is not None)
+             for n, d in parts.items() if d["character_mean_mm"] is not None or d["template_mean_mm"] is not None}
+    worst = max(score, key=score.get)
+    bad = sorted((n for n in score if score[n] > limit_mm), key=lambda n: -score[n])
+    if bad:
+        d = parts[worst]
+        text = (f"fit off on {len(bad)} part(s), worst {worst!r}: {score[worst]:.1f} mm mean "
+                f"(character to template max {d['character_max_mm'] or 0:.1f} mm, template to character "
+                f"max {d['template_max_mm'] or 0:.1f} mm)")
+    else:
+        text = (f"fit within {limit_mm:g} mm on every part (mean {a.mean():.2f} / {b.mean():.2f} mm; "
+                f"worst {worst!r} {score[worst]:.2f} mm)")
+    return {"parts": parts, "bad": bad, "worst": (worst, score[worst]), "text": text}
+
+
 # --- alignment ------------------------------------------------------------------------
 
 def _yaw(points):
