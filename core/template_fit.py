@@ -46,7 +46,7 @@ from scipy.spatial import cKDTree
 
 from .errors import TransferError
 from .inside import bvh_class
-from .mesh import cross, triangulate, unique_edges, vertex_normals
+from .mesh import triangulate, unique_edges, vertex_normals
 
 MM = 1000.0
 
@@ -147,9 +147,10 @@ def barycentric(points, a, b, c):
 
 def triangle_labels(tris, labels):
     """Part per triangle: the majority of its corners' labels (the first corner on a tie)."""
-    l = labels[tris]
-    out = l[:, 0].copy()
-    out[(l[:, 1] == l[:, 2]) & (l[:, 1] != l[:, 0])] = l[(l[:, 1] == l[:, 2]) & (l[:, 1] != l[:, 0]), 1]
+    corner = labels[tris]
+    out = corner[:, 0].copy()
+    two = (corner[:, 1] == corner[:, 2]) & (corner[:, 1] != corner[:, 0])   # outvoted first corner
+    out[two] = corner[two, 1]
     return out
 
 
