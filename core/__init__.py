@@ -17,5 +17,8 @@ from .validate import validate
 from .transfer import TransferResult, transfer_pose
 from .animation import (AnimationContactGroup, AnimationResult, Cancelled,
                         detect_animation_contacts, transfer_animation)
+from .animation import check_animation_options
+from .errors import SettingsError, InputTypeError
+from .face_sets import compare_polygons
 from . import metrics, body_data
 from . import template_fit, binding

@@ -36,13 +36,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import errors, minimize_fast, minimize_paper, rigid, transfer
-from .contacts import GROUND, ContactGroup, body_height, detect_contacts, never_attract_mask
+from . import errors, inputs, minimize_fast, minimize_paper, rigid, transfer
+from .contacts import GROUND, ContactGroup, _detect, body_height, never_attract_mask
 from .energy import TERMS, EnergyModel
 from .mesh import frame_anchors
 from .metrics import GROUND_CONTACT_HEIGHT, MM, sequence_metrics
 from .parts import part_layout
-from .settings import Settings
+from .settings import MAX_COUNT, MAX_WEIGHT, _check_field, as_settings
 from .temporal_filter import smooth_corrections
 from .transfer import transfer_pose
 from .initial import posed_by_parts
@@ -83,21 +83,39 @@ class AnimationContactGroup(ContactGroup):
 
 
 def _frames_array(name, frames, n=None):
-    try:
-        F = np.asarray(frames, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise errors.TransferError(f"{name}: not an array of frames ({exc})") from None
-    if F.ndim != 3 or F.shape[2] != 3 or len(F) == 0:
-        raise errors.TransferError(f"{name}: expected an (f, n, 3) array with f >= 1, got shape {F.shape}")
-    if n is not None and F.shape[1] != n:
-        raise errors.VertexCountMismatch(f"{name} have {F.shape[1]} vertices per frame, the rest shapes {n}")
-    bad = ~np.isfinite(F).all(axis=2)
-    if bad.any():
-        fr = np.flatnonzero(bad.any(axis=1))
-        raise errors.NonFiniteError(
-            f"{name}: {int(bad.sum())} vertex positions in {len(fr)} of {len(F)} frames are NaN or "
-            f"infinite (first frame: {int(fr[0])})")
-    return F
+    return inputs.frames(name, frames, n)
+
+
+# transfer_animation's own options: (name, kind, allowed) as in core.settings.CHECKS.
+ANIMATION_CHECKS = (
+    ("filter_strength", "float", (0.0, 1.0, False, False)),
+    ("warm_iterations", "int", (1, MAX_COUNT, False, False)),
+    ("warm_start", "bool", None),
+    ("pin_weight", "float", (0.0, MAX_WEIGHT, False, False)),
+    ("pin_tolerance", "float", (0.0, 1.0, False, False)),
+    ("clearance", "float", (0.0, 10.0, False, False)),
+    ("clearance_weight", "float", (0.0, MAX_WEIGHT, False, False)),
+    ("resolve_depth", "float", (0.0, 1.0, False, False)),
+    ("relax", "float", (0.0, 1.0, False, False)),
+    ("detect_every", "int", (1, MAX_COUNT, False, False)),
+    ("filter_hold", "bool", None),
+    ("filter_target", "choice", ("result", "correction")),
+    ("scale_root_motion", "bool", None),
+)
+
+
+def check_animation_options(**options):
+    """Check options of ``transfer_animation`` by name (SettingsError naming the option,
+    its value and the allowed range; unknown names are refused, listing the valid ones)."""
+    table = {name: (kind, allowed) for name, kind, allowed in ANIMATION_CHECKS}
+    for name, value in options.items():
+        if name not in table:
+            raise errors.SettingsError(
+                f"unknown animation option {name!r}; the options are {', '.join(table)}",
+                name, value, ", ".join(table))
+        kind, allowed = table[name]
+        _check_field(name, value, kind, allowed, "animation", optional=False)
+    return options
 
 
 def detect_animation_contacts(source_rest, source_frames, polygons, parts, root, settings=None,
@@ -113,14 +131,13 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     ground contacts, as for one pose). progress(frame_index, frame_count): optional,
     called after each frame; returning True raises ``Cancelled`` (nothing is returned).
     """
-    s = (settings or Settings()).check()
-    lay = layout if layout is not None else part_layout(polygons, parts, root)
+    s = as_settings(settings)
+    check_animation_options(detect_every=detect_every)
+    rest = inputs.points("source rest", source_rest)
+    F = _frames_array("source frames", source_frames, len(rest))
+    lay = validate(rest, F[0], rest, polygons, parts, root, s, layout=layout)
     n = lay.n_vertices
-    rest = np.asarray(source_rest, dtype=np.float64)
-    F = _frames_array("source frames", source_frames, n)
     k = int(detect_every)
-    if k < 1:
-        raise errors.TransferError(f"detect_every must be >= 1, got {detect_every!r}")
     excl = never_attract_mask(never_attract, n)
     t = s.threshold(body_height(rest))
     label = lay.label
@@ -134,7 +151,7 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
         if fr in detected:
             # one pose's contacts, exactly as detect_contacts defines them
             last = {}
-            for g in detect_contacts(rest, F[fr], polygons, parts, root, s_parts, excl, lay):
+            for g in _detect(rest, F[fr], lay, s_parts, excl):
                 if not g.is_ground:
                     last[(g.parts[0], g.parts[1], not g.pose_driven)] = np.asarray(g.pairs, dtype=np.int64)
         for key, pr in last.items():
@@ -470,27 +487,33 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     frame's); farmed chunks of one range pass the same origin so they agree.
     """
     t_start = time.perf_counter()
-    s = (settings or Settings()).check()
-    if filter_target not in ("result", "correction"):
-        raise errors.TransferError(f"filter_target must be 'result' or 'correction', got {filter_target!r}")
-    if not (0.0 <= float(filter_strength) <= 1.0):
-        raise errors.TransferError(f"filter_strength must be in [0, 1], got {filter_strength!r}")
-    rest_arr = np.asarray(source_rest, dtype=np.float64)
-    n = rest_arr.shape[0] if rest_arr.ndim == 2 else None
+    s = as_settings(settings)
+    check_animation_options(
+        filter_strength=filter_strength, warm_iterations=warm_iterations, warm_start=warm_start,
+        pin_weight=pin_weight, pin_tolerance=pin_tolerance, clearance=clearance,
+        clearance_weight=clearance_weight, resolve_depth=resolve_depth, relax=relax,
+        detect_every=detect_every, filter_hold=filter_hold, filter_target=filter_target,
+        scale_root_motion=scale_root_motion)
+    inputs.callback("progress", progress)
+    if root_origin is not None:
+        try:
+            ro = np.asarray(root_origin, dtype=np.float64)
+        except (TypeError, ValueError):
+            ro = None
+        if ro is None or ro.shape != (3,) or not np.all(np.abs(ro) <= inputs.MAX_COORDINATE):
+            raise errors.SettingsError(
+                f"root_origin must be 3 finite numbers (metres) within 10 km, got {root_origin!r}",
+                "root_origin", root_origin, "3 finite numbers")
+    rest_arr = inputs.points("source rest", source_rest)
+    n = rest_arr.shape[0]
     P = _frames_array("source frames", source_frames, n)
     layout = validate(source_rest, P[0], target_rest, polygons, parts, root, s)
     src_rest = rest_arr
     target = np.asarray(target_rest, dtype=np.float64)
-    na = None
-    if never_attract is not None:
-        na = np.asarray(never_attract, dtype=bool).reshape(-1)
-        if na.shape != (layout.n_vertices,):
-            raise errors.ContactError(f"never_attract has {na.size} entries, the mesh has {layout.n_vertices} vertices")
+    na = inputs.mask("never_attract", never_attract, layout.n_vertices)
     if contacts is None:
         contacts = detect_animation_contacts(src_rest, P, polygons, parts, root, s, detect_every, na, layout)
-    contacts = list(contacts)
-    if root_origin is not None and not (np.shape(root_origin) == (3,) and np.all(np.isfinite(root_origin))):
-        raise errors.TransferError(f"root_origin must be 3 finite numbers (metres), got {root_origin!r}")
+    contacts = inputs.contacts(contacts, layout.n_vertices, layout.names)
     threshold = s.threshold(body_height(target))
     threshold_src = s.threshold(body_height(src_rest))
     model = None

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import errors
-from .parts import part_layout, seam_joints, seam_vertices
-from .settings import Settings
+from . import errors, inputs
+from .parts import seam_joints, seam_vertices
+from .settings import as_settings
 
 GROUND = "ground"
 # a pair is a flexion crease if both vertices are within this many seam radii of the
@@ -115,12 +115,7 @@ def _creases(layout, rest, pairs, a, b):
 
 def never_attract_mask(never_attract, n):
     """The (n,) bool mask of vertices that never attract, or None; checks its length."""
-    if never_attract is None:
-        return None
-    excl = np.asarray(never_attract, dtype=bool).reshape(-1)
-    if excl.shape != (n,):
-        raise errors.ContactError(f"never_attract has {excl.size} entries, the mesh has {n} vertices")
-    return excl
+    return inputs.mask("never_attract", never_attract, n)
 
 
 def detect_contacts(source_rest, source_posed, polygons, parts, root, settings=None,
@@ -130,14 +125,23 @@ def detect_contacts(source_rest, source_posed, polygons, parts, root, settings=N
     source_rest, source_posed: (n, 3) metres; polygons, parts, root: the shared
     topology (see ``transfer_pose``). The threshold is the settings' threshold
     for the source's rest height. never_attract: optional (n,) bool mask of
-    vertices that never attract (left out of every group).
+    vertices that never attract (left out of every group). settings: a Settings
+    or a dict of its fields. Checks every argument first (``core.validate``'s
+    typed errors: InputTypeError, NonFiniteError, SettingsError, ...).
     """
-    s = (settings or Settings()).check()
-    lay = layout if layout is not None else part_layout(polygons, parts, root)
+    from .validate import validate
+
+    s = as_settings(settings)
+    lay = validate(source_rest, source_posed, source_rest, polygons, parts, root, s, layout=layout)
     rest = np.asarray(source_rest, dtype=np.float64)
     posed = np.asarray(source_posed, dtype=np.float64)
-    n = lay.n_vertices
-    excl = never_attract_mask(never_attract, n)
+    excl = inputs.mask("never_attract", never_attract, lay.n_vertices)
+    return _detect(rest, posed, lay, s, excl)
+
+
+def _detect(rest, posed, lay, s, excl=None):
+    """detect_contacts on checked inputs: (n, 3) float64 arrays, the layout, checked
+    Settings and the never-attract mask (or None)."""
     t = s.threshold(body_height(rest))
     posed_pairs = _close_pairs(lay, posed, t, excl)
     rest_pairs = _close_pairs(lay, rest, t, excl)

@@ -34,6 +34,26 @@ class NonFiniteError(TransferError):
     """NaN or infinite coordinates."""
 
 
+class CoordinateRangeError(NonFiniteError):
+    """Coordinates farther than ``MAX_COORDINATE`` (10 km) from the origin: what a
+    clamped infinity looks like (Blender stores inf as 3.4e38)."""
+
+
+class SettingsError(TransferError):
+    """A setting or option is of the wrong type or outside its allowed range.
+
+    ``field``: its name; ``value``: the value given; ``allowed``: the allowed range
+    or choices, as text (the message names all three)."""
+
+    def __init__(self, message, field=None, value=None, allowed=None):
+        super().__init__(message)
+        self.field, self.value, self.allowed = field, value, allowed
+
+
+class InputTypeError(TransferError, TypeError):
+    """An argument has the wrong type, shape or dtype (the message names the argument)."""
+
+
 class DegenerateFaceError(TransferError):
     """A face repeats a vertex or has (near) zero area."""
 

@@ -8,14 +8,40 @@ sequences (n-gons). Triangles are fan-triangulated from each polygon's first cor
 import numpy as np
 import scipy.sparse as sp
 
+from . import errors
 
-def _polygon_arrays(polygons):
-    """Flatten polygons into (corners (c,) int64, starts (m,) int64, sizes (m,) int64)."""
-    if isinstance(polygons, np.ndarray) and polygons.ndim == 2:
+
+def _polygon_arrays(polygons, role="polygons"):
+    """Flatten polygons into (corners (c,) int64, starts (m,) int64, sizes (m,) int64).
+
+    Raises InputTypeError (naming ``role``) unless polygons is an (m, k) integer array
+    or a list/tuple (or 1-D object array) of integer index sequences."""
+    if isinstance(polygons, np.ndarray) and polygons.dtype.kind != "O":
+        if polygons.ndim != 2:
+            raise errors.InputTypeError(
+                f"{role}: an array of polygons must be (m, k) vertex indices, got shape {polygons.shape}")
+        if polygons.dtype.kind not in "iu":
+            raise errors.InputTypeError(f"{role}: vertex indices must be integers, got dtype {polygons.dtype}")
         arr = np.asarray(polygons, dtype=np.int64)
         m, k = arr.shape
         return arr.reshape(-1), np.arange(m, dtype=np.int64) * k, np.full(m, k, dtype=np.int64)
-    polys = [np.asarray(p, dtype=np.int64).reshape(-1) for p in polygons]
+    if not isinstance(polygons, (list, tuple, np.ndarray)):
+        raise errors.InputTypeError(
+            f"{role}: expected an (m, k) integer array or a list of vertex index sequences, "
+            f"got {type(polygons).__name__ if polygons is not None else 'None'}")
+    polys = []
+    for i, p in enumerate(polygons):
+        if p is None or isinstance(p, (str, bytes, set, frozenset, dict)):
+            raise errors.InputTypeError(
+                f"{role}[{i}]: expected a sequence of vertex indices, got {type(p).__name__}")
+        try:
+            a = np.asarray(p)
+        except (TypeError, ValueError) as exc:
+            raise errors.InputTypeError(f"{role}[{i}]: not a sequence of vertex indices ({exc})") from None
+        if a.ndim != 1 or (a.size and a.dtype.kind not in "iu"):
+            raise errors.InputTypeError(
+                f"{role}[{i}]: expected a flat sequence of integer vertex indices, got {a.tolist()!r:.60}")
+        polys.append(a.astype(np.int64, copy=False))
     sizes = np.array([len(p) for p in polys], dtype=np.int64)
     corners = np.concatenate(polys) if polys else np.zeros(0, dtype=np.int64)
     starts = np.zeros(len(polys), dtype=np.int64)

@@ -271,7 +271,12 @@ def part_layout(polygons, parts, root):
     the longest shared seam). Raises PartAssignmentError, EmptyPartError,
     PartTreeError (unknown root, parts not connected).
     """
+    from . import inputs
+
+    parts = inputs.parts(parts)
     tris = triangulate(polygons)
+    if tris.size and tris.min() < 0:
+        raise errors.PolygonMismatch(f"polygons index negative vertices (min {int(tris.min())})")
     n = int(tris.max()) + 1 if tris.size else 0
     for name in parts:
         idx = np.asarray(parts[name]).reshape(-1)

@@ -7,14 +7,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import minimize_fast, minimize_paper
-from .contacts import body_height, detect_contacts, kept_pairs
+from . import inputs, minimize_fast, minimize_paper
+from .contacts import _detect, body_height, kept_pairs
 from .collision import CollisionModel
 from .energy import TERMS, EnergyModel
 from .initial import posed_by_parts
 from .mesh import _polygon_arrays
 from .shape import ShapeOperator
-from .settings import Settings
+from .settings import as_settings
 from .validate import validate
 from .warm_start import blend_weights
 
@@ -72,14 +72,25 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     that never attract. on_iteration(it, vertices, energies): optional hook after each
     iteration. progress(k, n): optional, called before iteration k of at most n (any
     thread; keep it cheap); returning True stops the transfer by raising
-    ``errors.Cancelled`` (no result). Raises the typed errors of ``validate`` before any work.
+    ``errors.Cancelled`` (no result). settings: a Settings, a dict of its fields, or
+    None (the defaults). Raises the typed errors of ``validate`` (and InputTypeError,
+    SettingsError for wrong types and settings) before any work.
     """
     t0 = time.perf_counter()
-    s = (settings or Settings()).check()
+    s = as_settings(settings)
+    # types first: the cache key reads polygons and parts
+    _polygon_arrays(polygons)
+    parts = inputs.parts(parts)
+    inputs.root(root, parts)
+    inputs.callback("on_iteration", on_iteration)
+    inputs.callback("progress", progress)
     key = _topology_key(polygons, parts, root)
     cached = _TOPOLOGY_CACHE.get(key)
-    layout = validate(source_rest, source_posed, target_rest, polygons, parts, root, s, contacts,
+    layout = validate(source_rest, source_posed, target_rest, polygons, parts, root, s,
                       layout=cached["layout"] if cached else None)
+    if contacts is not None:
+        contacts = inputs.contacts(contacts, layout.n_vertices, layout.names)
+    never_attract = inputs.mask("never_attract", never_attract, layout.n_vertices)
     if cached is None:
         _TOPOLOGY_CACHE.clear()
         cached = _TOPOLOGY_CACHE[key] = {
@@ -90,7 +101,7 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     posed = np.asarray(source_posed, dtype=np.float64)
     target = np.asarray(target_rest, dtype=np.float64)
     if contacts is None:
-        contacts = detect_contacts(src_rest, posed, polygons, parts, root, s, never_attract, layout)
+        contacts = _detect(src_rest, posed, layout, s, never_attract)
     pairs, ground = kept_pairs(contacts, layout.n_vertices, never_attract)
     threshold = s.threshold(body_height(target))
     model = EnergyModel(layout, polygons, target, s, pairs, ground, threshold,

@@ -3,33 +3,18 @@
 
 import numpy as np
 
-from . import errors
+from . import errors, inputs
+from .face_sets import polygon_difference
 from .mesh import _polygon_arrays, face_normals, triangulate
 from .parts import labels_from_parts, part_layout
+from .settings import as_settings
 
 # triangles smaller than this (m^2; 1 um x 1 um) are degenerate
 MIN_TRIANGLE_AREA = 1e-12
 
 
 def _points(name, a):
-    try:
-        v = np.asarray(a, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise errors.TransferError(f"{name}: not an array of coordinates ({exc})") from None
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise errors.TransferError(f"{name}: expected an (n, 3) array, got shape {v.shape}")
-    bad = ~np.isfinite(v).all(axis=1)
-    if bad.any():
-        raise errors.NonFiniteError(
-            f"{name}: {int(bad.sum())} of {len(v)} vertices have NaN or infinite coordinates "
-            f"(first: {np.flatnonzero(bad)[:5].tolist()})")
-    return v
-
-
-def _same_polygons(a, b):
-    ca, sa, za = _polygon_arrays(a)
-    cb, sb, zb = _polygon_arrays(b)
-    return np.array_equal(za, zb) and np.array_equal(ca, cb)
+    return inputs.points(name, a)
 
 
 def validate(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
@@ -44,9 +29,8 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
     boundary edges left after closing seams), DegenerateFaceError, ContactError.
     """
     from .contacts import kept_pairs
-    from .settings import Settings
 
-    (settings or Settings()).check()
+    as_settings(settings)
     sr = _points("source rest", source_rest)
     sp_ = _points("source posed", source_posed)
     tr = _points("target rest", target_rest)
@@ -55,11 +39,17 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
         raise errors.VertexCountMismatch(
             "vertex counts differ: " + ", ".join(f"{k} has {v}" for k, v in counts.items()))
     n = len(sr)
+    parts = inputs.parts(parts)
+    inputs.root(root, parts)
+    inputs.layout(layout, n)
+    _polygon_arrays(polygons)  # InputTypeError for a wrong type, shape or dtype
     for name, other in (("source", source_polygons), ("target", target_polygons)):
-        if other is not None and not _same_polygons(polygons, other):
-            na, nb = len(_polygon_arrays(polygons)[1]), len(_polygon_arrays(other)[1])
-            raise errors.PolygonMismatch(
-                f"the {name}'s polygon list differs from the shared one ({nb} vs {na} polygons)")
+        if other is None:
+            continue
+        _polygon_arrays(other, f"{name} polygons")
+        diff = polygon_difference(polygons, other, "the shared list", f"the {name}'s")
+        if diff is not None:
+            raise errors.PolygonMismatch(f"the {name}'s polygon list differs from the shared one: {diff}")
     corners, _, sizes = _polygon_arrays(polygons)
     if len(sizes) == 0:
         raise errors.PolygonMismatch("the polygon list is empty")
@@ -91,5 +81,5 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
             f"{openp.size} part(s) are not watertight after closing their seams: {desc}; "
             "the mesh must be closed and consistently oriented")
     if contacts is not None:
-        kept_pairs(contacts, n)
+        kept_pairs(inputs.contacts(contacts, n, lay.names), n)
     return lay

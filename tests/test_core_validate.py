@@ -105,5 +105,5 @@ def test_degenerate_faces(case):
 def test_transfer_pose_validates_before_any_work(case):
     with pytest.raises(errors.VertexCountMismatch):
         core.transfer_pose(case[0], case[1][:-2], case[2], case[3], case[4], "p0")
-    with pytest.raises(core.TransferError, match="unknown minimizer 'slow'"):
+    with pytest.raises(errors.SettingsError, match="minimizer .*= 'slow' is not one of the choices; allowed: 'fast' or 'paper'"):
         core.transfer_pose(*case, "p0", core.Settings(minimizer="slow"))
