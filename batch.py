@@ -355,12 +355,15 @@ class Batch:
             raise BatchError("parts: " + "; ".join(report.problems()))
         return parts, root
 
-    def frames(self, scene):
+    def check_frame_arguments(self):
+        """--frame/--frames/--overlap (exit 2); returns (lo, hi) of --frames or None."""
         a = self.args
         if a.frames and a.frame is not None:
             raise BatchError("give --frame or --frames, not both", EXIT_USAGE)
         if a.overlap < 0:
             raise BatchError(f"--overlap must be >= 0, got {a.overlap}", EXIT_USAGE)
+        if a.overlap and not a.frames:
+            raise BatchError("--overlap needs a --frames range", EXIT_USAGE)
         if a.frames:
             try:
                 lo, hi = (int(x) for x in a.frames.split(":"))
@@ -368,6 +371,46 @@ class Batch:
                 raise BatchError(f"--frames must look like A:B (inclusive), got '{a.frames}'", EXIT_USAGE)
             if hi < lo:
                 raise BatchError(f"--frames {a.frames} is an empty range", EXIT_USAGE)
+            return lo, hi
+        return None
+
+    def check_animation_arguments(self):
+        """The animation options (--filter-*, --warm-iterations, ...) by core's table (exit 2)."""
+        kwargs = {name: getattr(self.args, f"anim_{name}") for name in _animation_options(self.core)
+                  if getattr(self.args, f"anim_{name}", None) is not None}
+        check = getattr(self.core, "check_animation_options", None)
+        if check is not None:
+            try:
+                check(**kwargs)
+            except self.core.TransferError as exc:
+                field = getattr(exc, "field", None)
+                where = f"--{field.replace('_', '-')}" if field in kwargs else "animation options"
+                raise BatchError(f"{where}: {exc}", EXIT_USAGE)
+        return kwargs
+
+    def check_rule_names(self, parts):
+        """Each side of each --keep/--drop rule must match a part name or 'ground' (exit 2):
+        a typo or a wildcard that matches nothing would silently change nothing."""
+        names = list(parts) + ["ground"]
+        for rule, value in self._rules:
+            for side in rule.split(":"):
+                if any(fnmatch.fnmatchcase(n, side) for n in names):
+                    continue
+                import difflib
+                lower = {n.lower(): n for n in names}
+                close = [lower[c] for c in difflib.get_close_matches(side.lower(), list(lower), n=2)]
+                flag = "--keep" if value else "--drop"
+                kind = "pattern" if any(c in side for c in "*?[") else "part"
+                raise BatchError(
+                    f"{flag} {rule}: no part matches {kind} '{side}'"
+                    + (f" (did you mean {' or '.join(repr(c) for c in close)}?)" if close else "")
+                    + f"; the parts are {', '.join(names)}", EXIT_USAGE)
+
+    def frames(self, scene):
+        a = self.args
+        span = self.check_frame_arguments()
+        if span:
+            lo, hi = span
             written = list(range(lo, hi + 1))
             # Overlap frames come from the scene's own range only (no extrapolated motion).
             solved = list(range(max(lo - a.overlap, min(scene.frame_start, lo)),
@@ -385,7 +428,9 @@ class Batch:
         try:
             return self.core.Settings(**values).check()
         except (self.core.TransferError, TypeError) as exc:
-            raise BatchError(f"settings: {exc}", EXIT_USAGE)
+            field = getattr(exc, "field", None)
+            where = f"--{field.replace('_', '-')}" if field in values else "settings"
+            raise BatchError(f"{where}: {exc}", EXIT_USAGE)
 
     def contact_rule(self, group):
         """Keep or drop a contact group by the --keep/--drop rules (later rules win)."""
@@ -560,14 +605,20 @@ class Batch:
             return self.run_merge()
         if not a.output:
             raise BatchError("give --output RESULT.blend", EXIT_USAGE)
+        # Every argument is checked before the scene is opened (exit 2), the rule
+        # names once the parts are known, all before any frame is read.
+        settings = self.settings()
+        self.check_animation_arguments()
+        self.check_frame_arguments()
         self.check_output_folders()
         self.open_scene()
+        self.check_output_folders()  # again: a scene opened by the Blender binary is known now
         scene = bpy.context.scene
-        settings = self.settings()
         source, posed, target = self.objects()
         if a.motion:
             self.load_motion(posed)
         parts, root = self.parts(source)
+        self.check_rule_names(parts)
         written, solved = self.frames(scene)
         self.log(f"{len(written)} frame(s) {written[0]}..{written[-1]}"
                  + (f", solving {solved[0]}..{solved[-1]}" if solved != written else "")
@@ -631,11 +682,35 @@ class Batch:
         }
 
     def check_output_folders(self):
-        """Before any work: every output's folder must exist."""
+        """Before any work (exit 2): no output may be the input scene, an existing folder or
+        another output, and every output's folder must exist and be writable."""
         a = self.args
-        for p in (a.output, a.report, a.alembic, a.chunk):
-            if p and not pathlib.Path(p).resolve().parent.is_dir():
-                raise BatchError(f"output folder '{pathlib.Path(p).resolve().parent}' does not exist")
+        report = a.report or (str(pathlib.Path(a.output).with_suffix(".json")) if a.output else None)
+        outputs = [("--output", a.output), ("--report" if a.report else "the report (--output with .json)", report),
+                   ("--alembic", a.alembic), ("--chunk", a.chunk)]
+        scenes = [pathlib.Path(p).resolve() for p in (a.scene, bpy.data.filepath) if p]
+        merge = [pathlib.Path(p).resolve() for p in (a.merge or [])]
+        seen = {}
+        for flag, p in outputs:
+            if not p:
+                continue
+            path = pathlib.Path(p).resolve()
+            if path in scenes or (path.exists() and any(s.exists() and os.path.samefile(path, s) for s in scenes)):
+                raise BatchError(f"{flag} '{p}' is the input scene: write the result to another file", EXIT_USAGE)
+            if path in merge:
+                raise BatchError(f"{flag} '{p}' is one of the --merge chunks", EXIT_USAGE)
+            if path.is_dir():
+                raise BatchError(f"{flag} '{p}' is an existing folder: give a file name "
+                                 f"(e.g. '{pathlib.Path(p) / 'result.blend'}')", EXIT_USAGE)
+            if path in seen:
+                raise BatchError(f"{flag} and {seen[path]} are the same file '{p}'", EXIT_USAGE)
+            seen[path] = flag
+            if not path.parent.is_dir():
+                raise BatchError(f"output folder '{path.parent}' does not exist", EXIT_USAGE)
+            if not _writable_folder(path.parent):
+                raise BatchError(f"output folder '{path.parent}' is not writable", EXIT_USAGE)
+            if path.exists() and not os.access(path, os.W_OK):
+                raise BatchError(f"{flag} '{p}' exists and is not writable", EXIT_USAGE)
 
     def write_outputs(self, target, frames, vertices, report, chunk, setup):
         a = self.args
@@ -776,6 +851,17 @@ def stitch(chunks):
     return np.stack([merged[f] for f in order]), boundaries
 
 
+def _writable_folder(folder):
+    """True when a file can be created in ``folder`` (tried: permission bits do not tell
+    for root, read-only mounts or special file systems)."""
+    import tempfile
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".batch-probe-"):
+            return True
+    except OSError:
+        return False
+
+
 def _json_default(o):
     if isinstance(o, np.generic):
         return o.item()
@@ -787,6 +873,7 @@ def _json_default(o):
 def main(argv=None) -> int:
     args_list = script_arguments(argv)
     debug = "--debug" in args_list
+    pkg = None
     try:
         pkg = load_package()
         core = importlib.import_module(pkg.__name__ + ".core")
@@ -802,6 +889,11 @@ def main(argv=None) -> int:
         print(f"batch: error: {exc}", file=sys.stderr, flush=True)
         return exc.code
     except Exception as exc:  # an unexpected failure is still one line unless --debug
+        if isinstance(exc, ValueError) and pkg is not None \
+                and type(exc).__module__.startswith(pkg.__name__ + "."):
+            # bad input found while reading or solving (mesh_io.MeshInputError, core.TransferError)
+            print(f"batch: error: {exc}", file=sys.stderr, flush=True)
+            return EXIT_FAILED
         if debug:
             traceback.print_exc()
         msg = str(exc).strip().splitlines()

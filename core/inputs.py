@@ -84,6 +84,20 @@ def points(role, a, n=None, check_numbers=True):
     return v
 
 
+def shaped(role, a, cols, kinds="iuf", what="an array"):
+    """A cheap check for the geometry primitives (no copy, no value scan): ``a`` is an
+    (k, cols) array whose dtype kind is in ``kinds``; returns np.asarray(a)."""
+    if a is None or isinstance(a, (str, bytes, Mapping) + _SETLIKE):
+        raise errors.InputTypeError(f"{role}: expected {what} of shape (k, {cols}), got {kind_of(a)}")
+    try:
+        arr = np.asarray(a)
+    except (TypeError, ValueError) as exc:
+        raise errors.InputTypeError(f"{role}: not {what} ({exc})") from None
+    if arr.ndim != 2 or arr.shape[1] != cols or (arr.size and arr.dtype.kind not in kinds):
+        raise errors.InputTypeError(f"{role}: expected {what} of shape (k, {cols}), got {kind_of(arr)}")
+    return arr
+
+
 def frames(role, a, n=None):
     """(f, n, 3) float64 frames in metres, f >= 1, every value finite and within MAX_COORDINATE."""
     F = numeric_array(role, a, "frames")

@@ -80,8 +80,13 @@ def inside_vote_tree(tree, points, extent):
 def inside_mask(points, surf_vertices, surf_tris):
     """(k,) bool: points strictly inside a closed, consistently oriented triangle surface
     (coordinates in metres), by the parity of ray crossings (2 of 3 directions)."""
-    v = np.asarray(surf_vertices, dtype=np.float64)
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    from .inputs import shaped
+
+    v = np.asarray(shaped("surf_vertices", surf_vertices, 3, "iuf", "coordinates"), dtype=np.float64)
+    pts = np.asarray(shaped("points", points, 3, "iuf", "coordinates"), dtype=np.float64)
+    surf_tris = shaped("surf_tris", surf_tris, 3, "iu", "vertex index triples")
+    if len(surf_tris) and (surf_tris.min() < 0 or surf_tris.max() >= len(v)):
+        raise errors.InputTypeError(f"surf_tris: indices outside 0..{len(v) - 1}")
     if len(pts) == 0 or len(surf_tris) == 0:
         return np.zeros(len(pts), dtype=bool)
     extent = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))

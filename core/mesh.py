@@ -98,7 +98,11 @@ def uniform_laplacian(n, polygons):
 
     Returns an (n, n) scipy.sparse.csr_matrix. Isolated vertices get a zero row.
     """
+    if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < 0:
+        raise errors.InputTypeError(f"n: expected a vertex count (an integer >= 0), got {n!r}")
     e = unique_edges(polygons)
+    if e.size and e.max() >= n:
+        raise errors.PolygonMismatch(f"polygons index vertex {int(e.max())}, but n is {n}")
     rows = np.concatenate([e[:, 0], e[:, 1]])
     cols = np.concatenate([e[:, 1], e[:, 0]])
     deg = np.bincount(rows, minlength=n).astype(np.float64)
@@ -130,8 +134,10 @@ def vertex_normals(vertices, triangles, return_area=False):
     With return_area also the (n,) vertex area in m^2 (a third of the adjacent
     triangle areas), used to turn a volume change into a normal displacement.
     """
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(triangles, dtype=np.int64)
+    from .inputs import shaped
+
+    v = np.asarray(shaped("vertices", vertices, 3, "iuf", "coordinates"), dtype=np.float64)
+    t = np.asarray(shaped("triangles", triangles, 3, "iu", "vertex index triples"), dtype=np.int64)
     n = len(v)
     fn = face_normals(v, t, normalize=False)
     acc = np.empty((n, 3))
@@ -169,9 +175,13 @@ def local_frames(vertices, triangles, anchors, normals=None):
     projection of the fixed neighbour anchors[i] on the tangent plane (normalized),
     f3 = f1 x f2. Where the projection vanishes, f2 falls back to a fixed tangent.
     """
-    v = np.asarray(vertices, dtype=np.float64)
+    from .inputs import integer_array, shaped
+
+    v = np.asarray(shaped("vertices", vertices, 3, "iuf", "coordinates"), dtype=np.float64)
     f1 = vertex_normals(v, triangles) if normals is None else normals
-    anchors = np.asarray(anchors, dtype=np.int64)
+    anchors = integer_array("anchors", anchors)
+    if anchors.shape != (len(v),):
+        raise errors.InputTypeError(f"anchors: expected ({len(v)},) vertex indices, got shape {anchors.shape}")
     d = v[np.where(anchors >= 0, anchors, np.arange(len(v)))] - v
     f2 = d - np.sum(d * f1, axis=1, keepdims=True) * f1
     ln = np.linalg.norm(f2, axis=1)

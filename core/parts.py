@@ -368,9 +368,13 @@ def closed_surface(layout, vertices, part):
     part: id or name. The part's own triangles plus a fan from each seam loop to
     the loop's centroid (the centroids are the last vertices).
     """
+    v = _layout_vertices(layout, vertices)
     if isinstance(part, str):
         part = layout.index(part)
-    v = np.asarray(vertices, dtype=np.float64)
+    elif isinstance(part, (bool, np.bool_)) or not isinstance(part, (int, np.integer)) \
+            or not 0 <= part < layout.n_parts:
+        raise errors.InputTypeError(
+            f"part: expected a part name or an id in 0..{layout.n_parts - 1}, got {part!r}")
     n = len(v)
     own = layout.triangles[layout.tri_part == part]
     lsel = np.flatnonzero(layout.loop_part == part)
@@ -391,7 +395,21 @@ def closed_surface(layout, vertices, part):
 
 def joints(layout, vertices):
     """(p, 3) joint per part in metres: centroid of the seam with its parent; root: its vertices' centroid."""
-    return layout.joint_matrix @ np.asarray(vertices, dtype=np.float64)
+    v = _layout_vertices(layout, vertices)
+    return layout.joint_matrix @ v
+
+
+def _layout_vertices(layout, vertices):
+    """(n, 3) float64 vertices of ``layout``'s topology; InputTypeError otherwise."""
+    from . import inputs
+
+    inputs.layout(layout)
+    if layout is None:
+        raise errors.InputTypeError("layout: expected a core.PartLayout, got None")
+    v = np.asarray(inputs.shaped("vertices", vertices, 3, "iuf", "coordinates"), dtype=np.float64)
+    if len(v) != layout.n_vertices:
+        raise errors.VertexCountMismatch(f"vertices: {len(v)} rows, the layout has {layout.n_vertices} vertices")
+    return v
 
 
 def seam_vertices(layout):

@@ -4,7 +4,7 @@
 import numpy as np
 
 from .mesh import cross
-from .parts import closing_triangles
+from .parts import _layout_vertices, closing_triangles
 
 
 def _terms(layout, vertices):
@@ -18,7 +18,7 @@ def _terms(layout, vertices):
 def part_volumes(layout, vertices):
     """(p,) signed volume in m^3 of each closed part (positive for outward-oriented surfaces):
     the sum over the part's triangles and closing fans of det(a, b, c) / 6."""
-    _, aug, tris, part = _terms(layout, vertices)
+    _, aug, tris, part = _terms(layout, _layout_vertices(layout, vertices))
     T = np.take(aug, tris, axis=0)
     vol = np.einsum("ij,ij->i", T[:, 0], cross(T[:, 1], T[:, 2])) / 6.0
     return np.bincount(part, weights=vol, minlength=layout.n_parts)

@@ -9,7 +9,7 @@ __all__ = ("CST_OT_check_inputs", "input_problems")
 
 
 class CST_OT_check_inputs(bpy.types.Operator):
-    """Check that Source, Posed Source and Target share one topology"""
+    """Check that Source, Posed Source and Target share one topology (the same faces) and finite coordinates"""
 
     bl_idname = "shape_transfer.check_inputs"
     bl_label = "Check Inputs"
@@ -29,8 +29,33 @@ class CST_OT_check_inputs(bpy.types.Operator):
         if problems:
             self.report({'ERROR'}, "; ".join(problems))
             return {'CANCELLED'}
-        count = len(settings.source.data.vertices)
-        self.report({'INFO'}, f"Inputs match: {plural(count, 'vertex', 'vertices')} each")
+        # Compare the faces themselves (the counts alone can match on different meshes),
+        # then the coordinates (NaN, infinite or huge values are named with their vertex).
+        from .common import compare_topology, topology_problems
+        from .mesh_io import MeshInputError, rest_vertices
+
+        problems = topology_problems(settings)
+        for role, obj in (("Source", settings.source), ("Target", settings.target)):
+            try:
+                rest_vertices(obj)
+            except MeshInputError as error:
+                problems.append(f"{role} {error}")
+        if problems:
+            self.report({'ERROR'}, "; ".join(problems))
+            return {'CANCELLED'}
+        source = settings.source
+        notes = []
+        for role, obj in (("Posed Source", settings.posed_source), ("Target", settings.target)):
+            if obj != source:
+                order = compare_topology(source, role, obj).order
+                if order == "reordered":
+                    notes.append(f"{role}'s faces are in another order (the same mesh; the Source's order is used)")
+                elif order == "rotated":
+                    notes.append(f"{role}'s face loops start at other corners (the same mesh)")
+        count, faces = len(source.data.vertices), len(source.data.polygons)
+        self.report({'INFO'}, f"Inputs match: {plural(count, 'vertex', 'vertices')} and "
+                    f"{plural(faces, 'face', 'faces')} each"
+                    + (f"; {'; '.join(notes)}" if notes else ""))
         return {'FINISHED'}
 
 

@@ -65,12 +65,31 @@ class Inputs:
         return len(self.source_rest)
 
 
-def _same_polygons(a, b):
-    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
-        return a.shape == b.shape and np.array_equal(a, b)
-    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return False
-    return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+def compare_topology(source, role, obj, source_polygons=None):
+    """Compare ``obj``'s faces with the Source's as meshes (``core.face_sets``): the same
+    faces in another order, or with loops starting at another corner, are the same
+    mesh; a flipped or missing face is not. Returns the FaceComparison (its message
+    names both objects and the first differing face)."""
+    from ..core.face_sets import compare_polygons
+
+    polygons = mesh_io.polygons(source) if source_polygons is None else source_polygons
+    return compare_polygons(polygons, mesh_io.polygons(obj), f"Source '{source.name}'", f"{role} '{obj.name}'")
+
+
+def topology_problems(settings, source_polygons=None):
+    """Problems with the picked meshes' faces (empty when Posed Source and Target have the
+    Source's faces); reads every polygon, so for operators, not for drawing."""
+    problems = []
+    source = settings.source
+    for role, obj in (("Posed Source", settings.posed_source), ("Target", settings.target)):
+        if obj is None or obj == source or obj.type != 'MESH':
+            continue
+        result = compare_topology(source, role, obj, source_polygons)
+        if not result.same:
+            problems.append(
+                f"{role} '{obj.name}' and Source '{source.name}' have the same {len(source.data.vertices)} "
+                f"vertices but different faces ({result.message}): they must share one topology")
+    return problems
 
 
 def gather_inputs(settings, need_parts=True) -> Inputs:
@@ -83,12 +102,9 @@ def gather_inputs(settings, need_parts=True) -> Inputs:
         raise mesh_io.MeshInputError("; ".join(problems))
     source, posed, target = settings.source, settings.posed_source, settings.target
     polygons = mesh_io.polygons(source)
-    for role, obj in (("Posed Source", posed), ("Target", target)):
-        if obj != source and not _same_polygons(polygons, mesh_io.polygons(obj)):
-            raise mesh_io.MeshInputError(
-                f"{role} '{obj.name}' and Source '{source.name}' have the same {len(source.data.vertices)} "
-                f"vertices but different polygons ({len(obj.data.polygons)} vs {len(source.data.polygons)}): "
-                "they must share one topology")
+    problems = topology_problems(settings, polygons)
+    if problems:
+        raise mesh_io.MeshInputError("; ".join(problems))
     parts, root = {}, settings.root_part
     if need_parts:
         names = chosen_parts(settings)

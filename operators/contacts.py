@@ -17,7 +17,7 @@ from .. import core
 from . import mesh_io
 from .common import (ObjectsPoll, gather_inputs, plural, reports_errors, select_vertices_in_edit_mode,
                      settings_of)
-from .solver import core_settings
+from .solver import checked_settings
 from .transfer import TransferDriver
 
 
@@ -95,7 +95,7 @@ class DetectJob:
         self.original_frame = scene.frame_current
         self.inputs = gather_inputs(settings)
         self.frames = [int(f) for f in frames]
-        self.settings = core_settings(settings).check()
+        self.settings = checked_settings(settings)
         self.layout = core.parts.part_layout(self.inputs.polygons, self.inputs.parts, self.inputs.root)
         self.posed_name = self.inputs.posed_source.name
         self.posed = []

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
+from ..core.inputs import MAX_COORDINATE
+
 #: Custom property on a result object naming the setup that produced it.
 SETUP_PROPERTY = "cst_setup"
 #: Custom property on a result object listing the frames its shape keys hold.
@@ -74,21 +76,42 @@ def _mesh_coordinates(mesh):
     return co.reshape(-1, 3).astype(np.float64)
 
 
+def check_coordinates(obj, coords, where="its mesh"):
+    """Raise MeshInputError naming the object, the first bad vertex and its value when
+    a world coordinate is NaN, infinite or farther than 10 km from the origin
+    (``core.inputs.MAX_COORDINATE``; Blender stores an infinite coordinate as 3.4e38)."""
+    ok = (np.abs(coords) <= MAX_COORDINATE).all(axis=1)  # False for NaN too
+    if ok.all():
+        return coords
+    bad = np.flatnonzero(~ok)
+    i = int(bad[0])
+    value = ", ".join(f"{float(x):.6g}" for x in coords[i])
+    what = ("NaN or infinite" if not np.isfinite(coords[i]).all()
+            else f"huge (beyond {MAX_COORDINATE / 1000:g} km)")
+    raise MeshInputError(
+        f"'{obj.name}': {len(bad)} of {len(coords)} vertices of {where} have {what} coordinates "
+        f"(first: vertex {i} at ({value}) in world space); Blender stores an infinite coordinate "
+        "as 3.4e38: fix or delete that vertex, or check the object's scale")
+
+
 def rest_vertices(obj) -> np.ndarray:
     """World-space coordinates (n, 3) float64 of the undeformed mesh, metres.
 
     Ignores modifiers and the shape-key mix: this is the rest shape of an object
-    that is also the posed source through an armature.
+    that is also the posed source through an armature. Raises MeshInputError for
+    NaN, infinite or huge coordinates (``check_coordinates``).
     """
     _require_mesh(obj)
-    return _to_world(_mesh_coordinates(obj.data), obj.matrix_world)
+    return check_coordinates(obj, _to_world(_mesh_coordinates(obj.data), obj.matrix_world),
+                             "its undeformed mesh")
 
 
 def posed_vertices(obj, frame=None, scene=None, depsgraph=None) -> np.ndarray:
     """World-space coordinates (n, 3) float64 of the evaluated mesh, metres.
 
     With ``frame`` the scene is moved to that frame first (and left there).
-    Raises ``MeshInputError`` when the modifier stack changes the vertex count.
+    Raises ``MeshInputError`` when the modifier stack changes the vertex count, or
+    for NaN, infinite or huge coordinates (``check_coordinates``).
     """
     _require_mesh(obj)
     scene = scene or bpy.context.scene
@@ -107,7 +130,8 @@ def posed_vertices(obj, frame=None, scene=None, depsgraph=None) -> np.ndarray:
         matrix = evaluated.matrix_world.copy()
     finally:
         evaluated.to_mesh_clear()
-    return _to_world(local, matrix)
+    return check_coordinates(obj, _to_world(local, matrix),
+                             f"its evaluated mesh at frame {scene.frame_current}")
 
 
 def frames_vertices(obj, frames, scene=None, progress=None) -> np.ndarray:

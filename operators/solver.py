@@ -49,6 +49,66 @@ def core_settings(settings) -> "core.Settings":
     )
 
 
+#: core.Settings field or transfer_animation option -> (panel property, field-to-panel factor).
+PANEL_FIELDS = {
+    "gamma_shape": ("weight_shape", 1.0), "gamma_volume": ("weight_volume", 1.0),
+    "gamma_repulsion": ("weight_repulsion", 1.0), "gamma_attraction": ("weight_attraction", 1.0),
+    "gamma_ground_repulsion": ("weight_ground_repulsion", 1.0),
+    "gamma_ground_attraction": ("weight_ground_attraction", 1.0),
+    "epsilon": ("step", 1.0), "threshold_ratio": ("contact_threshold", 100.0),
+    "resting_contact_ratio": ("resting_contacts", 100.0), "ground_height": ("ground_height", 1.0),
+    "max_iterations": ("iterations", 1.0), "tolerance": ("tolerance", 1.0), "minimizer": ("minimizer", None),
+    "filter_strength": ("filter_strength", 1.0), "warm_iterations": ("warm_iterations", 1.0),
+}
+_UNITS = {'PERCENTAGE': " %", 'DISTANCE': " m"}
+
+
+def _panel_error(settings, error):
+    """A core SettingsError in the panel's words: the property's label, its value and the
+    allowed range in the panel's unit (percent for the thresholds)."""
+    field = getattr(error, "field", None)
+    if field not in PANEL_FIELDS:
+        return error
+    prop, factor = PANEL_FIELDS[field]
+    rna = settings.bl_rna.properties[prop]
+    unit = _UNITS.get(rna.subtype, "")
+    shown = getattr(settings, prop)
+    allowed = error.allowed
+    from ..core import settings as core_settings_module
+    from ..core.animation import ANIMATION_CHECKS
+
+    table = {name: (kind, rng) for _group, rows in core_settings_module.CHECKS for name, kind, rng in rows}
+    table.update({name: (kind, rng) for name, kind, rng in ANIMATION_CHECKS})
+    kind, rng = table.get(field, (None, None))
+    if factor is not None and kind in ("float", "int") and rng is not None:
+        lo, hi, lo_open, hi_open = rng
+        allowed = core_settings_module.describe_range(kind, (lo * factor, hi * factor, lo_open, hi_open))
+        if field == "max_iterations":
+            allowed += " (0: automatic)"
+    value = f"{shown:.6g}" if isinstance(shown, float) else repr(shown)
+    return mesh_io.MeshInputError(f"Settings › {rna.name}: {value}{unit} is not allowed; allowed: {allowed}{unit}")
+
+
+def checked_settings(settings) -> "core.Settings":
+    """``core_settings`` checked by ``core.Settings.check``; a bad value raises
+    MeshInputError naming the panel's field, its value and the allowed range."""
+    try:
+        return core_settings(settings).check()
+    except core.errors.SettingsError as error:
+        raise _panel_error(settings, error) from None
+
+
+def checked_animation_options(settings) -> dict:
+    """The bake's own options from the panel (smoothing, later-frame iterations), checked."""
+    options = {"filter_strength": _decimal(settings.filter_strength),
+               "warm_iterations": settings.warm_iterations,
+               "scale_root_motion": bool(settings.scale_root_motion)}
+    try:
+        return core.check_animation_options(**options)
+    except core.errors.SettingsError as error:
+        raise _panel_error(settings, error) from None
+
+
 def frame_range(scene, settings):
     """The frames a bake solves, as a list of ints (MeshInputError when empty)."""
     if settings.use_scene_range:
@@ -112,10 +172,11 @@ class TransferJob:
         self.frames = [int(f) for f in frames]
         if not self.frames:
             raise mesh_io.MeshInputError("empty frame range")
-        self.settings = core_settings(settings).check()
-        self.filter_strength = _decimal(settings.filter_strength)
-        self.warm_iterations = settings.warm_iterations
-        self.scale_root_motion = bool(settings.scale_root_motion)
+        self.settings = checked_settings(settings)
+        options = checked_animation_options(settings)
+        self.filter_strength = options["filter_strength"]
+        self.warm_iterations = options["warm_iterations"]
+        self.scale_root_motion = options["scale_root_motion"]
         self.choices = {item_key(item): item.keep for item in settings.contacts}
         inp = self.inputs
         # The core checks topology, parts, tree and closed part surfaces before any work.
