@@ -68,6 +68,10 @@ def compare_polygons(a, b, name_a="the first list", name_b="the second list"):
         B = np.pad(B, ((0, 0), (0, A.shape[1] - B.shape[1])), constant_values=-1)
     if len(A) == len(B) and np.array_equal(A, B):
         return FaceComparison(True, "rotated")
+    if len(A) == len(B):
+        sa_rows, sb_rows = A[np.lexsort(A.T[::-1])], B[np.lexsort(B.T[::-1])]
+        if np.array_equal(sa_rows, sb_rows):
+            return FaceComparison(True, "reordered")
     ta, tb = [tuple(r) for r in A.tolist()], [tuple(r) for r in B.tolist()]
     left, right = Counter(ta) - Counter(tb), Counter(tb) - Counter(ta)
     if not left and not right:

@@ -313,7 +313,68 @@ def test_different_polygons_with_equal_counts_are_refused():
     settings = bpy.context.scene.shape_transfer
     settings.source = settings.posed_source = a
     settings.target = b
-    _run_expecting_error(bpy.ops.shape_transfer.transfer_pose, "Target 'B' and Source 'A'", "different polygons")
+    _run_expecting_error(bpy.ops.shape_transfer.transfer_pose, "Target 'B' and Source 'A'", "different faces",
+                         "face 0 of Source 'A' (vertices 0, 1, 9, 8) is flipped in Target 'B'")
+
+
+def _segmented_tubes(target_faces=None):
+    """Source 'A' = Posed Source, Target 'B': closed 48-vertex tubes, two parts."""
+    vertices, faces = tube()
+    a = mesh_object("A", vertices, faces)
+    a.vertex_groups.new(name="hips").add(list(range(0, 24)), 1.0, 'REPLACE')
+    a.vertex_groups.new(name="chest").add(list(range(24, 48)), 1.0, 'REPLACE')
+    b = mesh_object("B", vertices * [1.2, 1.2, 1.0], faces if target_faces is None else target_faces)
+    settings = bpy.context.scene.shape_transfer
+    settings.source = settings.posed_source = a
+    settings.target = b
+    assert bpy.ops.shape_transfer.detect_parts() == {'FINISHED'}
+    return settings, faces
+
+
+def test_check_inputs_compares_the_faces_not_only_the_counts(capfd):
+    _vertices, faces = tube()
+    # The same faces in another order, each loop starting at another corner: the same mesh.
+    shuffled = [tuple(f[1:]) + tuple(f[:1]) for f in faces[::-1]]
+    settings, _ = _segmented_tubes(shuffled)
+    capfd.readouterr()
+    assert bpy.ops.shape_transfer.check_inputs() == {'FINISHED'}
+    out = capfd.readouterr().out
+    assert "Inputs match: 48 vertices and 42 faces each" in out and "another order" in out, out
+    # One face rewired (same counts): refused, naming the first differing face of each.
+    rewired = list(faces)
+    rewired[3] = (3, 4, 12, 13)
+    other = mesh_object("C", tube()[0], rewired)
+    settings.target = other
+    message = _run_expecting_error(bpy.ops.shape_transfer.check_inputs, "Target 'C' and Source 'A'",
+                                   "face 3 of Source 'A' (vertices 3, 4, 12, 11) is not in Target 'C'",
+                                   "face 3 of Target 'C' (vertices 3, 4, 12, 13) is not in Source 'A'")
+    assert "Inputs match" not in message
+    # the transfer refuses it too, with the same words
+    _run_expecting_error(bpy.ops.shape_transfer.transfer_pose, "face 3 of Source 'A'")
+
+
+def test_an_infinite_coordinate_is_named_with_the_object_and_vertex():
+    settings, _ = _segmented_tubes()
+    settings.target.data.vertices[5].co.z = float("inf")  # Blender stores it as 3.4e38
+    for operator in (bpy.ops.shape_transfer.check_inputs, bpy.ops.shape_transfer.transfer_pose,
+                     bpy.ops.shape_transfer.detect_contacts):
+        _run_expecting_error(operator, "'B'", "vertex 5", "3.40282e+38", "3.4e38")
+
+
+@pytest.mark.parametrize("prop, value, words", [
+    ("contact_threshold", 60.0, "Settings › Contact Threshold: 60 % is not allowed; allowed: (0, 25] %"),
+    ("resting_contacts", 150.0, "Settings › Resting Contacts: 150 % is not allowed; allowed: [0, 100] %"),
+    ("ground_height", 20000.0, "Settings › Ground Height: 20000 m is not allowed; allowed: [-10000, 10000] m"),
+    ("iterations", 200000, "Settings › Iterations: 200000 is not allowed; allowed: an integer in [1, 100000]"),
+    ("tolerance", 2.0, "Settings › Tolerance: 2 is not allowed; allowed: [0, 1]"),
+    ("weight_shape", 1e7, "Settings › Shape: 1e+07 is not allowed"),
+])
+def test_a_panel_setting_out_of_range_is_reported_in_the_panels_words(prop, value, words):
+    settings, _ = _segmented_tubes()
+    setattr(settings, prop, value)
+    assert getattr(settings, prop) == pytest.approx(value)  # the property itself takes it
+    _run_expecting_error(bpy.ops.shape_transfer.transfer_pose, words)
+    _run_expecting_error(bpy.ops.shape_transfer.detect_contacts, words)
 
 
 def test_an_empty_frame_range_is_reported(demo_blend):

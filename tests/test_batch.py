@@ -93,10 +93,31 @@ def test_help_lists_inputs_settings_and_outputs(tmp_path):
     (["--source", "average_male", "--target", "child", "--gamma-shape", "-1"], 2, ["gamma_shape"]),
     (["--source", "average_male", "--target", "child", "--keep", "hand.L"], 2, ["part pair"]),
     (["--source", "average_male", "--target", "child", "--bogus"], 2, ["unrecognized arguments"]),
-    (["--source", "average_male", "--target", "child", "--alembic", "missing_dir/r.abc"], 1,
+    (["--source", "average_male", "--target", "child", "--alembic", "missing_dir/r.abc"], 2,
      ["output folder", "does not exist"]),
     (["--source", "average_male", "--target", "child", "--motion", "missing.bvh"], 1,
      ["--motion: no file 'missing.bvh'"]),
+    # every setting and option is checked at the door (exit 2, before any frame is read)
+    (["--source", "average_male", "--target", "child", "--max-iterations", "-1"], 2,
+     ["--max-iterations", "-1", "[1, 100000]"]),
+    (["--source", "average_male", "--target", "child", "--contact-threshold", "-1"], 2,
+     ["--contact-threshold", "(0, 10]"]),
+    (["--source", "average_male", "--target", "child", "--ground-height", "nan"], 2,
+     ["--ground-height", "not finite"]),
+    (["--source", "average_male", "--target", "child", "--tolerance", "inf"], 2, ["--tolerance", "not finite"]),
+    (["--source", "average_male", "--target", "child", "--frames", "1:4", "--warm-iterations", "0"], 2,
+     ["--warm-iterations", "= 0", "[1, 100000]"]),
+    (["--source", "average_male", "--target", "child", "--frames", "1:4", "--filter-strength", "2"], 2,
+     ["--filter-strength", "[0, 1]"]),
+    (["--source", "average_male", "--target", "child", "--frames", "1:4", "--filter-target", "both"], 2,
+     ["--filter-target", "'result' or 'correction'"]),
+    (["--source", "nobody", "--target", "child", "--overlap", "2"], 2, ["--overlap needs a --frames range"]),
+    # rule names: a typo or a wildcard matching nothing is refused with the valid names
+    (["--source", "average_male", "--target", "child", "--drop", "belly:hand.r"], 2,
+     ["--drop belly:hand.r", "no part matches part 'hand.r'", "did you mean 'hand.R'", "the parts are hips,",
+      "ground"]),
+    (["--source", "average_male", "--target", "child", "--keep", "arm*:belly"], 2,
+     ["no part matches pattern 'arm*'"]),
 ])
 def test_bad_input_is_one_clear_line_and_no_output(demo_blend, tmp_path, args, code, words):
     out = tmp_path / "result.blend"
@@ -121,6 +142,41 @@ def test_motion_loads_a_bvh_clip_onto_the_source_before_solving(demo_blend, tmp_
     rig = bpy.data.objects["average_male_rig"]
     assert rig.animation_data.action.name == "average_male_rig cmu_12_01_walk"
     assert (bpy.context.scene.frame_start, bpy.context.scene.frame_end) == (1, 105)
+
+
+def test_outputs_that_would_overwrite_the_input_or_cannot_be_written_are_refused(demo_blend, tmp_path):
+    before = demo_blend.read_bytes()
+    common = [demo_blend, "--source", "average_male", "--target", "child"]
+    (tmp_path / "folder.blend").mkdir()
+    cases = [
+        (["--output", demo_blend], "is the input scene"),
+        (["--output", demo_blend.parent / "." / demo_blend.name], "is the input scene"),
+        (["--output", tmp_path / "r.blend", "--report", demo_blend], "is the input scene"),
+        (["--output", tmp_path / "folder.blend"], "is an existing folder"),
+        (["--output", tmp_path], "is an existing folder"),
+        (["--output", tmp_path / "r.blend", "--report", tmp_path / "r.blend"], "are the same file"),
+    ]
+    if pathlib.Path("/proc").is_dir():  # a folder nobody can create files in (even root)
+        cases.append((["--output", "/proc/r.blend"], "is not writable"))
+    for args, words in cases:
+        run = batch([*common, *args], tmp_path)
+        lines = [ln for ln in run.stderr.splitlines() if ln.strip()]
+        assert run.returncode == 2 and len(lines) == 1 and words in lines[0], (args, run.stderr)
+    assert demo_blend.read_bytes() == before
+    assert not list(tmp_path.glob("*.json")) and not list(tmp_path.glob("r.blend"))
+
+
+def test_a_huge_coordinate_is_named_with_object_and_vertex(demo_blend, tmp_path):
+    bpy.ops.wm.open_mainfile(filepath=str(demo_blend), load_ui=False)
+    bpy.data.objects["child"].data.vertices[12].co.x = float("inf")  # Blender stores 3.4e38
+    scene = tmp_path / "inf.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(scene), copy=True)
+    run = batch([scene, "--source", "average_male", "--target", "child", "--quiet", "--output", tmp_path / "r.blend"],
+                tmp_path)
+    lines = [ln for ln in run.stderr.splitlines() if ln.strip()]
+    assert run.returncode == 1 and len(lines) == 1 and lines[0].startswith("batch: error: 'child'"), run.stderr
+    assert "vertex 12" in lines[0] and "3.40282e+38" in lines[0] and "Traceback" not in run.stderr
+    assert not (tmp_path / "r.blend").exists()
 
 
 def test_missing_scene_file_fails_cleanly(tmp_path):
