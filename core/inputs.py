@@ -232,7 +232,7 @@ def contacts(groups, n, part_names=None):
                 and all(isinstance(p, str) for p in g.parts)):
             raise errors.InputTypeError(f"contacts[{k}].parts: expected two part names, got {g.parts!r}")
         if names is not None:
-            unknown = [p for p in g.parts if p not in names and not (p == GROUND and p is g.parts[1])]
+            unknown = [p for i, p in enumerate(g.parts) if p not in names and not (i == 1 and p == GROUND)]
             if unknown:
                 raise errors.ContactError(
                     f"contact group {tuple(g.parts)} names unknown part(s) {', '.join(map(repr, unknown))}; "

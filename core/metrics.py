@@ -67,7 +67,9 @@ class MetricError(TransferError):
 
 
 def _points(name: str, a, n: int | None = None) -> np.ndarray:
-    a = np.asarray(a, dtype=np.float64)
+    from .inputs import numeric_array
+
+    a = numeric_array(name, a, "coordinates")  # InputTypeError for None, text, objects
     if a.ndim != 2 or a.shape[1] != 3:
         raise MetricError(f"{name} must be an (n, 3) array, got shape {a.shape}")
     if n is not None and len(a) != n:
@@ -76,7 +78,9 @@ def _points(name: str, a, n: int | None = None) -> np.ndarray:
 
 
 def _frames(name: str, a) -> np.ndarray:
-    a = np.asarray(a, dtype=np.float64)
+    from .inputs import numeric_array
+
+    a = numeric_array(name, a, "frames")
     if a.ndim != 3 or a.shape[2] != 3:
         raise MetricError(f"{name} must be an (f, n, 3) array, got shape {a.shape}")
     return a

@@ -190,6 +190,10 @@ CASES = [
      errors.InputTypeError, ["part", "0..2", "7"]),
     ("inside_mask tris float", lambda c: core.inside_mask(c["source_rest"], c["source_rest"], np.zeros((2, 3))),
      errors.InputTypeError, ["surf_tris"]),
+    ("metrics pve None", lambda c: core.metrics.pve(None, c["source_rest"]), errors.InputTypeError, ["result"]),
+    ("metrics evaluate parts list", lambda c: core.metrics.evaluate(c["source_rest"], c["target_rest"],
+                                                                    c["polygons"], [1, 2], "p0"),
+     errors.InputTypeError, ["parts", "dict"]),
     # --- numbers ------------------------------------------------------------------------
     ("infinite coordinate", lambda c: _transfer(c, target_rest=_with(c, "target_rest", (5, 0), math.inf)),
      errors.NonFiniteError, ["target rest", "vertex 5", "inf"]),
