@@ -182,9 +182,9 @@ def mask(role, a, n):
         raise errors.InputTypeError(
             f"{role}: expected an (n,) bool mask, got {kind_of(arr)} (vertex indices? build a mask: "
             "m = np.zeros(n, bool); m[indices] = True)")
-    m = m.reshape(-1) if m.ndim == 2 and 1 in m.shape else m
     if m.shape != (n,):
-        raise errors.ContactError(f"{role} has {m.size} entries, the mesh has {n} vertices")
+        raise errors.ContactError(f"{role} has {m.size} entries (shape {m.shape}), the mesh has {n} vertices: "
+                                  f"expected shape ({n},)")
     return m
 
 
