@@ -314,6 +314,16 @@ class Batch:
         for role, obj in found.items():
             if self.mesh_io.has_negative_scale(obj):
                 raise BatchError(f"{role} '{obj.name}' has a negative scale: apply it first")
+        # the same faces (in any order), not only the same counts (docs/inputs.md, "Topology check")
+        polygons = self.mesh_io.polygons(found["source"])
+        for role in ("posed source", "target"):
+            obj = found[role]
+            if obj != found["source"]:
+                diff = self.core.face_sets.polygon_difference(
+                    polygons, self.mesh_io.polygons(obj), f"source '{found['source'].name}'", f"{role} '{obj.name}'")
+                if diff is not None:
+                    raise BatchError(f"{role} '{obj.name}' and source '{found['source'].name}' have different "
+                                     f"faces ({diff}): they must share one topology")
         return found["source"], found["posed source"], found["target"]
 
     def parts(self, source):
@@ -348,12 +358,24 @@ class Batch:
             raise BatchError(str(exc))
         if a.root:
             if a.root not in parts:
-                raise BatchError(f"root part '{a.root}' is not one of the {len(parts)} parts")
+                raise BatchError(f"--root {a.root}: not one of the {len(parts)} parts ({', '.join(parts)})",
+                                 EXIT_USAGE)
             root = a.root
         report = mio.partition_report(len(source.data.vertices), parts, mio.edges(source), root)
         if not report.ok:
             raise BatchError("parts: " + "; ".join(report.problems()))
         return parts, root
+
+    def check_segmentation_argument(self):
+        """--segmentation names a preset (exit 2)."""
+        a = self.args
+        if a.segmentation:
+            presets = ["AUTO", *self.mesh_io.SEGMENTATION_PRESETS, "GENERIC"]
+            if a.segmentation.upper() not in presets:
+                raise BatchError(f"--segmentation {a.segmentation}: unknown preset; choose one of "
+                                 f"{', '.join(presets)}", EXIT_USAGE)
+            if a.parts or a.parts_from:
+                raise BatchError("give either --segmentation or --parts/--parts-from", EXIT_USAGE)
 
     def check_frame_arguments(self):
         """--frame/--frames/--overlap (exit 2); returns (lo, hi) of --frames or None."""
@@ -610,6 +632,7 @@ class Batch:
         settings = self.settings()
         self.check_animation_arguments()
         self.check_frame_arguments()
+        self.check_segmentation_argument()
         self.check_output_folders()
         self.open_scene()
         self.check_output_folders()  # again: a scene opened by the Blender binary is known now

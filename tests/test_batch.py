@@ -118,6 +118,10 @@ def test_help_lists_inputs_settings_and_outputs(tmp_path):
       "ground"]),
     (["--source", "average_male", "--target", "child", "--keep", "arm*:belly"], 2,
      ["no part matches pattern 'arm*'"]),
+    (["--source", "average_male", "--target", "child", "--root", "pelvis"], 2,
+     ["--root pelvis: not one of the 17 parts (hips, belly,"]),
+    (["--source", "nobody", "--target", "child", "--segmentation", "mpfb2"], 2,
+     ["--segmentation mpfb2: unknown preset", "AUTO, MPFB, MIXAMO, SMPL, GENERIC"]),
 ])
 def test_bad_input_is_one_clear_line_and_no_output(demo_blend, tmp_path, args, code, words):
     out = tmp_path / "result.blend"
@@ -176,6 +180,25 @@ def test_a_huge_coordinate_is_named_with_object_and_vertex(demo_blend, tmp_path)
     lines = [ln for ln in run.stderr.splitlines() if ln.strip()]
     assert run.returncode == 1 and len(lines) == 1 and lines[0].startswith("batch: error: 'child'"), run.stderr
     assert "vertex 12" in lines[0] and "3.40282e+38" in lines[0] and "Traceback" not in run.stderr
+    assert not (tmp_path / "r.blend").exists()
+
+
+def test_a_target_with_other_faces_is_refused_naming_the_face(demo_blend, tmp_path):
+    bpy.ops.wm.open_mainfile(filepath=str(demo_blend), load_ui=False)
+    child = bpy.data.objects["child"]
+    faces = mesh_io.polygons(child)
+    flipped = faces.copy()
+    flipped[7] = flipped[7][::-1]
+    mesh = bpy.data.meshes.new("rewired")
+    mesh.from_pydata(mesh_io.rest_vertices(child).tolist(), [], flipped.tolist())
+    bpy.context.scene.collection.objects.link(bpy.data.objects.new("rewired", mesh))
+    scene = tmp_path / "rewired.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(scene), copy=True)
+    run = batch([scene, "--source", "average_male", "--target", "rewired", "--quiet",
+                 "--output", tmp_path / "r.blend"], tmp_path)
+    lines = [ln for ln in run.stderr.splitlines() if ln.strip()]
+    assert run.returncode == 1 and len(lines) == 1, run.stderr
+    assert "face 7 of source 'average_male'" in lines[0] and "is flipped in target 'rewired'" in lines[0]
     assert not (tmp_path / "r.blend").exists()
 
 
