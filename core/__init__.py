@@ -2,7 +2,10 @@
 """The solver: plain numpy/scipy plus mathutils' BVHTree. Never imports bpy.
 
 Public API: Settings, detect_contacts, transfer_pose, validate, ContactGroup,
-TransferResult, the typed errors, and the geometry primitives.
+TransferResult, the typed errors, and the geometry primitives. Every public
+function checks its arguments first (``core.inputs``, ``Settings.check``,
+``check_animation_options``) and raises a typed error naming the argument
+(docs/inputs.md); ``compare_polygons`` compares two polygon lists as meshes.
 """
 
 from . import errors, mesh, parts, volume, inside

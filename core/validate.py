@@ -21,12 +21,19 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
              contacts=None, source_polygons=None, target_polygons=None, layout=None):
     """Check the inputs of ``transfer_pose``; return the PartLayout.
 
-    Raises NonFiniteError, VertexCountMismatch (names the counts), PolygonMismatch
-    (polygon lists differ, or index missing vertices), PartAssignmentError,
     layout: the PartLayout of this exact topology if already validated (skips the
-    part tree and watertightness checks).
-    EmptyPartError, PartTreeError, OpenPartSurfaceError (names the part and the
-    boundary edges left after closing seams), DegenerateFaceError, ContactError.
+    part tree and watertightness checks). source_polygons, target_polygons: the
+    other meshes' polygon lists, compared with ``polygons`` as meshes (the same
+    faces in another order pass; ``core.face_sets``).
+
+    Raises SettingsError (settings: a Settings, a dict of its fields or None),
+    InputTypeError (wrong type, shape or dtype of any argument; ``core.inputs``),
+    NonFiniteError / CoordinateRangeError (NaN, inf, or beyond 10 km: names the
+    array, the vertex and its value), VertexCountMismatch (names the counts),
+    PolygonMismatch (polygon lists differ: names the first differing face; or
+    index missing vertices), PartAssignmentError, EmptyPartError, PartTreeError,
+    OpenPartSurfaceError (names the part and the boundary edges left after
+    closing seams), DegenerateFaceError, ContactError.
     """
     from .contacts import kept_pairs
 
