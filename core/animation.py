@@ -41,7 +41,6 @@ from .contacts import GROUND, ContactGroup, _detect, body_height, never_attract_
 from .energy import TERMS, EnergyModel
 from .mesh import frame_anchors
 from .metrics import GROUND_CONTACT_HEIGHT, MM, sequence_metrics
-from .parts import part_layout
 from .settings import MAX_COUNT, MAX_WEIGHT, _check_field, as_settings
 from .temporal_filter import smooth_corrections
 from .transfer import transfer_pose
