@@ -5,7 +5,9 @@ A face is its loop of vertex indices up to rotation: (0, 1, 5, 4) and (5, 4, 0, 
 the same face, (4, 5, 1, 0) is the same face flipped (the other orientation: not the
 same). Every per-vertex quantity of the solver (shape, volume, contacts, seams) is
 defined by which faces exist, not by their order, so two meshes whose faces are the
-same multiset are one topology, and the solver uses the source's list. See
+same multiset are one topology, and the solver uses the source's list. Faces
+split along their diagonals (a triangulating importer) keep every vertex and every
+edge, so they are accepted too. See
 docs/inputs.md, "Topology check".
 """
 
@@ -20,8 +22,9 @@ from .mesh import _polygon_arrays
 @dataclass
 class FaceComparison:
     """same: one topology. order: "identical" (same list), "rotated" (same order, some
-    loops start at another corner), "reordered" (same faces in another order) or
-    "different". message: what differs (None when same). differing: faces of the first
+    loops start at another corner), "reordered" (same faces in another order),
+    "triangulated" (the faces split along diagonals, as an OBJ/glTF importer may do:
+    the same surface on the same vertices) or "different". message: what differs (None when same). differing: faces of the first
     list that the second lacks (0 when same)."""
 
     same: bool
@@ -50,6 +53,39 @@ def _canonical(corners, starts, sizes, reverse=False):
     return np.concatenate([sizes[:, None].astype(np.int64), rows], axis=1)
 
 
+def _half_edge_keys(corners, starts, sizes, n):
+    poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
+    pos = np.arange(len(corners), dtype=np.int64) - starts[poly]
+    nxt = corners[starts[poly] + (pos + 1) % sizes[poly]]
+    return corners * n + nxt
+
+
+def _refines(ca, sa, za, cb, sb, zb):
+    """True when the faces of b are those of a split along diagonals (a triangulation, as
+    an importer makes): every directed edge of a is one of b, every other edge of b
+    joins two corners of one face of a in both directions, and each of them adds a face."""
+    if len(zb) <= len(za) or not len(ca) or not len(cb):
+        return False
+    n = int(max(ca.max(), cb.max())) + 1
+    ha, hb = np.unique(_half_edge_keys(ca, sa, za, n)), np.unique(_half_edge_keys(cb, sb, zb, n))
+    if not np.isin(ha, hb, assume_unique=True).all():
+        return False
+    extra = np.setdiff1d(hb, ha, assume_unique=True)
+    if len(extra) != 2 * (len(zb) - len(za)):
+        return False
+    u, v = extra // n, extra % n
+    if not np.isin(v * n + u, extra).all():
+        return False   # a diagonal must be used once in each direction
+    same_face = []
+    for k in np.unique(za[za > 3]).tolist():
+        rows = ca[sa[za == k][:, None] + np.arange(k)[None, :]]
+        i, j = np.triu_indices(k, 1)
+        same_face.append(np.concatenate([rows[:, i] * n + rows[:, j], rows[:, j] * n + rows[:, i]], axis=None))
+    if not same_face:
+        return False
+    return bool(np.isin(extra, np.concatenate(same_face)).all())
+
+
 def _face_text(corners, starts, sizes, i):
     return ", ".join(str(int(v)) for v in corners[starts[i]:starts[i] + sizes[i]])
 
@@ -72,6 +108,8 @@ def compare_polygons(a, b, name_a="the first list", name_b="the second list"):
         sa_rows, sb_rows = A[np.lexsort(A.T[::-1])], B[np.lexsort(B.T[::-1])]
         if np.array_equal(sa_rows, sb_rows):
             return FaceComparison(True, "reordered")
+    if _refines(ca, sa, za, cb, sb, zb):
+        return FaceComparison(True, "triangulated")
     ta, tb = [tuple(r) for r in A.tolist()], [tuple(r) for r in B.tolist()]
     left, right = Counter(ta) - Counter(tb), Counter(tb) - Counter(ta)
     if not left and not right:

@@ -50,6 +50,8 @@ class CST_OT_check_inputs(bpy.types.Operator):
                 order = compare_topology(source, role, obj).order
                 if order == "reordered":
                     notes.append(f"{role}'s faces are in another order (the same mesh; the Source's order is used)")
+                elif order == "triangulated":
+                    notes.append(f"{role}'s faces are the Source's split into triangles (the same surface)")
                 elif order == "rotated":
                     notes.append(f"{role}'s face loops start at other corners (the same mesh)")
         count, faces = len(source.data.vertices), len(source.data.polygons)

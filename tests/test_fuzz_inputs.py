@@ -259,3 +259,9 @@ def test_good_variants_are_accepted(case):
     # the same faces in another order, and loops that start at another corner: one mesh
     polys = [list(p) for p in case["polygons"]]
     _validate(case, target_polygons=[p[1:] + p[:1] for p in polys[::-1]], source_polygons=polys[::-1])
+    # an importer's triangulation of the same faces (glTF in Blender 4.2): the same surface
+    assert core.compare_polygons(polys, core.triangulate(polys)).order == "triangulated"
+    _validate(case, target_polygons=core.triangulate(polys)[::-1])
+    flipped = core.triangulate(polys)
+    flipped[4] = flipped[4][::-1]
+    assert not core.compare_polygons(polys, flipped).same
