@@ -132,6 +132,7 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     """
     s = as_settings(settings)
     check_animation_options(detect_every=detect_every)
+    inputs.callback("progress", progress)
     rest = inputs.points("source rest", source_rest)
     F = _frames_array("source frames", source_frames, len(rest))
     lay = validate(rest, F[0], rest, polygons, parts, root, s, layout=layout)
