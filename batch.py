@@ -638,10 +638,10 @@ class Batch:
         self.check_output_folders()  # again: a scene opened by the Blender binary is known now
         scene = bpy.context.scene
         source, posed, target = self.objects()
-        if a.motion:
-            self.load_motion(posed)
         parts, root = self.parts(source)
         self.check_rule_names(parts)
+        if a.motion:
+            self.load_motion(posed)
         written, solved = self.frames(scene)
         self.log(f"{len(written)} frame(s) {written[0]}..{written[-1]}"
                  + (f", solving {solved[0]}..{solved[-1]}" if solved != written else "")
