@@ -12,7 +12,9 @@ request an Alembic file. Every output is written to a temporary name and renamed
 only when everything succeeded: a failed run leaves no half-written file.
 
 Frame ranges are farmable: run ``--frames A:B --overlap W --chunk part.npz`` per
-machine, then ``--merge part1.npz part2.npz ...`` once (see docs/batch.md).
+machine, then ``--merge part1.npz part2.npz ...`` once (see docs/batch.md), or let a farm
+manager do it: ``--write-job openjd DIR`` writes an Open Job Description job bundle
+(docs/farm.md).
 Exit codes: 0 done, 1 bad input or failed run, 2 bad arguments.
 """
 
@@ -35,7 +37,6 @@ import bpy
 import numpy as np
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-CHUNK_FORMAT = 1
 IMPORTERS = {  # file suffix -> Blender's own importer
     ".obj": ("wm", "obj_import"),
     ".fbx": ("import_scene", "fbx"),
@@ -161,7 +162,9 @@ def build_parser(core) -> argparse.ArgumentParser:
     g.add_argument("--root", help="root part (default: hips, or the preset's root)")
     g = ap.add_argument_group("frames")
     g.add_argument("--frame", type=int, help="one frame (default: the scene's current frame)")
-    g.add_argument("--frames", metavar="A:B", help="inclusive frame range, written as shape keys")
+    g.add_argument("--frames", metavar="A:B", help="inclusive frame range, written as shape keys "
+                   "(A-B works too, as a farm manager hands chunks over; with --merge: the range "
+                   "the chunks must cover)")
     g.add_argument("--overlap", type=int, default=0, metavar="W",
                    help="also solve W frames before A and after B (not written): warm start and "
                         "temporal filter of a chunk then match a single run (docs/batch.md)")
@@ -199,6 +202,17 @@ def build_parser(core) -> argparse.ArgumentParser:
     g.add_argument("--chunk", metavar="FILE.npz", help="also save this chunk's frames for --merge")
     g.add_argument("--merge", nargs="+", metavar="FILE.npz",
                    help="merge chunks (from --chunk) into one result; needs the scene and --target")
+    g.add_argument("--merge-manifest", metavar="FILE",
+                   help="merge the chunks listed in this file (one path a line, relative to the file)")
+    g = ap.add_argument_group("farm (docs/farm.md)")
+    g.add_argument("--write-job", nargs=2, metavar=("FORMAT", "DIR"),
+                   help="write a farm job for these arguments instead of running: FORMAT openjd "
+                        "(job bundle: template.yaml + parameter_values.yaml)")
+    g.add_argument("--chunk-size", type=int, default=10, metavar="N",
+                   help="most frames a farm task solves (balanced down to equal chunks; default 10)")
+    g.add_argument("--runner", choices=("blender", "python"), default="blender",
+                   help="how the job runs the batch by default: a Blender binary or the bpy "
+                        "module's Python (a job parameter; default blender)")
     g.add_argument("--result-name", help="name of the result object")
     g.add_argument("--no-metrics", action="store_true", help="skip the per-frame quality metrics")
     g.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -214,6 +228,20 @@ def script_arguments(argv=None):
     return argv[1:]
 
 
+def parse_frames(text):
+    """An inclusive frame range 'A:B' or 'A-B' (how OpenJD hands a chunk over; 'A' alone is
+    one frame; frames may be negative: '-5:-1', '-5--1') -> (A, B)."""
+    import re
+    m = re.fullmatch(r"\s*(-?\d+)\s*(?:[:-]\s*(-?\d+)\s*)?", text or "")
+    if not m:
+        raise BatchError(f"--frames must look like A:B or A-B (inclusive), got '{text}'", EXIT_USAGE)
+    lo = int(m.group(1))
+    hi = lo if m.group(2) is None else int(m.group(2))
+    if hi < lo:
+        raise BatchError(f"--frames {text} is an empty range", EXIT_USAGE)
+    return lo, hi
+
+
 # --- the run -----------------------------------------------------------------------------------
 
 class Batch:
@@ -224,6 +252,7 @@ class Batch:
         self.mesh_io = importlib.import_module(pkg.__name__ + ".operators.mesh_io")
         self.metrics = importlib.import_module(pkg.__name__ + ".core.metrics")
         self.body_data = importlib.import_module(pkg.__name__ + ".core.body_data")
+        self.farm_chunks = importlib.import_module(pkg.__name__ + ".farm.chunks")
         self.t0 = time.perf_counter()
         self.timings = {}
 
@@ -362,12 +391,7 @@ class Batch:
         if a.overlap < 0:
             raise BatchError(f"--overlap must be >= 0, got {a.overlap}", EXIT_USAGE)
         if a.frames:
-            try:
-                lo, hi = (int(x) for x in a.frames.split(":"))
-            except ValueError:
-                raise BatchError(f"--frames must look like A:B (inclusive), got '{a.frames}'", EXIT_USAGE)
-            if hi < lo:
-                raise BatchError(f"--frames {a.frames} is an empty range", EXIT_USAGE)
+            lo, hi = parse_frames(a.frames)
             written = list(range(lo, hi + 1))
             # Overlap frames come from the scene's own range only (no extrapolated motion).
             solved = list(range(max(lo - a.overlap, min(scene.frame_start, lo)),
@@ -556,7 +580,9 @@ class Batch:
 
     def run(self):
         a = self.args
-        if a.merge:
+        if a.write_job:
+            return self.write_job()
+        if a.merge or a.merge_manifest:
             return self.run_merge()
         if not a.output:
             raise BatchError("give --output RESULT.blend", EXIT_USAGE)
@@ -578,10 +604,12 @@ class Batch:
                              per_frame, contacts, frames_out)
         chunk = None
         if a.chunk:
-            chunk = {"format": CHUNK_FORMAT, "frames": np.asarray(written), "solved": np.asarray(solved),
-                     "vertices": frames_out.astype(np.float32), "target": target.name,
-                     "solved_vertices": solved_out.astype(np.float32),
-                     "report": json.dumps(report)}
+            fingerprint = self.chunk_fingerprint(source, posed, target, parts, root, settings, written,
+                                                 solved, polygons, tgt_rest, scene, report)
+            chunk = {"format": self.farm_chunks.FORMAT, "frames": np.asarray(written),
+                     "solved": np.asarray(solved), "vertices": frames_out.astype(np.float32),
+                     "target": target.name, "solved_vertices": solved_out.astype(np.float32),
+                     "fingerprint": json.dumps(fingerprint), "report": json.dumps(report)}
         self.write_outputs(target, written, frames_out, report, chunk,
                            setup=self.mesh_io.setup_key('ANIMATION' if a.frames else 'POSE', source, posed,
                                                         target, None if a.frames else written[0]))
@@ -682,40 +710,72 @@ class Batch:
         if not path.exists():
             raise BatchError("the Alembic export wrote no file")
 
+    def chunk_fingerprint(self, source, posed, target, parts, root, settings, written, solved,
+                          polygons, tgt_rest, scene, report):
+        """What --merge compares (farm/chunks.py): objects, topology, parts, settings, frames."""
+        fc = self.farm_chunks
+        return {"source": source.name, "posed_source": posed.name, "target": target.name,
+                "vertices": len(target.data.vertices), "topology": fc.topology_hash(polygons),
+                "target_rest": fc.coordinates_hash(tgt_rest), "parts": fc.parts_digest(parts),
+                "root": root, "settings": report["settings"],
+                "animation_options": report.get("animation_options"), "mode": report["mode"],
+                "contact_rules": report["contact_rules"],
+                "scene_frames": [int(scene.frame_start), int(scene.frame_end)],
+                "frames": {"written": [written[0], written[-1]], "solved": [solved[0], solved[-1]]},
+                "overlap": int(self.args.overlap), "extension": report["versions"]["extension"]}
+
     def run_merge(self):
         a = self.args
+        if a.merge and a.merge_manifest:
+            raise BatchError("give either --merge FILES or --merge-manifest FILE", EXIT_USAGE)
         if not a.output or not a.target:
             raise BatchError("--merge needs --output RESULT.blend and --target NAME (and the scene)", EXIT_USAGE)
+        want = parse_frames(a.frames) if a.frames else None
+        paths = list(a.merge or [])
+        fc = self.farm_chunks
+        if a.merge_manifest:
+            try:
+                paths = fc.read_manifest(a.merge_manifest)
+            except OSError as exc:
+                raise BatchError(f"cannot read manifest '{a.merge_manifest}': {exc.strerror or exc}")
+            if not paths:
+                raise BatchError(f"manifest '{a.merge_manifest}' lists no chunks", EXIT_USAGE)
         self.check_output_folders()
         self.open_scene()
         target = bpy.data.objects.get(a.target)
         if target is None or target.type != 'MESH':
             raise BatchError(f"no mesh object named '{a.target}' (the target) in the scene")
-        chunks = []
-        for path in a.merge:
+        loaded, chunks = {}, []
+        for path in paths:
             try:
                 with np.load(path) as z:
-                    chunks.append({k: z[k] for k in z.files})
+                    data = {k: z[k] for k in z.files}
             except (OSError, ValueError) as exc:
                 raise BatchError(f"cannot read chunk '{path}': {exc}")
-            if int(chunks[-1].get("format", -1)) != CHUNK_FORMAT:
-                raise BatchError(f"chunk '{path}' is not a batch chunk of format {CHUNK_FORMAT}")
-        n = len(target.data.vertices)
-        for path, c in zip(a.merge, chunks):
-            if c["vertices"].shape[1] != n:
-                raise BatchError(f"chunk '{path}' has {c['vertices'].shape[1]} vertices, "
-                                 f"target '{target.name}' has {n}")
-        order = np.argsort([int(c["frames"][0]) for c in chunks])
-        chunks = [chunks[i] for i in order]
-        paths = [a.merge[i] for i in order]
+            if "frames" not in data or "vertices" not in data:
+                raise BatchError(f"'{path}' is not a batch chunk (no frames/vertices)", EXIT_USAGE)
+            try:
+                fingerprint = json.loads(str(data["fingerprint"])) if "fingerprint" in data else None
+            except ValueError:
+                fingerprint = None
+            v = data["vertices"]
+            chunks.append(fc.Chunk(path=path, fingerprint=fingerprint, frames=np.asarray(data["frames"]),
+                                   solved=np.asarray(data.get("solved", data["frames"])),
+                                   vertex_count=int(v.shape[1]) if v.ndim == 3 else -1,
+                                   stored_frames=int(v.shape[0]) if v.ndim == 3 else -1,
+                                   format=int(data.get("format", -1))))
+            loaded[id(chunks[-1])] = data
+        # Everything is checked before anything is written (exit 2 with the reason).
+        mine = {"target": target.name, "vertices": len(target.data.vertices),
+                "topology": fc.topology_hash(self.mesh_io.polygons(target)),
+                "target_rest": fc.coordinates_hash(self.mesh_io.rest_vertices(target))}
+        try:
+            order = fc.check(chunks, target=mine, frames=want)
+        except fc.ChunkMismatch as exc:
+            raise BatchError(str(exc), EXIT_USAGE)
+        paths = [c.path for c in order]
+        chunks = [loaded[id(c)] for c in order]
         frames = np.concatenate([c["frames"] for c in chunks]).tolist()
-        if len(set(frames)) != len(frames):
-            raise BatchError("chunks overlap in their written frames: "
-                             + ", ".join(f"{p}: {int(c['frames'][0])}..{int(c['frames'][-1])}"
-                                         for p, c in zip(paths, chunks)))
-        gaps = [f for f in range(frames[0], frames[-1] + 1) if f not in set(frames)]
-        if gaps:
-            raise BatchError(f"chunks leave {len(gaps)} frame(s) out, first {gaps[0]}")
         vertices, boundaries = stitch(chunks)
         reports = [json.loads(str(c["report"])) for c in chunks]
         self.mode = "merge"
@@ -723,7 +783,7 @@ class Batch:
                   "chunks": [{"file": os.path.basename(p), "frames": [int(c["frames"][0]), int(c["frames"][-1])],
                               "solved": [int(c["solved"][0]), int(c["solved"][-1])]}
                              for p, c in zip(paths, chunks)],
-                  "boundaries": boundaries,
+                  "boundaries": boundaries, "fingerprint": json.loads(str(chunks[0]["fingerprint"])),
                   "inputs": reports[0].get("inputs"), "settings": reports[0].get("settings"),
                   "frames": {"written": [frames[0], frames[-1]]},
                   "per_frame": [e for r in reports for e in r.get("per_frame", [])],

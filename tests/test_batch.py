@@ -252,7 +252,7 @@ def test_two_chunks_merged_equal_one_run(demo_blend, tmp_path):
     # Overlapping written frames are refused.
     run = batch([demo_blend, "--merge", tmp_path / "a.npz", tmp_path / "a.npz", "--target", "fat_male",
                  "--output", tmp_path / "bad.blend"], tmp_path)
-    assert run.returncode == 1 and "overlap" in run.stderr and not (tmp_path / "bad.blend").exists()
+    assert run.returncode == 2 and "both write frames" in run.stderr and not (tmp_path / "bad.blend").exists()
 
 
 def test_demo_main_job_small(tmp_path):
@@ -302,3 +302,96 @@ def test_fbx_and_gltf_imports_with_parts_from_another_object(demo_blend, tmp_pat
     report = json.loads((tmp_path / "r.json").read_text())
     assert report["inputs"]["segmentation"] == "vertex groups of 'fat_male'"
     assert report["inputs"]["posed_source"] != report["inputs"]["source"]
+
+
+# --- merges that know their chunks (farm/chunks.py) ---------------------------------------
+
+def run_parallel(jobs, tmp_path, timeout=300, width=2):
+    """Run batch jobs {name: args} two at a time; return {name: CompletedProcess-like}."""
+    done, names = {}, list(jobs)
+    for i in range(0, len(names), width):
+        procs = {k: subprocess.Popen([sys.executable, str(BATCH), *map(str, jobs[k])], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True, cwd=str(tmp_path),
+                                     env={**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / f"u{k}"),
+                                          "XDG_CACHE_HOME": str(tmp_path / f"c{k}")})
+                 for k in names[i:i + width]}
+        for k, p in procs.items():
+            out, err = p.communicate(timeout=timeout)
+            done[k] = subprocess.CompletedProcess(p.args, p.returncode, out, err)
+    return done
+
+
+@pytest.fixture(scope="module")
+def chunk_files(demo_blend, tmp_path_factory):
+    """Small chunks of the demo walk: a 1-3 and b 4-6 belong together; the others do not."""
+    tmp = tmp_path_factory.mktemp("chunks")
+    common = [demo_blend, "--source", "average_male", "--max-iterations", 1, "--no-metrics", "--quiet",
+              "--overlap", 1]
+    spec = {"a": ("fat_male", "1:3", []), "b": ("fat_male", "4-6", []),  # b as OpenJD writes it
+            "child": ("child", "4:6", []), "settings": ("fat_male", "4:6", ["--gamma-shape", 2.0]),
+            "gap": ("fat_male", "5:6", [])}
+    jobs = {k: [*common, "--target", t, "--frames", f, *extra, "--chunk", tmp / f"{k}.npz",
+                "--output", tmp / f"{k}.blend"] for k, (t, f, extra) in spec.items()}
+    for k, run in run_parallel(jobs, tmp).items():
+        assert run.returncode == 0, (k, run.stderr[-2000:])
+    return tmp
+
+
+def test_chunk_records_its_fingerprint(chunk_files):
+    with np.load(chunk_files / "b.npz") as z:
+        fp = json.loads(str(z["fingerprint"]))
+        assert list(z["frames"]) == [4, 5, 6] and list(z["solved"]) == [3, 4, 5, 6, 7]
+    assert fp["frames"] == {"written": [4, 6], "solved": [3, 7]} and fp["overlap"] == 1
+    assert (fp["source"], fp["posed_source"], fp["target"]) == ("average_male", "average_male", "fat_male")
+    assert fp["vertices"] == len(body_data.load_body("fat_male").rest)
+    assert fp["settings"]["max_iterations"] == 1 and fp["scene_frames"] == [1, DEMO_FRAMES]
+    assert set(fp["parts"]) == set(body_data.load_topology().part_names)
+    assert len(fp["topology"]) == 16 and len(fp["target_rest"]) == 16 and fp["extension"]
+    with np.load(chunk_files / "child.npz") as z:
+        other = json.loads(str(z["fingerprint"]))
+    assert other["topology"] == fp["topology"] and other["target_rest"] != fp["target_rest"]
+
+
+@pytest.mark.parametrize("files, target, extra, words", [
+    (["a", "child"], "fat_male", [], ["differ in 'target'", "child.npz", "a.npz"]),
+    (["a", "b"], "child", [], ["merge's target 'child'", "'fat_male'", "'target' differs", "a.npz, b.npz"]),
+    (["child", "a"], "child", [], ["differ in 'target'"]),
+    (["a", "settings"], "fat_male", [], ["differ in 'settings'", "settings.npz"]),
+    (["a", "gap"], "fat_male", [], ["leave frames 4..4 out", "a.npz", "gap.npz"]),
+    (["a", "b", "gap"], "fat_male", [], ["both write frames 5..6", "b.npz", "gap.npz"]),
+    (["a", "b"], "fat_male", ["--frames", "1-7"], ["cover frames 1..6", "1..7"]),
+    (["a", "old"], "fat_male", [], ["old.npz", "format 1", "re-run"]),
+])
+def test_merge_refuses_chunks_that_do_not_belong(demo_blend, chunk_files, tmp_path, files, target, extra, words):
+    if "old" in files:  # a chunk written before fingerprints (format 1)
+        with np.load(chunk_files / "b.npz") as z:
+            data = {k: z[k] for k in z.files if k != "fingerprint"}
+        data["format"] = np.asarray(1)
+        np.savez_compressed(tmp_path / "old.npz", **data)
+    paths = [tmp_path / "old.npz" if f == "old" else chunk_files / f"{f}.npz" for f in files]
+    out = tmp_path / "merged.blend"
+    run = batch([demo_blend, "--merge", *paths, "--target", target, *extra, "--output", out], tmp_path)
+    lines = [ln for ln in run.stderr.splitlines() if ln.strip()]
+    assert run.returncode == 2 and len(lines) == 1 and lines[0].startswith("batch: error:"), run.stderr
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    assert not out.exists() and not list(tmp_path.glob("*.json")) and not list(tmp_path.glob(".*partial*"))
+
+
+def test_merge_from_a_manifest_with_an_openjd_range(demo_blend, chunk_files, tmp_path):
+    manifest = tmp_path / "manifest.txt"
+    # Relative lines are relative to the manifest; the order does not matter.
+    manifest.write_text(f"# chunks of one job\n{chunk_files / 'b.npz'}\n\n{os.path.relpath(chunk_files / 'a.npz', tmp_path)}\n")
+    out = tmp_path / "merged.blend"
+    run = batch([demo_blend, "--merge-manifest", manifest, "--target", "fat_male", "--frames", "1-6",
+                 "--output", out], tmp_path)
+    assert run.returncode == 0, run.stderr
+    report = json.loads((tmp_path / "merged.json").read_text())
+    assert [c["frames"] for c in report["chunks"]] == [[1, 3], [4, 6]]
+    assert report["fingerprint"]["target"] == "fat_male"
+    merged = result_frames(out)
+    assert sorted(merged) == list(range(1, 7))
+    with np.load(chunk_files / "b.npz") as z:  # past the cross-fade: the later chunk, shifted
+        d = merged[6] - z["vertices"][2]
+    np.testing.assert_allclose(d.mean(axis=0) * 1000.0, report["boundaries"][0]["shift_mm"], atol=1e-3)
+    assert np.ptp(d, axis=0).max() < 1e-5
