@@ -10,7 +10,7 @@ VENV_DIR ?= .venv
 # The oldest supported LTS and the newest bpy that runs on Python 3.11.
 BLENDER_OLD ?= 4.2.23
 BLENDER_NEW ?= 5.0.1
-PINS ?= numpy==1.26.4 scipy==1.17.1 pytest==8.3.4
+PINS ?= numpy==1.26.4 scipy==1.17.1 pytest==8.3.4 openjd-cli==0.8.0
 PYTEST_ARGS ?=
 
 VENV_OLD := $(VENV_DIR)/blender-$(BLENDER_OLD)

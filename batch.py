@@ -710,6 +710,79 @@ class Batch:
         if not path.exists():
             raise BatchError("the Alembic export wrote no file")
 
+    # farm jobs (docs/farm.md)
+    JOB_OWN = {"scene", "frame", "frames", "overlap", "output", "report", "alembic", "chunk", "merge",
+               "merge_manifest", "write_job", "chunk_size", "runner", "keep", "drop", "quiet", "debug",
+               "help", "result_name"}
+
+    def job_arguments(self):
+        """The batch options every chunk of a job shares, as command-line words (objects,
+        parts, settings, animation options, contact rules in their order)."""
+        out = []
+        for act in build_parser(self.core)._actions:
+            if act.dest in self.JOB_OWN or not act.option_strings:
+                continue
+            v = getattr(self.args, act.dest, None)
+            opt = next(o for o in act.option_strings if o.startswith("--"))
+            if isinstance(act, argparse.BooleanOptionalAction):
+                if v is not None:
+                    out.append(opt if v else "--no-" + opt[2:])
+            elif act.nargs == 0:
+                if v:
+                    out.append(opt)
+            elif v is not None and v != act.default:
+                out += [opt, os.path.abspath(v) if act.dest.startswith("import_") else str(v)]
+        for rule, keep in self._rules:
+            out += ["--keep" if keep else "--drop", rule]
+        if self.args.result_name:
+            out += ["--result-name", self.args.result_name]
+        return out
+
+    def write_job(self):
+        """--write-job openjd DIR: check the inputs here, then write the job bundle."""
+        a = self.args
+        kind, folder = a.write_job
+        if kind.lower() != "openjd":
+            raise BatchError(f"--write-job: unknown format '{kind}' (openjd; Flamenco: farm/"
+                             "flamenco_contact_shape_transfer.js)", EXIT_USAGE)
+        if a.merge or a.merge_manifest or a.chunk or a.frame is not None:
+            raise BatchError("--write-job plans the chunks and the merge itself: drop --merge, "
+                             "--merge-manifest, --chunk and --frame", EXIT_USAGE)
+        if a.import_target:
+            raise BatchError("--write-job needs the target in the scene (the merge reads it): "
+                             "give --target", EXIT_USAGE)
+        if not a.output:
+            raise BatchError("give --output RESULT.blend: the merged result (chunks go to its "
+                             "folder's chunks/)", EXIT_USAGE)
+        if a.chunk_size < 1 or a.overlap < 0:
+            raise BatchError(f"--chunk-size must be >= 1 and --overlap >= 0 (got {a.chunk_size}, "
+                             f"{a.overlap})", EXIT_USAGE)
+        self.open_scene()
+        scene = bpy.context.scene
+        scene_path = a.scene or bpy.data.filepath
+        if not scene_path:
+            raise BatchError("--write-job needs a saved scene .blend", EXIT_USAGE)
+        self.settings()
+        source, posed, target = self.objects()
+        self.parts(source)  # bad parts fail here, not on every farm machine
+        first, last = parse_frames(a.frames) if a.frames else (int(scene.frame_start), int(scene.frame_end))
+        openjd = importlib.import_module(self.pkg.__name__ + ".farm.openjd")
+        output = pathlib.Path(a.output).resolve()
+        python = sys.executable if bpy.app.module else "python3"
+        template, values, pieces = openjd.job(
+            name=f"Contact Shape Transfer {posed.name} to {target.name} {first}-{last}",
+            scene=pathlib.Path(scene_path).resolve(), output_dir=output.parent,
+            batch_script=pathlib.Path(os.path.abspath(__file__)), runner=a.runner,
+            blender=bpy.app.binary_path or "blender", python=python, first=first, last=last,
+            max_chunk=a.chunk_size, overlap=a.overlap, transfer_args=self.job_arguments(),
+            merge_args=["--target", target.name] + (["--result-name", a.result_name] if a.result_name else [])
+            + (["--alembic", f"{{{{Param.OutputDir}}}}/{pathlib.Path(a.alembic).name}"] if a.alembic else []),
+            stem=output.stem)
+        written = openjd.write_bundle(folder, template, values)
+        self.log(f"wrote {', '.join(str(p) for p in written)}: frames {first}-{last} in {len(pieces)} "
+                 f"chunk(s) of {pieces[0][1] - pieces[0][0] + 1}, overlap {a.overlap}, then Merge")
+        return EXIT_OK
+
     def chunk_fingerprint(self, source, posed, target, parts, root, settings, written, solved,
                           polygons, tgt_rest, scene, report):
         """What --merge compares (farm/chunks.py): objects, topology, parts, settings, frames."""
