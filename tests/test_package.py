@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The installable package: build it (linux-x64, cp311 only, to keep the download to one
-wheel; cached in build/wheels), validate it with Blender's own builder, install it into a
-fresh headless Blender with ``package_install_files`` and use the installed copy.
+"""The installable packages: build them as ``make build`` does (every platform, cp311 and
+cp313; the wheels are cached in build/wheels), validate each with Blender's own builder and
+check its wheels, install the Linux one into a fresh headless Blender with
+``package_install_files`` and use the installed copy.
 
 The install runs in a subprocess with its own user folders: this test session already has
 the checkout enabled as ``bl_ext.user_default.contact_shape_transfer``.
@@ -34,19 +35,62 @@ def _env(tmp):
     return env
 
 
+# The wheel each platform's zip must carry, by its platform tag (independent of build.py).
+WHEEL_PLATFORM = {
+    "linux-x64": r"manylinux_\d+_\d+_x86_64(\.manylinux_\d+_\d+_x86_64)*",
+    "windows-x64": r"win_amd64",
+    "macos-arm64": r"macosx_\d+_\d+_arm64",
+    "macos-x64": r"macosx_\d+_\d+_x86_64",
+}
+PYTHONS = ("cp311", "cp313")  # Blender 4.2-5.0, and 5.1+
+
+
 @pytest.fixture(scope="module")
-def package_zip(tmp_path_factory):
+def package_zips(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("package")
     run = subprocess.run(
-        [sys.executable, str(ROOT / "tools" / "build.py"), "--platforms", "linux-x64",
-         "--python-versions", "3.11", "--output-dir", str(tmp / "dist"),
+        [sys.executable, str(ROOT / "tools" / "build.py"), "--output-dir", str(tmp / "dist"),
          "--stage-dir", str(tmp / "stage")],
-        capture_output=True, text=True, timeout=600, env=_env(tmp))
+        capture_output=True, text=True, timeout=900, env=_env(tmp))
     assert run.returncode == 0, run.stdout + run.stderr
     version = tomllib.loads((ROOT / "blender_manifest.toml").read_text())["version"]
-    path = tmp / "dist" / f"{EXTENSION_ID}-{version}-linux_x64.zip"
-    assert path.exists(), run.stdout
-    return path
+    zips = {p: tmp / "dist" / f"{EXTENSION_ID}-{version}-{p.replace('-', '_')}.zip" for p in build.PLATFORM_TAGS}
+    assert sorted(x.name for x in (tmp / "dist").iterdir()) == sorted(z.name for z in zips.values()), run.stdout
+    return zips
+
+
+@pytest.fixture(scope="module")
+def package_zip(package_zips):
+    return package_zips["linux-x64"]
+
+
+def test_wheel_match_tells_the_mac_architectures_apart():
+    names = {"x64": "scipy-1.17.1-cp311-cp311-macosx_10_14_x86_64.whl",
+             "arm64": "scipy-1.17.1-cp311-cp311-macosx_12_0_arm64.whl"}
+    for platform, arch in (("macos-x64", "x64"), ("macos-arm64", "arm64")):
+        tag = build.PLATFORM_TAGS[platform]
+        assert [k for k, n in names.items() if build.wheel_matches(n, "scipy", "1.17.1", "3.11", tag)] == [arch]
+        assert not build.wheel_matches(names[arch], "scipy", "1.17.1", "3.13", tag)
+
+
+@pytest.mark.parametrize("platform", list(WHEEL_PLATFORM))
+def test_every_platform_zip_holds_its_own_wheels_and_validates(package_zips, platform):
+    """Exactly one scipy wheel per supported Python, of the zip's own platform, listed once."""
+    import re
+    path = package_zips[platform]
+    run = subprocess.run([sys.executable, str(build.find_builder()), "validate", str(path)],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stdout + run.stderr
+    with zipfile.ZipFile(path) as zf:
+        names = zf.namelist()
+        manifest = tomllib.loads(zf.read("blender_manifest.toml").decode())
+    wheels = sorted(n for n in names if n.endswith(".whl"))
+    assert len(wheels) == len(set(wheels)) == len(PYTHONS), wheels
+    for cp, wheel in zip(PYTHONS, wheels):
+        assert re.fullmatch(rf"wheels/scipy-1\.17\.\d+-{cp}-{cp}-{WHEEL_PLATFORM[platform]}\.whl", wheel), wheel
+    generated = manifest["build"]["generated"]  # what Blender installs from this zip
+    assert generated["platforms"] == [platform]
+    assert sorted(generated["wheels"]) == ["./" + w for w in wheels]
 
 
 def test_built_package_is_valid_and_holds_what_it_should(package_zip):
@@ -62,12 +106,12 @@ def test_built_package_is_valid_and_holds_what_it_should(package_zip):
     assert "batch.py" in names  # the headless entry ships with the extension
     assert "data/topology.npz" in names and any(n.startswith("data/body_") for n in names)
     assert not any(n.endswith((".pyc",)) or "__pycache__" in n for n in names)
-    wheels = [n for n in names if n.endswith(".whl")]
-    assert len(wheels) == 1 and wheels[0].startswith("wheels/scipy-1.17") and "cp311" in wheels[0]
-    assert "manylinux" in wheels[0]
+    assert "farm/flamenco_contact_shape_transfer.js" in names and "farm/openjd.py" in names
+    wheels = sorted(n for n in names if n.endswith(".whl"))
+    assert [w.split("-")[2] for w in wheels] == list(PYTHONS) and all("manylinux" in w for w in wheels)
     assert not any("numpy" in n for n in wheels)  # Blender ships numpy
     assert manifest["build"]["generated"]["platforms"] == ["linux-x64"]
-    assert manifest["wheels"] == ["./" + wheels[0]]
+    assert sorted(manifest["build"]["generated"]["wheels"]) == ["./" + w for w in wheels]
     assert set(manifest["permissions"]) == {"files"}  # what the batch writes, nothing more
     # The committed manifest stays clean: the build wrote a copy.
     committed = tomllib.loads((ROOT / "blender_manifest.toml").read_text())

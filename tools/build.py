@@ -37,13 +37,17 @@ PLATFORM_TAGS = {
     "linux-x64": "manylinux_2_28_x86_64",
     "windows-x64": "win_amd64",
     "macos-arm64": "macosx_12_0_arm64",   # the OpenBLAS build: runs on macOS 12+, not only 14+
-    "macos-x64": "macosx_10_14_x86_64",
+    "macos-x64": "macosx_10_14_x86_64",   # Intel Macs (Blender 4.2 LTS): scipy 1.17.1 has cp311 and cp313
 }
 PYTHON_VERSIONS = ("3.11", "3.13")
 
 
 class BuildError(RuntimeError):
     pass
+
+
+class MissingWheel(BuildError):
+    """The registry has no scipy wheel for a platform and Python: that platform is left out."""
 
 
 def find_builder() -> pathlib.Path:
@@ -65,9 +69,14 @@ def wheel_matches(name: str, package: str, version: str, python: str, tag: str) 
         return False
     plat = m.group(1)
     if tag.startswith("manylinux"):
-        return "manylinux" in plat and plat.endswith("x86_64")
+        return "manylinux" in plat and plat.endswith("_x86_64")
     if tag.startswith("macosx"):
-        return plat.startswith("macosx") and plat.endswith(tag.rsplit("_", 1)[-1])
+        # The architecture is everything after macosx_<major>_<minor>_: "x86_64" or "arm64".
+        # (Matching only the tag's last "_" piece took "64" for both: the Intel zip got the
+        # arm64 wheels and the arm64 zip got them twice.)
+        want = re.fullmatch(r"macosx_\d+_\d+_(.+)", tag).group(1)
+        have = re.fullmatch(r"macosx_\d+_\d+_(.+)", plat)
+        return bool(have) and have.group(1) == want
     return plat == tag
 
 
@@ -85,6 +94,8 @@ def fetch_wheels(cache: pathlib.Path, platforms, pythons, version: str, log) -> 
                        "--only-binary=:all:", "--no-deps", "--implementation", "cp",
                        "--platform", tag, "--python-version", py, f"scipy=={version}", "-d", str(cache)]
                 run = subprocess.run(cmd, capture_output=True, text=True)
+                if run.returncode != 0 and "No matching distribution" in run.stderr:
+                    raise MissingWheel(f"scipy {version} has no wheel for {platform}, Python {py}")
                 if run.returncode != 0:
                     raise BuildError(f"pip download of scipy {version} ({platform}, {py}) failed: "
                                      + (run.stderr.strip().splitlines() or ["no output"])[-1])
@@ -182,8 +193,19 @@ def main(argv=None) -> int:
 
     try:
         builder = find_builder()
-        wheels = fetch_wheels(args.wheel_cache, args.platforms, args.python_versions,
-                              args.scipy_version, log)
+        platforms, wheels = [], []
+        for platform in args.platforms:
+            # A platform without a wheel for every Python is left out of the manifest (and
+            # gets no zip) rather than shipped without scipy.
+            try:
+                wheels += fetch_wheels(args.wheel_cache, [platform], args.python_versions,
+                                       args.scipy_version, log)
+                platforms.append(platform)
+            except MissingWheel as exc:
+                log(f"leaving {platform} out: {exc}")
+        if not platforms:
+            raise BuildError("no platform has scipy wheels for every Python version")
+        args.platforms = platforms
         stage_dir = args.stage_dir / "contact_shape_transfer"
         stage(stage_dir, wheels, args.platforms)
         log(f"staged {stage_dir} with {len(wheels)} wheel(s)")
