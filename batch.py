@@ -768,7 +768,9 @@ class Batch:
         first, last = parse_frames(a.frames) if a.frames else (int(scene.frame_start), int(scene.frame_end))
         openjd = importlib.import_module(self.pkg.__name__ + ".farm.openjd")
         output = pathlib.Path(a.output).resolve()
-        python = sys.executable if bpy.app.module else "python3"
+        # bpy.app.module exists from Blender 4.4 on; the module has no binary path either way
+        as_module = getattr(bpy.app, "module", not bpy.app.binary_path)
+        python = sys.executable if as_module else "python3"
         template, values, pieces = openjd.job(
             name=f"Contact Shape Transfer {posed.name} to {target.name} {first}-{last}",
             scene=pathlib.Path(scene_path).resolve(), output_dir=output.parent,
@@ -778,6 +780,12 @@ class Batch:
             merge_args=["--target", target.name] + (["--result-name", a.result_name] if a.result_name else [])
             + (["--alembic", f"{{{{Param.OutputDir}}}}/{pathlib.Path(a.alembic).name}"] if a.alembic else []),
             stem=output.stem)
+        if a.overlap == 0 and not a.per_frame and \
+                any(lo == hi for lo, hi in pieces) and any(lo < hi for lo, hi in pieces):
+            # A one-frame chunk without overlap would be solved on its own (per-frame), the
+            # others as animations: the merge would refuse them ('mode' differs).
+            raise BatchError(f"frames {first}-{last} at --chunk-size {a.chunk_size} leave a chunk of one "
+                             "frame: give --overlap 1 or more, or another --chunk-size", EXIT_USAGE)
         written = openjd.write_bundle(folder, template, values)
         self.log(f"wrote {', '.join(str(p) for p in written)}: frames {first}-{last} in {len(pieces)} "
                  f"chunk(s) of {pieces[0][1] - pieces[0][0] + 1}, overlap {a.overlap}, then Merge")

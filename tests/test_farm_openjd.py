@@ -122,7 +122,9 @@ def test_bundle_passes_openjd_check_with_balanced_chunks_and_a_manifest(demo_ble
 def test_write_job_refuses_what_it_cannot_plan(demo_blend, tmp_path):
     for extra, words in (([ "--write-job", "deadline", tmp_path / "b"], "unknown format 'deadline'"),
                          (["--write-job", "openjd", tmp_path / "b", "--chunk", tmp_path / "c.npz"], "drop --merge"),
-                         (["--write-job", "openjd", tmp_path / "b", "--chunk-size", 0], "--chunk-size must be")):
+                         (["--write-job", "openjd", tmp_path / "b", "--chunk-size", 0], "--chunk-size must be"),
+                         (["--write-job", "openjd", tmp_path / "b", "--chunk-size", 3, "--frames", "1-10"],
+                          "leave a chunk of one frame")):
         run = batch([demo_blend, *COMMON, "--frames", "1:8", *extra, "--output", tmp_path / "r.blend"], tmp_path)
         assert run.returncode == 2 and words in run.stderr and "Traceback" not in run.stderr, run.stderr
         assert not (tmp_path / "b").exists()
