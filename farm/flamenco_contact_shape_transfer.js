@@ -12,9 +12,8 @@
 
 const JOB_TYPE = {
   label: "Contact Shape Transfer",
-  description: "Retarget a frame range onto a target body in chunks, then merge them",
   settings: [
-    { key: "blendfile", type: "string", required: true, visible: false,
+    { key: "blendfile", type: "string", required: true, visible: "hidden",
       description: "The .blend with the source, posed source and target" },
     { key: "frames", type: "string", required: true, eval: "f'{C.scene.frame_start}-{C.scene.frame_end}'",
       description: "Inclusive frame range, 'first-last'" },

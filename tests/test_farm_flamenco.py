@@ -22,11 +22,11 @@ JOB_FILE = ROOT / "farm" / "flamenco_contact_shape_transfer.js"
 STAND_IN = ROOT / "tests" / "flamenco" / "stand_in.js"
 
 
-def compile_job(settings, tmp_path):
+def compile_job(settings, tmp_path, job_file=JOB_FILE):
     node = shutil.which("node")
     assert node, "node is needed to compile the Flamenco job type (install nodejs)"
     (tmp_path / "settings.json").write_text(json.dumps(settings))
-    return subprocess.run([node, str(STAND_IN), str(JOB_FILE), str(tmp_path / "settings.json")],
+    return subprocess.run([node, str(STAND_IN), str(job_file), str(tmp_path / "settings.json")],
                           capture_output=True, text=True, timeout=60)
 
 
@@ -116,3 +116,18 @@ def test_stand_in_fills_defaults_like_the_manager(tmp_path):
     assert [t["name"] for t in tasks] == ["transfer-1-9", "transfer-10-18", "transfer-19-25", "merge"]
     args = tasks[0]["commands"][1]["parameters"]["args"]
     assert args[args.index("--overlap") + 1] == "8" and args[args.index("--output") + 1].endswith("result_1-9.blend")
+
+
+@pytest.mark.parametrize("old, new, words", [
+    ('visible: "hidden"', "visible: false", "visible must be one of"),  # Flamenco 2's boolean form
+    ('type: "int32", default: 10', 'type: "int", default: 10', "type int is not one of"),
+    ('label: "Contact Shape Transfer",', 'label: "Contact Shape Transfer", description: "x",', "not part of a job type"),
+])
+def test_stand_in_checks_the_declaration_against_flamencos_schema(tmp_path, old, new, words):
+    text = JOB_FILE.read_text()
+    assert text.count(old) == 1
+    broken = tmp_path / "broken.js"
+    broken.write_text(text.replace(old, new))
+    settings = flamenco_settings(tmp_path / "scene.blend", tmp_path / "out" / "r.blend", "blender")
+    run = compile_job(settings, tmp_path, broken)
+    assert run.returncode != 0 and words in run.stderr, run.stderr

@@ -5,7 +5,8 @@
 // sees there — the globals `author.Task(name, type)`, `author.Command(name, parameters)`,
 // `task.addCommand`, `task.addDependency`, `job.addTask`, `path.join/basename/dirname/stem`
 // and `print` — and records the tasks that compileJob creates, as JSON on stdout. Settings
-// that the job gives no value get the setting's `default`, as the Manager does.
+// that the job gives no value get the setting's `default`, as the Manager does. The job
+// type's declaration is checked against Flamenco's OpenAPI schema of job types and settings.
 //
 // usage: node stand_in.js JOB_TYPE.js SETTINGS.json
 
@@ -47,6 +48,31 @@ const sandbox = {
 vm.createContext(sandbox);
 vm.runInContext(fs.readFileSync(scriptFile, "utf8") + "\nthis.JOB_TYPE = JOB_TYPE; this.compileJob = compileJob;",
                 sandbox, { filename: scriptFile });
+
+// The job type's declaration, checked against Flamenco's OpenAPI schema of it
+// (AvailableJobType: label, settings; AvailableJobSetting and its enums).
+const SETTING_KEYS = new Set(["key", "type", "subtype", "choices", "propargs", "description", "default",
+                              "eval", "visible", "required", "editable", "label"]);
+const TYPES = { string: "string", int32: "number", float: "number", bool: "boolean" };
+const SUBTYPES = new Set(["file_path", "dir_path", "file_name", "hashed_file_path"]);
+const VISIBILITY = new Set(["visible", "hidden", "submission", "web"]);
+const jobType = sandbox.JOB_TYPE;
+for (const k of Object.keys(jobType)) {
+  if (!["name", "label", "settings"].includes(k)) throw new Error(`JOB_TYPE.${k} is not part of a job type`);
+}
+const seen = new Set();
+for (const def of jobType.settings) {
+  for (const k of Object.keys(def)) {
+    if (!SETTING_KEYS.has(k)) throw new Error(`setting ${def.key}: unknown field ${k}`);
+  }
+  if (!def.key || seen.has(def.key)) throw new Error(`setting key missing or repeated: ${def.key}`);
+  seen.add(def.key);
+  if (!(def.type in TYPES)) throw new Error(`setting ${def.key}: type ${def.type} is not one of ${Object.keys(TYPES)}`);
+  if ("default" in def && typeof def.default !== TYPES[def.type]) throw new Error(`setting ${def.key}: default of the wrong type`);
+  if (def.subtype !== undefined && (def.type !== "string" || !SUBTYPES.has(def.subtype))) throw new Error(`setting ${def.key}: bad subtype`);
+  if (def.choices !== undefined && (def.type !== "string" || !def.choices.includes(def.default ?? def.choices[0]))) throw new Error(`setting ${def.key}: bad choices`);
+  if (def.visible !== undefined && !VISIBILITY.has(def.visible)) throw new Error(`setting ${def.key}: visible must be one of ${[...VISIBILITY]}`);
+}
 
 const given = JSON.parse(fs.readFileSync(settingsFile, "utf8"));
 const settings = {};
