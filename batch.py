@@ -731,7 +731,8 @@ class Batch:
                 if v:
                     out.append(opt)
             elif v is not None and v != act.default:
-                out += [opt, os.path.abspath(v) if act.dest.startswith("import_") else str(v)]
+                is_path = act.dest.startswith("import_") or act.dest == "motion"
+                out += [opt, os.path.abspath(v) if is_path else str(v)]
         for rule, keep in self._rules:
             out += ["--keep" if keep else "--drop", rule]
         if self.args.result_name:
@@ -764,6 +765,8 @@ class Batch:
             raise BatchError("--write-job needs a saved scene .blend", EXIT_USAGE)
         self.settings()
         source, posed, target = self.objects()
+        if a.motion:  # the clip sets the scene's frame range, as on every worker
+            self.load_motion(posed)
         self.parts(source)  # bad parts fail here, not on every farm machine
         first, last = parse_frames(a.frames) if a.frames else (int(scene.frame_start), int(scene.frame_end))
         openjd = importlib.import_module(self.pkg.__name__ + ".farm.openjd")

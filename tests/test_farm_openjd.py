@@ -181,3 +181,17 @@ def test_openjd_run_end_to_end_equals_a_single_run(demo_blend, tmp_path):
     assert sorted(merged) == sorted(one) == list(range(FRAMES[0], FRAMES[1] + 1))
     means = {f: float(np.linalg.norm(merged[f] - one[f], axis=1).mean()) for f in one}
     assert max(means.values()) <= MERGE_MEAN_M, {f: round(m * 1000, 3) for f, m in means.items()}
+
+
+def test_write_job_with_a_motion_clip_plans_the_clips_frames(demo_blend, tmp_path):
+    """--motion is loaded when the job is written (its range is the job's) and passed on to
+    every chunk task as an absolute path."""
+    clip = ROOT / "data" / "mocap" / "cmu_12_01_walk.bvh"
+    run = batch([demo_blend, "--source", "average_male", "--target", "fat_male", "--motion",
+                 os.path.relpath(clip, tmp_path), "--overlap", 4, "--chunk-size", 40, "--runner", "python",
+                 "--write-job", "openjd", tmp_path / "b", "--output", tmp_path / "out" / "r.blend"], tmp_path)
+    assert run.returncode == 0, run.stderr
+    transfer = [t for t in openjd_tasks(tmp_path / "b") if t["step"] == "Transfer"]
+    assert [t["frames"] for t in transfer] == ["1-35", "36-70", "71-105"]  # the clip's 105 frames
+    args = transfer[0]["args"]
+    assert args[args.index("--motion") + 1] == str(clip)
