@@ -12,7 +12,9 @@ request an Alembic file. Every output is written to a temporary name and renamed
 only when everything succeeded: a failed run leaves no half-written file.
 
 Frame ranges are farmable: run ``--frames A:B --overlap W --chunk part.npz`` per
-machine, then ``--merge part1.npz part2.npz ...`` once (see docs/batch.md).
+machine, then ``--merge part1.npz part2.npz ...`` once (see docs/batch.md), or let a farm
+manager do it: ``--write-job openjd DIR`` writes an Open Job Description job bundle
+(docs/farm.md).
 Exit codes: 0 done, 1 bad input or failed run, 2 bad arguments.
 """
 
@@ -35,7 +37,6 @@ import bpy
 import numpy as np
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-CHUNK_FORMAT = 1
 IMPORTERS = {  # file suffix -> Blender's own importer
     ".obj": ("wm", "obj_import"),
     ".fbx": ("import_scene", "fbx"),
@@ -161,7 +162,9 @@ def build_parser(core) -> argparse.ArgumentParser:
     g.add_argument("--root", help="root part (default: hips, or the preset's root)")
     g = ap.add_argument_group("frames")
     g.add_argument("--frame", type=int, help="one frame (default: the scene's current frame)")
-    g.add_argument("--frames", metavar="A:B", help="inclusive frame range, written as shape keys")
+    g.add_argument("--frames", metavar="A:B", help="inclusive frame range, written as shape keys "
+                   "(A-B works too, as a farm manager hands chunks over; with --merge: the range "
+                   "the chunks must cover)")
     g.add_argument("--overlap", type=int, default=0, metavar="W",
                    help="also solve W frames before A and after B (not written): warm start and "
                         "temporal filter of a chunk then match a single run (docs/batch.md)")
@@ -199,6 +202,17 @@ def build_parser(core) -> argparse.ArgumentParser:
     g.add_argument("--chunk", metavar="FILE.npz", help="also save this chunk's frames for --merge")
     g.add_argument("--merge", nargs="+", metavar="FILE.npz",
                    help="merge chunks (from --chunk) into one result; needs the scene and --target")
+    g.add_argument("--merge-manifest", metavar="FILE",
+                   help="merge the chunks listed in this file (one path a line, relative to the file)")
+    g = ap.add_argument_group("farm (docs/farm.md)")
+    g.add_argument("--write-job", nargs=2, metavar=("FORMAT", "DIR"),
+                   help="write a farm job for these arguments instead of running: FORMAT openjd "
+                        "(job bundle: template.yaml + parameter_values.yaml)")
+    g.add_argument("--chunk-size", type=int, default=10, metavar="N",
+                   help="most frames a farm task solves (balanced down to equal chunks; default 10)")
+    g.add_argument("--runner", choices=("blender", "python"), default="blender",
+                   help="how the job runs the batch by default: a Blender binary or the bpy "
+                        "module's Python (a job parameter; default blender)")
     g.add_argument("--result-name", help="name of the result object")
     g.add_argument("--no-metrics", action="store_true", help="skip the per-frame quality metrics")
     g.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -214,6 +228,20 @@ def script_arguments(argv=None):
     return argv[1:]
 
 
+def parse_frames(text):
+    """An inclusive frame range 'A:B' or 'A-B' (how OpenJD hands a chunk over; 'A' alone is
+    one frame; frames may be negative: '-5:-1', '-5--1') -> (A, B)."""
+    import re
+    m = re.fullmatch(r"\s*(-?\d+)\s*(?:[:-]\s*(-?\d+)\s*)?", text or "")
+    if not m:
+        raise BatchError(f"--frames must look like A:B or A-B (inclusive), got '{text}'", EXIT_USAGE)
+    lo = int(m.group(1))
+    hi = lo if m.group(2) is None else int(m.group(2))
+    if hi < lo:
+        raise BatchError(f"--frames {text} is an empty range", EXIT_USAGE)
+    return lo, hi
+
+
 # --- the run -----------------------------------------------------------------------------------
 
 class Batch:
@@ -224,6 +252,7 @@ class Batch:
         self.mesh_io = importlib.import_module(pkg.__name__ + ".operators.mesh_io")
         self.metrics = importlib.import_module(pkg.__name__ + ".core.metrics")
         self.body_data = importlib.import_module(pkg.__name__ + ".core.body_data")
+        self.farm_chunks = importlib.import_module(pkg.__name__ + ".farm.chunks")
         self.t0 = time.perf_counter()
         self.timings = {}
 
@@ -387,13 +416,7 @@ class Batch:
         if a.overlap and not a.frames:
             raise BatchError("--overlap needs a --frames range", EXIT_USAGE)
         if a.frames:
-            try:
-                lo, hi = (int(x) for x in a.frames.split(":"))
-            except ValueError:
-                raise BatchError(f"--frames must look like A:B (inclusive), got '{a.frames}'", EXIT_USAGE)
-            if hi < lo:
-                raise BatchError(f"--frames {a.frames} is an empty range", EXIT_USAGE)
-            return lo, hi
+            return parse_frames(a.frames)
         return None
 
     def check_animation_arguments(self):
@@ -623,7 +646,9 @@ class Batch:
 
     def run(self):
         a = self.args
-        if a.merge:
+        if a.write_job:
+            return self.write_job()
+        if a.merge or a.merge_manifest:
             return self.run_merge()
         if not a.output:
             raise BatchError("give --output RESULT.blend", EXIT_USAGE)
@@ -652,10 +677,12 @@ class Batch:
                              per_frame, contacts, frames_out)
         chunk = None
         if a.chunk:
-            chunk = {"format": CHUNK_FORMAT, "frames": np.asarray(written), "solved": np.asarray(solved),
-                     "vertices": frames_out.astype(np.float32), "target": target.name,
-                     "solved_vertices": solved_out.astype(np.float32),
-                     "report": json.dumps(report)}
+            fingerprint = self.chunk_fingerprint(source, posed, target, parts, root, settings, written,
+                                                 solved, polygons, tgt_rest, scene, report)
+            chunk = {"format": self.farm_chunks.FORMAT, "frames": np.asarray(written),
+                     "solved": np.asarray(solved), "vertices": frames_out.astype(np.float32),
+                     "target": target.name, "solved_vertices": solved_out.astype(np.float32),
+                     "fingerprint": json.dumps(fingerprint), "report": json.dumps(report)}
         self.write_outputs(target, written, frames_out, report, chunk,
                            setup=self.mesh_io.setup_key('ANIMATION' if a.frames else 'POSE', source, posed,
                                                         target, None if a.frames else written[0]))
@@ -780,40 +807,156 @@ class Batch:
         if not path.exists():
             raise BatchError("the Alembic export wrote no file")
 
+    # farm jobs (docs/farm.md)
+    JOB_OWN = {"scene", "frame", "frames", "overlap", "output", "report", "alembic", "chunk", "merge",
+               "merge_manifest", "write_job", "chunk_size", "runner", "keep", "drop", "quiet", "debug",
+               "help", "result_name"}
+
+    def job_arguments(self):
+        """The batch options every chunk of a job shares, as command-line words (objects,
+        parts, settings, animation options, contact rules in their order)."""
+        out = []
+        for act in build_parser(self.core)._actions:
+            if act.dest in self.JOB_OWN or not act.option_strings:
+                continue
+            v = getattr(self.args, act.dest, None)
+            opt = next(o for o in act.option_strings if o.startswith("--"))
+            if isinstance(act, argparse.BooleanOptionalAction):
+                if v is not None:
+                    out.append(opt if v else "--no-" + opt[2:])
+            elif act.nargs == 0:
+                if v:
+                    out.append(opt)
+            elif v is not None and v != act.default:
+                is_path = act.dest.startswith("import_") or act.dest == "motion"
+                out += [opt, os.path.abspath(v) if is_path else str(v)]
+        for rule, keep in self._rules:
+            out += ["--keep" if keep else "--drop", rule]
+        if self.args.result_name:
+            out += ["--result-name", self.args.result_name]
+        return out
+
+    def write_job(self):
+        """--write-job openjd DIR: check the inputs here, then write the job bundle."""
+        a = self.args
+        kind, folder = a.write_job
+        if kind.lower() != "openjd":
+            raise BatchError(f"--write-job: unknown format '{kind}' (openjd; Flamenco: farm/"
+                             "flamenco_contact_shape_transfer.js)", EXIT_USAGE)
+        if a.merge or a.merge_manifest or a.chunk or a.frame is not None:
+            raise BatchError("--write-job plans the chunks and the merge itself: drop --merge, "
+                             "--merge-manifest, --chunk and --frame", EXIT_USAGE)
+        if a.import_target:
+            raise BatchError("--write-job needs the target in the scene (the merge reads it): "
+                             "give --target", EXIT_USAGE)
+        if not a.output:
+            raise BatchError("give --output RESULT.blend: the merged result (chunks go to its "
+                             "folder's chunks/)", EXIT_USAGE)
+        if a.chunk_size < 1 or a.overlap < 0:
+            raise BatchError(f"--chunk-size must be >= 1 and --overlap >= 0 (got {a.chunk_size}, "
+                             f"{a.overlap})", EXIT_USAGE)
+        self.open_scene()
+        scene = bpy.context.scene
+        scene_path = a.scene or bpy.data.filepath
+        if not scene_path:
+            raise BatchError("--write-job needs a saved scene .blend", EXIT_USAGE)
+        self.settings()
+        source, posed, target = self.objects()
+        if a.motion:  # the clip sets the scene's frame range, as on every worker
+            self.load_motion(posed)
+        self.parts(source)  # bad parts fail here, not on every farm machine
+        first, last = parse_frames(a.frames) if a.frames else (int(scene.frame_start), int(scene.frame_end))
+        openjd = importlib.import_module(self.pkg.__name__ + ".farm.openjd")
+        output = pathlib.Path(a.output).resolve()
+        # bpy.app.module exists from Blender 4.4 on; the module has no binary path either way
+        as_module = getattr(bpy.app, "module", not bpy.app.binary_path)
+        python = sys.executable if as_module else "python3"
+        template, values, pieces = openjd.job(
+            name=f"Contact Shape Transfer {posed.name} to {target.name} {first}-{last}",
+            scene=pathlib.Path(scene_path).resolve(), output_dir=output.parent,
+            batch_script=pathlib.Path(os.path.abspath(__file__)), runner=a.runner,
+            blender=bpy.app.binary_path or "blender", python=python, first=first, last=last,
+            max_chunk=a.chunk_size, overlap=a.overlap, transfer_args=self.job_arguments(),
+            merge_args=["--target", target.name] + (["--result-name", a.result_name] if a.result_name else [])
+            + (["--alembic", f"{{{{Param.OutputDir}}}}/{pathlib.Path(a.alembic).name}"] if a.alembic else []),
+            stem=output.stem)
+        if a.overlap == 0 and not a.per_frame and \
+                any(lo == hi for lo, hi in pieces) and any(lo < hi for lo, hi in pieces):
+            # A one-frame chunk without overlap would be solved on its own (per-frame), the
+            # others as animations: the merge would refuse them ('mode' differs).
+            raise BatchError(f"frames {first}-{last} at --chunk-size {a.chunk_size} leave a chunk of one "
+                             "frame: give --overlap 1 or more, or another --chunk-size", EXIT_USAGE)
+        written = openjd.write_bundle(folder, template, values)
+        self.log(f"wrote {', '.join(str(p) for p in written)}: frames {first}-{last} in {len(pieces)} "
+                 f"chunk(s) of {pieces[0][1] - pieces[0][0] + 1}, overlap {a.overlap}, then Merge")
+        return EXIT_OK
+
+    def chunk_fingerprint(self, source, posed, target, parts, root, settings, written, solved,
+                          polygons, tgt_rest, scene, report):
+        """What --merge compares (farm/chunks.py): objects, topology, parts, settings, frames."""
+        fc = self.farm_chunks
+        return {"source": source.name, "posed_source": posed.name, "target": target.name,
+                "vertices": len(target.data.vertices), "topology": fc.topology_hash(polygons),
+                "target_rest": fc.coordinates_hash(tgt_rest), "parts": fc.parts_digest(parts),
+                "root": root, "settings": report["settings"],
+                "animation_options": report.get("animation_options"), "mode": report["mode"],
+                "contact_rules": report["contact_rules"],
+                "scene_frames": [int(scene.frame_start), int(scene.frame_end)],
+                "frames": {"written": [written[0], written[-1]], "solved": [solved[0], solved[-1]]},
+                "overlap": int(self.args.overlap), "extension": report["versions"]["extension"]}
+
     def run_merge(self):
         a = self.args
+        if a.merge and a.merge_manifest:
+            raise BatchError("give either --merge FILES or --merge-manifest FILE", EXIT_USAGE)
         if not a.output or not a.target:
             raise BatchError("--merge needs --output RESULT.blend and --target NAME (and the scene)", EXIT_USAGE)
+        want = parse_frames(a.frames) if a.frames else None
+        paths = list(a.merge or [])
+        fc = self.farm_chunks
+        if a.merge_manifest:
+            try:
+                paths = fc.read_manifest(a.merge_manifest)
+            except OSError as exc:
+                raise BatchError(f"cannot read manifest '{a.merge_manifest}': {exc.strerror or exc}")
+            if not paths:
+                raise BatchError(f"manifest '{a.merge_manifest}' lists no chunks", EXIT_USAGE)
         self.check_output_folders()
         self.open_scene()
         target = bpy.data.objects.get(a.target)
         if target is None or target.type != 'MESH':
             raise BatchError(f"no mesh object named '{a.target}' (the target) in the scene")
-        chunks = []
-        for path in a.merge:
+        loaded, chunks = {}, []
+        for path in paths:
             try:
                 with np.load(path) as z:
-                    chunks.append({k: z[k] for k in z.files})
+                    data = {k: z[k] for k in z.files}
             except (OSError, ValueError) as exc:
                 raise BatchError(f"cannot read chunk '{path}': {exc}")
-            if int(chunks[-1].get("format", -1)) != CHUNK_FORMAT:
-                raise BatchError(f"chunk '{path}' is not a batch chunk of format {CHUNK_FORMAT}")
-        n = len(target.data.vertices)
-        for path, c in zip(a.merge, chunks):
-            if c["vertices"].shape[1] != n:
-                raise BatchError(f"chunk '{path}' has {c['vertices'].shape[1]} vertices, "
-                                 f"target '{target.name}' has {n}")
-        order = np.argsort([int(c["frames"][0]) for c in chunks])
-        chunks = [chunks[i] for i in order]
-        paths = [a.merge[i] for i in order]
+            if "frames" not in data or "vertices" not in data:
+                raise BatchError(f"'{path}' is not a batch chunk (no frames/vertices)", EXIT_USAGE)
+            try:
+                fingerprint = json.loads(str(data["fingerprint"])) if "fingerprint" in data else None
+            except ValueError:
+                fingerprint = None
+            v = data["vertices"]
+            chunks.append(fc.Chunk(path=path, fingerprint=fingerprint, frames=np.asarray(data["frames"]),
+                                   solved=np.asarray(data.get("solved", data["frames"])),
+                                   vertex_count=int(v.shape[1]) if v.ndim == 3 else -1,
+                                   stored_frames=int(v.shape[0]) if v.ndim == 3 else -1,
+                                   format=int(data.get("format", -1))))
+            loaded[id(chunks[-1])] = data
+        # Everything is checked before anything is written (exit 2 with the reason).
+        mine = {"target": target.name, "vertices": len(target.data.vertices),
+                "topology": fc.topology_hash(self.mesh_io.polygons(target)),
+                "target_rest": fc.coordinates_hash(self.mesh_io.rest_vertices(target))}
+        try:
+            order = fc.check(chunks, target=mine, frames=want)
+        except fc.ChunkMismatch as exc:
+            raise BatchError(str(exc), EXIT_USAGE)
+        paths = [c.path for c in order]
+        chunks = [loaded[id(c)] for c in order]
         frames = np.concatenate([c["frames"] for c in chunks]).tolist()
-        if len(set(frames)) != len(frames):
-            raise BatchError("chunks overlap in their written frames: "
-                             + ", ".join(f"{p}: {int(c['frames'][0])}..{int(c['frames'][-1])}"
-                                         for p, c in zip(paths, chunks)))
-        gaps = [f for f in range(frames[0], frames[-1] + 1) if f not in set(frames)]
-        if gaps:
-            raise BatchError(f"chunks leave {len(gaps)} frame(s) out, first {gaps[0]}")
         vertices, boundaries = stitch(chunks)
         reports = [json.loads(str(c["report"])) for c in chunks]
         self.mode = "merge"
@@ -821,7 +964,7 @@ class Batch:
                   "chunks": [{"file": os.path.basename(p), "frames": [int(c["frames"][0]), int(c["frames"][-1])],
                               "solved": [int(c["solved"][0]), int(c["solved"][-1])]}
                              for p, c in zip(paths, chunks)],
-                  "boundaries": boundaries,
+                  "boundaries": boundaries, "fingerprint": json.loads(str(chunks[0]["fingerprint"])),
                   "inputs": reports[0].get("inputs"), "settings": reports[0].get("settings"),
                   "frames": {"written": [frames[0], frames[-1]]},
                   "per_frame": [e for r in reports for e in r.get("per_frame", [])],
