@@ -423,10 +423,22 @@ class Batch:
         tgt_rest = mio.rest_vertices(target)
         frames_v = mio.frames_vertices(posed, solved, scene=scene)
         self.timings["read_seconds"] = time.perf_counter() - t
+        names = {"source": f"source '{source.name}'", "posed": f"posed source '{posed.name}'",
+                 "target": f"target '{target.name}'"}
         try:
-            layout = core.validate(src_rest, frames_v[0], tgt_rest, polygons, parts, root, settings)
+            layout = core.validate(src_rest, frames_v[0], tgt_rest, polygons, parts, root, settings,
+                                   names=names)
+            for k in sorted({len(frames_v) // 2, len(frames_v) - 1}):   # a rig scaled later on
+                core.placement.check_posed_scale(src_rest, frames_v[k], polygons, names)
         except core.TransferError as exc:
             raise BatchError(str(exc))
+        # how the target was turned onto the source (core does the same inside transfer_pose)
+        try:   # the source must stand (PlacementError)
+            self.placement = core.placement.place(src_rest, frames_v[0], tgt_rest, polygons, settings, names).lines
+        except core.TransferError as exc:
+            raise BatchError(str(exc))
+        for line in self.placement:
+            self.log(line)
         n = len(solved)
         per_frame = []
         out = np.empty((n, len(src_rest), 3))
@@ -614,6 +626,7 @@ class Batch:
             "contact_rules": [{"pair": r, "keep": v} for r, v in self._rules]
             + [{"shape_driven": "keep" if self.args.keep_shape_driven else "drop"}],
             "contacts": contacts,
+            "placement": list(getattr(self, "placement", [])),
             "summary": {
                 "frames": len(written),
                 "seconds_total": time.perf_counter() - self.t0,

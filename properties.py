@@ -141,6 +141,11 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
     ground_height: bpy.props.FloatProperty(
         name="Ground Height", default=0.0, subtype='DISTANCE', unit='LENGTH',
         description="Height (world Z) of the ground the characters stand on")
+    max_height_ratio: bpy.props.FloatProperty(
+        name="Max Height Ratio", default=3.0, min=1.0, max=1e6, soft_max=100.0, precision=1,
+        description=("Refuse a Target whose height is more than this many times the Source's, or less "
+                     "than its inverse: usually an unapplied object scale or a file in other units; "
+                     "raise it for true extremes"))
     minimizer: bpy.props.EnumProperty(
         name="Minimizer",
         description="How the energy is minimized",

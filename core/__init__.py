@@ -19,3 +19,4 @@ from .animation import (AnimationContactGroup, AnimationResult, Cancelled,
                         detect_animation_contacts, transfer_animation)
 from . import metrics, body_data
 from . import template_fit, binding
+from . import placement

@@ -46,6 +46,7 @@ from .settings import Settings
 from .temporal_filter import smooth_corrections
 from .transfer import transfer_pose
 from .initial import posed_by_parts
+from .placement import target_alignment
 from .validate import validate
 from .volume import part_volumes, volume_correction
 from .warm_start import WarmStart
@@ -280,7 +281,8 @@ class AnimationResult:
     partial: cancelled before the last frame; frames_done; frame_count (requested);
     metrics: per frame, dict of cheap metrics (see ``frame_metrics``); contacts:
     the AnimationContactGroups used; pinned: per frame, the pinned vertex indices;
-    threshold: contact threshold in metres."""
+    threshold: contact threshold in metres; placement: report lines of how the
+    Target was turned onto the Source (``core.placement``; empty: used as placed)."""
 
     frames: np.ndarray
     unfiltered: np.ndarray
@@ -297,6 +299,7 @@ class AnimationResult:
     threshold: float
     filter_strength: float = 0.0
     ground_height: float = 0.0
+    placement: list = None
 
     def sequence_metrics(self):
         """Foot skating (mm/frame) and jitter (mm/frame^2) of the result frames."""
@@ -480,7 +483,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     P = _frames_array("source frames", source_frames, n)
     layout = validate(source_rest, P[0], target_rest, polygons, parts, root, s)
     src_rest = rest_arr
-    target = np.asarray(target_rest, dtype=np.float64)
+    placed = target_alignment(src_rest, np.asarray(target_rest, dtype=np.float64))
+    target = placed.target   # the frames' transfer_pose then finds it aligned
     na = None
     if never_attract is not None:
         na = np.asarray(never_attract, dtype=bool).reshape(-1)
@@ -599,4 +603,5 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                            iterations=np.array(iters), total_seconds=time.perf_counter() - t_start,
                            partial=partial, frames_done=done, frame_count=f, metrics=met,
                            contacts=contacts, pinned=pinned, threshold=threshold,
-                           filter_strength=float(filter_strength), ground_height=s.ground_height)
+                           filter_strength=float(filter_strength), ground_height=s.ground_height,
+                           placement=list(placed.lines))

@@ -48,3 +48,15 @@ class DependencyError(TransferError):
 
 class Cancelled(Exception):
     """A ``progress`` callback asked to stop (not an input error: nothing is returned)."""
+
+
+class PartIslandError(PartAssignmentError):
+    """A part is more than one connected piece of surface (e.g. one group holding both hands)."""
+
+
+class PlacementError(TransferError):
+    """The scene's placement cannot be read: the Source's standard pose does not stand along Z."""
+
+
+class UnitsError(TransferError):
+    """The sizes do not match: a Target/Source height ratio out of range, or a posed source scaled."""

@@ -119,6 +119,50 @@ def labels_from_parts(n, parts):
     return names, label
 
 
+def part_islands(polygons, label, n_parts=None):
+    """The connected pieces of each part: {part id: [vertex index arrays, largest first]}
+    for the parts made of more than one piece (an empty dict when every part is one piece).
+
+    Two vertices of a part are connected when they share a polygon (any two corners:
+    a part touching itself only across a quad's diagonal is still one piece) and
+    pieces are the transitive closure of that, restricted to the part's vertices.
+    label: (n,) part id per vertex (-1: none, ignored).
+    """
+    from scipy.sparse.csgraph import connected_components
+    from .mesh import _polygon_arrays
+
+    label = np.asarray(label, dtype=np.int64)
+    n = len(label)
+    p = int(label.max()) + 1 if n_parts is None else int(n_parts)
+    corners, _starts, sizes = _polygon_arrays(polygons)
+    poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
+    lab = label[corners]
+    ok = lab >= 0
+    # a bipartite graph: vertex -- (polygon, part) node; its vertex components are the pieces
+    node, inverse = np.unique(poly[ok] * max(p, 1) + lab[ok], return_inverse=True)
+    g = sp.csr_matrix((np.ones(int(ok.sum())), (corners[ok], n + inverse.reshape(-1))),
+                      shape=(n + len(node), n + len(node)))
+    _count, comp = connected_components(g, directed=False)
+    out = {}
+    for q in range(p):
+        mem = np.flatnonzero(label == q)
+        if not len(mem):
+            continue
+        ids, first, counts = np.unique(comp[mem], return_index=True, return_counts=True)
+        if len(ids) < 2:
+            continue
+        order = np.argsort(-counts, kind="stable")
+        out[q] = [mem[comp[mem] == ids[k]] for k in order]
+    return out
+
+
+def island_message(names, islands):
+    """'part 'hands' is 2 separate pieces (1186 + 1186 vertices); ...' for ``part_islands``."""
+    return "; ".join(
+        f"part {names[q]!r} is {len(pieces)} separate pieces of surface "
+        f"({' + '.join(str(len(x)) for x in pieces)} vertices)" for q, pieces in islands.items())
+
+
 def _assign_faces(polygons, label, n_parts):
     """Owner part per triangle: majority of the polygon's corners, ties to the lower part id."""
     tris, poly = triangulate(polygons, return_index=True)
@@ -269,7 +313,8 @@ def part_layout(polygons, parts, root):
     The tree is a breadth-first spanning tree of the part adjacency graph from the
     root (a part's parent is, among the adjacent parts one level up, the one with
     the longest shared seam). Raises PartAssignmentError, EmptyPartError,
-    PartTreeError (unknown root, parts not connected).
+    PartTreeError (unknown root, parts not connected), PartIslandError (a part of
+    several separate pieces, naming their sizes).
     """
     tris = triangulate(polygons)
     n = int(tris.max()) + 1 if tris.size else 0
@@ -282,6 +327,11 @@ def part_layout(polygons, parts, root):
         raise errors.PartTreeError(f"root part {root!r} is not one of the {len(names)} parts: {', '.join(names)}")
     p = len(names)
     r = names.index(root)
+    islands = part_islands(polygons, label, p)
+    if islands:
+        raise errors.PartIslandError(
+            island_message(names, islands) + ": a part must be one connected piece (one vertex group "
+            "per hand, not one for both)")
     tris, tri_part = _assign_faces(polygons, label, p)
     loops, loop_part, loop_nb, fan, caps, open_edges, seam_len = _seam_loops(tris, tri_part, n, p)
 

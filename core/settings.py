@@ -62,6 +62,7 @@ class Settings:
     local_reach: float = 0.10             # fast: ... pulling only pairs at most this much beyond the threshold (m)
     local_proximal_weight: float = 0.01   # fast: ... weight of the current positions there
     volume_steps: int = 3                 # Newton steps of the per-part volume correction
+    max_height_ratio: float = 3.0         # refuse a Target/Source height ratio outside [1/r, r] (units; inf: no limit)
 
     def start_from(self):
         if self.start is not None:
@@ -84,6 +85,9 @@ class Settings:
                      "tolerance", "proximal_weight", "resting_contact_ratio"):
             if not (getattr(self, name) >= 0):
                 raise errors.TransferError(f"setting {name} must be >= 0, got {getattr(self, name)!r}")
+        if not (self.max_height_ratio >= 1.0):   # NaN fails too; inf allowed (no limit)
+            raise errors.TransferError(
+                f"setting max_height_ratio must be >= 1 (inf: no limit), got {self.max_height_ratio!r}")
         return self
 
     def threshold(self, height):

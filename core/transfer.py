@@ -12,6 +12,7 @@ from .contacts import body_height, detect_contacts, kept_pairs
 from .collision import CollisionModel
 from .energy import TERMS, EnergyModel
 from .initial import posed_by_parts
+from .placement import target_alignment
 from .mesh import _polygon_arrays
 from .shape import ShapeOperator
 from .settings import Settings
@@ -48,7 +49,9 @@ class TransferResult:
     minimizer returns its lowest-energy iterate, appended again if it was an earlier
     one); terms as in core.energy.TERMS plus "total"; seconds: wall time of
     the whole call; iterations: outer iterations run; contacts: the contact groups
-    used (kept and dropped); threshold: contact threshold in metres; minimizer."""
+    used (kept and dropped); threshold: contact threshold in metres; minimizer;
+    placement: report lines of how the Target was turned onto the Source (empty:
+    used as placed; see ``core.placement``)."""
 
     vertices: np.ndarray
     energies: dict
@@ -57,6 +60,7 @@ class TransferResult:
     contacts: list
     threshold: float
     minimizer: str
+    placement: list = None
 
 
 def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
@@ -65,7 +69,10 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     interpenetration.
 
     source_rest, source_posed, target_rest: (n, 3) metres, Z up, ground at
-    settings.ground_height; polygons: shared (m, k) array or list of n-gons; parts:
+    settings.ground_height, the source's standard pose standing; the target may stand,
+    face or lie any way (it is turned onto the source's rest first, see
+    ``core.placement``; the result is where the posed source is); polygons: shared
+    (m, k) array or list of n-gons; parts:
     mapping part name -> vertex indices (each vertex in one part); root: root part.
     contacts: list of ContactGroup (default: ``detect_contacts`` with its defaults;
     only groups with keep=True attract). never_attract: (n,) bool mask of vertices
@@ -88,7 +95,8 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
             "blend": blend_weights(layout, polygons)}
     src_rest = np.asarray(source_rest, dtype=np.float64)
     posed = np.asarray(source_posed, dtype=np.float64)
-    target = np.asarray(target_rest, dtype=np.float64)
+    placed = target_alignment(src_rest, np.asarray(target_rest, dtype=np.float64))
+    target = placed.target
     if contacts is None:
         contacts = detect_contacts(src_rest, posed, polygons, parts, root, s, never_attract, layout)
     pairs, ground = kept_pairs(contacts, layout.n_vertices, never_attract)
@@ -103,4 +111,4 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}
     return TransferResult(vertices=V, energies=energies, seconds=time.perf_counter() - t0,
                           iterations=iterations, contacts=list(contacts), threshold=threshold,
-                          minimizer=s.minimizer)
+                          minimizer=s.minimizer, placement=list(placed.lines))

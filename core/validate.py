@@ -6,6 +6,7 @@ import numpy as np
 from . import errors
 from .mesh import _polygon_arrays, face_normals, triangulate
 from .parts import labels_from_parts, part_layout
+from .placement import place
 
 # triangles smaller than this (m^2; 1 um x 1 um) are degenerate
 MIN_TRIANGLE_AREA = 1e-12
@@ -33,7 +34,7 @@ def _same_polygons(a, b):
 
 
 def validate(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
-             contacts=None, source_polygons=None, target_polygons=None, layout=None):
+             contacts=None, source_polygons=None, target_polygons=None, layout=None, names=None):
     """Check the inputs of ``transfer_pose``; return the PartLayout.
 
     Raises NonFiniteError, VertexCountMismatch (names the counts), PolygonMismatch
@@ -41,7 +42,12 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
     layout: the PartLayout of this exact topology if already validated (skips the
     part tree and watertightness checks).
     EmptyPartError, PartTreeError, OpenPartSurfaceError (names the part and the
-    boundary edges left after closing seams), DegenerateFaceError, ContactError.
+    boundary edges left after closing seams), DegenerateFaceError, ContactError,
+    PartIslandError (a part of several pieces), and the units checks of
+    ``core.placement.place``: UnitsError (Target/Source heights, posed source
+    scale). Whether the Source stands is the scene's question: ``core.placement.place``
+    (the add-on and the batch call it) refuses a lying Source.
+    names: optional {"source", "posed", "target"} -> how those messages name them.
     """
     from .contacts import kept_pairs
     from .settings import Settings
@@ -92,4 +98,5 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
             "the mesh must be closed and consistently oriented")
     if contacts is not None:
         kept_pairs(contacts, n)
+    place(sr, sp_, tr, polygons, settings, names, upright=False)   # UnitsError
     return lay

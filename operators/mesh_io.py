@@ -207,6 +207,10 @@ class PartitionReport:
     empty_parts: list = field(default_factory=list)
     disconnected_parts: list = field(default_factory=list)
     disconnected_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    #: parts of several separate pieces: (name, piece sizes, largest first)
+    island_parts: list = field(default_factory=list)
+    #: the vertices of those parts' smaller pieces (all but the largest)
+    island_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     @property
     def ok(self) -> bool:
@@ -214,7 +218,8 @@ class PartitionReport:
 
     def offending_vertices(self) -> np.ndarray:
         return np.unique(np.concatenate(
-            [self.unassigned, self.overlapping, self.disconnected_vertices]).astype(np.int64))
+            [self.unassigned, self.overlapping, self.disconnected_vertices,
+             self.island_vertices]).astype(np.int64))
 
     def problems(self) -> list:
         """Human-readable problems, one line each (empty when the segmentation is usable)."""
@@ -233,12 +238,16 @@ class PartitionReport:
             lines.append(
                 f"{plural(len(self.disconnected_parts), 'part')} not connected to the root: "
                 f"{', '.join(self.disconnected_parts)}")
+        for name, sizes in self.island_parts:
+            lines.append(f"part '{name}' is {len(sizes)} separate pieces of surface "
+                         f"({' + '.join(str(k) for k in sizes)} vertices): one vertex group per piece")
         return lines
 
 
-def partition_report(vertex_count, parts, mesh_edges=None, root=None) -> PartitionReport:
+def partition_report(vertex_count, parts, mesh_edges=None, root=None, mesh_polygons=None) -> PartitionReport:
     """Check that ``parts`` (name -> indices) cover each vertex exactly once and,
-    given the mesh edges and the root part, that every part connects to the root."""
+    given the mesh edges and the root part, that every part connects to the root;
+    given the polygons, that every part is one connected piece (``core.parts.part_islands``)."""
     counts = np.zeros(vertex_count, dtype=np.int32)
     label = np.full(vertex_count, -1, dtype=np.int64)
     names = list(parts)
@@ -268,6 +277,14 @@ def partition_report(vertex_count, parts, mesh_edges=None, root=None) -> Partiti
         report.disconnected_parts = [names[j] for j in lost]
         if lost:
             report.disconnected_vertices = np.flatnonzero(np.isin(label, lost))
+    if mesh_polygons is not None and not len(report.overlapping):
+        from ..core.parts import part_islands
+
+        islands = part_islands(mesh_polygons, label, len(names))
+        report.island_parts = [(names[q], [len(x) for x in pieces]) for q, pieces in islands.items()]
+        smaller = [x for pieces in islands.values() for x in pieces[1:]]
+        if smaller:
+            report.island_vertices = np.unique(np.concatenate(smaller)).astype(np.int64)
     return report
 
 

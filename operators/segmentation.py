@@ -134,13 +134,14 @@ def segmentation_check(settings):
     edges = mesh_io.edges(source)
     root = settings.root_part
     lines, offending = [], []
-    report = mesh_io.partition_report(len(source.data.vertices), parts, edges, root if root in parts else None)
+    polygons = mesh_io.polygons(source)
+    report = mesh_io.partition_report(len(source.data.vertices), parts, edges, root if root in parts else None,
+                                      mesh_polygons=polygons)
     lines += report.problems()
     offending.append(report.offending_vertices())
     if root not in parts:
         lines.append(f"root {root!r} is not a chosen part" if root else "no root part chosen")
     if report.ok and root in parts:
-        polygons = mesh_io.polygons(source)
         try:
             layout = core.parts.part_layout(polygons, parts, root)
         except core.TransferError as error:
@@ -155,7 +156,7 @@ def segmentation_check(settings):
 
 
 class CST_OT_validate_segmentation(SourcePoll, bpy.types.Operator):
-    """Check the chosen parts: every vertex in exactly one part, parts connected to the root, closed part surfaces"""
+    """Check the chosen parts: every vertex in exactly one part, each part one connected piece, parts connected to the root, closed part surfaces"""
 
     bl_idname = "shape_transfer.validate_segmentation"
     bl_label = "Validate Segmentation"
@@ -176,7 +177,7 @@ class CST_OT_validate_segmentation(SourcePoll, bpy.types.Operator):
 
 
 class CST_OT_select_offending_vertices(SourcePoll, bpy.types.Operator):
-    """Select the vertices that break the segmentation (in no part, in two, disconnected, on open edges) in Edit Mode"""
+    """Select the vertices that break the segmentation (in no part, in two, disconnected, a part's smaller separate pieces, on open edges) in Edit Mode"""
 
     bl_idname = "shape_transfer.select_offending_vertices"
     bl_label = "Select Offending Vertices"

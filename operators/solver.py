@@ -46,6 +46,7 @@ def core_settings(settings) -> "core.Settings":
         ground_height=_decimal(settings.ground_height),
         max_iterations=settings.iterations or None,
         tolerance=_decimal(settings.tolerance),
+        max_height_ratio=_decimal(settings.max_height_ratio),
     )
 
 
@@ -118,9 +119,16 @@ class TransferJob:
         self.scale_root_motion = bool(settings.scale_root_motion)
         self.choices = {item_key(item): item.keep for item in settings.contacts}
         inp = self.inputs
-        # The core checks topology, parts, tree and closed part surfaces before any work.
+        # The core checks topology, parts, tree and closed part surfaces, the Source standing
+        # and the heights (core.placement) before any work.
+        self.object_names = {"source": f"Source '{inp.source.name}'",
+                             "posed": f"Posed Source '{inp.posed_source.name}'",
+                             "target": f"Target '{inp.target.name}'"}
         core.validate(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons, inp.parts,
-                      inp.root, self.settings)
+                      inp.root, self.settings, names=self.object_names)
+        # the Source must stand; how core.transfer_pose will turn the Target, for the report
+        self.placement = core.placement.place(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons,
+                                              self.settings, self.object_names).lines
         self.names = (inp.source.name, inp.posed_source.name, inp.target.name)
         self.posed = []
         self.solved = []
@@ -196,6 +204,9 @@ class TransferJob:
             frame = self.frames[len(self.posed)]
             try:
                 self.posed.append(mesh_io.posed_vertices(posed, frame=frame, scene=scene))
+                if len(self.posed) == 1:   # a scaled rig: refused before the solve (core.placement)
+                    core.placement.check_posed_scale(self.inputs.source_rest, self.posed[0],
+                                                     self.inputs.polygons, self.object_names)
             except Exception:
                 self._restore_playhead(scene)
                 raise
@@ -381,6 +392,7 @@ class TransferJob:
             lines.append("Foot skating: " + (f"{skating:.2f} mm a frame" if skating is not None
                                              else "no ground contact")
                          + f", jitter {motion['jitter_mm_per_frame2']:.2f} mm/frame²")
+        lines += [f"Placement: {line}" for line in self.placement]
         if self.cancelled:
             lines.insert(1, f"Cancelled: kept {count} of {len(self.frames)} frames")
         self.report = lines

@@ -99,7 +99,7 @@ class TransferDriver:
             self.report({'WARNING'}, "Cancelled before any frame was solved: nothing changed")
             return {'CANCELLED'}
         solved = len(job.solved)
-        summary = "; ".join(job.report[1:4])
+        summary = "; ".join(job.report[1:4] + [f"Placement: {line}" for line in job.placement])
         if job.cancelled and solved < count:
             self.report({'WARNING'}, f"Cancelled: kept {solved} of {count} frames in '{job.result_name}'; {summary}")
         else:

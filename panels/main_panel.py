@@ -168,6 +168,7 @@ class CST_PT_settings(_Sidebar, bpy.types.Panel):
         column.prop(settings, "contact_threshold")
         column.prop(settings, "resting_contacts")
         column.prop(settings, "ground_height")
+        column.prop(settings, "max_height_ratio")
         column = layout.column(align=True)
         column.prop(settings, "minimizer")
         column.prop(settings, "iterations")

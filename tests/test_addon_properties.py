@@ -12,7 +12,8 @@ def test_scene_settings_default_to_core_settings():
     theirs = core.Settings()
     for field in ("minimizer", "gamma_shape", "gamma_volume", "gamma_repulsion", "gamma_attraction",
                   "gamma_ground_repulsion", "gamma_ground_attraction", "epsilon", "threshold_ratio",
-                  "resting_contact_ratio", "ground_height", "max_iterations", "tolerance"):
+                  "resting_contact_ratio", "ground_height", "max_iterations", "tolerance",
+                  "max_height_ratio"):
         assert getattr(ours, field) == getattr(theirs, field), field
 
 
