@@ -97,6 +97,8 @@ class DetectJob:
         self.frames = [int(f) for f in frames]
         self.settings = core_settings(settings).check()
         self.layout = core.parts.part_layout(self.inputs.polygons, self.inputs.parts, self.inputs.root)
+        # ground contacts are along Z: a lying Source is refused here as by the transfer
+        core.placement.check_upright(self.inputs.source_rest, {"source": f"Source '{self.inputs.source.name}'"})
         self.posed_name = self.inputs.posed_source.name
         self.posed = []
         self.detected = 0  # frames detected (worker thread)

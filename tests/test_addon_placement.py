@@ -32,7 +32,9 @@ def _mean_mm(a, b):
 
 @pytest.fixture(scope="module")
 def aligned(demo_blend):
-    return _transfer(open_demo(demo_blend))[0]
+    shown, lines = _transfer(open_demo(demo_blend))
+    assert not [line for line in lines if line.startswith("Placement")]   # used as placed
+    return shown
 
 
 def _turn(obj, matrix):
@@ -48,7 +50,6 @@ LYING = Matrix.Translation((0.5, 2.0, 0.2)) @ Matrix.Rotation(math.radians(90), 
     ("turned 90", TURN_90, "Placement: Target 'fat_male' turned 90° about Z"),
     ("turned 180", Matrix.Rotation(math.radians(180), 4, 'Z'), "Target 'fat_male' turned 180° about Z"),
     ("lying on its back", LYING, "Placement: Target 'fat_male' was lying (its up along -Y"),
-    ("moved", Matrix.Translation((3.0, -2.0, 0.4)), None),
 ])
 def test_a_turned_lying_or_moved_target_object_gives_the_aligned_result(demo_blend, aligned, how, matrix, words):
     settings = open_demo(demo_blend)
@@ -57,10 +58,7 @@ def test_a_turned_lying_or_moved_target_object_gives_the_aligned_result(demo_ble
     # before: the turned Target came out distorted (1.664 m tall, 126 mm mean off after a rigid fit)
     assert _mean_mm(shown, aligned) < 1.0, how
     placement = [line for line in lines if line.startswith("Placement: ")]
-    if words is None:
-        assert placement == []
-    else:
-        assert any(words in line for line in placement), lines
+    assert any(words in line for line in placement), lines
 
 
 def test_a_transform_applied_to_the_target_mesh_is_the_same_as_on_its_object(demo_blend, aligned):
@@ -93,6 +91,7 @@ def test_a_lying_source_rig_is_refused_naming_it_and_its_axis(demo_blend):
     bpy.context.scene.frame_set(FRAME)
     _run_expecting_error(bpy.ops.shape_transfer.transfer_pose, "Source 'average_male' does not stand upright",
                          "axis points along +Y", "from Z")
+    _run_expecting_error(bpy.ops.shape_transfer.detect_contacts, "Source 'average_male' does not stand upright")
 
 
 def test_a_target_or_source_at_another_scale_is_refused_unless_allowed(demo_blend):

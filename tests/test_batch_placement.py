@@ -43,7 +43,7 @@ def test_a_turned_target_gives_the_aligned_result_and_says_so(demo_blend, tmp_pa
     assert np.linalg.norm(a - t, axis=1).mean() < 0.001   # before: the turned child came out distorted
     assert json.loads((tmp_path / "aligned_out.json").read_text())["placement"] == []
     lines = json.loads((tmp_path / "turned_out.json").read_text())["placement"]
-    assert len(lines) == 1 and "target 'child' turned 90° about Z" in lines[0].lower(), lines
+    assert len(lines) == 1 and lines[0].startswith("Target 'child' turned 90° about Z"), lines
 
 
 def test_a_lying_source_or_a_target_in_centimetres_is_one_clear_line(demo_blend, tmp_path):
