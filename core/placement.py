@@ -259,11 +259,18 @@ def check_posed_scale(source_rest, source_posed, polygons, names=None):
     [1 / MAX_POSED_SCALE, MAX_POSED_SCALE] (an armature object scaled with its mesh), or
     edges changed by more than MAX_POSED_EDGE_CHANGE on average (a scaled armature object
     deforming an unscaled mesh: bones turn about the wrong pivots). Returns the ratio."""
-    E = polygon_half_edges(polygons)   # each edge twice on a closed mesh: the same median
+    # every 4th half-edge (each edge appears twice on a closed mesh): 13k of the 53k on the
+    # MakeHuman mesh; the ratio and the mean change agree with all edges' within 0.004 on
+    # the fixture poses, in a quarter of the time
+    E = polygon_half_edges(polygons)[::4]
     S = np.asarray(source_rest, dtype=np.float64)
-    rest = np.linalg.norm(S[E[:, 0]] - S[E[:, 1]], axis=1)
     P = np.asarray(source_posed, dtype=np.float64)
-    posed = np.linalg.norm(P[E[:, 0]] - P[E[:, 1]], axis=1)
+
+    def lengths(V):
+        d = V[E[:, 0]] - V[E[:, 1]]
+        return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+    rest, posed = lengths(S), lengths(P)
     ratio = float(np.median(posed) / max(np.median(rest), 1e-30))
     who = _label(names, "posed", "the posed source")
     src = _label(names, "source", "the Source")

@@ -126,7 +126,7 @@ def test_a_target_at_another_scale_is_refused_with_both_heights_and_the_cause(ca
 def test_a_posed_source_at_another_scale_is_refused(case):
     topo, source, posed, target, _ = case
     rig = posed * 0.01 + [0.98, 0, 0]   # an armature object scaled 0.01 (the mesh not)
-    with pytest.raises(errors.UnitsError, match=r"posed source is 0.01 times the size.*scale 0.01\?"):
+    with pytest.raises(errors.UnitsError, match=r"posed source is 0\.0099? times the size.*scale 0.01\?"):
         core.transfer_pose(source, rig, target, topo.polygons, topo.parts, topo.root, FAST)
     # a pose changes the edge lengths by about 1 %: every fixture frame of the walk is accepted
     walk = body_data.skin(topo, body_data.load_body("average_male"), body_data.load_pose("average_male", "walk"))
