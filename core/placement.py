@@ -203,7 +203,8 @@ def target_alignment(source_rest, target_rest, names=None):
         if tilt_deg > 180.0 - AXIS_SNAP_DEGREES:
             how = "upside down: turned 180° to stand"
         else:
-            how = f"lying (its up along {axis_name(up)}, {tilt_deg:.0f}° from Z): tilted upright"
+            how = (f"{'lying' if tilt_deg > 30.0 else 'leaning'} (its up along {axis_name(up)}, "
+                   f"{tilt_deg:.0f}° from Z): tilted upright")
         lines.append(f"{who} was {how} onto {src}")
     if abs(yaw) > REPORT_DEGREES:
         lines.append(f"{who} turned {abs(yaw):.0f}° about Z ({'counter-' if yaw > 0 else ''}clockwise "
