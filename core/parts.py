@@ -156,6 +156,24 @@ def part_islands(polygons, label, n_parts=None):
     return out
 
 
+#: A separate piece of at most this many vertices (not the part's largest) is a stray, not an
+#: island: template-fitted segmentations of remeshed bodies leave single vertices (1 in each
+#: thigh of the remeshed fixtures); they move with their part as before. Larger pieces (a
+#: second hand: 1596 vertices) are errors.
+STRAY_VERTICES = 8
+
+
+def significant_islands(islands):
+    """``part_islands`` without the strays: {part id: pieces} of parts with a second piece of
+    more than STRAY_VERTICES vertices (all their pieces larger than that, largest first)."""
+    out = {}
+    for q, pieces in islands.items():
+        big = [x for x in pieces if len(x) > STRAY_VERTICES]
+        if len(big) > 1:
+            out[q] = big
+    return out
+
+
 def island_message(names, islands):
     """'part 'hands' is 2 separate pieces (1186 + 1186 vertices); ...' for ``part_islands``."""
     return "; ".join(
@@ -327,7 +345,7 @@ def part_layout(polygons, parts, root):
         raise errors.PartTreeError(f"root part {root!r} is not one of the {len(names)} parts: {', '.join(names)}")
     p = len(names)
     r = names.index(root)
-    islands = part_islands(polygons, label, p)
+    islands = significant_islands(part_islands(polygons, label, p))
     if islands:
         raise errors.PartIslandError(
             island_message(names, islands) + ": a part must be one connected piece (one vertex group "

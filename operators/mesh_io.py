@@ -278,9 +278,9 @@ def partition_report(vertex_count, parts, mesh_edges=None, root=None, mesh_polyg
         if lost:
             report.disconnected_vertices = np.flatnonzero(np.isin(label, lost))
     if mesh_polygons is not None and not len(report.overlapping):
-        from ..core.parts import part_islands
+        from ..core.parts import part_islands, significant_islands
 
-        islands = part_islands(mesh_polygons, label, len(names))
+        islands = significant_islands(part_islands(mesh_polygons, label, len(names)))
         report.island_parts = [(names[q], [len(x) for x in pieces]) for q, pieces in islands.items()]
         smaller = [x for pieces in islands.values() for x in pieces[1:]]
         if smaller:

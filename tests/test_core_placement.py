@@ -165,6 +165,9 @@ def test_a_part_of_two_islands_is_refused_naming_both_sizes():
     assert {parts_name: [len(x) for x in pieces] for parts_name, pieces in
             ((list(parts)[q], p) for q, p in islands.items())} == {"hips": [len(parts["hips"]) - 1, 1]}
     assert islands[list(parts).index("hips")][1].tolist() == [stray]
+    # ... a stray (at most STRAY_VERTICES), not an error: it moves with its part
+    assert core.parts.significant_islands(islands) == {}
+    core.part_layout(topo.polygons, parts, topo.root)
 
 
 def test_the_fixture_segmentation_has_one_piece_per_part():
