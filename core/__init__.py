@@ -25,3 +25,4 @@ from .errors import SettingsError, InputTypeError
 from .face_sets import compare_polygons
 from . import metrics, body_data
 from . import template_fit, binding
+from . import placement

@@ -6,6 +6,7 @@ The fields are grouped (see ``CHECKS``, which range-checks each one):
 - the paper's energy weights and step (gamma_*, epsilon),
 - contacts and the ground (threshold_ratio, resting_contact_ratio,
   contact_threshold, ground_height, use_ground, joint_radius_factor),
+- placement and units (max_height_ratio),
 - the run (minimizer, start, max_iterations, tolerance, volume_steps),
 - the fast minimizer's knobs (everything else; the paper minimizer ignores them).
 """
@@ -83,6 +84,7 @@ class Settings:
     local_reach: float = 0.10             # fast: ... pulling only pairs at most this much beyond the threshold (m)
     local_proximal_weight: float = 0.01   # fast: ... weight of the current positions there
     volume_steps: int = 3                 # Newton steps of the per-part volume correction
+    max_height_ratio: float = 3.0         # refuse a Target/Source height ratio outside [1/r, r] (units; inf: no limit)
 
     def start_from(self):
         if self.start is not None:
@@ -131,6 +133,9 @@ CHECKS = (
         ("ground_height", "float", (-MAX_LENGTH, MAX_LENGTH, False, False)),
         ("use_ground", "bool", None),
         ("joint_radius_factor", "float", (0.0, 100.0, True, False)),
+    )),
+    ("placement and units", (
+        ("max_height_ratio", "float_or_inf", (1.0, math.inf, False, False)),   # inf: no limit
     )),
     ("run", (
         ("minimizer", "choice", MINIMIZERS),
@@ -208,7 +213,7 @@ def _check_field(name, value, kind, allowed, group=None, optional=None):
         fail(f"is {_kind_of(value)}, not a number")
     if kind == "int" and not isinstance(value, numbers.Integral):
         fail(f"is {_kind_of(value)}, not an integer")
-    if not math.isfinite(float(value)):
+    if not math.isfinite(float(value)) and not (kind == "float_or_inf" and float(value) == math.inf):
         fail("is not finite")
     lo, hi, lo_open, hi_open = allowed
     v = float(value)

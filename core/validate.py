@@ -8,6 +8,7 @@ from .face_sets import polygon_difference
 from .mesh import _polygon_arrays, face_normals, triangulate
 from .parts import labels_from_parts, part_layout
 from .settings import as_settings
+from .placement import place
 
 # triangles smaller than this (m^2; 1 um x 1 um) are degenerate
 MIN_TRIANGLE_AREA = 1e-12
@@ -18,7 +19,7 @@ def _points(name, a):
 
 
 def validate(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
-             contacts=None, source_polygons=None, target_polygons=None, layout=None):
+             contacts=None, source_polygons=None, target_polygons=None, layout=None, names=None):
     """Check the inputs of ``transfer_pose``; return the PartLayout.
 
     layout: the PartLayout of this exact topology if already validated (skips the
@@ -34,10 +35,15 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
     index missing vertices), PartAssignmentError, EmptyPartError, PartTreeError,
     OpenPartSurfaceError (names the part and the boundary edges left after
     closing seams), DegenerateFaceError, ContactError.
+    PartIslandError (a part of several pieces), and the units checks of
+    ``core.placement.place``: UnitsError (Target/Source heights, posed source
+    scale). Whether the Source stands is the scene's question: ``core.placement.place``
+    (the add-on and the batch call it) refuses a lying Source.
+    names: optional {"source", "posed", "target"} -> how those messages name them.
     """
     from .contacts import kept_pairs
 
-    as_settings(settings)
+    settings = as_settings(settings)
     sr = _points("source rest", source_rest)
     sp_ = _points("source posed", source_posed)
     tr = _points("target rest", target_rest)
@@ -89,4 +95,5 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
             "the mesh must be closed and consistently oriented")
     if contacts is not None:
         kept_pairs(inputs.contacts(contacts, n, lay.names), n)
+    place(sr, sp_, tr, polygons, settings, names, upright=False)   # UnitsError
     return lay

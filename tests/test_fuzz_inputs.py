@@ -231,6 +231,8 @@ def test_every_settings_field_has_a_check_and_each_bound_is_enforced():
             lo, hi, lo_open, hi_open = rng
             bad += [lo - 1, hi + 1, "1", True] + ([lo] if lo_open else []) + ([hi] if hi_open else [])
             bad += [math.nan] if kind == "float" else [1.5]
+        elif kind == "float_or_inf":   # inf is allowed (no limit); NaN and below the range are not
+            bad += [rng[0] - 1, "1", True, math.nan, -math.inf]
         elif kind == "bool":
             bad += [1, "yes"]
         else:
