@@ -53,7 +53,7 @@ def test_a_lying_source_or_a_target_in_centimetres_is_one_clear_line(demo_blend,
     for scene, extra, words in (
             (lying, [], ["source 'average_male' does not stand upright", "along -Y"]),
             (small, [], ["target 'child' is 0.0131 m tall: object scale 0.01?", "outside 1/3-3"]),
-            (small, ["--max-height-ratio", "0.5"], ["max_height_ratio must be >= 1"])):
+            (small, ["--max-height-ratio", "0.5"], ["--max-height-ratio", "max_height_ratio", "allowed: [1, inf]"])):
         out = tmp_path / "out.blend"
         run = batch([scene, "--source", "average_male", "--target", "child", *FAST, *extra, "--output", out],
                     tmp_path)

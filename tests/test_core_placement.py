@@ -119,7 +119,7 @@ def test_a_target_at_another_scale_is_refused_with_both_heights_and_the_cause(ca
     core.validate(source, posed, small, topo.polygons, topo.parts, topo.root,
                   core.Settings(max_height_ratio=float("inf")))
     core.validate(source, posed, target @ rot_x(90).T, topo.polygons, topo.parts, topo.root)
-    with pytest.raises(errors.TransferError, match="max_height_ratio must be >= 1"):
+    with pytest.raises(errors.TransferError, match=r"max_height_ratio .* out of range; allowed: \[1, inf\]"):
         core.Settings(max_height_ratio=0.5).check()
 
 
