@@ -6,14 +6,21 @@ parts. Each polygon is given to exactly one part: the part that owns most of its
 corners; a tie goes to the part listed first in the ``parts`` mapping. Every
 triangle of the (closed) mesh then belongs to exactly one part's patch, so the
 boundary of a part's patch consists of half-edges whose twin lies in another
-part's patch: the seams. They are chained into closed loops (at a vertex where
-several seams meet, the chain prefers to continue along the same neighbour
-part) and each loop is closed by a fan of triangles to the loop's centroid.
-A fan triangle (b, a, c) for the boundary half-edge a -> b pairs that edge with
-the opposite orientation, and consecutive fan triangles share their spokes, so
-each closed part surface is watertight and consistently oriented whenever the
-mesh is. Both sides of a seam use the same loop vertices and centroid, so the
-fans cancel and the part volumes sum to the whole body's volume.
+part's patch: the seams. They are chained into closed cycles (at a vertex where
+the seam passes twice, the chain prefers to continue along the same neighbour).
+
+Closure (docs/solver.md, "Per-part volume"): each part is closed by one fan per
+seam loop with a neighbour, to the centroid of the loop's vertices (the paper's
+definition). A cycle that borders one neighbour, up to runs of ``SHORT_RUN``
+edges along third parts, is a loop; a cycle along several neighbours is closed by
+those neighbours' loops, reversed. A fan triangle (b, a, c) for the boundary
+half-edge a -> b pairs that edge with the opposite orientation, and consecutive
+fan triangles share their spokes, so each closed part surface is watertight and
+consistently oriented whenever the mesh is. Both sides of a seam use the same
+fans, so they cancel and the part volumes sum to the whole body's volume. Seam
+layouts without that structure (three parts along long seams) get one fan per
+seam run plus chords, the chord polygons coned to shared apices
+(``_run_closure``); ``PartLayout.extra["closure"]`` says which.
 
 Mesh-boundary edges (no twin) and non-manifold edges are not closed: they are
 counted per part in ``PartLayout.open_edges`` and rejected by validation.
@@ -40,11 +47,11 @@ class PartLayout:
     members: per part, sorted vertex indices labelled with it.
     triangles: (t, 3) fan triangulation of the polygons; tri_part: (t,) owner part.
     loop_part, loop_neighbor: (l,) part closed by each seam loop and the part on
-    the other side (majority over the loop's edges; -1 if none). loops: per loop
-    the (k,) vertex cycle. fan: (f, 3) int, rows (b, a, loop) for each seam
+    the other side (-1: an apex of junction polygons). loops: per loop its (k,)
+    vertices (a cycle; a shared apex: the vertex set it averages). fan: (f, 3) int, rows (b, a, loop) for each seam
     half-edge a -> b; the closing triangle is (b, a, centroid of loop).
     centroid_matrix: (l, n) sparse; rows average each loop's vertices.
-    caps: (c, 4) int, rows (a, b, c, part): closing triangles between seam junctions.
+    caps: (0, 4) int (kept for compatibility: junction polygons are fans to an apex loop now).
     joint_matrix: (p, n) sparse; rows give each part's joint (centroid of the seam
     with its parent; the root: centroid of its own vertices).
     adjacent: (p, p) bool, parts sharing a seam. subtree: (p, p) bool,
@@ -157,7 +164,7 @@ def _seam_loops(tris, tri_part, n, n_parts):
     seam_count = np.zeros((n_parts, n_parts))
     np.add.at(seam_count, (he_part[seam], nb[seam]), 1.0)
 
-    loops, loop_part, loop_nb, fan, caps = [], [], [], [], []
+    cycles = []   # (part, closed vertex list v0..v0, neighbour per edge)
     for p in range(n_parts):
         sel = np.flatnonzero(seam & (he_part == p))
         if sel.size == 0:
@@ -169,7 +176,6 @@ def _seam_loops(tris, tri_part, n, n_parts):
         while remaining:
             start = next(v for v, lst in out.items() if lst)
             cycle, nbs = [start], []
-            fan_start = len(fan)
             cur, cur_nb = start, None
             while True:
                 lst = out[cur]
@@ -193,59 +199,246 @@ def _seam_loops(tris, tri_part, n, n_parts):
                 # its edges stay open
                 open_edges[p] += len(nbs)
                 continue
-            _close_cycle(p, cycle + [start], nbs, loops, loop_part, loop_nb, fan, fan_start, caps)
+            cycles.append((p, cycle + [start], nbs))
+    # the paper's loops where they close every part; else one cap per seam run; else (never
+    # seen on a real mesh) one apex for all seams, which is exact but not local
+    for kind, build in (("loops", _loop_closure), ("runs", _run_closure), ("global", _global_closure)):
+        closure = build(cycles)
+        if closure is not None:
+            closure = _shared_apices(*closure)
+            if _closure_is_exact(*closure[:2], closure[3], cycles):
+                break
+    loops, loop_part, loop_nb, fan = closure
+    caps = []
     return (tuple(loops), np.asarray(loop_part, dtype=np.int64), np.asarray(loop_nb, dtype=np.int64),
             np.asarray(fan, dtype=np.int64).reshape(-1, 3), np.asarray(caps, dtype=np.int64).reshape(-1, 4),
-            open_edges, seam_count)
+            open_edges, seam_count, kind)
 
 
-def _close_cycle(p, verts, nbs, loops, loop_part, loop_nb, fan, fan_start, caps):
-    """Close one boundary cycle of part p (verts[k] -> verts[k + 1] borders part nbs[k]).
+# A seam run of at most this many edges inside a boundary cycle that otherwise borders a
+# single neighbour does not split the cycle: on MakeHuman the neck's ring meets each upper
+# arm along one edge (three parts meet there), and the ring stays one loop with the chest.
+SHORT_RUN = 2
 
-    A cycle along one neighbour gets one fan to its centroid. A cycle that runs
-    along several neighbours (e.g. the chest around neck and both shoulders,
-    which touch each other) is split into runs, one per neighbour stretch: each
-    run of two or more edges is closed by a fan to its own centroid plus a chord
-    triangle back to its start, and the run ends (junctions) are closed by one
-    polygon (reverse order), whose edges pair with the chords and with the
-    one-edge runs. So each opening gets its own, nearly planar cap.
-    """
-    del fan_start
+
+def _runs(nbs):
+    """[(neighbour, edge count)] of the cyclic sequence of per-edge neighbours."""
     m = len(nbs)
     if len(set(nbs)) == 1:
+        return [(nbs[0], m)]
+    s0 = next(k for k in range(m) if nbs[k] != nbs[k - 1])
+    runs = []
+    for k in range(m):
+        q = nbs[(s0 + k) % m]
+        if runs and runs[-1][0] == q:
+            runs[-1][1] += 1
+        else:
+            runs.append([q, 1])
+    return [tuple(r) for r in runs]
+
+
+def _loop_closure(cycles):
+    """The paper's closure: every part closed by one fan per seam loop with a neighbour.
+
+    A boundary cycle of part P that borders one neighbour Q (up to runs of ``SHORT_RUN``
+    edges along third parts) is a *loop* of P with Q: a fan from each of its edges to the
+    centroid of its vertices. A cycle that runs along several neighbours over long
+    stretches (the chest around the neck and both shoulders, which touch the neck) is
+    closed by the reversed loops of those neighbours that face P; their edges along
+    third parts (the neck's edge with an upper arm) appear twice with opposite
+    orientations and cancel. Both sides of a seam then use the same fans, so the caps
+    cancel in the sum over parts. Returns (loops, loop_part, loop_nb, fan) or None when
+    this does not close every part exactly (the caller then falls back to per-run caps).
+    """
+    loops, loop_part, loop_nb, fan = [], [], [], []
+    composite = []
+    owner = {}   # seam half-edge (a, b) of part q -> (loop id, q)
+    for p, verts, nbs in cycles:
+        runs = _runs(nbs)
+        counts = defaultdict(int)
+        for q, c in runs:
+            counts[q] += c
+        q = max(counts, key=lambda k: (counts[k], -k))
+        if q < 0 or any(r != q and c > SHORT_RUN for r, c in runs):
+            composite.append((p, verts, nbs))
+            continue
         li = len(loops)
         loops.append(np.asarray(verts[:-1], dtype=np.int64))
         loop_part.append(p)
-        loop_nb.append(nbs[0])
-        for k in range(m):
-            fan.append((verts[k + 1], verts[k], li))
-        return
-    # rotate so that edge 0 starts a run
-    s0 = next(k for k in range(m) if nbs[k] != nbs[k - 1])
-    edges = [(verts[(s0 + k) % m], verts[(s0 + k) % m + 1], nbs[(s0 + k) % m]) for k in range(m)]
-    runs, cur = [], [edges[0]]
-    for e in edges[1:]:
-        if e[2] == cur[-1][2]:
-            cur.append(e)
-        else:
-            runs.append(cur)
-            cur = [e]
-    runs.append(cur)
-    junctions = [r[0][0] for r in runs]
-    for r in runs:
-        if len(r) < 2:
-            continue  # the edge itself is closed by the junction polygon
-        li = len(loops)
-        loops.append(np.asarray([e[0] for e in r] + [r[-1][1]], dtype=np.int64))
-        loop_part.append(p)
-        loop_nb.append(r[0][2])
-        for a, b, _ in r:
+        loop_nb.append(q)
+        for k in range(len(nbs)):
+            a, b = verts[k], verts[k + 1]
             fan.append((b, a, li))
-        fan.append((r[0][0], r[-1][1], li))  # chord: the virtual edge end -> start
-    if len(runs) >= 3:
-        poly = junctions[::-1]
-        for k in range(1, len(poly) - 1):
-            caps.append((poly[0], poly[k], poly[k + 1], p))
+            owner[(a, b)] = (li, p)
+    for p, verts, nbs in composite:
+        used = {}
+        for k in range(len(nbs)):
+            a, b = verts[k], verts[k + 1]
+            hit = owner.get((b, a))
+            if hit is None or loop_nb[hit[0]] != p:
+                return None
+            used[hit[0]] = hit[1]
+        for lj, q in used.items():
+            li = len(loops)
+            lv = loops[lj]
+            loops.append(lv)
+            loop_part.append(p)
+            loop_nb.append(q)
+            for k in range(len(lv)):
+                a, b = int(lv[k]), int(lv[(k + 1) % len(lv)])
+                fan.append((a, b, li))   # the neighbour's fan triangle (b, a, c), reversed
+    return loops, loop_part, loop_nb, fan
+
+
+def _shared_apices(loops, loop_part, loop_nb, fan):
+    """Seam loops of the same two parts that share a vertex get one apex: the centroid of
+    all their vertices. Where a part's seam passes a vertex twice (its faces touch there),
+    the two sides may chain the same edges into different cycles; with a common apex their
+    fans still cancel."""
+    groups = defaultdict(list)
+    for k in range(len(loops)):
+        if loop_nb[k] >= 0:
+            groups[(min(loop_part[k], loop_nb[k]), max(loop_part[k], loop_nb[k]))].append(k)
+    loops = list(loops)
+    for ks in groups.values():
+        if len(ks) < 2:
+            continue
+        pairs = [(("v", int(x)), ("l", k)) for k in ks for x in loops[k]]
+        comp = _components(pairs)
+        members = defaultdict(set)
+        for k in ks:
+            members[comp[("l", k)]].update(int(x) for x in loops[k])
+        for k in ks:
+            union = members[comp[("l", k)]]
+            if len(union) > len(np.unique(loops[k])):
+                loops[k] = np.asarray(sorted(union), dtype=np.int64)
+    return loops, loop_part, loop_nb, fan
+
+
+def _global_closure(cycles):
+    """Last resort: every seam half-edge a -> b of every part fanned to one apex, the
+    centroid of all seam vertices (caps cancel exactly; volumes are not local)."""
+    fan, verts = [], set()
+    for p, vs, nbs in cycles:
+        verts.update(vs)
+    loops = [np.asarray(sorted(verts), dtype=np.int64)]
+    parts_seen, loop_part, loop_nb = {}, [], []
+    for p, vs, nbs in cycles:
+        if p not in parts_seen:
+            parts_seen[p] = len(loop_part)
+            loop_part.append(p)
+            loop_nb.append(-1)
+        for k in range(len(nbs)):
+            fan.append((vs[k + 1], vs[k], parts_seen[p]))
+    loops = loops * len(loop_part)
+    return loops, loop_part, loop_nb, fan
+
+
+def _closure_is_exact(loops, loop_part, fan, cycles):
+    """Each part's caps close exactly its seam cycles (directed-edge chains cancel), and
+    the caps of all parts cancel pairwise (same centroid vertex set, opposite orientation)."""
+    key = [frozenset(int(x) for x in lv) for lv in loops]
+    net = defaultdict(int)         # per part: boundary of (patch + caps) on the mesh edges
+    tri = defaultdict(int)         # oriented cap triangles (a, b, centroid set), all parts
+
+    def add(table, a, b, rest, c):
+        if a < b:
+            table[(a, b) + rest] += c
+        else:
+            table[(b, a) + rest] -= c
+
+    for a, b, li in fan:           # fan spokes cancel within each loop's closed cycle
+        add(net, a, b, (loop_part[li],), 1)
+        add(tri, a, b, (key[li],), 1)
+    for p, verts, nbs in cycles:
+        for k in range(len(nbs)):
+            add(net, verts[k], verts[k + 1], (p,), 1)
+    return all(v == 0 for v in net.values()) and all(v == 0 for v in tri.values())
+
+
+def _run_closure(cycles):
+    """Closure for seam layouts the loops of ``_loop_closure`` do not close (three parts
+    meeting along long seams at junction vertices).
+
+    Each boundary cycle is split into runs, one per neighbour stretch. A run of two or
+    more edges is closed by a fan to its own centroid plus a chord triangle from its end
+    back to its start; a one-edge run is its own chord. A cycle of three or more runs
+    leaves a polygon of chords through its junction vertices: it is coned to one apex,
+    the centroid of all junction vertices connected to it by chords (every chord lies in
+    the polygons of exactly the two parts of its run, in opposite directions, so these
+    cones cancel between parts like the fans do). Returns (loops, loop_part, loop_nb, fan);
+    an apex is a loop with neighbour -1.
+    """
+    loops, loop_part, loop_nb, fan = [], [], [], []
+    polygons, chords = [], []
+    for p, verts, nbs in cycles:
+        m = len(nbs)
+        if len(set(nbs)) == 1:
+            li = len(loops)
+            loops.append(np.asarray(verts[:-1], dtype=np.int64))
+            loop_part.append(p)
+            loop_nb.append(nbs[0])
+            for k in range(m):
+                fan.append((verts[k + 1], verts[k], li))
+            continue
+        s0 = next(k for k in range(m) if nbs[k] != nbs[k - 1])   # edge 0 starts a run
+        edges = [(verts[(s0 + k) % m], verts[(s0 + k) % m + 1], nbs[(s0 + k) % m]) for k in range(m)]
+        runs, cur = [], [edges[0]]
+        for e in edges[1:]:
+            if e[2] == cur[-1][2]:
+                cur.append(e)
+            else:
+                runs.append(cur)
+                cur = [e]
+        runs.append(cur)
+        for r in runs:
+            chords.append((r[0][0], r[-1][1]))
+            if len(r) < 2:
+                continue  # the edge itself is a chord of the junction polygon
+            li = len(loops)
+            loops.append(np.asarray([e[0] for e in r] + [r[-1][1]], dtype=np.int64))
+            loop_part.append(p)
+            loop_nb.append(r[0][2])
+            for a, b, _ in r:
+                fan.append((b, a, li))
+            fan.append((r[0][0], r[-1][1], li))  # chord: the virtual edge end -> start
+        if len(runs) >= 3:
+            polygons.append((p, [r[0][0] for r in runs][::-1]))
+    if polygons:
+        comp = _components(chords)
+        members = defaultdict(set)
+        for a, b in chords:
+            members[comp[a]].update((a, b))
+        apex = {}
+        for p, poly in polygons:
+            c = comp[poly[0]]
+            if (p, c) not in apex:
+                apex[(p, c)] = len(loops)
+                loops.append(np.asarray(sorted(members[c]), dtype=np.int64))
+                loop_part.append(p)
+                loop_nb.append(-1)
+            li = apex[(p, c)]
+            for k in range(len(poly)):
+                fan.append((poly[k], poly[(k + 1) % len(poly)], li))
+    return loops, loop_part, loop_nb, fan
+
+
+def _components(pairs):
+    """Union-find over vertex pairs: {vertex: component root}."""
+    root = {}
+
+    def find(x):
+        root.setdefault(x, x)
+        while root[x] != x:
+            root[x] = root[root[x]]
+            x = root[x]
+        return x
+
+    for a, b in pairs:
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            root[ra] = rb
+    return {x: find(x) for x in root}
 
 
 def _average_matrix(groups, n):
@@ -288,7 +481,7 @@ def part_layout(polygons, parts, root):
     p = len(names)
     r = names.index(root)
     tris, tri_part = _assign_faces(polygons, label, p)
-    loops, loop_part, loop_nb, fan, caps, open_edges, seam_len = _seam_loops(tris, tri_part, n, p)
+    loops, loop_part, loop_nb, fan, caps, open_edges, seam_len, closure = _seam_loops(tris, tri_part, n, p)
 
     # seam length (edge count) between parts; adjacent = sharing at least one seam edge
     seam_len = seam_len + seam_len.T
@@ -338,7 +531,8 @@ def part_layout(polygons, parts, root):
                       depth=depth, children=children, members=members, triangles=tris, tri_part=tri_part,
                       loop_part=loop_part, loop_neighbor=loop_nb, loops=loops, fan=fan,
                       centroid_matrix=centroid_matrix, joint_matrix=joint_matrix, adjacent=adjacent,
-                      subtree=subtree, open_edges=open_edges, n_vertices=n, caps=caps)
+                      subtree=subtree, open_edges=open_edges, n_vertices=n, caps=caps,
+                      extra={"closure": closure})
 
 
 def closing_triangles(layout, vertices):
