@@ -62,6 +62,7 @@ class _FramePairs:
     pairs: np.ndarray
     keep: bool
     is_ground: bool
+    parts: tuple = ()
 
     def __len__(self):
         return len(self.pairs)
@@ -552,6 +553,9 @@ class Batch:
                 m = ev(v, contact_pairs=pairs, threshold=entry.get("threshold_m"), contact_groups=labels)
                 entry["metrics"] = {k: val for k, val in m.items()
                                     if k not in ("penetration_by_pair", "volume_error_per_part")}
+                # kept groups the result gives up (which, how far): never silently dropped
+                entry["metrics"]["unmet_contacts"] = self.metrics.unmet_contacts(
+                    v, entry.get("_groups", []), entry.get("threshold_m"), settings.ground_height)
             self.timings["metrics_seconds"] = time.perf_counter() - t
         for entry in per_frame:
             entry.pop("_groups", None)
@@ -594,7 +598,7 @@ class Batch:
             for g in used:
                 pr = g.pairs_at(i) if hasattr(g, "pairs_at") else g.pairs
                 if len(pr):
-                    at.append(_FramePairs(np.asarray(pr), bool(g.keep), bool(g.is_ground)))
+                    at.append(_FramePairs(np.asarray(pr), bool(g.keep), bool(g.is_ground), tuple(g.parts)))
             per.append({"frame": solved[i], "seconds": float(r.seconds[i]), "iterations": int(r.iterations[i]),
                         "threshold_m": float(r.threshold),
                         "energies_final": {k: float(np.asarray(v)[-1]) for k, v in e.items()},
@@ -698,6 +702,7 @@ class Batch:
                 "ground_depth_mm": worst("ground_depth_mm"),
                 "contacts_kept_percent_min": worst("contacts_kept_percent", min),
                 "volume_error_max_percent": worst("volume_error_max_percent"),
+                "unmet_contacts": _worst_unmet(per_frame),
                 **(seq or {}),
             },
             "timings": self.timings,
@@ -883,6 +888,16 @@ def _writable_folder(folder):
             return True
     except OSError:
         return False
+
+
+def _worst_unmet(per_frame):
+    """Per unmet contact group, its worst frame (the farthest pairs), farthest first."""
+    worst = {}
+    for e in per_frame:
+        for u in (e.get("metrics") or {}).get("unmet_contacts", []):
+            if u["parts"] not in worst or u["farthest_mm"] > worst[u["parts"]]["farthest_mm"]:
+                worst[u["parts"]] = dict(u, frame=e.get("frame"))
+    return sorted(worst.values(), key=lambda u: -u["farthest_mm"])
 
 
 def _json_default(o):

@@ -139,6 +139,42 @@ def contacts(vertices: np.ndarray, pairs, threshold: float, groups=None) -> dict
     return out
 
 
+# A kept contact group counts as unmet when fewer than this share of its pairs (percent)
+# are within the threshold: the benchmark's contact target.
+UNMET_KEPT_PERCENT = 95.0
+
+
+def unmet_contacts(vertices: np.ndarray, groups, threshold: float, ground: float = 0.0,
+                   min_kept_percent: float = UNMET_KEPT_PERCENT) -> list:
+    """Kept contact groups the result does not keep (the solver gives a contact up rather
+    than push a part inside another or deform it a lot; this says which and how far).
+
+    ``groups``: objects with ``parts`` (name_a, name_b), ``pairs`` (k, 2) (-1 = the ground),
+    ``keep`` and ``is_ground`` (``core.contacts.ContactGroup``); ``threshold`` metres; a
+    ground pair's distance is its vertex's height above ``ground``. Returns, for each kept
+    group with fewer than ``min_kept_percent`` of its pairs within the threshold, a dict:
+    ``parts`` "a-b", ``pairs``, ``kept_percent``, ``closest_mm`` / ``median_mm`` /
+    ``farthest_mm`` (pair distances), ``threshold_mm``; the farthest first.
+    """
+    vertices = _points("vertices", vertices)
+    out = []
+    for g in groups or ():
+        pr = np.asarray(g.pairs, dtype=np.int64).reshape(-1, 2)
+        if not g.keep or not len(pr):
+            continue
+        if g.is_ground:
+            d = np.maximum(vertices[pr[:, 0], 2] - ground, 0.0)
+        else:
+            d = contact_distances(vertices, pr)
+        kept = float(np.mean(d <= threshold) * 100.0)
+        if kept >= min_kept_percent:
+            continue
+        out.append({"parts": "-".join(g.parts), "pairs": int(len(d)), "kept_percent": kept,
+                    "closest_mm": float(d.min() * MM), "median_mm": float(np.median(d) * MM),
+                    "farthest_mm": float(d.max() * MM), "threshold_mm": float(threshold * MM)})
+    return sorted(out, key=lambda e: -e["farthest_mm"])
+
+
 def jitter(frames: np.ndarray) -> float:
     """Mean norm of the second time difference of vertex positions, mm/frame² (0 for < 3 frames)."""
     frames = _frames("frames", frames)

@@ -3,7 +3,7 @@
 
 import hashlib
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -13,6 +13,7 @@ from .collision import CollisionModel
 from .energy import TERMS, EnergyModel
 from .initial import posed_by_parts
 from .mesh import _polygon_arrays
+from .metrics import unmet_contacts
 from .shape import ShapeOperator
 from .settings import as_settings
 from .validate import validate
@@ -48,7 +49,9 @@ class TransferResult:
     minimizer returns its lowest-energy iterate, appended again if it was an earlier
     one); terms as in core.energy.TERMS plus "total"; seconds: wall time of
     the whole call; iterations: outer iterations run; contacts: the contact groups
-    used (kept and dropped); threshold: contact threshold in metres; minimizer."""
+    used (kept and dropped); threshold: contact threshold in metres; minimizer;
+    unmet_contacts: the kept groups the result does not keep (``metrics.unmet_contacts``:
+    parts, share of pairs kept, distances in mm), the farthest first."""
 
     vertices: np.ndarray
     energies: dict
@@ -57,6 +60,7 @@ class TransferResult:
     contacts: list
     threshold: float
     minimizer: str
+    unmet_contacts: list = field(default_factory=list)
 
 
 def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
@@ -112,6 +116,21 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
         layout, src_rest, posed, target, s.ground_height, weights=cached["blend"])
     V, history, iterations = run(model, start, s, on_iteration, progress)
     energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}
+    unmet = unmet_contacts(V, _without(contacts, never_attract), threshold, s.ground_height)
     return TransferResult(vertices=V, energies=energies, seconds=time.perf_counter() - t0,
                           iterations=iterations, contacts=list(contacts), threshold=threshold,
-                          minimizer=s.minimizer)
+                          minimizer=s.minimizer, unmet_contacts=unmet)
+
+
+def _without(groups, never_attract):
+    """The groups with never-attract vertices' pairs removed (those are not asked for)."""
+    if never_attract is None:
+        return groups
+    from .contacts import ContactGroup
+    m = np.asarray(never_attract, dtype=bool).reshape(-1)
+    out = []
+    for g in groups:
+        pr = np.asarray(g.pairs, dtype=np.int64).reshape(-1, 2)
+        bad = m[pr[:, 0]] | (m[np.maximum(pr[:, 1], 0)] & (pr[:, 1] >= 0))
+        out.append(ContactGroup(g.parts, pr[~bad], g.pose_driven, g.keep))
+    return out

@@ -378,6 +378,15 @@ class TransferJob:
         pairs = np.concatenate(kept) if kept else None
         return self.solved[index], pairs, threshold, energies
 
+    def _frame_groups(self, index):
+        """The contact groups of one solved frame, with that frame's pairs."""
+        from types import SimpleNamespace
+
+        res = self.animation if self.animation is not None else self.results[index]
+        return [SimpleNamespace(parts=g.parts, keep=g.keep, is_ground=g.is_ground,
+                                pairs=g.pairs_at(index) if self.animation is not None else g.pairs)
+                for g in res.contacts]
+
     def _write(self, scene):
         source, posed, target = self._objects()
         frames = self.frames[:len(self.solved)]
@@ -396,10 +405,14 @@ class TransferJob:
                                       ground=self.settings.ground_height)
         count = len(frames)
         sample = sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int)))
-        rows = []
+        rows, unmet = [], {}
         for i in sample:
             vertices, pairs, threshold, _energies = self._frame_view(i)
             rows.append(evaluator(vertices, contact_pairs=pairs, threshold=threshold, per_vertex=True))
+            for u in metrics.unmet_contacts(vertices, self._frame_groups(i), threshold,
+                                            self.settings.ground_height):
+                if u["parts"] not in unmet or u["farthest_mm"] > unmet[u["parts"]]["farthest_mm"]:
+                    unmet[u["parts"]] = dict(u, frame=frames[i])
         # What the artist sees on the result: the worst over the evaluated frames (deepest
         # inside per vertex; a contact lost at any of them is lost).
         inside = np.max([r["per_vertex"]["inside_depth_mm"] for r in rows], axis=0)
@@ -434,6 +447,11 @@ class TransferJob:
              f"frame {frames[worst_frame]}; every frame)"),
             _worst_pair_line(worst_pair[1], frames[worst_pair[0]] if count > 1 else None),
         ]
+        for u in sorted(unmet.values(), key=lambda u: -u["farthest_mm"]):
+            # a kept contact the solver gave up rather than push a part inside another
+            lines.append(f"Contact not kept: {u['parts']} {u['kept_percent']:.0f} % of {u['pairs']} pairs, "
+                         f"up to {u['farthest_mm']:.0f} mm apart"
+                         + (f" (frame {u['frame']})" if count > 1 else ""))
         if count > 1:
             lines.append(f"Penetration and contacts over {len(sample)} of {count} frames (worst shown)")
         if self.animation is not None and count > 1:
