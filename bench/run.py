@@ -64,6 +64,17 @@ QUICK_FRAMES = 5
 # PAPER_FRAMES frames; quick mode leaves it out unless --paper is given.
 PAPER_CASES = QUICK_CASES
 PAPER_FRAMES = 3
+# The tuning half: the bodies and poses every setting was chosen on (sessions 1-3). A case
+# is in the checking half if its source, target or pose is outside them (issue 15).
+TUNING_BODIES = body_data.BODY_NAMES
+TUNING_POSES = body_data.POSE_NAMES
+
+
+def half(case) -> str:
+    """'tuning' or 'checking' for a (source, target, pose) case."""
+    source, target, pose = case[:3]
+    tuned = source in TUNING_BODIES and target in TUNING_BODIES and pose in TUNING_POSES
+    return "tuning" if tuned else "checking"
 FULL_FRAMES = 8
 BASE_METHODS = ("copy", "skeletal-copy", "deformation-transfer", "surface-deform")
 CST_METHODS = ("cst-fast", "cst-paper")
@@ -226,7 +237,8 @@ class TargetRig:
                                            contacts=contacts), repeat)
             energies = {k: float(np.asarray(v)[-1]) for k, v in result.energies.items() if len(v)}
             self.last_extra = {"iterations": int(result.iterations), "final_energy": energies.get("total"),
-                               "final_energies": energies}
+                               "final_energies": energies,
+                               "unmet_contacts": getattr(result, "unmet_contacts", None)}
             return np.asarray(result.vertices, dtype=np.float64), seconds
         raise ValueError(f"unknown method {method!r}")
 
@@ -386,9 +398,12 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
             row["final_energy"] = float(np.mean([e["final_energy"] for e in extras[method]]))
             row["final_energy_frames"] = [e["final_energy"] for e in extras[method]]
             row["final_energies"] = extras[method][-1]["final_energies"]
+            unmet = [u for e in extras[method] for u in (e.get("unmet_contacts") or [])]
+            if any("unmet_contacts" in e for e in extras[method]):
+                row["unmet_contacts"] = unmet   # kept groups the solver gave up (static poses)
         rows[method] = row
     return {"source": source_name, "target": target_name, "pose": pose_name,
-            "frames": int(len(posed)), "animated": sorted(animated),
+            "half": half((source_name, target_name, pose_name)), "frames": int(len(posed)), "animated": sorted(animated),
             "contact_pairs_on_source": int(np.sum(contact_counts)),
             "contact_threshold_mm": float(threshold * 1000.0), "methods": rows}
 
@@ -583,6 +598,8 @@ def parse_args(argv):
                          "all, none (default in quick mode)")
     ap.add_argument("--paper-frames", type=int,
                     help=f"cycle frames for cst-paper (default 0 quick, {PAPER_FRAMES} full)")
+    ap.add_argument("--half", choices=("all", "tuning", "checking"), default="all",
+                    help="tuning: bodies and poses the settings were chosen on; checking: the rest")
     ap.add_argument("--output", help="JSON path (default bench/results/<timestamp>.json and latest.json)")
     ap.add_argument("--mocap", choices=("with", "only", "none"), default=None,
                     help="the motion-capture section (CMU walk onto fat male, child, fat female): "
@@ -620,6 +637,8 @@ def main(argv=None) -> int:
         args.mocap = "none" if args.quick else "with"
     if args.mocap == "only":
         cases = []
+    if args.half != "all":
+        cases = [c for c in cases if half(c) == args.half]
     for note in notes.values():
         print(f"note: {note}")
     log(f"{len(cases)} cases x {len(methods)} methods, cycles: {frames} frames")
@@ -665,6 +684,21 @@ def main(argv=None) -> int:
     say()
     say(format_summary(summary))
     say()
+    halves = {}
+    for name in ("tuning", "checking"):
+        part = [c for c in results if c.get("half") == name]
+        if part and len(part) < len(results):
+            halves[name] = summarize(part, methods)
+            say(f"{name} half ({len(part)} cases):")
+            say(format_summary(halves[name]))
+            say()
+    unmet = [(c, u) for c in results for m, r in c["methods"].items() if m in CST_METHODS
+             for u in r.get("unmet_contacts") or []]
+    for c, u in unmet:
+        say(f"unmet contact: {c['source']}>{c['target']} {c['pose']}: {u['parts']} {u['kept_percent']:.1f} % "
+            f"of {u['pairs']} pairs kept, up to {u['farthest_mm']:.0f} mm apart")
+    if unmet:
+        say()
     for case in results:
         for method, row in case["methods"].items():
             if "peak_memory_mb" in row:
@@ -694,7 +728,8 @@ def main(argv=None) -> int:
         "paper": {"cases": args.paper, "cycle_frames": args.paper_frames,
                   "subset": [list(p) for p in PAPER_CASES] if args.paper == "subset" else None},
         "machine": machine_info(), "load_average_at_start": load_start, "total_seconds": total, "notes": list(notes.values()),
-        "summary": summary, "cases": results, "mocap": mocap_section,
+        "summary": summary, "summary_by_half": halves, "half": args.half, "cases": results,
+        "mocap": mocap_section,
     }
     if args.output:
         paths = [pathlib.Path(args.output)]

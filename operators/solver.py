@@ -449,7 +449,7 @@ class TransferJob:
         ]
         for u in sorted(unmet.values(), key=lambda u: -u["farthest_mm"]):
             # a kept contact the solver gave up rather than push a part inside another
-            lines.append(f"Contact not kept: {u['parts']} {u['kept_percent']:.0f} % of {u['pairs']} pairs, "
+            lines.append(f"Contact not kept: {u['parts']} {u['kept_percent']:.1f} % of {u['pairs']} pairs, "
                          f"up to {u['farthest_mm']:.0f} mm apart"
                          + (f" (frame {u['frame']})" if count > 1 else ""))
         if count > 1:

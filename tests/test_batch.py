@@ -232,6 +232,10 @@ def test_pose_with_imported_target_writes_blend_report_and_alembic(demo_blend, t
     topology = body_data.load_topology()
     assert report["inputs"]["parts"] == {k: len(v) for k, v in topology.parts.items()}
     assert all(not c["keep"] for c in report["contacts"] if c["parts"][1] == "ground")
+    # kept contact groups the result does not keep are listed, never dropped silently
+    unmet = report["summary"]["unmet_contacts"]
+    assert isinstance(unmet, list) and all(u["kept_percent"] < 95.0 and "frame" in u for u in unmet)
+    assert all("unmet_contacts" in e["metrics"] for e in report["per_frame"])
     frame = report["per_frame"][0]
     assert frame["iterations"] >= 1 and "total" in frame["energies_final"]
     assert frame["metrics"]["volume_error_max_percent"] is not None
