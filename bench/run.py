@@ -331,7 +331,7 @@ def run_case(rig, source_name, target_name, pose_name, frames, methods, notes, s
     frame_ids = np.arange(min(frames, pose.frame_count)) if is_cycle else None
     posed = body_data.skin(topo, rig.source, pose, frames=frame_ids)
     posed = posed[None] if posed.ndim == 2 else posed
-    if pose.contact and pose_name not in body_data.list_poses(target_name):
+    if pose_name not in body_data.list_poses(target_name):   # dropped: ground truth not clean
         notes[f"gt-{target_name}-{pose_name}"] = f"no {pose_name} ground truth for {target_name}: case skipped"
         return None
     gt = np.asarray(body_data.ground_truth(topo, source_name, target_name, pose_name))

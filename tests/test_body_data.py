@@ -22,7 +22,8 @@ def topo():
 
 @pytest.fixture(scope="module")
 def bodies():
-    return {n: bd.load_body(n) for n in bd.list_bodies()}
+    """The tuning half's bodies (the checking half's are tested at the end)."""
+    return {n: bd.load_body(n) for n in bd.list_bodies() if n in bd.BODY_NAMES}
 
 
 def test_topology_shapes(topo):
@@ -243,3 +244,61 @@ def test_skeletal_copy_penetrates_fat_belly(topo, bodies):
     assert depth > 20.0
     own = bd.load_pose("fat_male", "hand_on_belly")
     assert _hand_vs_body(topo, bodies["fat_male"], own, "R")[0] < 8.0
+
+
+# --- the checking half (tools/fixtures_check.py, issue 15) ---------------------------
+
+def _measured():
+    import json
+    import pathlib
+    path = pathlib.Path(bd.__file__).resolve().parent.parent / "tests" / "data" / "measurements.json"
+    return json.loads(path.read_text())
+
+
+def test_checking_bodies_rest_on_ground_and_span_the_macro_space(topo):
+    names = [n for n in bd.list_bodies() if n not in bd.BODY_NAMES]
+    assert len(names) + len(bd.BODY_NAMES) >= 12
+    params = {n: bd.load_body(n).params for n in names}
+    ages = [p["age"] for p in params.values()]
+    assert min(ages) < 0.25 and max(ages) == 1.0          # a teenager and a 90-year-old
+    assert {p["gender"] for p in params.values()} == {0.0, 1.0}
+    for n in names:
+        b = bd.load_body(n)
+        assert abs(b.rest[:, 2].min()) < 1e-6, n
+        if "a_pose" in bd.list_poses(n):
+            assert np.abs(bd.skin(topo, b, bd.load_pose(n, "a_pose")) - b.rest).max() < 1e-6
+
+
+def test_checking_cases_present_exactly_when_clean():
+    # a case is written only if its ground truth passed the tuning half's acceptance
+    measured = _measured()
+    checked = 0
+    for pose, per_body in measured.items():
+        for body, info in per_body.items():
+            if "clean" not in info or body not in bd.list_bodies():
+                continue
+            if body in bd.BODY_NAMES and pose in bd.POSE_NAMES:
+                continue   # the tuning half (arms_crossed is dropped there by its own rule)
+            assert (pose in bd.list_poses(body)) == bool(info["clean"]), (body, pose, info)
+            checked += 1
+    assert checked >= 40
+
+
+def test_checking_contact_poses_touch_without_entering(topo):
+    sides = {"hand_on_hip": "R", "hand_on_head": "R", "hand_on_chest": "R", "hand_on_cheek": "R",
+             "hand_on_opposite_thigh": "R", "seated_hands_on_knees": "LR",
+             "seated_hand_on_opposite_knee": "R", "hand_on_belly": "R", "hand_on_shoulder": "R",
+             "sitting": "LR"}
+    checked = 0
+    for name in bd.list_bodies():
+        b = bd.load_body(name)
+        for pname in bd.list_poses(name):
+            if pname not in sides or (name in bd.BODY_NAMES and pname in bd.POSE_NAMES):
+                continue
+            pose = bd.load_pose(name, pname)
+            assert pose.contact
+            for side in sides[pname]:
+                depth, gap = _hand_vs_body(topo, b, pose, side)
+                assert depth < 8.0 and (depth > 0 or gap < 5.0), (name, pname, side, depth, gap)
+                checked += 1
+    assert checked >= 10

@@ -137,6 +137,7 @@ class ArmIK:
             sd, _, _ = surf.signed_distance(pts, max_dist=0.05)
             sd = np.minimum(sd, 0.05)
             palm_sd, _, _ = surf.signed_distance(pts[self.palm_in_hand], max_dist=0.5)
+            palm_sd = np.minimum(palm_sd, 0.5)   # inf = no opinion (beyond 0.5 m or an open rim)
             c = pts[self.palm_in_hand].mean(0)
             r_tan = 1.0 * (T @ (c - target))                 # palm centred on the target
             r_gap = 3.0 * np.atleast_1d(palm_sd.min() - 0.0005)  # nearest palm vertex touches
