@@ -152,7 +152,8 @@ def unmet_contacts(vertices: np.ndarray, groups, threshold: float, ground: float
     ``groups``: objects with ``parts`` (name_a, name_b), ``pairs`` (k, 2) (-1 = the ground),
     ``keep`` and ``is_ground`` (``core.contacts.ContactGroup``); ``threshold`` metres; a
     ground pair's distance is its vertex's height above ``ground``. Returns, for each kept
-    group with fewer than ``min_kept_percent`` of its pairs within the threshold, a dict:
+    group with fewer than ``min_kept_percent`` of its pairs within the threshold (a ground
+    group: none of its vertices within it, the foot off the ground), a dict:
     ``parts`` "a-b", ``pairs``, ``kept_percent``, ``closest_mm`` / ``median_mm`` /
     ``farthest_mm`` (pair distances), ``threshold_mm``; the farthest first.
     """
@@ -167,7 +168,9 @@ def unmet_contacts(vertices: np.ndarray, groups, threshold: float, ground: float
         else:
             d = contact_distances(vertices, pr)
         kept = float(np.mean(d <= threshold) * 100.0)
-        if kept >= min_kept_percent:
+        # a foot is on the ground when it touches it: the target's sole is not the source's,
+        # so some of the source's sole vertices (arch, toes) float over it anyway
+        if (d.min() <= threshold) if g.is_ground else (kept >= min_kept_percent):
             continue
         out.append({"parts": "-".join(g.parts), "pairs": int(len(d)), "kept_percent": kept,
                     "closest_mm": float(d.min() * MM), "median_mm": float(np.median(d) * MM),

@@ -18,11 +18,12 @@ def test_unmet_contacts_lists_kept_groups_below_the_share_with_their_distances()
     groups = [ContactGroup(("a", "b"), np.array([[0, 1], [0, 2]]), True, True),     # 50 % kept
               ContactGroup(("a", "c"), np.array([[0, 5]]), True, True),             # kept
               ContactGroup(("a", "d"), np.array([[0, 2]]), True, False),            # not asked for
-              ContactGroup(("foot", "ground"), np.array([[3, -1], [4, -1]]), False, True)]
+              ContactGroup(("foot", "ground"), np.array([[3, -1], [4, -1]]), False, True),   # touches
+              ContactGroup(("toe", "ground"), np.array([[4, -1]]), False, True)]            # off it
     out = metrics.unmet_contacts(V, groups, threshold=0.01)
-    assert [u["parts"] for u in out] == ["foot-ground", "a-b"]      # farthest first
+    assert [u["parts"] for u in out] == ["toe-ground", "a-b"]      # farthest first
     ground, ab = out
-    assert ground["kept_percent"] == 50.0 and np.isclose(ground["farthest_mm"], 50.0)
+    assert ground["kept_percent"] == 0.0 and np.isclose(ground["closest_mm"], 50.0)
     assert ab["pairs"] == 2 and np.isclose(ab["closest_mm"], 5.0) and np.isclose(ab["farthest_mm"], 30.0)
     assert np.isclose(ab["median_mm"], 17.5) and ab["threshold_mm"] == 10.0
     assert metrics.unmet_contacts(V, groups, threshold=0.06) == []
