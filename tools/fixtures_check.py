@@ -45,7 +45,7 @@ CHECK_BODIES = {
 TUNING_BODIES = tuple(mf.BODIES)
 TUNING_POSES = ("a_pose", "arms_down", "walk", "run", "hand_on_belly", "hand_on_shoulder",
                 "arms_crossed", "sitting")
-FREE_POSES = ("arms_forward", "arms_up", "t_pose", "knee_raise")
+FREE_POSES = ("arms_forward", "arms_up", "t_pose", "knee_raise", "squat")
 CONTACT_POSES = ("hand_on_hip", "hand_on_chest", "hand_on_head", "hand_on_cheek",
                  "hand_on_opposite_thigh", "seated_hands_on_knees", "seated_hand_on_opposite_knee")
 CLEARANCE = 0.008   # metres: the arms_down acceptance of make_fixtures
@@ -71,6 +71,14 @@ def free_pose(rig, name, down):
     elif name == "knee_raise":        # standing on the right foot, left knee raised
         rot[0, rig.index["upperleg01.L"]] = deg(60.0) * rig.flex_axis("upperleg01.L")
         rot[0, rig.index["lowerleg01.L"]] = deg(85.0) * rig.flex_axis("lowerleg01.L", -fp.FRONT)
+    elif name == "squat":             # half squat, arms forward for balance
+        for s in "LR":
+            rot[0, rig.index[f"upperleg01.{s}"]] = deg(70.0) * rig.flex_axis(f"upperleg01.{s}")
+            rot[0, rig.index[f"lowerleg01.{s}"]] = deg(95.0) * rig.flex_axis(f"lowerleg01.{s}", -fp.FRONT)
+            rot[0, rig.index[f"foot.{s}"]] = deg(25.0) * rig.flex_axis(f"foot.{s}", fp.UP)
+            i = rig.index[f"upperarm01.{s}"]
+            rot[0, i] = fp.compose(deg(70.0) * np.array([-1.0, 0.0, 0.0]), rot[0, i])
+        rot[0, rig.index["spine04"]] = deg(20.0) * np.array([-1.0, 0.0, 0.0])
     else:
         raise KeyError(name)
     return rot
@@ -168,6 +176,8 @@ def load_all():
 
 
 def build_static(args, geo, log):
+    if args.free:   # only these contact-free poses, on the bodies already written
+        return build_free(args.free.split(","), geo, log)
     mpfb = fa_fetch(args)
     obj = mf.fa.Obj(mpfb / "3dobjs" / "base.obj")
     _, kept, joints, _ = mf.build_topology(mpfb, obj)
@@ -178,20 +188,25 @@ def build_static(args, geo, log):
                  bone_heads=heads.astype(np.float32), bone_tails=tails.astype(np.float32),
                  height=np.array(height), **{f"param_{k}": np.array(v) for k, v in factors.items()})
         log(f"body {name}: height {height:.3f} m")
+    build_free(FREE_POSES, geo, log, with_static=True)
+
+
+def build_free(free, geo, log, with_static=False):
+    """Contact-free poses (and with ``with_static`` the new bodies' tuning-half static poses)."""
     topo, bodies, rig = load_all()
     down = float(np.load(bd._find(f"pose_{mf.REFERENCE}_arms_down.npz"))["arm_down_angle"])
     results = {}
     static = {"a_pose": rig.zeros(), "arms_down": fp.arms_down(rig, down),
               "walk": fp.gait(rig, "walk", down), "run": fp.gait(rig, "run", down)}
     for b in bodies.values():
-        todo = dict(static) if b.name in CHECK_BODIES else {}
-        todo.update({p: free_pose(rig, p, down) for p in FREE_POSES})
+        todo = dict(static) if with_static and b.name in CHECK_BODIES else {}
+        todo.update({p: free_pose(rig, p, down) for p in free})
         for pname, rot in todo.items():
             info = {"arm_down_angle": down}
             if pname not in ("a_pose", "walk", "run"):
-                limbs = "leg.L" if pname == "knee_raise" else "arms"
+                limbs = {"knee_raise": ("leg.L",), "squat": ("leg.L", "leg.R", "arms")}.get(pname, ("arms",))
                 c = (mf.arm_clearance(topo, b, rot, geo) if pname == "arms_down"
-                     else limb_clearance(topo, b, rot, geo, limbs))
+                     else min(limb_clearance(topo, b, rot, geo, lb) for lb in limbs))
                 info["clearance_mm"] = 1000 * c
                 ok = c >= CLEARANCE
                 results[(b.name, pname)] = {"clearance_mm": 1000 * c, "clean": ok}
@@ -257,6 +272,7 @@ def main(argv=None):
     ap.add_argument("--cache", type=pathlib.Path, default=mf.fa.default_cache())
     ap.add_argument("--static", action="store_true")
     ap.add_argument("--contact", action="store_true")
+    ap.add_argument("--free", help="with --static: only these contact-free poses (bodies kept)")
     ap.add_argument("--poses", default=",".join(CONTACT_POSES))
     ap.add_argument("--bodies", default=",".join(("average_male", "fat_male") + tuple(CHECK_BODIES)))
     args = ap.parse_args(argv)
