@@ -243,6 +243,12 @@ def parse_frames(text):
     return lo, hi
 
 
+def _as_module(bpy):
+    """True when running as the PyPI bpy module, not inside a Blender binary
+    (``bpy.app.module`` exists from Blender 4.4 on; the module has no binary path)."""
+    return getattr(bpy.app, "module", not bpy.app.binary_path)
+
+
 # --- the run -----------------------------------------------------------------------------------
 
 class Batch:
@@ -274,7 +280,7 @@ class Batch:
                     bpy.ops.wm.open_mainfile(filepath=str(path.resolve()), load_ui=False)
                 except RuntimeError as exc:
                     raise BatchError(f"cannot open '{a.scene}': {str(exc).strip().splitlines()[-1]}")
-        elif bpy.app.module and not any((a.import_source, a.import_target)):
+        elif _as_module(bpy) and not any((a.import_source, a.import_target)):
             raise BatchError("give a scene .blend or --import-source/--import-target files", EXIT_USAGE)
 
     def import_mesh(self, path, role):
@@ -886,8 +892,7 @@ class Batch:
         first, last = parse_frames(a.frames) if a.frames else (int(scene.frame_start), int(scene.frame_end))
         openjd = importlib.import_module(self.pkg.__name__ + ".farm.openjd")
         output = pathlib.Path(a.output).resolve()
-        # bpy.app.module exists from Blender 4.4 on; the module has no binary path either way
-        as_module = getattr(bpy.app, "module", not bpy.app.binary_path)
+        as_module = _as_module(bpy)
         python = sys.executable if as_module else "python3"
         template, values, pieces = openjd.job(
             name=f"Contact Shape Transfer {posed.name} to {target.name} {first}-{last}",
