@@ -264,28 +264,9 @@ class CST_OT_detect_contacts(TransferDriver, ObjectsPoll, bpy.types.Operator):
         self.report({'INFO'}, job.message)
         return {'FINISHED'}
 
-    @reports_errors
-    def execute(self, context):
-        return self.run_sync(context)
-
-    @reports_errors
-    def invoke(self, context, _event):
-        if self.scope == 'CURRENT' or bpy.app.background or context.window is None:
-            return self.run_sync(context)
-        self.start_job(context)
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.05, window=context.window)
-        wm.modal_handler_add(self)
-        return {'RUNNING_MODAL'}
-
-    def modal(self, context, event):
-        return self.modal_step(context, event)
-
-    def cancel(self, context):
-        # Blender ends the modal operator (file load, window closed): stop cleanly.
-        if self.job is not None:
-            self.job.cancel()
-        self.stop(context)
+    def runs_modally(self, context):
+        # one frame is quick: no modal run for the current frame
+        return self.scope != 'CURRENT' and super().runs_modally(context)
 
 
 class CST_OT_show_contacts(ObjectsPoll, bpy.types.Operator):

@@ -32,6 +32,33 @@ class TransferDriver:
     job = None
     _timer = None
 
+    def runs_modally(self, context):
+        """Modal with progress and Esc in a UI; synchronous headless (no window to drive it)."""
+        return not bpy.app.background and context.window is not None
+
+    @reports_errors
+    def execute(self, context):
+        return self.run_sync(context)
+
+    @reports_errors
+    def invoke(self, context, _event):
+        if not self.runs_modally(context):
+            return self.run_sync(context)
+        self.start_job(context)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.05, window=context.window)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def modal(self, context, event):
+        return self.modal_step(context, event)
+
+    def cancel(self, context):
+        # Blender ends the modal operator (file load, window closed): stop cleanly.
+        if self.job is not None:
+            self.job.cancel()
+        self.stop(context)
+
     def run_sync(self, context):
         job = self.make_job(context)
         job.run()
@@ -110,28 +137,6 @@ class TransferDriver:
 class _TransferOperator(TransferDriver, ObjectsPoll):
     bl_options = {'REGISTER', 'UNDO'}
 
-    @reports_errors
-    def execute(self, context):
-        return self.run_sync(context)
-
-    @reports_errors
-    def invoke(self, context, _event):
-        if bpy.app.background or context.window is None:
-            return self.run_sync(context)
-        self.start_job(context)
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.05, window=context.window)
-        wm.modal_handler_add(self)
-        return {'RUNNING_MODAL'}
-
-    def modal(self, context, event):
-        return self.modal_step(context, event)
-
-    def cancel(self, context):
-        # Blender ends the modal operator (file load, window closed): stop cleanly.
-        if self.job is not None:
-            self.job.cancel()
-        self.stop(context)
 
 
 class CST_OT_transfer_pose(_TransferOperator, bpy.types.Operator):
