@@ -213,7 +213,10 @@ def _run_modal(driver, until=None):
     raise AssertionError("the modal driver never finished")
 
 
-def test_detect_over_the_frame_range_runs_modally_with_progress_and_esc_leaves_the_list(demo_blend):
+def test_detect_over_the_frame_range_runs_modally_with_progress_and_esc_leaves_the_list(demo_blend, monkeypatch):
+    # one frame read per tick: how many frames fit in the tick's time budget depends on the
+    # machine (an idle one read all 48 in two ticks, and the progress had nothing to show)
+    monkeypatch.setattr(transfer, "TICK_BUDGET", 0.0)
     settings = open_demo(demo_blend)
     bpy.ops.shape_transfer.detect_contacts(scope='CURRENT')
     listed = [(i.name, i.driver, i.keep, i.pairs) for i in settings.contacts]
@@ -226,7 +229,7 @@ def test_detect_over_the_frame_range_runs_modally_with_progress_and_esc_leaves_t
     assert state == {'RUNNING_MODAL'}
     statuses = [s for s, _p in seen]
     reading = [s for s in statuses if s.startswith("Reading frame ")]
-    assert len(reading) >= 2 and all(s.endswith(" of 48") for s in reading)  # a few frames a tick
+    assert len(reading) >= 2 and all(s.endswith(" of 48") for s in reading)
     assert any(s.startswith("Detecting contacts: frame ") and s.endswith(" of 48") for s in statuses)
     progress = [p for _s, p in seen]
     assert progress == sorted(progress) and progress[-1] > 0.5  # reading, then detecting
