@@ -44,7 +44,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
-from .errors import TransferError
+from .errors import Cancelled, TransferError
 from .inside import bvh_class
 from .mesh import triangulate, unique_edges, vertex_normals
 
@@ -279,11 +279,14 @@ def _labels_from_template(template_pts, template_labels, character):
 def fit_template(template_rest, template_polygons, template_labels, character_rest,
                  character_polygons, settings: FitSettings | None = None,
                  template_landmarks=None, character_landmarks=None, on_stage=None,
-                 should_stop=None) -> FitResult:
+                 should_stop=None, progress=None) -> FitResult:
     """Fit the template (n vertices, its polygons and (n,) part labels) onto the
     character (m vertices, its polygons). Optional landmarks: (k, 3) template and
     character positions of the same joints (metres). on_stage(index, count, info):
     progress hook; should_stop(): returns True to cancel (raises FitError).
+    progress(done, total): called before each ICP iteration (``done`` of at most
+    ``total`` = stages x iterations; a stage may stop early) and once at the end;
+    returning True cancels: raises ``core.errors.Cancelled`` (nothing is returned).
     Returns a FitResult (see the module docstring for the method)."""
     t0, c0 = time.perf_counter(), time.process_time()
     s = settings or FitSettings()
@@ -350,6 +353,8 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
         for it in range(s.iterations):
             if should_stop is not None and should_stop():
                 raise FitError("fit cancelled")
+            if progress is not None and progress(k * s.iterations + it, n_stage * s.iterations):
+                raise Cancelled("template fit cancelled")
             t_normals = vertex_normals(cur, t_tris)
             # template -> character, within parts
             U = np.zeros((n, 3))
@@ -410,6 +415,8 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
         stages.append(info)
         if on_stage is not None:
             on_stage(k, n_stage, info)
+    if progress is not None and progress(n_stage * s.iterations, n_stage * s.iterations):
+        raise Cancelled("template fit cancelled")
     return FitResult(vertices=cur, character_labels=c_label, alignment=(scale, R, t),
                      stages=stages, seconds=time.perf_counter() - t0,
                      cpu_seconds=time.process_time() - c0)
