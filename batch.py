@@ -149,6 +149,10 @@ def build_parser(core) -> argparse.ArgumentParser:
     for role in ("source", "posed-source", "target"):
         g.add_argument(f"--import-{role}", metavar="FILE",
                        help=f"import the {role.replace('-', ' ')} from an OBJ, FBX or glTF file")
+    g.add_argument("--fit", action="store_true",
+                   help="the target has another topology (its own vertex count): fit the source's mesh "
+                        "onto it, or reuse the fit stored in the scene, and write the result on the "
+                        "target's own mesh; the fit is saved in the output .blend (docs/topology.md)")
     g.add_argument("--motion", metavar="CLIP.bvh",
                    help="first load this BVH clip onto the posed source's armature (Load Motion: "
                         "bone names mapped by preset, scaled, resampled to the scene's rate, "
@@ -344,9 +348,12 @@ class Batch:
                 raise BatchError(f"no {role}: give --{role} NAME or --import-{role} FILE", EXIT_USAGE)
         found.setdefault("posed source", found["source"])
         counts = {role: len(o.data.vertices) for role, o in found.items()}
-        if len(set(counts.values())) > 1:
+        self.other_topology = counts["target"] != counts["source"] and counts["posed source"] == counts["source"]
+        if len(set(counts.values())) > 1 and not (self.other_topology and a.fit):
             raise BatchError("vertex counts differ: " + ", ".join(
-                f"{role} '{found[role].name}' has {n}" for role, n in counts.items()))
+                f"{role} '{found[role].name}' has {n}" for role, n in counts.items())
+                + (": the target has another topology, give --fit to drive it through a fitted template"
+                   if self.other_topology else ""))
         for role, obj in found.items():
             if self.mesh_io.has_negative_scale(obj):
                 raise BatchError(f"{role} '{obj.name}' has a negative scale: apply it first")
@@ -354,7 +361,7 @@ class Batch:
         polygons = self.mesh_io.polygons(found["source"])
         for role in ("posed source", "target"):
             obj = found[role]
-            if obj != found["source"]:
+            if obj != found["source"] and not (role == "target" and self.other_topology):
                 diff = self.core.face_sets.polygon_difference(
                     polygons, self.mesh_io.polygons(obj), f"source '{found['source'].name}'", f"{role} '{obj.name}'")
                 if diff is not None:
@@ -517,11 +524,13 @@ class Batch:
         polygons = mio.polygons(source)
         t = time.perf_counter()
         src_rest = mio.rest_vertices(source)
-        tgt_rest = mio.rest_vertices(target)
+        fit = getattr(self, "fit", None)
+        tgt_rest = mio.rest_vertices(target) if fit is None else fit.template_world(target)
         frames_v = mio.frames_vertices(posed, solved, scene=scene)
         self.timings["read_seconds"] = time.perf_counter() - t
         names = {"source": f"source '{source.name}'", "posed": f"posed source '{posed.name}'",
-                 "target": f"target '{target.name}'"}
+                 "target": f"target '{target.name}'" if fit is None
+                 else f"the template fit of target '{target.name}'"}
         try:
             layout = core.validate(src_rest, frames_v[0], tgt_rest, polygons, parts, root, settings,
                                    names=names)
@@ -670,10 +679,14 @@ class Batch:
         a = self.args
         if a.write_job:
             return self.write_job()
+        if a.fit and (a.merge or a.merge_manifest):
+            raise BatchError("--fit with --merge: merging chunks of a fitted target is not supported yet",
+                             EXIT_USAGE)
         if a.merge or a.merge_manifest:
             return self.run_merge()
         if not a.output:
             raise BatchError("give --output RESULT.blend", EXIT_USAGE)
+
         # Every argument is checked before the scene is opened (exit 2), the rule
         # names once the parts are known, all before any frame is read.
         settings = self.settings()
@@ -693,10 +706,15 @@ class Batch:
         self.log(f"{len(written)} frame(s) {written[0]}..{written[-1]}"
                  + (f", solving {solved[0]}..{solved[-1]}" if solved != written else "")
                  + f": '{posed.name}' -> '{target.name}', {len(parts)} parts, root {root}")
+        self.fit = None
+        if self.other_topology:
+            self.prepare_fit(source, target, parts)
         frames_out, per_frame, contacts, tgt_rest, polygons, solved_out = self.solve(
             source, posed, target, parts, root, settings, written, solved, scene)
         report = self.report(source, posed, target, parts, root, settings, written, solved,
                              per_frame, contacts, frames_out)
+        if self.fit is not None:   # the target's own mesh, driven through the binding
+            frames_out = self.drive_character(target, frames_out, root, settings, report)
         chunk = None
         if a.chunk:
             fingerprint = self.chunk_fingerprint(source, posed, target, parts, root, settings, written,
@@ -709,6 +727,74 @@ class Batch:
                            setup=self.mesh_io.setup_key('ANIMATION' if a.frames else 'POSE', source, posed,
                                                         target, None if a.frames else written[0]))
         return EXIT_OK
+
+    def prepare_fit(self, source, target, parts):
+        """--fit: the target's template fit, reused from the scene when it is current (same
+        target mesh, source and parts), else made now and stored in the scene (so it is
+        saved in the output .blend). Sets ``self.fit`` (``fit_store.StoredFit``)."""
+        pkg, mio = self.pkg.__name__, self.mesh_io
+        fit_store = importlib.import_module(pkg + ".operators.fit_store")
+        fit_ops = importlib.import_module(pkg + ".operators.fit")
+        common = importlib.import_module(pkg + ".operators.common")
+        names, labels = common.part_labels(parts)
+        key = fit_store.template_fingerprint(source, labels, names)
+        scene = bpy.context.scene
+        polygons = mio.polygons(source)
+        obj = fit_store.find_fit_object(scene, target)
+        reason = "no stored fit" if obj is None else fit_store.stale_reason(obj, target, key)
+        t = time.perf_counter()
+        if reason is None:
+            self.log(f"template fit of '{target.name}': reused ('{obj.name}' in the scene)")
+        else:
+            self.log(f"fitting the template onto '{target.name}' ({reason}; about a minute)")
+            shown = [-1]
+
+            def progress(done, total):
+                stage = done * 8 // max(total, 1)
+                if stage != shown[0]:
+                    shown[0] = stage
+                    self.log(f"fit: step {done} of {total}, {time.perf_counter() - t:.0f} s")
+                return False
+
+            try:
+                out = fit_ops.compute_fit(mio.rest_vertices(source), polygons, labels, names,
+                                          mio.rest_vertices(target), mio.polygons(target),
+                                          np.array(target.matrix_world, dtype=np.float64), progress)
+            except self.core.TransferError as exc:
+                raise BatchError(f"template fit onto '{target.name}': {exc}")
+            obj = fit_store.store_fit(scene, target, source, out[0], out[1], names, out[2], out[3], key,
+                                      fit_store.mesh_fingerprint(target))
+        self.timings["fit_seconds"] = time.perf_counter() - t
+        self.fit = fit_store.load_fit(obj, polygons)
+        self.fit_info = {"object": obj.name, "reused": reason is None, **self.fit.report}
+        self.log(f"fit: {self.fit.report.get('text', '?')}; {fit_store.far_line(self.fit.binding.far_count)}")
+        if self.fit.report.get("bad"):
+            self.log(f"warning: {self.fit.report['text']}")
+
+    def drive_character(self, target, frames_out, root, settings, report):
+        """The solved templates -> the target's own vertices (f, m, 3), and the report's
+        ``character`` section measured on its own mesh (part labels carried through the
+        binding): deepest vertex inside a non-adjacent part, ground depth, part volumes."""
+        binding = importlib.import_module(self.pkg.__name__ + ".core.binding")
+        fit, mio = self.fit, self.mesh_io
+        t = time.perf_counter()
+        out = np.stack([fit.character_world(target, binding.evaluate(fit.binding, fit.to_local(target, v)))
+                        for v in frames_out])
+        self.timings["binding_seconds"] = time.perf_counter() - t
+        section = {"vertices": int(out.shape[1]), "far_vertices": fit.binding.far_count, "fit": self.fit_info}
+        if not self.args.no_metrics:
+            ev = self.metrics.Evaluator(mio.rest_vertices(target), mio.polygons(target),
+                                        binding.parts_of(fit.binding, fit.part_names), root, settings.ground_height)
+            rows = [ev(v) for v in out]
+            section.update({
+                "max_depth_nonadjacent_mm": max(r["max_depth_nonadjacent_mm"] for r in rows),
+                "ground_depth_mm": max(r["ground_depth_mm"] for r in rows),
+                "volume_error_max_percent": max(r["volume_error_max_percent"] for r in rows)})
+            self.log(f"on '{target.name}' itself: deepest {section['max_depth_nonadjacent_mm']:.1f} mm inside a "
+                     f"non-adjacent part, ground {section['ground_depth_mm']:.1f} mm, volume error max "
+                     f"{section['volume_error_max_percent']:.2f} %")
+        report["character"] = section
+        return out
 
     def report(self, source, posed, target, parts, root, settings, written, solved, per_frame,
                contacts, frames_out):

@@ -7,11 +7,11 @@
 
 import bpy
 
-from . import (check_inputs, contacts, demo_characters, energy_plot, motion, report_colours,
+from . import (check_inputs, contacts, demo_characters, energy_plot, fit, motion, report_colours,
                segmentation, transfer)
 
 _modules = (check_inputs, segmentation, contacts, transfer, energy_plot, report_colours, demo_characters,
-            motion)
+            motion, fit)
 
 classes = tuple(cls for module in _modules for cls in module.classes)
 register, unregister = bpy.utils.register_classes_factory(classes)

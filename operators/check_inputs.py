@@ -9,7 +9,7 @@ __all__ = ("CST_OT_check_inputs", "input_problems")
 
 
 class CST_OT_check_inputs(bpy.types.Operator):
-    """Check that Source, Posed Source and Target share one topology (the same faces) and finite coordinates"""
+    """Check that Source and Posed Source share one topology (the same faces), that the Target shares it or has a template fit, and finite coordinates"""
 
     bl_idname = "shape_transfer.check_inputs"
     bl_label = "Check Inputs"
@@ -46,6 +46,10 @@ class CST_OT_check_inputs(bpy.types.Operator):
         source = settings.source
         notes = []
         for role, obj in (("Posed Source", settings.posed_source), ("Target", settings.target)):
+            if role == "Target" and len(obj.data.vertices) != len(source.data.vertices):
+                notes.append(f"Target '{obj.name}' has another topology ({len(obj.data.vertices)} vertices): "
+                             "it is driven through its template fit")
+                continue
             if obj != source:
                 order = compare_topology(source, role, obj).order
                 if order == "reordered":

@@ -24,8 +24,29 @@ def picked(settings):
     return {"Source": settings.source, "Posed Source": settings.posed_source, "Target": settings.target}
 
 
-def input_problems(settings):
-    """Human-readable problems with the picked objects (empty when usable), cheap enough to draw."""
+def target_has_other_topology(settings) -> bool:
+    """Cheap (for drawing): the Target is a mesh with another vertex count than the Source's
+    (a character of another topology, driven through a template fit, docs/topology.md).
+    Equal counts with other faces are found by ``topology_problems`` (it reads the faces)."""
+    source, target = settings.source, settings.target
+    return (source is not None and target is not None and source.type == 'MESH' and target.type == 'MESH'
+            and len(source.data.vertices) != len(target.data.vertices))
+
+
+def fit_object_of(settings, scene=None):
+    """The add-on's stored template fit of the Target (``fit_store``), or None. Cheap."""
+    import bpy
+
+    from .fit_store import find_fit_object
+
+    return find_fit_object(scene or bpy.context.scene, settings.target)
+
+
+def input_problems(settings, for_fit=False):
+    """Human-readable problems with the picked objects (empty when usable), cheap enough to draw.
+
+    A Target of another vertex count is usable once it has a template fit (or, with
+    ``for_fit``, to make one): otherwise the problem says to press Fit Template."""
     objects = picked(settings)
     problems = [f"{role} is not set" for role, obj in objects.items() if obj is None]
     present = {role: obj for role, obj in objects.items() if obj is not None}
@@ -34,9 +55,13 @@ def input_problems(settings):
             problems.append(f"{role} '{obj.name}' is {_article(obj.type.lower())}, not a mesh")
     meshes = {role: obj for role, obj in present.items() if obj.type == 'MESH'}
     counts = {role: len(obj.data.vertices) for role, obj in meshes.items()}
-    if len(set(counts.values())) > 1:
+    sources = {counts[r] for r in ("Source", "Posed Source") if r in counts}
+    other_target = "Target" in counts and "Source" in counts and counts["Target"] != counts["Source"]
+    if len(sources) > 1 or (other_target and not for_fit and fit_object_of(settings) is None):
         listing = ", ".join(f"{role} '{meshes[role].name}' has {n}" for role, n in counts.items())
-        problems.append(f"vertex counts differ: {listing}")
+        tail = ("" if len(sources) > 1 else
+                ": the Target has another topology, press Fit Template to drive it through a fitted template")
+        problems.append(f"vertex counts differ: {listing}{tail}")
     for role, obj in meshes.items():
         if mesh_io.has_negative_scale(obj):
             problems.append(f"{role} '{obj.name}' has a negative scale: apply it (Ctrl+A › Scale) first")
@@ -59,6 +84,11 @@ class Inputs:
     polygons: object
     parts: dict
     root: str
+    #: a Target of another topology: its stored template fit (``fit_store.StoredFit``; then
+    #: ``target_rest`` is the fitted template in world space) and its own mesh
+    fit: object = None
+    character_rest: np.ndarray = None
+    character_polygons: object = None
 
     @property
     def vertex_count(self):
@@ -76,13 +106,17 @@ def compare_topology(source, role, obj, source_polygons=None):
     return compare_polygons(polygons, mesh_io.polygons(obj), f"Source '{source.name}'", f"{role} '{obj.name}'")
 
 
-def topology_problems(settings, source_polygons=None):
+def topology_problems(settings, source_polygons=None, targets=True):
     """Problems with the picked meshes' faces (empty when Posed Source and Target have the
-    Source's faces); reads every polygon, so for operators, not for drawing."""
+    Source's faces); reads every polygon, so for operators, not for drawing. A Target of
+    another vertex count is not compared (it is driven through a template fit);
+    ``targets=False`` compares the Posed Source only."""
     problems = []
     source = settings.source
     for role, obj in (("Posed Source", settings.posed_source), ("Target", settings.target)):
-        if obj is None or obj == source or obj.type != 'MESH':
+        if obj is None or obj == source or obj.type != 'MESH' or (role == "Target" and not targets):
+            continue
+        if len(obj.data.vertices) != len(source.data.vertices):
             continue
         result = compare_topology(source, role, obj, source_polygons)
         if not result.same:
@@ -92,39 +126,78 @@ def topology_problems(settings, source_polygons=None):
     return problems
 
 
-def gather_inputs(settings, need_parts=True) -> Inputs:
+def source_parts(settings, source):
+    """(parts, root) from the chosen vertex groups of the Source, checked."""
+    names = chosen_parts(settings)
+    root = settings.root_part
+    if not names:
+        raise mesh_io.MeshInputError(
+            f"no parts chosen: pick the vertex groups of Source '{source.name}' that are body parts "
+            "(Segmentation › Detect Parts or Segment from Armature Weights)")
+    parts = mesh_io.parts_from_vertex_groups(source, names)
+    report = mesh_io.partition_report(len(source.data.vertices), parts)
+    if not report.ok:
+        raise mesh_io.MeshInputError(
+            f"segmentation of Source '{source.name}': " + "; ".join(report.problems())
+            + " (Segmentation › Select Offending Vertices)")
+    if root not in parts:
+        raise mesh_io.MeshInputError(
+            f"the root part {root!r} is not one of the {len(parts)} chosen parts" if root
+            else "no root part chosen (usually 'hips')")
+    return parts, root
+
+
+def part_labels(parts):
+    """(part names in order, (n,) int64 label per vertex) of a checked segmentation."""
+    names = list(parts)
+    n = sum(len(v) for v in parts.values())
+    labels = np.full(n, -1, dtype=np.int64)
+    for k, name in enumerate(names):
+        labels[np.asarray(parts[name], dtype=np.int64)] = k
+    return names, labels
+
+
+def gather_inputs(settings, need_parts=True, for_fit=False) -> Inputs:
     """Read and check the picked objects and the segmentation.
 
-    Raises ``mesh_io.MeshInputError`` naming the objects and counts. Reads only.
+    A Target of another vertex count needs its stored template fit, current for this
+    Target's mesh and this Source and parts (``fit_store``): then ``Inputs.fit`` holds it
+    and ``target_rest`` is the fitted template. ``for_fit``: the Target is read as it is
+    (to make the fit). Raises ``mesh_io.MeshInputError`` naming the objects and counts.
+    Reads only.
     """
-    problems = input_problems(settings)
+    problems = input_problems(settings, for_fit=for_fit)
     if problems:
         raise mesh_io.MeshInputError("; ".join(problems))
     source, posed, target = settings.source, settings.posed_source, settings.target
     polygons = mesh_io.polygons(source)
-    problems = topology_problems(settings, polygons)
+    problems = topology_problems(settings, polygons, targets=not for_fit)
     if problems:
         raise mesh_io.MeshInputError("; ".join(problems))
     parts, root = {}, settings.root_part
-    if need_parts:
-        names = chosen_parts(settings)
-        if not names:
-            raise mesh_io.MeshInputError(
-                f"no parts chosen: pick the vertex groups of Source '{source.name}' that are body parts "
-                "(Segmentation › Detect Parts or Segment from Armature Weights)")
-        parts = mesh_io.parts_from_vertex_groups(source, names)
-        report = mesh_io.partition_report(len(source.data.vertices), parts)
-        if not report.ok:
-            raise mesh_io.MeshInputError(
-                f"segmentation of Source '{source.name}': " + "; ".join(report.problems())
-                + " (Segmentation › Select Offending Vertices)")
-        if root not in parts:
-            raise mesh_io.MeshInputError(
-                f"the root part {root!r} is not one of the {len(parts)} chosen parts" if root
-                else "no root part chosen (usually 'hips')")
-    return Inputs(source=source, posed_source=posed, target=target,
-                  source_rest=mesh_io.rest_vertices(source), target_rest=mesh_io.rest_vertices(target),
-                  polygons=polygons, parts=parts, root=root)
+    other = len(target.data.vertices) != len(source.data.vertices)
+    if need_parts or (other and not for_fit):
+        parts, root = source_parts(settings, source)
+    inputs = Inputs(source=source, posed_source=posed, target=target,
+                    source_rest=mesh_io.rest_vertices(source), target_rest=None,
+                    polygons=polygons, parts=parts, root=root)
+    if for_fit or other:
+        inputs.character_rest = mesh_io.rest_vertices(target)
+        inputs.character_polygons = mesh_io.polygons(target)
+    if other and not for_fit:
+        from . import fit_store
+
+        obj = fit_object_of(settings)
+        names, labels = part_labels(parts)
+        reason = fit_store.stale_reason(obj, target, fit_store.template_fingerprint(source, labels, names))
+        if reason is not None:
+            raise mesh_io.MeshInputError(f"Target '{target.name}': {reason}: press Fit Template again")
+        inputs.fit = fit_store.load_fit(obj, polygons)
+        inputs.target_rest = mesh_io.check_coordinates(target, inputs.fit.template_world(target),
+                                                       "its template fit")
+    else:
+        inputs.target_rest = inputs.character_rest if for_fit else mesh_io.rest_vertices(target)
+    return inputs
 
 
 def _report_error(operator, error):

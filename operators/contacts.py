@@ -15,6 +15,7 @@ import numpy as np
 
 from .. import core
 from . import mesh_io
+from .jobs import StepJob
 from .common import (ObjectsPoll, gather_inputs, plural, reports_errors, select_vertices_in_edit_mode,
                      settings_of)
 from .solver import checked_settings
@@ -79,35 +80,29 @@ def store_groups(settings, entries, scope):
     settings.contacts_scope = scope
 
 
-class DetectJob:
-    """Contact detection in steps, with the same interface as ``solver.TransferJob`` (the
-    modal driver of ``transfer.TransferDriver`` runs both): read one frame per step (main
+class DetectJob(StepJob):
+    """Contact detection as a ``jobs.StepJob`` (the modal driver of
+    ``transfer.TransferDriver`` runs it like the transfer): read one frame per step (main
     thread), detect in a worker thread that touches no Blender data (progress per
     frame), then store the groups in the list. ``cancel()`` stops after the current
     frame and leaves the contact list as it was. Bad input raises from the constructor,
     before anything changed; the playhead is restored after reading.
     """
 
+    cancel_status = "Cancelling: the contact list stays as it was…"
+
     def __init__(self, context, frames):
-        scene = context.scene
+        super().__init__(context, frames)
         settings = settings_of(context)
-        self.scene_name = scene.name
-        self.original_frame = scene.frame_current
         self.inputs = gather_inputs(settings)
-        self.frames = [int(f) for f in frames]
         self.settings = checked_settings(settings)
         self.layout = core.parts.part_layout(self.inputs.polygons, self.inputs.parts, self.inputs.root)
         # ground contacts are along Z: a lying Source is refused here as by the transfer
         core.placement.check_upright(self.inputs.source_rest, {"source": f"Source '{self.inputs.source.name}'"})
         self.posed_name = self.inputs.posed_source.name
-        self.posed = []
         self.detected = 0  # frames detected (worker thread)
         self.entries = None
-        self.phase = 'READ'
-        self.cancelled = False
-        self.error = None
         self.message = ""
-        self._thread = None
 
     @property
     def fraction(self):
@@ -125,74 +120,24 @@ class DetectJob:
             return "Storing the contact groups"
         return "Cancelled" if self.cancelled else "Done"
 
-    cancel_status = "Cancelling: the contact list stays as it was…"
+    def read_frame(self, scene, frame):
+        posed = bpy.data.objects.get(self.posed_name)
+        if posed is None:
+            raise mesh_io.MeshInputError(f"object {self.posed_name} disappeared during the detection")
+        return mesh_io.posed_vertices(posed, frame=frame, scene=scene)
 
-    def cancel(self):
-        self.cancelled = True
-
-    def _restore_playhead(self, scene):
-        if scene.frame_current != self.original_frame:
-            scene.frame_set(self.original_frame)
-
-    def step(self, threaded=False):
-        """One frame read, the detection (or a poll of its thread), or storing the list.
-        Returns True when the job is over. Worker errors are re-raised here."""
-        scene = bpy.data.scenes[self.scene_name]
-        if self.phase == 'READ':
-            if self.cancelled:
-                self._restore_playhead(scene)
-                self.phase = 'DONE'
-                return True
-            posed = bpy.data.objects.get(self.posed_name)
-            if posed is None:
-                self._restore_playhead(scene)
-                raise mesh_io.MeshInputError(f"object {self.posed_name} disappeared during the detection")
-            try:
-                self.posed.append(mesh_io.posed_vertices(posed, frame=self.frames[len(self.posed)], scene=scene))
-            except Exception:
-                self._restore_playhead(scene)
-                raise
-            if len(self.posed) == len(self.frames):
-                self._restore_playhead(scene)
-                self.phase = 'SOLVE'
-            return False
-        if self.phase == 'SOLVE':
-            if threaded:
-                if self._thread is None:
-                    import threading
-
-                    self._thread = threading.Thread(target=self._detect_guarded, daemon=True)
-                    self._thread.start()
-                    return False
-                if self._thread.is_alive():
-                    return False
-                self._thread = None
-            else:
-                self._detect_guarded()
-            if self.error is not None:
-                self.phase = 'DONE'
-                raise self.error
-            self.phase = 'DONE' if self.entries is None else 'WRITE'
-            return self.phase == 'DONE'
-        if self.phase == 'WRITE':
-            self._store(scene)
-            self.phase = 'DONE'
-            return True
-        return True
-
-    def run(self):
-        """The synchronous driver (background mode, a single frame, or not invoked)."""
-        while not self.step():
-            pass
-
-    def _detect_guarded(self):
+    def work(self):
         try:
             self.entries = self._detect()
         except core.errors.Cancelled:
-            self.cancelled = True
             self.entries = None
-        except Exception as error:  # noqa: BLE001 - re-raised on the main thread by step()
-            self.error = error
+            raise
+
+    def has_output(self):
+        return self.entries is not None
+
+    def write(self, scene):
+        self._store(scene)
 
     def _detect(self):
         inp, frames = self.inputs, self.frames

@@ -20,6 +20,7 @@ from .. import core
 from ..core import metrics
 from . import mesh_io
 from .common import gather_inputs, plural
+from .jobs import StepJob
 
 #: At most this many frames of a bake are evaluated for the report (metrics cost ~0.1 s a frame).
 REPORT_SAMPLE_FRAMES = 5
@@ -150,29 +151,30 @@ def _duration(seconds):
     return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
 
 
-class TransferJob:
-    """One transfer (one frame: kind 'POSE'; several: kind 'ANIMATION') in steps.
-
-    ``step(threaded)`` does one unit of work and returns True when the job is over:
-    reading one frame (main thread), then solving all frames (directly, or in a
+class TransferJob(StepJob):
+    """One transfer (one frame: kind 'POSE'; several: kind 'ANIMATION') as a ``jobs.StepJob``:
+    reading one frame per step (main thread), then solving all frames (directly, or in a
     worker thread that the next steps poll, so the UI stays live), then writing.
     ``cancel()`` asks the job to stop after the current frame; the solved frames
     are kept and written (the report says how many). The worker thread touches
     no Blender data. Raises MeshInputError / core.TransferError from the
     constructor for bad input, before anything in the scene changed.
+
+    A Target of another topology with a stored template fit (``Inputs.fit``): the solve
+    runs on the fitted template, the binding drives the character's own vertices, the
+    result object is the character's mesh with a shape key per frame and the report is
+    measured on it (docs/topology.md).
     """
 
     def __init__(self, context, kind, frames):
         from .contacts import item_key  # (contacts imports this module)
 
-        self.scene_name = context.scene.name
-        self.original_frame = context.scene.frame_current  # the playhead, restored after reading
+        if not list(frames):
+            raise mesh_io.MeshInputError("empty frame range")
+        super().__init__(context, frames)
         settings = context.scene.shape_transfer
         self.inputs = gather_inputs(settings)
         self.kind = kind
-        self.frames = [int(f) for f in frames]
-        if not self.frames:
-            raise mesh_io.MeshInputError("empty frame range")
         self.settings = checked_settings(settings)
         options = checked_animation_options(settings)
         self.filter_strength = options["filter_strength"]
@@ -184,29 +186,48 @@ class TransferJob:
         # and the heights (core.placement) before any work.
         self.object_names = {"source": f"Source '{inp.source.name}'",
                              "posed": f"Posed Source '{inp.posed_source.name}'",
-                             "target": f"Target '{inp.target.name}'"}
+                             "target": (f"Target '{inp.target.name}'" if inp.fit is None
+                                        else f"the template fit of Target '{inp.target.name}'")}
         core.validate(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons, inp.parts,
                       inp.root, self.settings, names=self.object_names)
         # the Source must stand; how core.transfer_pose will turn the Target, for the report
         self.placement = core.placement.place(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons,
                                               self.settings, self.object_names).lines
         self.names = (inp.source.name, inp.posed_source.name, inp.target.name)
-        self.posed = []
+        self._near = self.character_evaluator = None
+        if inp.fit is not None:
+            self._measure_on_character(inp)
         self.solved = []
         self.frames_solved = 0  # advanced by the solver's progress callback (worker thread)
         self.iteration = 0      # a pose: the iteration running (1-based) of at most ``iterations``
         self.iterations = 0
         self.results = []
         self.animation = None
-        self.phase = 'READ'
-        self.cancelled = False
+        self.shown = None  # the written frames (the character's own vertices with a fit), (f, m, 3)
         self.started = time.perf_counter()
         self.solve_started = None  # set when solving starts (the time left is measured from it)
         self.solve_seconds = 0.0
         self.result_name = None
         self.report = []
-        self.error = None
-        self._thread = None
+
+    def _measure_on_character(self, inp):
+        """A fitted character: the report's metrics on its own mesh, with the part labels carried
+        through the binding, and each template vertex's nearest character vertex (contacts).
+        Checked here, before anything changed."""
+        from scipy.spatial import cKDTree
+
+        from ..core import binding
+
+        fit = inp.fit
+        try:
+            self.character_evaluator = metrics.Evaluator(
+                inp.character_rest, inp.character_polygons, binding.parts_of(fit.binding, fit.part_names),
+                inp.root, ground=self.settings.ground_height)
+        except ValueError as error:
+            raise mesh_io.MeshInputError(
+                f"Target '{inp.target.name}': the parts carried onto it through its template fit cannot be "
+                f"measured ({error})") from None
+        self._near = cKDTree(inp.character_rest).query(inp.target_rest)[1]
 
     # --- progress -------------------------------------------------------------------------
     @property
@@ -241,9 +262,6 @@ class TransferJob:
         return ("Cancelling after the current iteration…" if self.kind == 'POSE'
                 else "Cancelling after the current frame…")
 
-    def cancel(self):
-        self.cancelled = True
-
     # --- work -----------------------------------------------------------------------------
     def _objects(self):
         objects = bpy.data.objects
@@ -252,67 +270,22 @@ class TransferJob:
             raise mesh_io.MeshInputError(f"object {', '.join(missing)} disappeared during the transfer")
         return [objects[name] for name in self.names]
 
-    def step(self, threaded=False):
-        """One frame read, the solve (or a poll of its thread), or the final write.
-        Returns True when the job is over. Worker errors are re-raised here."""
-        scene = bpy.data.scenes[self.scene_name]
-        if self.phase == 'READ':
-            if self.cancelled:
-                self._restore_playhead(scene)
-                self.phase = 'DONE'
-                return True
-            _source, posed, _target = self._objects()
-            frame = self.frames[len(self.posed)]
-            try:
-                self.posed.append(mesh_io.posed_vertices(posed, frame=frame, scene=scene))
-                if len(self.posed) == 1:   # a scaled rig: refused before the solve (core.placement)
-                    core.placement.check_posed_scale(self.inputs.source_rest, self.posed[0],
-                                                     self.inputs.polygons, self.object_names)
-            except Exception:
-                self._restore_playhead(scene)
-                raise
-            if len(self.posed) == len(self.frames):
-                self._restore_playhead(scene)
-                self.phase = 'SOLVE'
-            return False
-        if self.phase == 'SOLVE':
-            if threaded:
-                if self._thread is None:
-                    import threading
+    def read_frame(self, scene, frame):
+        _source, posed, _target = self._objects()
+        vertices = mesh_io.posed_vertices(posed, frame=frame, scene=scene)
+        if not self.posed:   # a scaled rig: refused before the solve (core.placement)
+            core.placement.check_posed_scale(self.inputs.source_rest, vertices,
+                                             self.inputs.polygons, self.object_names)
+        return vertices
 
-                    self._thread = threading.Thread(target=self._solve_guarded, daemon=True)
-                    self._thread.start()
-                    return False
-                if self._thread.is_alive():
-                    return False
-                self._thread = None
-            else:
-                self._solve_guarded()
-            if self.error is not None:
-                self.phase = 'DONE'
-                raise self.error
-            self.phase = 'WRITE' if self.solved else 'DONE'
-            return self.phase == 'DONE'
-        if self.phase == 'WRITE':
-            self._write(scene)
-            self.phase = 'DONE'
-            return True
-        return True
+    def work(self):
+        self._solve_all()
 
-    def _restore_playhead(self, scene):
-        if scene.frame_current != self.original_frame:
-            scene.frame_set(self.original_frame)
+    def has_output(self):
+        return bool(self.solved)
 
-    def run(self):
-        """The synchronous driver (background mode, or not invoked)."""
-        while not self.step():
-            pass
-
-    def _solve_guarded(self):
-        try:
-            self._solve_all()
-        except Exception as error:  # noqa: BLE001 - re-raised on the main thread by step()
-            self.error = error
+    def write(self, scene):
+        self._write(scene)
 
     def _apply_choices(self, groups):
         from .contacts import group_key
@@ -375,8 +348,18 @@ class TransferJob:
         self.solved = list(result.frames)
         self.frames_solved = len(self.solved)
 
+    def _map_pairs(self, pairs):
+        """Template vertex pairs -> the character's (nearest character vertex of each template
+        vertex; -1, the ground, stays): contacts measured on the character's own mesh."""
+        near = self._near
+        if near is None or pairs is None:
+            return pairs
+        pairs = np.asarray(pairs, dtype=np.int64)
+        return np.where(pairs >= 0, near[np.maximum(pairs, 0)], -1)
+
     def _frame_view(self, index):
-        """(vertices, kept body contact pairs or None, threshold, energies) of one solved frame."""
+        """(vertices, kept body contact pairs or None, threshold, energies) of one solved frame
+        (with a template fit: the template's)."""
         if self.animation is not None:
             res = self.animation
             kept = [g.pairs_at(index) for g in res.contacts if g.keep and not g.is_ground]
@@ -398,28 +381,76 @@ class TransferJob:
                                 pairs=g.pairs_at(index) if self.animation is not None else g.pairs)
                 for g in res.contacts]
 
+    def _on_character(self, row, index, pairs, threshold):
+        """A template's metrics row -> the row shown for the fitted character: penetration,
+        ground and volumes measured on its own mesh (``character_evaluator``), the contacts
+        kept as solved on the template, each character vertex showing the contact state of
+        the template vertex it is bound to most; and the share of the pairs (mapped to the
+        nearest character vertices) in contact with the character's own part surfaces."""
+        fit = self.inputs.fit
+        own = self.character_evaluator(self.shown[index], per_vertex=True)
+        carried = fit.binding.triangles[np.arange(fit.binding.n_vertices), np.argmax(fit.binding.weights, axis=1)]
+        own["per_vertex"]["contact"] = row["per_vertex"]["contact"][carried]
+        for key in ("contacts_kept_percent", "contact_pairs"):
+            own[key] = row[key]
+        kept = None
+        if pairs is not None and len(pairs):
+            kept = metrics.surface_contacts(self.character_evaluator.layout, self.shown[index],
+                                            self._map_pairs(pairs), threshold)["kept_percent"]
+        return own, kept
+
+    def _drive_character(self, target, solved):
+        """The character's own vertices (f, m, 3), world space, for solved templates (f, n, 3):
+        the binding (``core.binding``) evaluated in the character's local space."""
+        from ..core import binding
+
+        fit = self.inputs.fit
+        out = np.empty((len(solved), len(self.inputs.character_rest), 3), dtype=np.float64)
+        for i, vertices in enumerate(solved):
+            out[i] = fit.character_world(target, binding.evaluate(fit.binding, fit.to_local(target, vertices)))
+        return out
+
     def _write(self, scene):
         source, posed, target = self._objects()
         frames = self.frames[:len(self.solved)]
+        solved = np.stack(self.solved)
+        self.shown = solved if self.inputs.fit is None else self._drive_character(target, solved)
         setup = mesh_io.setup_key(self.kind, source, posed, target,
                                   frame=frames[0] if self.kind == 'POSE' else None)
-        obj = mesh_io.write_result(target, frames, np.stack(self.solved), setup, scene=scene,
+        obj = mesh_io.write_result(target, frames, self.shown, setup, scene=scene,
                                    name=result_name(self.kind, posed, target, frames[0]))
         self.result_name = obj.name
+        if self.inputs.fit is not None:  # the character's own modifiers (not the deforming ones)
+            from .fit_store import copy_modifiers
+
+            self.copied_modifiers = copy_modifiers(target, obj)
         self._report(scene, obj, frames)
 
     def _report(self, scene, obj, frames):
         from .energy_plot import write_plot
 
         inp = self.inputs
+        fit_lines = []
         evaluator = metrics.Evaluator(inp.target_rest, inp.polygons, inp.parts, inp.root,
                                       ground=self.settings.ground_height)
+        if inp.fit is not None:
+            from .fit_store import far_line
+
+            fit_lines = [f"Character: {plural(len(inp.character_rest), 'vertex', 'vertices')} of "
+                         f"'{inp.target.name}' driven through its template fit; "
+                         + far_line(inp.fit.binding.far_count),
+                         "Fit: " + inp.fit.report.get("text", "no fit report")]
         count = len(frames)
         sample = sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int)))
-        rows, unmet = [], {}
+        rows, unmet, surface = [], {}, []
         for i in sample:
             vertices, pairs, threshold, _energies = self._frame_view(i)
-            rows.append(evaluator(vertices, contact_pairs=pairs, threshold=threshold, per_vertex=True))
+            row = evaluator(vertices, contact_pairs=pairs, threshold=threshold, per_vertex=True)
+            if inp.fit is not None:
+                row, kept_on_surface = self._on_character(row, i, pairs, threshold)
+                if kept_on_surface is not None:
+                    surface.append(kept_on_surface)
+            rows.append(row)
             for u in metrics.unmet_contacts(vertices, self._frame_groups(i), threshold,
                                             self.settings.ground_height):
                 if u["parts"] not in unmet or u["farthest_mm"] > unmet[u["parts"]]["farthest_mm"]:
@@ -438,9 +469,10 @@ class TransferJob:
         # Part volumes are cheap (a few ms a frame): held on every frame, not on the sample.
         from ..core.volume import part_volumes
 
-        target_volumes = evaluator.target_volumes
-        volume_errors = np.array([np.abs((part_volumes(evaluator.layout, vertices) - target_volumes)
-                                         / np.abs(target_volumes)) for vertices in self.solved[:count]]) * 100.0
+        volumes_on = evaluator if inp.fit is None else self.character_evaluator
+        target_volumes = volumes_on.target_volumes
+        volume_errors = np.array([np.abs((part_volumes(volumes_on.layout, vertices) - target_volumes)
+                                         / np.abs(target_volumes)) for vertices in self.shown[:count]]) * 100.0
         worst_frame, worst_part = np.unravel_index(np.argmax(volume_errors), volume_errors.shape)
         seconds = time.perf_counter() - self.started
         where = f"frame {frames[0]}" if count == 1 else f"{count} frames ({frames[0]}-{frames[-1]})"
@@ -451,10 +483,11 @@ class TransferJob:
             f"deepest {worst_pen['max_depth_nonadjacent_mm']:.1f} mm (non-adjacent parts), "
             f"ground {worst_pen['ground_depth_mm']:.1f} mm",
             ("Contacts kept: " + (f"{min(kept_values):.0f} % of {plural(pair_count, 'pair')}" if kept_values
-                                  else "no kept contacts between parts")),
+                                  else "no kept contacts between parts")
+             + (f" (on the template); on the character's surface {min(surface):.0f} %" if surface else "")),
             (f"Volume error: max {worst_volume['volume_error_max_percent']:.2f} % "
              f"({worst_volume['volume_worst_part']})" if count == 1 else
-             f"Volume error: max {volume_errors.max():.2f} % ({evaluator.layout.names[worst_part]}, "
+             f"Volume error: max {volume_errors.max():.2f} % ({volumes_on.layout.names[worst_part]}, "
              f"frame {frames[worst_frame]}; every frame)"),
             _worst_pair_line(worst_pair[1], frames[worst_pair[0]] if count > 1 else None),
         ]
@@ -471,6 +504,7 @@ class TransferJob:
             lines.append("Foot skating: " + (f"{skating:.2f} mm a frame" if skating is not None
                                              else "no ground contact")
                          + f", jitter {motion['jitter_mm_per_frame2']:.2f} mm/frame²")
+        lines += fit_lines
         lines += [f"Placement: {line}" for line in self.placement]
         if self.cancelled:
             lines.insert(1, f"Cancelled: kept {count} of {len(self.frames)} frames")

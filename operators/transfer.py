@@ -95,7 +95,8 @@ class TransferDriver:
 
             traceback.print_exc()
             self.stop(context)
-            self.report({'ERROR'}, f"Transfer failed unexpectedly: {type(error).__name__}: {error}")
+            self.report({'ERROR'}, f"{getattr(self, 'bl_label', 'Transfer')} failed unexpectedly: "
+                                  f"{type(error).__name__}: {error}")
             return {'CANCELLED'}
         settings.progress = job.fraction
         settings.status = job.status

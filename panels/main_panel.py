@@ -5,7 +5,8 @@ action is an operator, every value a scene property; nothing heavy runs in draw(
 import bpy
 
 from ..operators.check_inputs import CST_OT_check_inputs
-from ..operators.common import input_problems, plural
+from ..operators.common import fit_object_of, input_problems, plural, target_has_other_topology
+from ..operators.fit_store import far_line
 from ..operators.energy_plot import term_colours
 
 
@@ -48,13 +49,44 @@ class CST_PT_main(_Sidebar, bpy.types.Panel):
         if problems:
             for problem in problems:
                 layout.label(text=problem, icon='ERROR')
-        else:
+        elif not target_has_other_topology(settings):
             layout.label(text=f"{plural(len(settings.source.data.vertices), 'vertex', 'vertices')} each",
                          icon='CHECKMARK')
+        if target_has_other_topology(settings):
+            _draw_fit(layout, context, settings)
         row = layout.row(align=True)
         row.operator(CST_OT_check_inputs.bl_idname)
         row.operator("shape_transfer.add_demo_characters", icon='OUTLINER_OB_ARMATURE')
         layout.operator("shape_transfer.load_motion", icon='ARMATURE_DATA')
+
+
+def _draw_fit(layout, context, settings):
+    """The Target has another topology: its template fit (numbers, buttons)."""
+    from ..operators.fit_store import fit_summary
+
+    box = layout.box()
+    target, source = settings.target, settings.source
+    box.label(text=f"Target '{target.name}' has another topology: {len(target.data.vertices)} vertices, "
+                   f"Source {len(source.data.vertices)}", icon='MOD_MESHDEFORM')
+    obj = fit_object_of(settings, context.scene)
+    if settings.running:
+        box.progress(factor=settings.progress, type='BAR', text=settings.status or "Working…")
+    if obj is None:
+        box.label(text="Fit the Source's mesh onto it (once; about a minute)")
+        box.operator("shape_transfer.fit_template", icon='MOD_SHRINKWRAP')
+        return
+    summary = fit_summary(obj)
+    column = box.column(align=True)
+    column.label(text=f"Fit: {summary.get('text', '?')}", icon='ERROR' if summary.get("bad") else 'CHECKMARK')
+    column.label(text=f"{far_line(int(summary.get('far_vertices', 0)))}; stored in '{obj.name}'")
+    for name in summary.get("bad", [])[:3]:
+        part = summary.get("parts", {}).get(name, {})
+        worst = max(v or 0.0 for v in (part.get("character_mean_mm"), part.get("template_mean_mm")))
+        column.label(text=f"  {name}: {worst:.1f} mm mean off", icon='DOT')
+    row = box.row(align=True)
+    row.operator("shape_transfer.show_fit_error", icon='VPAINT_HLT').show = True
+    row.operator("shape_transfer.show_fit_error", text="", icon='HIDE_ON').show = False
+    row.operator("shape_transfer.fit_template", text="Fit Again", icon='FILE_REFRESH').force = True
 
 
 class CST_UL_parts(bpy.types.UIList):

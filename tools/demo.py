@@ -103,12 +103,69 @@ def build_scene(frames: int | None = None, log=print):
         made["contact_pose"] = obj.name
     else:
         made["contact_pose"] = None
+    made["remeshed"] = add_remeshed(scene, len(targets) + 1, log)
     made["seconds"] = time.perf_counter() - t0
     log(f"demo: scene built in {made['seconds']:.1f} s: source '{src.name}' on rig '{rig.name}' "
         f"(walk, frames {start}-{end}), targets {', '.join(made['targets'])}"
         + (f", contact pose '{made['contact_pose']}'" if made["contact_pose"]
            else f"; no '{CONTACT_POSE}' data for {SOURCE} yet"))
     return made
+
+
+#: A character of another topology (issue #13): the child through Subdivision + Decimate
+#: (17,660 vertices, triangles and quads), driven through a template fit (batch --fit).
+REMESHED = "child_subdiv_decimate"
+
+
+def add_remeshed(scene, slot, log=print):
+    """The remeshed character as its own mesh (no parts, no rig), next to the targets;
+    its name, or None when its data is not here (the fixtures are not in the package)."""
+    if REMESHED not in body_data.list_remeshed():
+        log(f"demo: no '{REMESHED}' data: no character of another topology")
+        return None
+    ch = body_data.load_remeshed(REMESHED)
+    sizes = np.array([len(p) for p in ch.polygons], dtype=np.int64)
+    mesh = bpy.data.meshes.new(f"{ch.body}_remeshed")
+    mesh.vertices.add(len(ch.vertices))
+    mesh.vertices.foreach_set("co", ch.vertices.astype(np.float32).ravel())
+    mesh.loops.add(int(sizes.sum()))
+    mesh.loops.foreach_set("vertex_index", np.concatenate(ch.polygons).astype(np.int32))
+    mesh.polygons.add(len(sizes))
+    mesh.polygons.foreach_set("loop_start", np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int32))
+    mesh.polygons.foreach_set("use_smooth", np.ones(len(sizes), dtype=bool))
+    mesh.update(calc_edges=True)
+    obj = bpy.data.objects.new(mesh.name, mesh)
+    obj.location.x = SPACING * slot
+    scene.collection.objects.link(obj)
+    return obj.name
+
+
+def remeshed_jobs(made):
+    """The contact pose onto the character of another topology (batch --fit)."""
+    if not made.get("remeshed") or not made["contact_pose"]:
+        return []
+    start = made["frames"][0]
+    return [(f"{CONTACT_POSE}_to_{made['remeshed']}", CONTACT_POSE, made["remeshed"],
+             ["--source", made["source"], "--posed-source", made["contact_pose"], "--target", made["remeshed"],
+              "--frame", str(start), "--fit"])]
+
+
+def add_remeshed_results(jobs, solved, log=print):
+    """The fitted character's results (its own mesh, a shape key per frame), one collection per
+    job; one line each: the fit and what was measured on the character's own mesh."""
+    mesh_io = import_module(PKG.__name__ + ".operators.mesh_io")
+    for name, pose, target, _args in jobs:
+        col = bpy.data.collections.new(name)
+        bpy.context.scene.collection.children.link(col)
+        mesh_io.write_result(bpy.data.objects[target], solved[name]["frames"], solved[name]["vertices"],
+                             f"DEMO:{name}:ours", name=f"{target} {pose} (ours)", collection=col)
+        ch = solved[name]["report"].get("character", {})
+        fit = ch.get("fit", {})
+        log(f"demo: {name}: {ch.get('vertices')} vertices of its own; fit: {fit.get('text')} "
+            f"({fit.get('seconds', 0):.0f} s); on its own mesh: deepest "
+            f"{ch.get('max_depth_nonadjacent_mm', float('nan')):.1f} mm inside a non-adjacent part, ground "
+            f"{ch.get('ground_depth_mm', float('nan')):.1f} mm, volume error max "
+            f"{ch.get('volume_error_max_percent', float('nan')):.2f} %")
 
 
 def save(path: pathlib.Path):
@@ -421,6 +478,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scene-only", action="store_true", help="only build and save the scene")
     ap.add_argument("--frames", type=int, default=None, help="use only the first N walk frames")
     ap.add_argument("--no-sheet", action="store_true", help="skip the PNG contact sheet")
+    ap.add_argument("--no-remeshed", action="store_true",
+                    help="skip the character of another topology (its template fit takes about a minute)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     made = build_scene(frames=args.frames)
@@ -445,8 +504,9 @@ def _main_job(args, made, output, out_dir, work, t0):
     scene_path = work / "scene.blend"
     save(scene_path)
     jobs = jobs_for(made)
-    print(f"demo: {len(jobs)} batch jobs: " + ", ".join(j[0] for j in jobs))
-    solved = run_jobs(scene_path, jobs, work)
+    extra = remeshed_jobs(made) if not args.no_remeshed else []
+    print(f"demo: {len(jobs) + len(extra)} batch jobs: " + ", ".join(j[0] for j in jobs + extra))
+    solved = run_jobs(scene_path, extra + jobs, work)
     topology = body_data.load_topology()
     summary, copies, reports = {}, {}, {}
     for name, pose, target, _args in jobs:
@@ -465,6 +525,7 @@ def _main_job(args, made, output, out_dir, work, t0):
     # Back in the scene: add the results, render the sheet, save.
     bpy.ops.wm.open_mainfile(filepath=str(scene_path), load_ui=False)
     placed = add_results(made, jobs, solved, copies)
+    add_remeshed_results(extra, solved)
     start, end = made["frames"]
     rows_frames = [(f"walk, frame {f}", "walk", f)
                    for f in sorted({start, start + (end - start) // 3, start + 2 * (end - start) // 3})]
@@ -476,7 +537,8 @@ def _main_job(args, made, output, out_dir, work, t0):
     bpy.context.scene.frame_set(start)
     save(output)
     (out_dir / (output.stem + "_report.json")).write_text(json.dumps(
-        {"summary": summary, "jobs": reports}, indent=1, default=str))
+        {"summary": summary, "jobs": reports,
+         "other_topology": {name: solved[name]["report"] for name, *_rest in extra}}, indent=1, default=str))
     print()
     print_table(summary)
     print()

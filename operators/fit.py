@@ -1,0 +1,226 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""Fit Template and Show Fit Error: a Target of another topology (docs/topology.md).
+
+*Fit Template* fits the Source's rest mesh (with its parts) onto the Target's rest mesh
+(``core.template_fit``), binds the Target's own vertices to the fitted template
+(``core.binding``) and stores both in the .blend (``fit_store``: an add-on-owned fit
+object parented to the Target; the Target itself is not changed). It is a
+``jobs.StepJob``, driven like the transfer: modal with progress and Esc in the UI,
+synchronous headless. A fit that is still current (the same Target mesh, the same Source
+and parts) is reused without fitting again. A fit off by more than 1.5 mm on a part
+is stored and reported as a warning naming the part and how far.
+"""
+
+from __future__ import annotations
+
+import time
+
+import bpy
+import numpy as np
+
+from . import fit_store, mesh_io
+from .common import gather_inputs, part_labels, settings_of
+from .fit_store import far_line
+from .jobs import StepJob
+from .transfer import TransferDriver
+
+#: A part whose mean fit distance exceeds this (mm) makes the fit's report a warning.
+FIT_LIMIT_MM = 1.5
+
+
+def compute_fit(template_rest, template_polygons, labels, part_names, character_rest, character_polygons,
+                matrix, progress=None):
+    """Fit, bind and measure (no Blender data: runs in a worker thread, used by the batch too).
+
+    World-space inputs (metres, Z up): the template (the Source's rest, its polygons, (n,)
+    part labels, part names) and the character (rest, polygons, its 4x4 ``matrix``
+    world). Returns (template in the character's local space (n, 3), the binding in that
+    space, a JSON-able summary, (n,) per template vertex distance to the character's
+    surface in mm). ``progress(done, total)``: see ``core.template_fit.fit_template``
+    (returning True raises ``core.errors.Cancelled``)."""
+    import inspect
+
+    from ..core import binding, template_fit
+    from ..core.mesh import triangulate
+
+    fit = template_fit.fit_template(template_rest, template_polygons, labels, character_rest,
+                                    character_polygons, progress=progress)
+    # stored in the character's local space (moving or scaling it keeps the fit)
+    matrix = np.asarray(matrix, dtype=np.float64)
+    inverse = np.linalg.inv(matrix)
+
+    def local(points):
+        return points @ inverse[:3, :3].T + inverse[:3, 3]
+
+    # the core's far distance (world metres) in the character's local units
+    far = inspect.signature(binding.bind).parameters["max_distance"].default
+    scale = max(float(np.cbrt(abs(np.linalg.det(matrix[:3, :3])))), 1e-9)
+    bound = binding.bind(local(character_rest), local(fit.vertices), template_polygons, labels,
+                         max_distance=far / scale)
+    report = template_fit.fit_report(fit.vertices, template_polygons, labels, character_rest,
+                                     character_polygons, bound.labels, part_names, limit_mm=FIT_LIMIT_MM)
+    error_mm = template_fit.surface_distances(fit.vertices, character_rest,
+                                              triangulate(character_polygons)) * 1000.0
+    summary = {"text": report["text"], "bad": report["bad"], "worst": list(report["worst"]),
+               "parts": report["parts"], "far_vertices": bound.far_count,
+               "mean_template_mm": float(error_mm.mean()), "max_template_mm": float(error_mm.max()),
+               "seconds": fit.seconds, "cpu_seconds": fit.cpu_seconds,
+               "character_vertices": len(character_rest), "template_vertices": len(template_rest)}
+    return local(fit.vertices), bound, summary, error_mm
+
+
+class FitJob(StepJob):
+    """Fit, bind and measure in a worker thread; store on the main thread. No frames are
+    read (the rest meshes are read in the constructor). ``cancel()`` stops between two
+    iterations of the fit: nothing is stored."""
+
+    cancel_status = "Cancelling the fit: nothing is stored…"
+
+    def __init__(self, context, force=False):
+        super().__init__(context, ())
+        settings = settings_of(context)
+        inp = gather_inputs(settings, for_fit=True)
+        if len(inp.character_rest) == len(inp.source_rest):
+            raise mesh_io.MeshInputError(
+                f"Target '{inp.target.name}' has the Source's {len(inp.source_rest)} vertices: it needs no "
+                "template fit (the transfer uses it directly)")
+        self.inputs = inp
+        self.source_name, self.character_name = inp.source.name, inp.target.name
+        self.part_names, self.labels = part_labels(inp.parts)
+        self.template_key = fit_store.template_fingerprint(inp.source, self.labels, self.part_names)
+        self.character_key = fit_store.mesh_fingerprint(inp.target)
+        self.matrix = np.array(inp.target.matrix_world, dtype=np.float64)
+        existing = fit_store.find_fit_object(context.scene, inp.target)
+        self.reused = (not force and existing is not None
+                       and fit_store.stale_reason(existing, inp.target, self.template_key) is None)
+        if self.reused:
+            self.phase = 'DONE'
+        self.done, self.total = 0, 1
+        self.stage = "aligning"
+        self.output = None
+        self.message = ""
+        self.bad = False
+        self.started = time.perf_counter()
+
+    @property
+    def fraction(self):
+        return 1.0 if self.phase == 'DONE' else 0.9 * self.done / max(self.total, 1) + (self.phase == 'WRITE') * 0.1
+
+    @property
+    def status(self):
+        if self.phase == 'SOLVE':
+            return (f"Fitting the template onto '{self.character_name}': {self.stage} "
+                    f"(step {min(self.done + 1, self.total)} of {self.total}, "
+                    f"{time.perf_counter() - self.started:.0f} s)")
+        if self.phase == 'WRITE':
+            return "Storing the fit"
+        return "Cancelled" if self.cancelled else "Done"
+
+    def read_frame(self, scene, frame):  # no frames
+        raise AssertionError("the fit reads no frames")
+
+    def work(self):
+        inp = self.inputs
+
+        def progress(done, total):
+            self.done, self.total = done, total
+            self.stage = "fitting" if done < total else "binding and measuring"
+            return self.cancelled
+
+        self.output = compute_fit(inp.source_rest, inp.polygons, self.labels, self.part_names,
+                                  inp.character_rest, inp.character_polygons, self.matrix, progress)
+
+    def has_output(self):
+        return self.output is not None and not self.cancelled
+
+    def write(self, scene):
+        objects = bpy.data.objects
+        source, character = objects.get(self.source_name), objects.get(self.character_name)
+        if source is None or character is None:
+            raise mesh_io.MeshInputError(f"'{self.source_name}' or '{self.character_name}' disappeared during the fit")
+        template_local, bound, summary, error_mm = self.output
+        obj = fit_store.store_fit(scene, character, source, template_local, bound, self.part_names, summary,
+                                  error_mm, self.template_key, self.character_key)
+        self.bad = bool(summary["bad"])
+        self.message = (f"'{obj.name}': {summary['text']}; {far_line(summary['far_vertices'])}; "
+                        f"{summary['seconds']:.0f} s")
+
+
+class CST_OT_fit_template(TransferDriver, bpy.types.Operator):
+    """Fit the Source's mesh onto a Target of another topology and bind the Target's vertices to it (stored in the .blend; the Target is not changed). Shows progress; Esc cancels"""
+
+    bl_idname = "shape_transfer.fit_template"
+    bl_label = "Fit Template"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    force: bpy.props.BoolProperty(
+        name="Fit Again", default=False,
+        description="Fit again even when the stored fit is current (same Target mesh, Source and parts)")
+
+    @classmethod
+    def poll(cls, context):
+        settings = settings_of(context)
+        if settings is None or settings.source is None or settings.target is None:
+            cls.poll_message_set("Pick the Source and the Target first")
+            return False
+        if settings.running:
+            cls.poll_message_set("A transfer, detection or fit is running (Esc cancels it)")
+            return False
+        if context.mode != 'OBJECT':
+            cls.poll_message_set("Switch to Object Mode first")
+            return False
+        return True
+
+    def make_job(self, context):
+        return FitJob(context, force=self.force)
+
+    def finish(self, _context, job):
+        if job.reused:
+            self.report({'INFO'}, f"The template fit of '{job.character_name}' is current: reused, not fitted again")
+            return {'FINISHED'}
+        if job.cancelled or job.phase != 'DONE' or not job.message:
+            self.report({'WARNING'}, "Fit cancelled: nothing was stored")
+            return {'CANCELLED'}
+        self.report({'WARNING'} if job.bad else {'INFO'}, job.message)
+        return {'FINISHED'}
+
+
+class CST_OT_show_fit_error(bpy.types.Operator):
+    """Show the Target's template fit coloured by its distance to the Target's surface (green up to 0.5 mm, red from 5 mm), in front of the Target"""
+
+    bl_idname = "shape_transfer.show_fit_error"
+    bl_label = "Show Fit Error"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    show: bpy.props.BoolProperty(name="Show", default=True,
+                                 description="On: show the fit in its error colours; off: hide it again")
+
+    @classmethod
+    def poll(cls, context):
+        settings = settings_of(context)
+        if settings is None or fit_store.find_fit_object(context.scene, settings.target) is None:
+            cls.poll_message_set("The Target has no template fit: Fit Template first")
+            return False
+        return True
+
+    def execute(self, context):
+        settings = settings_of(context)
+        obj = fit_store.find_fit_object(context.scene, settings.target)
+        obj.hide_viewport = not self.show
+        views = [area.spaces.active for window in context.window_manager.windows
+                 for area in window.screen.areas if area.type == 'VIEW_3D']
+        if not self.show:
+            self.report({'INFO'}, f"'{obj.name}' hidden")
+            return {'FINISHED'}
+        colours = obj.data.color_attributes.get(fit_store.ERROR_COLOURS)
+        if colours is not None:
+            obj.data.color_attributes.active_color = colours
+        for space in views:
+            space.shading.type = 'SOLID'
+            space.shading.color_type = 'VERTEX'
+        summary = fit_store.fit_summary(obj)
+        self.report({'INFO'}, f"'{obj.name}': {summary.get('text', 'no report')}")
+        return {'FINISHED'}
+
+
+classes = (CST_OT_fit_template, CST_OT_show_fit_error)
