@@ -360,3 +360,40 @@ def test_batch_fit_reuses_the_stored_fit_and_writes_on_the_character(fitted, tmp
     assert len(result.data.vertices) == character["vertices"] and result.data.uv_layers.get("UVMap") is not None
     # the fit travels with the output .blend
     assert fit_store.find_fit_object(bpy.context.scene, bpy.data.objects["remeshed_character"]) is not None
+
+
+def test_the_panel_offers_the_fit_then_shows_its_report(fitted, capfd):
+    from test_addon_panels import _has, _shown
+
+    settings = build_scene()
+    main = _shown(capfd, "CST_PT_main")["CST_PT_main"]
+    assert _has(main, "Target 'remeshed_character' has another topology: ")
+    assert _has(main, "bpy.ops.shape_transfer.fit_template()") and _has(main, "press Fit Template")
+    open_file(fitted[0])
+    main = _shown(capfd, "CST_PT_main")["CST_PT_main"]
+    assert _has(main, "Fit: fit within 1.5 mm on every part")
+    assert _has(main, "0 far vertices follow their part rigidly; stored in 'remeshed_character template fit'")
+    assert _has(main, "bpy.ops.shape_transfer.show_fit_error(") and _has(main, "Fit Again")
+    assert not _has(main, "press Fit Template")
+
+
+def test_bake_animation_onto_the_fitted_character(fitted):
+    settings = open_file(fitted[0])
+    settings.posed_source = settings.source  # the demo's walk, through its armature
+    settings.iterations, settings.use_scene_range = 3, False
+    settings.frame_start, settings.frame_end = 1, 3
+    assert bpy.ops.shape_transfer.bake_animation() == {'FINISHED'}
+    result = settings.report_result
+    character = settings.target
+    assert result.name == "remeshed_character from average_male animation"
+    keys = result.data.shape_keys.key_blocks
+    assert [k.name for k in keys] == ["Basis", "frame 0001", "frame 0002", "frame 0003"]
+    assert len(result.data.vertices) == len(character.data.vertices)
+    frames = []
+    for name in ("frame 0001", "frame 0003"):
+        co = np.empty(len(result.data.vertices) * 3, dtype=np.float32)
+        keys[name].data.foreach_get("co", co)
+        frames.append(co.reshape(-1, 3))
+    assert np.abs(frames[1] - frames[0]).max() > 0.01  # the walk moves the character's own vertices
+    lines = settings.report_lines.split("\n")
+    assert any(line.startswith("Character: ") for line in lines) and any(line.startswith("Fit: ") for line in lines)

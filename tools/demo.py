@@ -10,12 +10,17 @@ plus one contact pose), all from ``data/`` through ``core.body_data``:
   ``average_male_hand_on_belly``  the same body posed with its hand on the belly, as a
                          plain mesh (only when that pose's data exists)
   ``fat_male``, ``child``  the targets in their rest A-pose
+  ``child_remeshed``     the child remeshed (Subdivision + Decimate, 17,660 vertices, no
+                         parts): a character of another topology (``tests/data``; skipped
+                         when absent or with ``--no-remeshed``)
 Every mesh carries the 17 parts as vertex groups. MakeHuman bones named like a part
 (``head``, ``foot.L``, ``foot.R``) are renamed ``head_bone``, ``foot_bone.L``, ...: a
 vertex group is either a part or a bone's skin weights, never both.
 
 The main job: ``batch.py`` runs once per job (two processes at a time), the
-average male's walk and hand-on-belly pose to each target; the skeletal-copy baseline
+average male's walk and hand-on-belly pose to each target, and the hand-on-belly pose
+to the remeshed child with ``--fit`` (template fit, then its own mesh driven; its
+numbers on its own mesh are printed and saved under ``other_topology``); the skeletal-copy baseline
 (``body_data.skeletal_copy``) is measured with the same metrics; the results and the
 copies go into ``out/demo.blend`` (one collection per job), a summary table is
 printed and saved as ``out/demo_report.json``, and ``out/demo_contact_sheet.png``
