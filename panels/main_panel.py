@@ -78,7 +78,7 @@ def _draw_fit(layout, context, settings):
     summary = fit_summary(obj)
     column = box.column(align=True)
     column.label(text=f"Fit: {summary.get('text', '?')}", icon='ERROR' if summary.get("bad") else 'CHECKMARK')
-    column.label(text=f"{far_line(int(summary.get('far_vertices', 0)))}; stored in '{obj.name}'")
+    column.label(text=f"{far_line(int(summary.get('far_vertices', 0)))}; stored in '{obj.name}' (hidden)")
     for name in summary.get("bad", [])[:3]:
         part = summary.get("parts", {}).get(name, {})
         worst = max(v or 0.0 for v in (part.get("character_mean_mm"), part.get("template_mean_mm")))

@@ -372,7 +372,7 @@ def test_the_panel_offers_the_fit_then_shows_its_report(fitted, capfd):
     open_file(fitted[0])
     main = _shown(capfd, "CST_PT_main")["CST_PT_main"]
     assert _has(main, "Fit: fit within 1.5 mm on every part")
-    assert _has(main, "0 far vertices follow their part rigidly; stored in 'remeshed_character template fit'")
+    assert _has(main, "0 far vertices follow their part rigidly; stored in 'remeshed_character template fit' (hidden)")
     assert _has(main, "bpy.ops.shape_transfer.show_fit_error(") and _has(main, "Fit Again")
     assert not _has(main, "press Fit Template")
 
