@@ -26,3 +26,4 @@ from .face_sets import compare_polygons
 from . import metrics, body_data
 from . import template_fit, binding
 from . import placement
+from . import frame_store

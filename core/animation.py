@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import errors, inputs, minimize_fast, minimize_paper, rigid, transfer
+from . import errors, frame_store, inputs, minimize_fast, minimize_paper, rigid, transfer
 from .contacts import GROUND, ContactGroup, _detect, body_height, never_attract_mask
 from .energy import TERMS, EnergyModel
 from .mesh import frame_anchors
@@ -83,7 +83,8 @@ class AnimationContactGroup(ContactGroup):
 
 
 def _frames_array(name, frames, n=None):
-    return inputs.frames(name, frames, n)
+    """An (f, n, 3) array, or a ``core.frame_store.FrameSequence`` read frame by frame."""
+    return frame_store.checked(name, frames, n)
 
 
 # transfer_animation's own options: (name, kind, allowed) as in core.settings.CHECKS.
@@ -101,6 +102,7 @@ ANIMATION_CHECKS = (
     ("filter_hold", "bool", None),
     ("filter_target", "choice", ("result", "correction")),
     ("scale_root_motion", "bool", None),
+    ("keep_unfiltered", "bool", None),
 )
 
 
@@ -149,17 +151,18 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     s_parts.use_ground = False   # ground contacts are taken on every frame below
     last = {}
     for fr in range(nf):
+        X = F[fr]
         if fr in detected:
             # one pose's contacts, exactly as detect_contacts defines them
             last = {}
-            for g in _detect(rest, F[fr], lay, s_parts, excl):
+            for g in _detect(rest, X, lay, s_parts, excl):
                 if not g.is_ground:
                     last[(g.parts[0], g.parts[1], not g.pose_driven)] = np.asarray(g.pairs, dtype=np.int64)
         for key, pr in last.items():
             found.setdefault(key, {})[fr] = pr
         if s.use_ground:
             # ground contacts on every frame (cheap; the planted-foot pins need them)
-            near = F[fr][:, 2] - s.ground_height <= t
+            near = X[:, 2] - s.ground_height <= t
             if excl is not None:
                 near &= ~excl
             for q in np.unique(label[near]).tolist():
@@ -381,6 +384,28 @@ def _restore_volumes(layout, frames, target_volumes, hold=None, tolerance=0.005,
     return out
 
 
+class _HoldMasks:
+    """Per frame, the (n,) bool mask of the vertices pinned at t or t+1 (planted feet the
+    filter holds), built when asked for: an (f, n) array would grow with the clip."""
+
+    def __init__(self, pinned, count, n):
+        self.pinned, self.count, self.n = pinned, int(count), int(n)
+
+    def __len__(self):
+        return self.count
+
+    def __getitem__(self, t):
+        m = np.zeros(self.n, dtype=bool)
+        m[self.pinned[t]] = True
+        if t + 1 < self.count:
+            m[self.pinned[t + 1]] = True
+        return m
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.stack([self[t] for t in range(self.count)])
+        return out if dtype is None else out.astype(dtype)
+
+
 def _pose_groups(groups, frame):
     """The groups occurring at ``frame`` as plain ContactGroups (for transfer_pose)."""
     out = []
@@ -433,7 +458,10 @@ def _stride_offsets(layout, source_rest, frames, target_rest, origin=None):
 
     k = hip_height(np.asarray(target_rest, dtype=np.float64)) / max(
         hip_height(np.asarray(source_rest, dtype=np.float64)), 1e-12)
-    c = frames[:, root, :].mean(axis=1)
+    if isinstance(frames, np.ndarray):
+        c = frames[:, root, :].mean(axis=1)
+    else:   # a FrameSequence: one frame at a time
+        c = np.array([frames[t][root].mean(axis=0) for t in range(len(frames))])
     c0 = c[0] if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
     out = (k - 1.0) * (c - c0)
     out[:, 2] = 0.0
@@ -457,7 +485,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                        warm_start=True, pin_weight=1.0, pin_tolerance=0.0005, clearance=1.0,
                        clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
                        never_attract=None, filter_hold=True, filter_target="result",
-                       scale_root_motion=True, root_origin=None):
+                       scale_root_motion=True, root_origin=None, keep_unfiltered=True):
     """Give every frame of the posed source the target's shape (see the module docstring).
 
     source_rest, target_rest (n, 3); source_frames (f, n, 3); metres, Z up.
@@ -488,6 +516,11 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     adult's stride; False keeps the source's travel. root_origin: (3,) source
     root centroid (metres) the travel is measured from (default: the first
     frame's); farmed chunks of one range pass the same origin so they agree.
+    source_frames may also be a ``core.frame_store.FrameSequence`` (frames read one at
+    a time, e.g. a ``FrameFile`` on disk): memory then does not grow with the clip
+    beyond the result. keep_unfiltered=False filters the result in place
+    (``AnimationResult.unfiltered`` is None; the same frames): a long bake holds one
+    result, not two.
     """
     t_start = time.perf_counter()
     s = as_settings(settings)
@@ -496,7 +529,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
         pin_weight=pin_weight, pin_tolerance=pin_tolerance, clearance=clearance,
         clearance_weight=clearance_weight, resolve_depth=resolve_depth, relax=relax,
         detect_every=detect_every, filter_hold=filter_hold, filter_target=filter_target,
-        scale_root_motion=scale_root_motion)
+        scale_root_motion=scale_root_motion, keep_unfiltered=keep_unfiltered)
     inputs.callback("progress", progress)
     if root_origin is not None:
         try:
@@ -533,17 +566,22 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
         stride = np.zeros((len(P), 3))
 
     f = len(P)
-    frames, energies, seconds, iters, pinned, frame_pairs = [], [], [], [], [], []
+    # the result, filled frame by frame (pages are committed as frames are written)
+    R = np.empty((f, layout.n_vertices, 3))
+    energies, seconds, iters, pinned, frame_pairs = [], [], [], [], []
     prev_ground = None
     partial = False
+    done = 0
+    P_prev = None
     for t in range(f):
         t0 = time.perf_counter()
+        P_t = P[t]
         pairs, ground = _frame_contacts(contacts, t, layout.n_vertices, na)
         if t == 0 or not warm_start:
             # a first (or cold) frame is one pose: exactly what transfer_pose does
             # shifted by the scaled root travel (the solve is translation-invariant
             # along the ground)
-            res = transfer_pose(src_rest, P[t] + stride[t], target, polygons, parts, root, s,
+            res = transfer_pose(src_rest, P_t + stride[t], target, polygons, parts, root, s,
                                 contacts=_pose_groups(contacts, t), never_attract=na)
             V, it = res.vertices, res.iterations
             hist = dict(res.energies)
@@ -558,14 +596,14 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                                           **_cached_operators(polygons, parts, root))
             model.pairs, model.ground_vertices = pairs, ground
             if clearance > 0 and s.use_ground:
-                off = P[t][:, 2] - s.ground_height > threshold_src
+                off = P_t[:, 2] - s.ground_height > threshold_src
                 off[ground] = False
                 model.set_clearance(off, clearance * threshold)
             pv = np.intersect1d(prev_ground, ground)
             # where the planted vertex would be if it moved exactly as the source's does
-            model.set_pins(pv, frames[-1][pv] + (P[t][pv] - P[t - 1][pv]))
-            base_now = _cold_start(layout, src_rest, P[t], target, s, starter.weights, stride[t])
-            V0 = starter(base_prev, frames[-1], base_now, relax)
+            model.set_pins(pv, R[t - 1][pv] + (P_t[pv] - P_prev[pv]))
+            base_now = _cold_start(layout, src_rest, P_t, target, s, starter.weights, stride[t])
+            V0 = starter(base_prev, R[t - 1], base_now, relax)
             V, history, it = run(model, V0, s_warm)
             # contacts the few warm iterations left unresolved (a foot landing) get
             # more, one at a time, up to the cold start's budget
@@ -580,9 +618,11 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                 deep = now
             hist = {k: np.array([h[k] for h in history]) for k in ANIMATION_TERMS + ("total",)}
             pins = model.pin_vertices.copy()
-        base_prev = base_now if t > 0 and warm_start else _cold_start(layout, src_rest, P[t], target, s,
+        base_prev = base_now if t > 0 and warm_start else _cold_start(layout, src_rest, P_t, target, s,
                                                                       starter.weights, stride[t])
-        frames.append(V)
+        P_prev = P_t
+        R[t] = V
+        done = t + 1
         energies.append(hist)
         seconds.append(time.perf_counter() - t0)
         iters.append(it)
@@ -597,25 +637,22 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             if stop:
                 partial = t < f - 1
                 break
-    R = np.stack(frames)
-    frames.clear()  # R holds them: long clips keep one copy, not two
-    done = len(R)
+    R = R[:done]   # a cancelled run: the frames done (a view)
     unfiltered = None
     if filter_strength > 0 and done >= 3:
-        unfiltered = R
+        if keep_unfiltered:
+            unfiltered = R
         hold, weights = None, None
         if filter_hold:
-            hold = np.zeros((done, layout.n_vertices), dtype=bool)
-            for t in range(done):
-                hold[t, pinned[t]] = True
-                if t + 1 < done:
-                    hold[t, pinned[t + 1]] = True
+            hold = _HoldMasks(pinned, done, layout.n_vertices)
             from .mesh import uniform_laplacian
             weights = _hold_weights(uniform_laplacian(layout.n_vertices, polygons))
         # "correction": filter result - posed source (keeps the source's own
         # accelerations); "result": filter the result itself
-        base = P[:done] if filter_target == "correction" else None
-        R = smooth_corrections(base, R, filter_strength, hold, weights)
+        base = None
+        if filter_target == "correction":
+            base = P[:done] if isinstance(P, np.ndarray) else P.array(done)
+        R = smooth_corrections(base, R, filter_strength, hold, weights, in_place=not keep_unfiltered)
         # Held (planted) vertices keep their unfiltered place while their neighbours
         # are filtered: at stance handovers that changed a foot's volume by up to 6 %.
         R = _restore_volumes(layout, R, part_volumes(layout, target), hold, copy=False)

@@ -28,17 +28,22 @@ def cutoff(strength):
     return 1.0 - (1.0 - MIN_CUTOFF) * float(strength)
 
 
-def lowpass(frames, strength):
+def lowpass(frames, strength, out=None):
     """Zero-phase low-pass of an (f, ...) array along axis 0 (frames).
 
-    strength 0 (or fewer than 3 frames) returns a copy of the input.
+    strength 0 (or fewer than 3 frames) returns a copy of the input. out: a C-contiguous
+    float64 array of the same shape to write into (may be ``frames`` itself: filtered in
+    place, block by block, the same numbers).
     """
     X = np.asarray(frames, dtype=np.float64)
     s = float(strength)
     if not (0.0 <= s <= 1.0):
         raise errors.TransferError(f"filter strength must be in [0, 1], got {strength!r}")
     if s == 0.0 or len(X) < 3:
-        return X.copy()
+        if out is None:
+            return X.copy()
+        out[...] = X
+        return out
     from scipy.signal import butter, filtfilt
 
     b, a = butter(2, cutoff(s))
@@ -49,14 +54,20 @@ def lowpass(frames, strength):
     # Column blocks into one output: the same numbers as one call, but filtfilt's padded
     # copies and intermediate passes are a block's size, not the whole clip's (1,000
     # frames of 13,380 vertices are 306 MB each).
-    Y = np.empty_like(flat)
+    if out is None:
+        Y = np.empty_like(flat)
+    else:
+        if out.shape != shape or out.dtype != np.float64 or not out.flags.c_contiguous:
+            raise errors.TransferError(f"lowpass: out must be a C-contiguous float64 {shape} array")
+        Y = out.reshape(len(X), -1)
     block = max(1, BLOCK_VALUES // max(1, len(X)))
     for c in range(0, flat.shape[1], block):
         Y[:, c:c + block] = filtfilt(b, a, flat[:, c:c + block], axis=0, padlen=pad, padtype="odd")
     return Y.reshape(shape)
 
 
-def smooth_corrections(source_frames, result_frames, strength, hold=None, hold_weights=None):
+def smooth_corrections(source_frames, result_frames, strength, hold=None, hold_weights=None,
+                       in_place=False):
     """Low-pass the correction result - source over time and add it back.
 
     source_frames, result_frames: (f, n, 3) metres (source_frames None: zero, i.e. the
@@ -64,6 +75,10 @@ def smooth_corrections(source_frames, result_frames, strength, hold=None, hold_w
     vertices whose unfiltered result is kept at that frame (planted feet);
     hold_weights: optional function mapping an (n,) 0/1 array to (n,) weights in
     [0, 1] (a smooth falloff around the held vertices; default: the mask itself).
+    hold may also be any object whose ``hold[t]`` is frame t's (n,) mask.
+    in_place: filter ``result_frames`` itself (a C-contiguous float64 array), holding
+    only the held neighbourhoods' unfiltered values aside: a long clip holds one copy
+    of the frames, not two (the same numbers as a copy).
     Returns the filtered (f, n, 3) frames.
     """
     R = np.asarray(result_frames, dtype=np.float64)
@@ -71,17 +86,45 @@ def smooth_corrections(source_frames, result_frames, strength, hold=None, hold_w
     if P is not None and P.shape != R.shape:
         raise errors.TransferError(f"source frames {P.shape} and result frames {R.shape} differ")
     if float(strength) == 0.0 or len(R) < 3:
-        return R.copy()
+        return R if in_place else R.copy()
+    if in_place:
+        return _smooth_in_place(P, R, strength, hold, hold_weights)
     if P is None:
         out = lowpass(R, strength)
     else:
         out = lowpass(R - P, strength)
         out += P
     if hold is not None:
-        H = np.asarray(hold, dtype=bool)
+        H = hold if not isinstance(hold, (list, tuple, np.ndarray)) else np.asarray(hold, dtype=bool)
         for t in range(len(R)):
-            if not H[t].any():
+            h = np.asarray(H[t], dtype=bool)
+            if not h.any():
                 continue
-            w = H[t].astype(np.float64) if hold_weights is None else hold_weights(H[t])
+            w = h.astype(np.float64) if hold_weights is None else hold_weights(h)
             out[t] += w[:, None] * (R[t] - out[t])
     return out
+
+
+def _smooth_in_place(P, R, strength, hold, hold_weights):
+    """smooth_corrections on R itself: the held vertices and their falloff (w > 0; zero
+    weights change nothing) keep their unfiltered values aside, a few hundred a frame."""
+    if not (R.dtype == np.float64 and R.flags.c_contiguous and R.flags.writeable):
+        raise errors.TransferError("in-place smoothing needs a writable C-contiguous float64 array")
+    saved = []
+    if hold is not None:
+        for t in range(len(R)):
+            h = np.asarray(hold[t], dtype=bool)
+            if not h.any():
+                continue
+            w = h.astype(np.float64) if hold_weights is None else hold_weights(h)
+            idx = np.flatnonzero(w > 0)
+            saved.append((t, idx, w[idx], R[t, idx].copy()))
+    if P is None:
+        lowpass(R, strength, out=R)
+    else:
+        R -= P
+        lowpass(R, strength, out=R)
+        R += P
+    for t, idx, w, keep in saved:
+        R[t, idx] += w[:, None] * (keep - R[t, idx])
+    return R
