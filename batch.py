@@ -119,7 +119,7 @@ def _settings_fields(core):
 
 
 ANIMATION_SKIP = {"source_rest", "source_frames", "target_rest", "polygons", "parts", "root",
-                  "settings", "contacts", "progress", "never_attract"}
+                  "settings", "contacts", "progress", "never_attract", "keep_unfiltered"}
 
 
 def _animation_options(core):
@@ -261,6 +261,7 @@ class Batch:
         self.pkg = pkg
         self.core = importlib.import_module(pkg.__name__ + ".core")
         self.mesh_io = importlib.import_module(pkg.__name__ + ".operators.mesh_io")
+        self.solver_ui = importlib.import_module(pkg.__name__ + ".operators.solver")   # the time-left wording
         self.metrics = importlib.import_module(pkg.__name__ + ".core.metrics")
         self.body_data = importlib.import_module(pkg.__name__ + ".core.body_data")
         self.farm_chunks = importlib.import_module(pkg.__name__ + ".farm.chunks")
@@ -526,7 +527,7 @@ class Batch:
         src_rest = mio.rest_vertices(source)
         fit = getattr(self, "fit", None)
         tgt_rest = mio.rest_vertices(target) if fit is None else fit.template_world(target)
-        frames_v = mio.frames_vertices(posed, solved, scene=scene)
+        frames_v = self._read_frames(posed, solved, scene, len(src_rest))
         self.timings["read_seconds"] = time.perf_counter() - t
         names = {"source": f"source '{source.name}'", "posed": f"posed source '{posed.name}'",
                  "target": f"target '{target.name}'" if fit is None
@@ -547,12 +548,16 @@ class Batch:
             self.log(line)
         n = len(solved)
         per_frame = []
-        out = np.empty((n, len(src_rest), 3))
         contacts_used = {}
+        spent = []
 
         def progress(i, count, seconds=None):
+            if seconds is not None:
+                spent.append(seconds)
             if not self.args.quiet:
                 extra = f" {seconds:.2f} s" if seconds is not None else ""
+                if spent and i + 1 < count:   # the time left at the mean so far
+                    extra += f", about {self.solver_ui._duration(np.mean(spent) * (count - i - 1))} left"
                 mark = "" if solved[i] in written else " (overlap, not written)"
                 self.log(f"frame {solved[i]} ({i + 1}/{count}){extra}{mark}")
             return False
@@ -564,11 +569,12 @@ class Batch:
             first = frames_v[0] if solved[0] == scene.frame_start else \
                 mio.frames_vertices(posed, [scene.frame_start], scene=scene)[0]
             origin = first[np.asarray(parts[root], dtype=np.int64)].mean(axis=0)
-            out[:], per_frame, contacts_used = self._transfer_animation(
+            out, per_frame, contacts_used = self._transfer_animation(
                 src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress, solved, origin)
         else:
             # One pose, or --per-frame: each frame on its own (no warm start, no filter).
             mode = "per-frame"
+            out = np.empty((n, len(src_rest), 3))
             for i in range(n):
                 tf = time.perf_counter()
                 groups = core.detect_contacts(src_rest, frames_v[i], polygons, parts, root, settings)
@@ -591,7 +597,7 @@ class Batch:
         self.timings["solve_seconds"] = time.perf_counter() - t
         self.mode = mode
         keep_idx = [solved.index(f) for f in written]
-        frames_out = out[keep_idx]
+        frames_out = out[keep_idx[0]:keep_idx[-1] + 1]   # written is a run of solved: a view, no copy
         per_frame_out = [per_frame[i] for i in keep_idx]
         if not self.args.no_metrics:
             t = time.perf_counter()
@@ -610,6 +616,18 @@ class Batch:
         for entry in per_frame:
             entry.pop("_groups", None)
         return frames_out, per_frame_out, list(contacts_used.values()), tgt_rest, polygons, out
+
+    def _read_frames(self, posed, frames, scene, n):
+        """The posed source at each frame, read one at a time into a temporary file
+        (``core.frame_store.FrameFile``): a long range is not held in memory."""
+        store = self.core.frame_store.FrameFile(n)
+        original = scene.frame_current
+        try:
+            for frame in frames:
+                store.append(self.mesh_io.posed_vertices(posed, frame=frame, scene=scene))
+        finally:
+            scene.frame_set(original)
+        return store
 
     def _transfer_animation(self, src_rest, frames_v, tgt_rest, polygons, parts, root, settings,
                             progress, solved, root_origin):
@@ -633,7 +651,7 @@ class Batch:
         try:
             r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
                                         settings=settings, contacts=groups, progress=step,
-                                        root_origin=root_origin, **kwargs)
+                                        root_origin=root_origin, keep_unfiltered=False, **kwargs)
         except core.TransferError as exc:
             raise BatchError(str(exc))
         self.animation_options = kwargs

@@ -197,6 +197,11 @@ class TransferJob(StepJob):
         self._near = self.character_evaluator = None
         if inp.fit is not None:
             self._measure_on_character(inp)
+        # A bake streams its frames: read one at a time into a temporary file (float64, as
+        # read) that the solve reads back one at a time, so the clip is not held in memory
+        # (core.frame_store; 1,000 frames of 13,380 vertices are 306 MB).
+        self.posed = core.frame_store.FrameFile(len(inp.source_rest)) if kind == 'ANIMATION' else []
+        self.detecting = None   # the frame contact detection is at (a bake, before solving)
         self.solved = []
         self.frames_solved = 0  # advanced by the solver's progress callback (worker thread)
         self.iteration = 0      # a pose: the iteration running (1-based) of at most ``iterations``
@@ -245,6 +250,9 @@ class TransferJob(StepJob):
             return f"Reading frame {len(self.posed) + 1} of {count}"
         if self.phase == 'SOLVE':
             done = self.frames_solved
+            detecting = getattr(self, "detecting", None)
+            if detecting is not None and not done:
+                return f"Finding contacts: frame {detecting + 1} of {count}"
             text = f"Solving frame {min(done + 1, count)} of {count} ({self.frames[min(done, count - 1)]})"
             if self.iterations and done < count:
                 text += f", iteration {self.iteration} of {self.iterations}"
@@ -328,21 +336,36 @@ class TransferJob(StepJob):
     def _solve_animation(self):
         """The whole range in one core call: warm starts, planted feet, the temporal filter."""
         inp = self.inputs
-        frames = np.stack(self.posed)
-        self.posed = list(frames)  # views of the stacked copy: long clips hold the input once
+        frames = self.posed        # a FrameFile: read back one frame at a time
         t0 = time.perf_counter()
-        groups = self._apply_choices(core.detect_animation_contacts(
-            inp.source_rest, frames, inp.polygons, inp.parts, inp.root, self.settings))
+
+        def detected(index, _count):
+            self.detecting = index
+            return self.cancelled
+
+        try:
+            groups = self._apply_choices(core.detect_animation_contacts(
+                inp.source_rest, frames, inp.polygons, inp.parts, inp.root, self.settings,
+                progress=detected))
+        except core.errors.Cancelled:
+            frames.close()
+            return   # Esc before any frame was solved: nothing changes
+        self.detecting = None
+        self.solve_started = time.perf_counter()   # the time left counts the solve only
 
         def progress(index, _count):
             self.frames_solved = index + 1
             return self.cancelled
 
-        result = core.transfer_animation(inp.source_rest, frames, inp.target_rest, inp.polygons, inp.parts,
-                                         inp.root, self.settings, contacts=groups, progress=progress,
-                                         filter_strength=self.filter_strength,
-                                         warm_iterations=self.warm_iterations,
-                                         scale_root_motion=self.scale_root_motion)
+        try:
+            result = core.transfer_animation(inp.source_rest, frames, inp.target_rest, inp.polygons,
+                                             inp.parts, inp.root, self.settings, contacts=groups,
+                                             progress=progress, filter_strength=self.filter_strength,
+                                             warm_iterations=self.warm_iterations,
+                                             scale_root_motion=self.scale_root_motion,
+                                             keep_unfiltered=False)   # filtered in place: one copy
+        finally:
+            frames.close()   # the temporary file goes; its frame count stays (progress)
         self.solve_seconds = time.perf_counter() - t0
         self.animation = result
         self.solved = list(result.frames)
@@ -413,7 +436,8 @@ class TransferJob(StepJob):
     def _write(self, scene):
         source, posed, target = self._objects()
         frames = self.frames[:len(self.solved)]
-        solved = np.stack(self.solved)
+        # a bake's result is one array already (no second copy of a long clip)
+        solved = self.animation.frames if self.animation is not None else np.stack(self.solved)
         self.shown = solved if self.inputs.fit is None else self._drive_character(target, solved)
         setup = mesh_io.setup_key(self.kind, source, posed, target,
                                   frame=frames[0] if self.kind == 'POSE' else None)

@@ -5,6 +5,7 @@ in a subprocess with this venv's Python and its own temporary Blender user folde
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -345,14 +346,18 @@ def test_demo_main_job_small(tmp_path):
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     assert "skeletal copy" in run.stdout and "walk_to_fat_male" in run.stdout
     report = json.loads((tmp_path / "out" / "demo_report.json").read_text())
-    assert set(report["summary"]) >= {"walk_to_fat_male", "walk_to_child"}
+    assert set(report["summary"]) >= {"walk_to_fat_male", "walk_to_child", "cmu_walk_to_fat_male"}
     for name, job in report["summary"].items():
         assert set(job) == {"skeletal copy", "ours"}
-        assert job["ours"]["frames"] == (2 if name.startswith("walk") else 1)
+        assert job["ours"]["frames"] == (2 if "walk" in name else 1)
     sheet = tmp_path / "out" / "demo_contact_sheet.png"
     assert sheet.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and sheet.stat().st_size > 20000
+    image = bpy.data.images.load(str(sheet))
+    assert tuple(image.size) == (1500, 3 * 520)   # rows: walk frame 1, hand on belly, the CMU clip
+    bpy.data.images.remove(image)
     bpy.ops.wm.open_mainfile(filepath=str(out), load_ui=False)
-    for name in ("walk_to_fat_male", "walk_to_child"):
+    assert "CMU walk" in run.stdout or "cmu_walk" in run.stdout
+    for name in ("walk_to_fat_male", "walk_to_child", "cmu_walk_to_fat_male"):   # with the CMU clip
         objs = bpy.data.collections[name].objects
         assert len(objs) == 2 and all(len(o.data.shape_keys.key_blocks) == 3 for o in objs)
 
@@ -478,3 +483,17 @@ def test_merge_from_a_manifest_with_an_openjd_range(demo_blend, chunk_files, tmp
         d = merged[6] - z["vertices"][2]
     np.testing.assert_allclose(d.mean(axis=0) * 1000.0, report["boundaries"][0]["shift_mm"], atol=1e-3)
     assert np.ptp(d, axis=0).max() < 1e-5
+
+
+def test_a_range_logs_each_frame_with_the_time_left(demo_blend, tmp_path):
+    out = tmp_path / "range.blend"
+    run = batch([demo_blend, "--source", "average_male", "--target", "child", "--frames", "1:3", *FAST,
+                 "--no-metrics", "--output", out], tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    lines = [ln for ln in run.stderr.splitlines() if ln.startswith("batch: frame")]
+    assert len(lines) == 3, lines
+    for k, line in enumerate(lines[:2]):
+        assert re.fullmatch(rf"batch: frame {k + 1} \({k + 1}/3\) \d+\.\d\d s, about \d+ s left", line), line
+    assert re.fullmatch(r"batch: frame 3 \(3/3\) \d+\.\d\d s", lines[2]), lines[2]   # nothing left
+    report = json.loads((tmp_path / "range.json").read_text())
+    assert report["mode"] == "animation" and report["frames"]["written"] == [1, 3]
