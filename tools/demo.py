@@ -1,6 +1,7 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """The demo main job (``make demo``): build the demo scene from the shipped data and
-retarget the average male's motion to the fat male and the child.
+retarget the average male's motion to the fat male and the child, and a motion-capture
+clip (the shipped CMU walk) to the fat male.
 
 Scene (``build_scene``: the add-on's ``operators/demo_characters.build_characters``
 plus one contact pose), all from ``data/`` through ``core.body_data``:
@@ -13,6 +14,10 @@ plus one contact pose), all from ``data/`` through ``core.body_data``:
   ``child_remeshed``     the child remeshed (Subdivision + Decimate, 17,660 vertices, no
                          parts): a character of another topology (``tests/data``; skipped
                          when absent or with ``--no-remeshed``)
+  ``average_male_cmu``   the source body on MPFB2's ``cmu_mb`` rig (``average_male_cmu_rig``,
+                         left of the others) playing the shipped CMU motion-capture walk
+                         (``data/mocap/cmu_12_01_walk.bvh``, Load Motion: 131 frames at
+                         30 fps); its bake onto ``CMU_TARGET`` is a job and a sheet row
 Every mesh carries the 17 parts as vertex groups. MakeHuman bones named like a part
 (``head``, ``foot.L``, ``foot.R``) are renamed ``head_bone``, ``foot_bone.L``, ...: a
 vertex group is either a part or a bone's skin weights, never both.
@@ -85,6 +90,9 @@ demo_characters = import_module(PKG.__name__ + ".operators.demo_characters")
 SOURCE = "average_male"
 CONTACT_POSE = "hand_on_belly"
 SPACING = 1.0  # metres between characters along X
+CMU_POSE = "cmu_walk"          # the CMU clip's job and sheet row (pose name in the jobs)
+CMU_SOURCE = f"{SOURCE}_cmu"
+CMU_TARGET = "fat_male"
 DEEP = 0.002  # metres: penetration the contact sheet makes visible around the entry
 
 
@@ -109,11 +117,14 @@ def build_scene(frames: int | None = None, log=print):
     else:
         made["contact_pose"] = None
     made["remeshed"] = add_remeshed(scene, len(targets) + 1, log)
+    made["cmu_source"], (a, b) = add_cmu_source(topology, source, (start, end))
+    made["cmu_frames"] = (a, b if frames is None else min(b, a + frames - 1))   # --frames: the first N
     made["seconds"] = time.perf_counter() - t0
     log(f"demo: scene built in {made['seconds']:.1f} s: source '{src.name}' on rig '{rig.name}' "
         f"(walk, frames {start}-{end}), targets {', '.join(made['targets'])}"
         + (f", contact pose '{made['contact_pose']}'" if made["contact_pose"]
-           else f"; no '{CONTACT_POSE}' data for {SOURCE} yet"))
+           else f"; no '{CONTACT_POSE}' data for {SOURCE} yet")
+        + f"; '{made['cmu_source']}' plays the CMU walk (frames {made['cmu_frames'][0]}-{made['cmu_frames'][1]})")
     return made
 
 
@@ -173,6 +184,47 @@ def add_remeshed_results(jobs, solved, log=print):
             f"{ch.get('volume_error_max_percent', float('nan')):.2f} %")
 
 
+def add_cmu_source(topology, source_body, walk_range):
+    """The source body on the ``cmu_mb`` rig, to the left, with the CMU clip loaded (Load
+    Motion, as the add-on does); the scene keeps the walk's frame range. Returns the
+    mesh's name and the clip's (first, last) frame."""
+    from importlib import import_module as _imp
+
+    motion = _imp(PKG.__name__ + ".operators.motion")
+    scene = bpy.context.scene
+    rig_data = body_data.load_rig("cmu_mb")
+    rig, names = demo_characters._rig(f"{CMU_SOURCE}_rig", topology, source_body, scene.collection,
+                                      bpy.context, rig_data)
+    obj = demo_characters.body_mesh(CMU_SOURCE, topology, source_body.rest, scene.collection)
+    demo_characters._skin(obj, topology, names, rig_data.weights).object = rig
+    obj.parent = rig
+    rig.location.x = -1.5 * SPACING
+    first, last = motion.load_motion(bpy.context, obj, demo_characters.CMU_CLIP,
+                                     first_frame=walk_range[0])["frames"]
+    scene.frame_start, scene.frame_end = walk_range   # Load Motion set the clip's range
+    scene.frame_set(walk_range[0])
+    return obj.name, (first, last)
+
+
+def cmu_frames(body_name, offset):
+    """The CMU clip on ``body_name``'s own cmu_mb rig as Load Motion puts it (the skeletal
+    copy of the clip; for the source, what its bake reads), (f, n, 3) metres, moved by
+    ``offset`` (the demo rig's location)."""
+    from importlib import import_module as _imp
+
+    mocap = _imp(PKG.__name__ + ".core.mocap")
+    bone_maps = _imp(PKG.__name__ + ".core.bone_maps")
+    clip = _imp(PKG.__name__ + ".operators.motion").read_clip(demo_characters.CMU_CLIP)
+    body = body_data.load_body(body_name)
+    data = body_data.load_rig("cmu_mb")
+    rig = mocap.Rig(data.bone_names, data.bone_parents, data.heads[body.name], data.tails[body.name])
+    render = bpy.context.scene.render
+    m = mocap.retarget(clip, rig, bone_maps.map_bones(clip.joints, rig.names), render.fps / render.fps_base)
+    soles = np.flatnonzero(body.rest[:, 2] < body.rest[:, 2].min() + 0.02)
+    mocap.ground(rig, m, body.rest[soles], data.weights[soles].toarray())
+    return mocap.pose_points(rig, m, body.rest, data.weights) + np.asarray(offset, dtype=np.float64)
+
+
 def save(path: pathlib.Path):
     """Save atomically: a temporary file next to the target, renamed at the end."""
     path = pathlib.Path(path).resolve()
@@ -191,6 +243,10 @@ def jobs_for(made):
     for target in made["targets"]:  # the long jobs first: two run at a time
         jobs.append((f"walk_to_{target}", "walk", target,
                      ["--source", made["source"], "--target", target, "--frames", f"{start}:{end}"]))
+    if made.get("cmu_source") and CMU_TARGET in made["targets"]:   # the CMU clip: one target
+        a, b = made["cmu_frames"]
+        jobs.insert(0, (f"{CMU_POSE}_to_{CMU_TARGET}", CMU_POSE, CMU_TARGET,
+                        ["--source", made["cmu_source"], "--target", CMU_TARGET, "--frames", f"{a}:{b}"]))
     for target in made["targets"]:
         if made["contact_pose"]:
             jobs.append((f"{CONTACT_POSE}_to_{target}", CONTACT_POSE, target,
@@ -253,17 +309,21 @@ def _poll(queue, running, done, shown, scene_path, work, env, parallel, t0, log)
                               "report": json.loads(str(z["report"]))}
 
 
-def baseline_metrics(topology, pose, target, frames, results, log=print):
-    """Skeletal copy vs ours on the same metrics, same contact pairs, same thresholds."""
+def baseline_metrics(topology, pose, target, frames, results, log=print, posed=None, copy=None):
+    """Skeletal copy vs ours on the same metrics, same contact pairs, same thresholds.
+    posed, copy: (f, n, 3) source frames and skeletal copy when not a shipped pose (CMU)."""
     core = import_module(PKG.__name__ + ".core")
     metrics = import_module(PKG.__name__ + ".core.metrics")
     source = body_data.load_body(SOURCE)
     rest = body_data.load_body(target).rest
     t = time.perf_counter()
-    copy = body_data.skeletal_copy(topology, SOURCE, target, pose)
+    if copy is None:
+        copy = body_data.skeletal_copy(topology, SOURCE, target, pose)
     copy_seconds = (time.perf_counter() - t) / max(1, len(frames))
     copy = copy.reshape(-1, len(rest), 3)
-    posed = body_data.skin(topology, source, body_data.load_pose(SOURCE, pose)).reshape(-1, len(rest), 3)
+    if posed is None:
+        posed = body_data.skin(topology, source, body_data.load_pose(SOURCE, pose))
+    posed = posed.reshape(-1, len(rest), 3)
     ev = metrics.Evaluator(rest, topology.polygons, topology.parts, topology.root)
     rows = {"skeletal copy": [], "ours": []}
     threshold = core.Settings().threshold(float(np.ptp(rest[:, 2])))
@@ -396,8 +456,9 @@ def contact_sheet(path, made, jobs, placed, rows_frames, log=print):
     rows = []
     for row_name, pose, frame in rows_frames:
         row_jobs = [j for j in jobs if j[1] == pose]
-        source = bpy.data.objects[made["source"] if pose == "walk" else made["contact_pose"]]
-        cells = [(source, "source", "average male (source)")]
+        source = bpy.data.objects[{"walk": made["source"], CMU_POSE: made.get("cmu_source")}.get(
+            pose, made["contact_pose"])]
+        cells = [(source, "source", "average male (source)" if pose != CMU_POSE else "average male, CMU clip")]
         for name, _pose, target, _a in row_jobs:
             ours, copy = placed[name]
             cells += [(copy, "copy", f"{target}: skeletal copy"), (ours, "ours", f"{target}: ours")]
@@ -481,7 +542,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Build the demo scene and run the demo main job.")
     ap.add_argument("--output", type=pathlib.Path, default=ROOT / "out" / "demo.blend")
     ap.add_argument("--scene-only", action="store_true", help="only build and save the scene")
-    ap.add_argument("--frames", type=int, default=None, help="use only the first N walk frames")
+    ap.add_argument("--frames", type=int, default=None,
+                    help="use only the first N frames of the walk and of the CMU clip")
     ap.add_argument("--no-sheet", action="store_true", help="skip the PNG contact sheet")
     ap.add_argument("--no-remeshed", action="store_true",
                     help="skip the character of another topology (its template fit takes about a minute)")
@@ -516,7 +578,12 @@ def _main_job(args, made, output, out_dir, work, t0):
     summary, copies, reports = {}, {}, {}
     for name, pose, target, _args in jobs:
         frames = solved[name]["frames"]
-        rows, copy, copy_seconds = baseline_metrics(topology, pose, target, frames, solved[name]["vertices"])
+        given = {}
+        if pose == CMU_POSE:   # the clip on the source's and the target's own cmu_mb rigs
+            offset = bpy.data.objects[made["cmu_source"]].parent.location
+            given = {"posed": cmu_frames(SOURCE, offset), "copy": cmu_frames(target, offset)}
+        rows, copy, copy_seconds = baseline_metrics(topology, pose, target, frames, solved[name]["vertices"],
+                                                    **given)
         copies[name] = copy
         report = solved[name]["report"]
         reports[name] = report
@@ -536,6 +603,9 @@ def _main_job(args, made, output, out_dir, work, t0):
                    for f in sorted({start, start + (end - start) // 3, start + 2 * (end - start) // 3})]
     if made["contact_pose"]:
         rows_frames.append((CONTACT_POSE.replace("_", " "), CONTACT_POSE, start))
+    if any(j[1] == CMU_POSE for j in jobs):   # the CMU clip mid-stride
+        a, b = made["cmu_frames"]
+        rows_frames.append((f"CMU walk (motion capture), frame {(a + b) // 2}", CMU_POSE, (a + b) // 2))
     sheet = out_dir / (output.stem + "_contact_sheet.png")
     if not args.no_sheet:
         contact_sheet(sheet, made, jobs, placed, rows_frames)
