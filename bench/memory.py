@@ -1,50 +1,92 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
 """Peak memory of a long bake: ``transfer_animation`` of N frames in a fresh process.
 
-    python -m bench.memory 100 1000      (one child process per N; prints a table)
-    python -m bench.memory --postpass N  (only the post-pass on N frames; JSON line)
+    python -m bench.memory 100 1000              (one child process per N; prints a table)
+    python -m bench.memory --input array 100     (the frames as one array, as before streaming)
+    python -m bench.memory --postpass N          (only the post-pass on N frames; JSON line)
 
-The motion is the demo walk looped (average male -> fat male, 13,380 vertices). Reported:
-peak RSS (``ru_maxrss``) after loading the inputs and after the run, the size of the
-result frames (f, n, 3) float64, and seconds per frame.
+The motion is the shipped CMU walk (``data/mocap/cmu_12_01_walk.bvh``) as Load Motion puts
+it on the average male's cmu_mb rig, resampled to N frames (131 at 30 fps; 1,000 frames
+are the same 4.4 s at 229 fps), onto the fat male (13,380 vertices). ``--input stream``
+(default) hands the frames over as a ``core.frame_store.LazyFrames`` (each frame skinned
+when the solve reads it, as the add-on and the batch read theirs from a ``FrameFile``)
+with ``keep_unfiltered=False`` (as they run it); ``--input array`` skins all frames into
+one (f, n, 3) array first and keeps the unfiltered frames (the defaults). Reported: peak
+RSS (``ru_maxrss``) after loading the inputs and after the run, the size of the result
+frames (f, n, 3) float64, and seconds per frame.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import pathlib
 import resource
 import subprocess
 import sys
 import time
+
+CLIP = pathlib.Path(__file__).resolve().parent.parent / "data" / "mocap" / "cmu_12_01_walk.bvh"
 
 
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def child(n: int) -> dict:
+def cmu_motion(n: int):
+    """(rig, motion, weights) of the CMU walk on the average male's cmu_mb rig, resampled
+    to exactly n frames (the clip's 4.4 s at the rate that gives n frames)."""
+    import numpy as np
+    from contact_shape_transfer.core import body_data, bone_maps, mocap
+    from contact_shape_transfer.operators.motion import read_clip
+
+    clip = read_clip(CLIP)
+    body = body_data.load_body("average_male")
+    data = body_data.load_rig("cmu_mb")
+    rig = mocap.Rig(data.bone_names, data.bone_parents, data.heads[body.name], data.tails[body.name])
+    fps = 30.0 * n / 131.0
+    while True:
+        m = mocap.retarget(clip, rig, bone_maps.map_bones(clip.joints, rig.names), fps)
+        if len(m.rotations) >= n:
+            break
+        fps *= 1.002
+    m = dataclasses.replace(m, rotations=m.rotations[:n], root_translation=m.root_translation[:n],
+                            clip_frames=m.clip_frames[:n])
+    soles = np.flatnonzero(body.rest[:, 2] < body.rest[:, 2].min() + 0.02)
+    mocap.ground(rig, m, body.rest[soles], data.weights[soles].toarray())
+    return rig, m, data.weights, body
+
+
+def child(n: int, mode: str = "stream") -> dict:
     import numpy as np
     import bpy  # noqa: F401  (mathutils.bvhtree)
     from contact_shape_transfer import core
-    from contact_shape_transfer.core import body_data
+    from contact_shape_transfer.core import body_data, frame_store, mocap
 
     topo = body_data.load_topology()
-    src, tgt = body_data.load_body("average_male"), body_data.load_body("fat_male")
-    pose = body_data.load_pose("average_male", "walk")
-    index = np.arange(n) % pose.frame_count
-    laps = np.arange(n) // pose.frame_count
-    lap = pose.root_translation[-1] - pose.root_translation[0] + (pose.root_translation[-1] - pose.root_translation[-2])
-    lap[2] = 0.0
-    looped = body_data.Pose("walk", "average_male", pose.rotations[index],
-                            pose.root_translation[index] + laps[:, None] * lap, False)
-    frames = body_data.skin(topo, src, looped)
+    tgt = body_data.load_body("fat_male")
+    rig, m, weights, src = cmu_motion(n)
+
+    def frame(i):
+        one = dataclasses.replace(m, rotations=m.rotations[i:i + 1], root_translation=m.root_translation[i:i + 1])
+        return mocap.pose_points(rig, one, src.rest, weights)[0]
+
+    if mode == "stream":
+        frames = frame_store.LazyFrames(n, len(src.rest), frame)
+        options = {"keep_unfiltered": False}
+    else:
+        frames = np.stack([frame(i) for i in range(n)])
+        options = {}
     before = _rss_mb()
     t = time.perf_counter()
-    res = core.transfer_animation(src.rest, frames, tgt.rest, topo.polygons, topo.parts, topo.root)
+    cpu = time.process_time()
+    res = core.transfer_animation(src.rest, frames, tgt.rest, topo.polygons, topo.parts, topo.root, **options)
     seconds = time.perf_counter() - t
-    return {"frames": n, "rss_inputs_mb": before, "rss_peak_mb": _rss_mb(),
-            "result_mb": res.frames.nbytes / 2**20, "input_frames_mb": frames.nbytes / 2**20,
-            "s_per_frame": seconds / n}
+    import os
+    return {"frames": n, "input": mode, "rss_inputs_mb": before, "rss_peak_mb": _rss_mb(),
+            "result_mb": res.frames.nbytes / 2**20, "input_frames_mb": n * len(src.rest) * 24 / 2**20,
+            "s_per_frame": seconds / n, "cpu_s_per_frame": (time.process_time() - cpu) / n,
+            "median_solve_s_per_frame": float(np.median(res.seconds)), "load": os.getloadavg()[0]}
 
 
 def postpass(n: int) -> dict:
@@ -83,21 +125,27 @@ def postpass(n: int) -> dict:
 
 def main(argv) -> int:
     if argv and argv[0] == "--child":
-        print(json.dumps(child(int(argv[1]))))
+        print(json.dumps(child(int(argv[1]), argv[2] if len(argv) > 2 else "stream")))
         return 0
     if argv and argv[0] == "--postpass":
         print(json.dumps(postpass(int(argv[1]))))
         return 0
+    mode = "stream"
+    if argv and argv[0] == "--input":
+        mode, argv = argv[1], argv[2:]
     rows = []
     for n in (int(a) for a in (argv or ["100", "1000"])):
-        out = subprocess.run([sys.executable, "-m", "bench.memory", "--child", str(n)],
+        out = subprocess.run([sys.executable, "-m", "bench.memory", "--child", str(n), mode],
                              capture_output=True, text=True, check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print("| frames | input frames MB | result MB | peak RSS before run MB | peak RSS MB | s/frame |")
-    print("|---|---|---|---|---|---|")
+        print(json.dumps(rows[-1]), file=sys.stderr)
+    print("| frames | input | input frames MB | result MB | peak RSS before run MB | peak RSS MB | "
+          "s/frame (wall, CPU) | load |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['frames']} | {r['input_frames_mb']:.0f} | {r['result_mb']:.0f} | "
-              f"{r['rss_inputs_mb']:.0f} | {r['rss_peak_mb']:.0f} | {r['s_per_frame']:.3f} |")
+        print(f"| {r['frames']} | {r['input']} | {r['input_frames_mb']:.0f} | {r['result_mb']:.0f} | "
+              f"{r['rss_inputs_mb']:.0f} | {r['rss_peak_mb']:.0f} | {r['s_per_frame']:.3f}, "
+              f"{r['cpu_s_per_frame']:.3f} | {r['load']:.1f} |")
     return 0
 
 
