@@ -91,6 +91,7 @@ class CollisionModel:
         belongs to the shape, not to the pose."""
         pen = self.penetrations(rest_vertices)
         self.ignore[pen.part, pen.vertex] = True
+        self._last = None   # its answer no longer holds with these ignored
         return pen
 
     def _joint_arrays(self, V):
@@ -158,6 +159,11 @@ class CollisionModel:
         (x -> R x + o), as parts move in the rigid contact step; default: fresh."""
         lay = self.layout
         V = np.asarray(vertices, dtype=np.float64)
+        full = parts is None and candidates is None
+        if snap is None and full:
+            last = self._last
+            if last is not None and "pen" in last and np.array_equal(last["V"], V):
+                return last["pen"]   # the same configuration as the last fresh call: its answer
         if snap is None:
             snap = self.snapshot(V)
             prev = self._last
@@ -235,6 +241,10 @@ class CollisionModel:
             out_n.append(near)
             out_d.append(dist)
         if not out_v:
-            return Penetrations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
-        return Penetrations(np.concatenate(out_v), np.concatenate(out_p), np.concatenate(out_n),
-                            np.concatenate(out_d))
+            result = Penetrations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
+        else:
+            result = Penetrations(np.concatenate(out_v), np.concatenate(out_p), np.concatenate(out_n),
+                                  np.concatenate(out_d))
+        if transforms is None and full and snap is self._last:
+            snap["pen"] = result   # a fresh snapshot's full answer (asked again for the same V)
+        return result

@@ -51,6 +51,15 @@ class ShapeOperator:
             m = m | (self._adj @ m.astype(np.float64) > 0)
         return m
 
+    def shifted(self, weight):
+        """L^T L + weight I (csr), kept per weight (local solves build on it)."""
+        cache = self.__dict__.setdefault("_shifted", {})
+        A = cache.get(weight)
+        if A is None:
+            import scipy.sparse as sp
+            A = cache[weight] = (self.LTL + weight * sp.identity(self.n, format="csr")).tocsr()
+        return A
+
     def factor(self, weight):
         f = self._factors.get(weight)
         if f is None:
@@ -130,20 +139,20 @@ class ShapeModel:
         """
         import scipy.sparse as sp
         V = np.asarray(vertices, dtype=np.float64)
-        A = self.op.LTL + weight * sp.identity(self.n, format="csr")
+        A = self.op.shifted(weight)       # L^T L + weight I, kept per weight
         b = self.op.LT @ self.offsets(V) + weight * V
         if C is not None and C.shape[0]:
             W = sp.diags(np.asarray(c_weight, dtype=np.float64))
             CtW = (C.T @ W).tocsr()
-            A = A + CtW @ C
+            A = (A + CtW @ C).tocsr()
             b = b + CtW @ np.asarray(c_target, dtype=np.float64)
-        A = A.tocsr()
         f = np.flatnonzero(free)
         if f.size == 0:
             return V.copy()
         fixed = np.flatnonzero(~np.asarray(free, dtype=bool))
-        Aff = A[f][:, f]
-        rhs = b[f] - A[f][:, fixed] @ V[fixed]
+        Af = A[f]                          # the free rows, sliced once
+        Aff = Af[:, f]
+        rhs = b[f] - Af[:, fixed] @ V[fixed]
         X = V.copy()
         X[f] = factor_spd(Aff).solve(rhs)
         return X
