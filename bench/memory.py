@@ -3,6 +3,8 @@
 
     python -m bench.memory 100 1000              (one child process per N; prints a table)
     python -m bench.memory --input array 100     (the frames as one array, as before streaming)
+    python -m bench.memory --fast 100 1000       (a cheap solve: 1 iteration, no local rounds;
+                                                  the memory per frame does not depend on it)
     python -m bench.memory --postpass N          (only the post-pass on N frames; JSON line)
 
 The motion is the shipped CMU walk (``data/mocap/cmu_12_01_walk.bvh``) as Load Motion puts
@@ -57,7 +59,7 @@ def cmu_motion(n: int):
     return rig, m, data.weights, body
 
 
-def child(n: int, mode: str = "stream") -> dict:
+def child(n: int, mode: str = "stream", fast: bool = False) -> dict:
     import numpy as np
     import bpy  # noqa: F401  (mathutils.bvhtree)
     from contact_shape_transfer import core
@@ -77,13 +79,19 @@ def child(n: int, mode: str = "stream") -> dict:
     else:
         frames = np.stack([frame(i) for i in range(n)])
         options = {}
+    settings = None
+    if fast:   # a cheap solve (the memory per frame does not depend on it): 1 outer iteration,
+        # no local contact rounds, no extra iterations for deep frames
+        settings = core.Settings(max_iterations=1, local_contact_rounds=0, local_repair_rounds=0)
+        options["resolve_depth"] = 0.0
     before = _rss_mb()
     t = time.perf_counter()
     cpu = time.process_time()
-    res = core.transfer_animation(src.rest, frames, tgt.rest, topo.polygons, topo.parts, topo.root, **options)
+    res = core.transfer_animation(src.rest, frames, tgt.rest, topo.polygons, topo.parts, topo.root, settings,
+                                  **options)
     seconds = time.perf_counter() - t
     import os
-    return {"frames": n, "input": mode, "rss_inputs_mb": before, "rss_peak_mb": _rss_mb(),
+    return {"frames": n, "input": mode, "fast": fast, "rss_inputs_mb": before, "rss_peak_mb": _rss_mb(),
             "result_mb": res.frames.nbytes / 2**20, "input_frames_mb": n * len(src.rest) * 24 / 2**20,
             "s_per_frame": seconds / n, "cpu_s_per_frame": (time.process_time() - cpu) / n,
             "median_solve_s_per_frame": float(np.median(res.seconds)), "load": os.getloadavg()[0]}
@@ -125,17 +133,20 @@ def postpass(n: int) -> dict:
 
 def main(argv) -> int:
     if argv and argv[0] == "--child":
-        print(json.dumps(child(int(argv[1]), argv[2] if len(argv) > 2 else "stream")))
+        print(json.dumps(child(int(argv[1]), argv[2] if len(argv) > 2 else "stream", "--fast" in argv)))
         return 0
     if argv and argv[0] == "--postpass":
         print(json.dumps(postpass(int(argv[1]))))
         return 0
     mode = "stream"
+    fast = "--fast" in argv
+    argv = [a for a in argv if a != "--fast"]
     if argv and argv[0] == "--input":
         mode, argv = argv[1], argv[2:]
     rows = []
     for n in (int(a) for a in (argv or ["100", "1000"])):
-        out = subprocess.run([sys.executable, "-m", "bench.memory", "--child", str(n), mode],
+        out = subprocess.run([sys.executable, "-m", "bench.memory", "--child", str(n), mode]
+                             + (["--fast"] if fast else []),
                              capture_output=True, text=True, check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), file=sys.stderr)
