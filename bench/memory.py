@@ -124,10 +124,14 @@ def postpass(n: int) -> dict:
     t = time.perf_counter()
     new = "copy" in inspect.signature(animation._restore_volumes).parameters
     base = None if new else np.zeros_like(R)
-    out = temporal_filter.smooth_corrections(base, R, 0.5, hold, weights)
+    in_place = "in_place" in inspect.signature(temporal_filter.smooth_corrections).parameters
+    if in_place:   # as the add-on and the batch run it (keep_unfiltered=False)
+        out = temporal_filter.smooth_corrections(base, R, 0.5, hold, weights, in_place=True)
+    else:
+        out = temporal_filter.smooth_corrections(base, R, 0.5, hold, weights)
     tv = volume.part_volumes(layout, tgt.rest)
     out = animation._restore_volumes(layout, out, tv, hold, **({"copy": False} if new else {}))
-    return {"frames": n, "rss_frames_mb": before, "rss_peak_mb": _rss_mb(),
+    return {"frames": n, "in_place": in_place, "rss_frames_mb": before, "rss_peak_mb": _rss_mb(),
             "result_mb": R.nbytes / 2**20, "seconds": time.perf_counter() - t}
 
 
