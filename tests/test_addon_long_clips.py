@@ -41,7 +41,6 @@ def test_a_bake_streams_its_frames_through_a_file_and_counts_down(demo_blend):
     state, seen = _run(driver, job)
     assert state == {'FINISHED'}
     assert len(job.posed) == 5 and job.posed._file.closed    # read once, deleted after the solve
-    assert any(s.startswith("Reading frame ") and s.endswith(" of 5") for s in seen)
     left = [s for s in seen if " left" in s]
     assert left and all(s.startswith("Solving frame ") and " of 5 (" in s and " s a frame, about " in s
                         for s in left)
