@@ -27,11 +27,73 @@ from .mesh import vertex_normals
 from .volume import part_volumes, volume_correction
 
 
-def _contact_value(model, V, pen, s, no_attract=None, boost=None, ground_boost=None):
+def _ground_scale(s, push_out=False):
+    """Factor on the paper's ground repulsion weight (gamma_ground_repulsion) in the rigid
+    steps: there a vertex below the ground weighs like one inside a part (gamma_repulsion),
+    since both have the same 2 mm bound (the paper's 0.1 lets feet sink); in the final
+    push-out steps ``PUSH_OUT_GROUND`` times that. 0 if the ground weight is 0 (off)."""
+    g = s.gamma_ground_repulsion
+    return (s.gamma_repulsion / g) * (PUSH_OUT_GROUND if push_out else 1.0) if g > 0 else 0.0
+
+
+#: The push-out steps weigh the ground this many times more than parts, so the body is
+#: lifted out of the ground rather than turned (set in session 2 with the ground boost; no
+#: separate measurement of it is recorded).
+PUSH_OUT_GROUND = 10.0
+
+
+def _contact_value(model, V, pen, s, no_attract=None, ground_boost=None):
     r, _, _ = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin,
-                                      s.repulsion_boost if boost is None else boost, no_attract,
-                                      ground_boost, jacobian=False)
+                                      1.0, no_attract, ground_boost, jacobian=False)
     return float(r @ r)
+
+
+def rigid_penetrations(model, V, pen):
+    """The penetrations the untangling and the loop's rigid steps act on: ``pen`` without
+    flexion-crease overlaps.
+
+    Two parts that both border a third (belly and thigh across the hips, the two thighs,
+    head and chest across the neck) press their flesh together when that joint bends: a
+    seated fat target's belly starts 4-6 cm inside its thighs. That overlap is flesh to
+    deform, like a seam neighbour's overlap at its joint, not a limb to turn: the loop's
+    rigid steps turned the legs against it, ended 6.7 cm deep with half the contact
+    pairs kept, and the push-out then moved whole limbs (fat male -> fat female sitting:
+    PVE 26 -> 43 mm, every pair lost before the local step). A penetration is a crease
+    overlap when its vertex lies within ``contacts.CREASE_RADII`` seam radii of its part's
+    seam with a common neighbour and its nearest point within as many of the other part's
+    seam with it (the rule that classifies crease contacts). The final push-out still
+    sees every penetration (no penetration wins), and the local contact step pushes
+    crease flesh out non-rigidly.
+    """
+    from .contacts import CREASE_RADII
+
+    if not len(pen.vertex):
+        return pen
+    cm = model.collision
+    lay = model.layout
+    common = getattr(model, "_common_neighbours", None)
+    if common is None:
+        adj = lay.adjacent
+        common = model._common_neighbours = (adj.astype(int) @ adj.astype(int)) > 0
+    a, b = lay.label[pen.vertex], pen.part
+    cand = np.flatnonzero(common[a, b] & ~lay.adjacent[a, b])
+    if not cand.size:
+        return pen
+    joint, rad = cm._joint_arrays(V)
+    crease = np.zeros(len(pen.vertex), dtype=bool)
+    for c in range(lay.n_parts):
+        sa, sb = cm._seam_of[a[cand], c], cm._seam_of[b[cand], c]
+        ok = (sa >= 0) & (sb >= 0)
+        if not ok.any():
+            continue
+        k = cand[ok]
+        da = np.linalg.norm(V[pen.vertex[k]] - joint[sa[ok]], axis=1)
+        db = np.linalg.norm(pen.nearest[k] - joint[sb[ok]], axis=1)
+        crease[k[(da <= CREASE_RADII * rad[sa[ok]]) & (db <= CREASE_RADII * rad[sb[ok]])]] = True
+    if not crease.any():
+        return pen
+    keep = ~crease
+    return type(pen)(pen.vertex[keep], pen.part[keep], pen.nearest[keep], pen.depth[keep])
 
 
 def _worst_depth(model, V, pen, s):
@@ -51,8 +113,8 @@ def _set_volumes(model, X, s):
     return X
 
 
-def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_depth=None,
-                  ground_boost=None, pen=None):
+def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=None, pen=None,
+                  creases=False):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -62,11 +124,12 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
     configuration moved rigidly (no BVH rebuild); the returned penetrations are
     recomputed on fresh surfaces if ``exact`` (else those of the moved surfaces).
     pen: the exact penetrations of V if the caller has them (their surfaces are reused).
+    creases: also act on flexion-crease overlaps (``rigid_penetrations``); the returned
+    penetrations are always all of them.
     """
     from .rigid import motion_hessian, part_transforms
 
-    boost = s.repulsion_boost if boost is None else boost
-    ground_boost = s.ground_boost if ground_boost is None else ground_boost
+    ground_boost = _ground_scale(s) if ground_boost is None else ground_boost
 
     cm = model.collision
     p = model.layout.n_parts
@@ -75,16 +138,13 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
     if snap is None:
         snap = cm.snapshot(V)
         pen = cm.penetrations(V, snap=snap, transforms=(Rc, oc))
-    # vertices inside another part at the start do not attract during these steps
-    # (fixed for the steps, so the objective does not jump as they come out)
     no_attract = np.zeros(len(V), dtype=bool) if attract else np.ones(len(V), dtype=bool)
-    if s.inside_never_attract:
-        no_attract[pen.vertex] = True
     moved = False
     lam = 1.0
     for _ in range(steps):
-        r, J, c = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin,
-                                          boost, no_attract, ground_boost)
+        act = pen if creases else rigid_penetrations(model, V, pen)
+        r, J, c = model.contact_residuals(V, act, s.attraction_margin, s.repulsion_margin, 1.0,
+                                          no_attract, ground_boost)
         if len(r) == 0:
             break
         f0 = float(r @ r)
@@ -96,9 +156,8 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
         M[-3:, :-3] = 0.0
         M[:-3, -3:] = 0.0
         accepted = False
-        shrink = 1.0
         for _try in range(5):
-            delta = -np.linalg.solve(H + lam * M + 1e-12 * np.eye(len(g)), g) * shrink
+            delta = -np.linalg.solve(H + lam * M + 1e-12 * np.eye(len(g)), g)
             # trust region: at most max_step_angle per part per step
             big = np.linalg.norm(delta[:-3].reshape(-1, 3), axis=1).max()
             if big > s.max_step_angle:
@@ -108,18 +167,14 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, boost=None, max_
             lab = model.layout.label
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
             pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
-            f1 = _contact_value(model, Vn, pn, s, no_attract, boost, ground_boost)
-            deep = max_depth is not None and ((len(pn.depth) and pn.depth.max() > max_depth)
-                                              or (s.use_ground and Vn[:, 2].min() < model.ground - max_depth))
-            if not deep and f1 + lam * float(delta @ M @ delta) < f0:
+            f1 = _contact_value(model, Vn, pn if creases else rigid_penetrations(model, Vn, pn), s,
+                                no_attract, ground_boost)
+            if f1 + lam * float(delta @ M @ delta) < f0:
                 V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
                 lam = max(lam * 0.5, 0.05)
                 accepted = True
                 break
-            if deep:
-                shrink *= 0.4   # the step sinks a vertex in: shorten it, same direction
-            else:
-                lam *= 10.0
+            lam *= 10.0
         if not accepted or f1 < 1e-14:
             break
     if moved and exact:
@@ -146,7 +201,7 @@ def local_contact_solve(model, V, s, pen=None):
 
     A rigid hand on a rounder belly cannot keep all of a thinner source's vertex
     pairs; real flesh gives a little. Each round pulls every kept pair farther than
-    (1 - local_attraction_margin) t, but not farther than t + local_reach, to that
+    (1 - attraction_margin) t, but not farther than t + local_reach, to that
     distance (both vertices move), puts every
     penetrating vertex just outside the surface it is inside (its nearest point plus
     repulsion_margin) and lifts vertices below the ground, with weight
@@ -176,7 +231,7 @@ def local_contact_solve(model, V, s, pen=None):
 
     best = (rank(V, pen), V, pen)
     w = s.local_contact_weight
-    t = model.threshold * (1.0 - s.local_attraction_margin)
+    t = model.threshold * (1.0 - s.attraction_margin)
     # flesh gives a little, not a limb's length: pairs the rigid phase left farther apart
     # than this are not pulled (a heavy source's hands on its belly, seated, would drag
     # a child's belly 10 cm out to meet them)
@@ -247,9 +302,12 @@ def local_contact_solve(model, V, s, pen=None):
             touched = np.zeros(model.layout.n_parts, dtype=bool)
             touched[model.layout.label[free]] = True
             target = np.where(touched, model.target_volumes, part_volumes(model.layout, V))
+            # the vertices this round constrains stay where the solve put them: the flesh a
+            # contact displaces bulges elsewhere (offsetting them along their normals pushed
+            # a pressed belly and thigh back into each other every round)
             V = V + volume_correction(model.layout, V, target, tris,
                                       normals=vertex_normals(V, tris, return_area=True),
-                                      weights=model.volume_weights)
+                                      weights=model.volume_weights, fixed=seeds)
         pen = cm.penetrations(V)
         r = rank(V, pen)
         if r > best[0]:
@@ -288,13 +346,17 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
     def worst(V, pen):
         return _worst_depth(model, V, pen, s)
 
+    def deep_inside(V, pen):
+        return bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
+
     pen = model.collision.penetrations(V)
     history = [model.energies(V, pen)]
     # a deep start (a hand 5 cm inside a heavier belly) needs more rigid steps than one
     # outer iteration gives: untangle first, a fresh surface snapshot per step
     e = history[0]
     for _ in range(s.untangle_steps):
-        if not len(pen.depth) or pen.depth.max() <= s.untangle_depth:
+        d = rigid_penetrations(model, V, pen).depth
+        if not len(d) or d.max() <= s.untangle_depth:
             break
         V, pen = contact_solve(model, V, s, 1, exact=True, pen=pen)
         e = None
@@ -330,33 +392,27 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
     changed = history[-1] is not e
     if changed:
         pen = model.collision.penetrations(V)  # an earlier iterate: exact penetrations
-    if s.final_separation:
+    if s.separation_steps:
         # attraction and repulsion balance with a hand a few mm inside a rounder belly;
         # no penetration wins: rigid push-out steps with the attraction off (one step
         # per call: each starts from fresh part surfaces)
         def inside(V, pen):
             # deeper than separation_depth inside a part or below the ground
             below = s.use_ground and V[:, 2].min() < model.ground - s.separation_depth
-            return bool(len(pen.depth) and pen.depth.max() > s.separation_depth) or below
+            return deep_inside(V, pen) or below
 
         keep = (worst(V, pen), V, pen)
         for _ in range(s.separation_steps):
             if not inside(V, pen):
                 break
-            deep = bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
+            deep = deep_inside(V, pen)
             V, pen = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                   ground_boost=10 * s.ground_boost, pen=pen)
+                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
             changed = True
             if worst(V, pen) < keep[0]:
                 keep = (worst(V, pen), V, pen)
         # pushing one part out can push it into another: keep the shallowest state
         _, V, pen = keep
-        if s.reattach_steps and not inside(V, pen):
-            # then win back contacts where that sinks nothing deeper than separation_depth
-            V2, pen2 = contact_solve(model, V, s, s.reattach_steps, exact=True,
-                                     max_depth=s.separation_depth, boost=1.0, pen=pen)
-            if not inside(V2, pen2):
-                V, pen = V2, pen2
     # big rigid turns shear the seams and change small parts' volumes: set them again,
     # then push out whatever that moved inside
     vol = part_volumes(model.layout, V)
@@ -364,10 +420,10 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         V = _set_volumes(model, V, s)
         pen = model.collision.penetrations(V)
         changed = True
-        if s.final_separation and worst(V, pen) > s.separation_depth:
-            deep = bool(len(pen.depth) and pen.depth.max() > s.separation_depth)
+        if s.separation_steps and worst(V, pen) > s.separation_depth:
+            deep = deep_inside(V, pen)
             V2, pen2 = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                     ground_boost=10 * s.ground_boost, pen=pen)
+                                     ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
             if worst(V2, pen2) < worst(V, pen):
                 V, pen = V2, pen2
     if s.seam_rings:

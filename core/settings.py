@@ -61,15 +61,10 @@ class Settings:
     max_step_angle: float = 0.25          # fast: trust region, radians per part per Gauss-Newton step
     contact_steps: int = 2                # Gauss-Newton steps on the rotations per outer iteration
     attraction_margin: float = 0.3        # fast: pull kept pairs to (1 - margin) * threshold
-    repulsion_boost: float = 1.0          # fast: repulsion weight factor in the rigid steps (no penetration wins)
     untangle_steps: int = 4               # fast: rigid steps before the loop while a vertex is deep inside
     untangle_depth: float = 0.01          # fast: ... deeper than this (m)
-    final_separation: bool = True         # fast: end with rigid steps that only repel
     separation_steps: int = 6
     separation_depth: float = 0.001       # fast: push out only what is deeper than this (m)
-    ground_boost: float = 10.0            # fast: ground repulsion weight factor in the rigid steps (paper: 0.1)
-    reattach_steps: int = 0               # fast: after the push-out, rigid steps that attract without sinking in (the local contact step does this; 0: off)
-    inside_never_attract: bool = False    # fast: vertices inside another part do not attract
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
     motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
     local_steps: int = 3                  # fast: paper-style shape steps after each solve
@@ -78,7 +73,6 @@ class Settings:
     local_repair_rounds: int = 4          # fast: then rounds that only push out (while deeper than separation_depth)
     local_max_depth: float = 0.0015       # fast: ... prefer their states no deeper than this inside (m)
     local_contact_weight: float = 10.0    # fast: weight of their soft position constraints (per m^2)
-    local_attraction_margin: float = 0.3  # fast: ... pulling kept pairs to (1 - margin) * threshold
     local_rings: int = 8                  # fast: ... free vertices: constrained ones and this many rings around
     seam_rings: int = 4                   # fast: after the final rigid steps, heal the seams they turned over this many rings (0: off)
     local_reach: float = 0.10             # fast: ... pulling only pairs at most this much beyond the threshold (m)
@@ -149,15 +143,10 @@ CHECKS = (
         ("max_step_angle", "float", (0.0, math.pi, True, False)),
         ("contact_steps", "int", (0, MAX_COUNT, False, False)),
         ("attraction_margin", "float", (0.0, 1.0, False, True)),
-        ("repulsion_boost", "float", (0.0, MAX_WEIGHT, False, False)),
         ("untangle_steps", "int", (0, MAX_COUNT, False, False)),
         ("untangle_depth", "float", (0.0, 1.0, False, False)),
-        ("final_separation", "bool", None),
         ("separation_steps", "int", (0, MAX_COUNT, False, False)),
         ("separation_depth", "float", (0.0, 1.0, False, False)),
-        ("ground_boost", "float", (0.0, MAX_WEIGHT, False, False)),
-        ("reattach_steps", "int", (0, MAX_COUNT, False, False)),
-        ("inside_never_attract", "bool", None),
         ("repulsion_margin", "float", (0.0, 0.1, False, False)),
         ("motion_weight", "float", (0.0, MAX_WEIGHT, False, False)),
         ("local_steps", "int", (0, MAX_COUNT, False, False)),
@@ -166,7 +155,6 @@ CHECKS = (
         ("local_repair_rounds", "int", (0, MAX_COUNT, False, False)),
         ("local_max_depth", "float", (0.0, 1.0, False, False)),
         ("local_contact_weight", "float", (0.0, MAX_WEIGHT, False, False)),
-        ("local_attraction_margin", "float", (0.0, 1.0, False, True)),
         ("local_rings", "int", (0, 1000, False, False)),
         ("seam_rings", "int", (0, 1000, False, False)),
         ("local_reach", "float", (0.0, 10.0, False, False)),

@@ -45,7 +45,8 @@ def volume_gradient(layout, vertices):
     return gv
 
 
-def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0, normals=None, weights=None):
+def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0, normals=None, weights=None,
+                      fixed=None):
     """(n, 3) displacement along vertex normals that changes each part's volume by
     ``fraction`` of its gap to ``target_volumes`` (m^3), to first order.
 
@@ -61,6 +62,10 @@ def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0,
     field is W s, smooth across seams, and s solves the (p, p) system
     sum_{v in P} area_v (W s)_v = fraction * dV_P, so each part still gets its volume
     to first order.
+
+    fixed: optional (n,) bool, vertices that do not move (a contact holds them: the
+    flesh a contact displaces bulges elsewhere); the other vertices of each part carry
+    its whole change.
     """
     from .mesh import vertex_normals
 
@@ -69,6 +74,10 @@ def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0,
     vol = part_volumes(layout, V)
     p = layout.n_parts
     dV = fraction * (np.asarray(target_volumes) - vol)
+    move = None
+    if fixed is not None:
+        move = ~np.asarray(fixed, dtype=bool)
+        area = area * move
     if weights is not None:
         import scipy.sparse as sp
         W = np.asarray(weights, dtype=np.float64)
@@ -76,7 +85,9 @@ def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0,
         onehot = sp.csr_matrix((area, (layout.label, np.arange(n))), shape=(p, n))
         M = onehot @ W     # M[P, q] = sum over P's vertices of area * W[:, q]
         s = np.linalg.solve(M + 1e-12 * np.eye(p), dV)
-        return normals * (W @ s)[:, None]
+        off = W @ s
+        return normals * (off if move is None else off * move)[:, None]
     A = np.bincount(layout.label, weights=area, minlength=p)
     s = dV / np.where(A > 0, A, 1.0)
-    return normals * s[layout.label][:, None]
+    off = s[layout.label]
+    return normals * (off if move is None else off * move)[:, None]
