@@ -173,3 +173,142 @@ def test_divergence_volumes_match_winding_numbers_on_the_body(pose):
         q = lay.index(name)
         wn = vc.winding_volume(*core.closed_surface(lay, V, q), points_target=6_000)
         assert abs(wn - div[q]) < 0.02 * div[q], (name, wn, div[q])
+
+
+# --- Seam shapes of the paper's loop closure (issue 15, item 4) -------------------------------
+# Layouts built on the cube grid so that each shape occurs exactly: a part with several seams,
+# a loop with a short run along a third part (the MakeHuman neck meets each upper arm along
+# one edge), a cycle along two neighbours closed by their loops, a tiny four-edge loop, and
+# two seams that touch at one vertex. Every part must close exactly, the parts must add up to
+# the whole, and each part's divergence volume must agree with its winding-number volume.
+
+def _top_index(v, k):
+    """(top-face mask, i, j) grid indices 0..k of the cube grid's vertices."""
+    top = np.isclose(v[:, 2], 1.0)
+    return top, np.round((v[:, 0] + 1) * k / 2).astype(int), np.round((v[:, 1] + 1) * k / 2).astype(int)
+
+
+def _deformed(v):
+    # smooth, off the grid's axes (see test_random_layouts_close_every_part_and_add_up_exactly)
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_rotvec([0.3, 0.5, 0.2]).apply(v * (1.0 + 0.2 * np.sin(3 * v[:, [1]])))
+
+
+def _loop_edge_neighbours(lay, k):
+    """Per edge of loop k (a loop of its own part, not a neighbour's copy), the part on the
+    other side of it."""
+    t, tp = lay.triangles, lay.tri_part
+    owner = {}
+    for tri, p in zip(t.tolist(), tp.tolist()):
+        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+            owner[(a, b)] = p
+    rows = lay.fan[lay.fan[:, 2] == k]   # (b, a, k) for the part's half-edge a -> b
+    return [owner[(int(b), int(a))] for b, a, _ in rows]   # the twin b -> a's part
+
+
+def _check_closure(quads, parts_map, root, v, min_volume=0.05):
+    """The closure checks every seam-shape test makes; returns the layout."""
+    lay = core.part_layout(quads, parts_map, root)
+    assert lay.extra["closure"] == "loops"
+    whole = core.part_volumes(core.part_layout(quads, {"all": np.arange(len(v))}, "all"), v)[0]
+    vols = core.part_volumes(lay, v)
+    assert np.isclose(vols.sum(), whole, rtol=1e-12)
+    vc = _volume_check()
+    for p in range(lay.n_parts):
+        sv, st = core.closed_surface(lay, v, p)
+        assert chain_closes(st), lay.names[p]
+        # a closed, consistently oriented surface has an integer winding number off it: 0
+        # outside, and the sign of its volume inside (a missing, doubled or flipped cap
+        # leaves fractions or the wrong sign wherever that cap is seen from)
+        lo, hi = sv.min(axis=0), sv.max(axis=0)
+        h = float(np.prod(hi - lo) / 4000) ** (1.0 / 3.0)
+        pts = vc._grid(lo - h, hi + h, h) + 1e-4 * h   # off the grid-aligned faces
+        wn = vc.winding_numbers(sv, st, pts)
+        assert np.abs(wn - np.round(wn)).max() < 1e-6, lay.names[p]
+        assert set(np.round(wn).astype(int).tolist()) <= {0, int(np.sign(vols[p]))}, lay.names[p]
+        if abs(vols[p]) >= min_volume * abs(whole):
+            # and its integral is the divergence volume, up to the grid's error
+            est = vc.winding_volume(sv, st, points_target=5000)
+            assert abs(est - vols[p]) < 0.03 * abs(vols[p]), (lay.names[p], est, vols[p])
+    return lay
+
+
+def test_a_part_with_several_seams_is_closed_by_one_loop_per_seam():
+    # a band around the cube between a top cap and a bottom cap, with a patch on one side:
+    # the band has three seams (top, bottom, patch), each its own loop and fan
+    v, quads = cube_grid(8)
+    top, bottom = v[:, 2] > 0.6, v[:, 2] < -0.6
+    patch = np.isclose(v[:, 0], 1.0) & (np.abs(v[:, 1]) < 0.5) & (np.abs(v[:, 2]) < 0.4)
+    band = ~(top | bottom | patch)
+    pts = {"band": np.flatnonzero(band), "top": np.flatnonzero(top), "bottom": np.flatnonzero(bottom),
+           "patch": np.flatnonzero(patch)}
+    w = _deformed(v)
+    lay = _check_closure(quads, pts, "band", w)
+    b = lay.index("band")
+    own = [k for k in range(len(lay.loops)) if lay.loop_part[k] == b]
+    assert sorted(lay.names[lay.loop_neighbor[k]] for k in own) == ["bottom", "patch", "top"]
+    for k in own:   # each loop borders its one neighbour only
+        assert set(_loop_edge_neighbours(lay, k)) == {lay.loop_neighbor[k]}
+
+
+def test_a_short_run_along_a_third_part_stays_in_its_loop():
+    # on the top face, "neck" and "arm" patches meet along two edges (as the MakeHuman neck
+    # meets each upper arm along one); both are otherwise surrounded by "chest". The neck's
+    # boundary is one loop with the chest, its run along the arm included; the chest's
+    # boundary around both runs along two neighbours and is closed by their loops
+    v, quads = cube_grid(8)
+    top, i, j = _top_index(v, 8)
+    neck = top & (i >= 2) & (i <= 4) & (j >= 2) & (j <= 4)
+    arm = top & (i >= 5) & (i <= 6) & (j >= 2) & (j <= 4)
+    # ties (two corners each) go to the part listed first: the neck takes the quads it
+    # shares with the arm, the chest those it shares with either
+    pts = {"chest": np.flatnonzero(~(neck | arm)), "neck": np.flatnonzero(neck), "arm": np.flatnonzero(arm)}
+    w = _deformed(v)
+    lay = _check_closure(quads, pts, "chest", w, min_volume=0.0)
+    c, n, a = lay.index("chest"), lay.index("neck"), lay.index("arm")
+    own = [k for k in range(len(lay.loops)) if lay.loop_part[k] == n]
+    assert len(own) == 1 and lay.loop_neighbor[own[0]] == c
+    edges = _loop_edge_neighbours(lay, own[0])
+    assert 1 <= edges.count(a) <= parts.SHORT_RUN and edges.count(c) > parts.SHORT_RUN
+    # the chest's caps are the neck's and the arm's loops (same vertices), reversed
+    chest_loops = {frozenset(lay.loops[k].tolist()) for k in range(len(lay.loops)) if lay.loop_part[k] == c}
+    theirs = {frozenset(lay.loops[k].tolist()) for k in range(len(lay.loops)) if lay.loop_part[k] in (n, a)}
+    assert chest_loops == theirs and len(theirs) == 2
+
+
+def test_a_four_edge_seam_loop_closes():
+    # the shortest seam: a part owning one quad (four edges, four vertices)
+    v, quads = cube_grid(6)
+    top, i, j = _top_index(v, 6)
+    tiny = top & (i >= 2) & (i <= 3) & (j >= 2) & (j <= 3)
+    pts = {"body": np.flatnonzero(~tiny), "tiny": np.flatnonzero(tiny)}
+    w = _deformed(v)
+    lay = _check_closure(quads, pts, "body", w, min_volume=1.0)   # too small for a grid
+    t = lay.index("tiny")
+    own = [k for k in range(len(lay.loops)) if lay.loop_part[k] == t]
+    assert len(own) == 1 and len(lay.loops[own[0]]) == 4
+    # its volume is the tetrahedra of the quad with the centroid: exact, not a grid's
+    sv, st = core.closed_surface(lay, w, t)
+    assert np.isclose(core.part_volumes(lay, w)[t], np.einsum(
+        "ij,ij->i", sv[st[:, 0]], np.cross(sv[st[:, 1]], sv[st[:, 2]])).sum() / 6.0, rtol=1e-9)
+
+
+def test_two_seams_that_touch_at_one_vertex_close_separately():
+    # "b" and "c" are diagonal blocks on the top face whose corners meet at vertex (4, 4),
+    # which belongs to "a": the quads around it go b, a, c, a, so a's seams with b and with c
+    # touch only there and a's boundary passes that vertex twice
+    v, quads = cube_grid(8)
+    top, i, j = _top_index(v, 8)
+    centre = top & (i == 4) & (j == 4)
+    b = top & (i >= 4) & (i <= 7) & (j >= 4) & (j <= 7) & ~centre
+    c = top & (i >= 1) & (i <= 4) & (j >= 1) & (j <= 4) & ~centre
+    pts = {"a": np.flatnonzero(~(b | c)), "b": np.flatnonzero(b), "c": np.flatnonzero(c)}
+    w = _deformed(v)
+    lay = _check_closure(quads, pts, "a", w, min_volume=0.0)
+    ia, ib, ic = lay.index("a"), lay.index("b"), lay.index("c")
+    assert not lay.adjacent[ib, ic]
+    assert pinch_vertices(lay) == 1              # a's boundary passes the centre twice
+    own = {lay.names[lay.loop_neighbor[k]]: set(lay.loops[k].tolist())
+           for k in range(len(lay.loops)) if lay.loop_part[k] == ia}
+    assert sorted(own) == ["b", "c"]
+    assert own["b"] & own["c"] == {int(np.flatnonzero(centre)[0])}
