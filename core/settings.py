@@ -39,8 +39,10 @@ class Settings:
     contacts, the target's when attracting them).
     """
 
+    # the run
     minimizer: str = "fast"
     start: str = None                     # "source" (the paper) or "parts"; None: "source" for paper, "parts" for fast
+    # the paper's energy weights (Eq. 1) and vertex step: the paper's values
     gamma_shape: float = 1.0
     gamma_volume: float = 1.0
     gamma_repulsion: float = 1.0
@@ -48,22 +50,25 @@ class Settings:
     gamma_ground_repulsion: float = 0.1
     gamma_ground_attraction: float = 0.1
     epsilon: float = 0.3                  # paper: vertex step length
+    # contacts and the ground
     threshold_ratio: float = 0.01         # contact threshold / body height
     resting_contact_ratio: float = 0.15   # contacts of inner parts closer than this x height at rest are shape-driven (0: off)
     contact_threshold: float = None       # metres; overrides threshold_ratio
     ground_height: float = 0.0            # metres (z of the ground plane)
     use_ground: bool = True               # repel from and attract to the ground
     joint_radius_factor: float = 1.5      # seam neighbours overlap within this many seam radii of their joint
+    # the run
     max_iterations: int = None            # None: 500 for "paper", 5 for "fast"
     tolerance: float = 1e-4               # stop when |E_k - E_k-1| <= tolerance * E_k-1
-    # fast minimizer
+    # the fast minimizer's knobs (not the paper's; each default's reason: docs/solver.md,
+    # "Settings"); the paper minimizer ignores them
     proximal_weight: float = 0.05         # weight of the previous positions in the shape solve
     max_step_angle: float = 0.25          # fast: trust region, radians per part per Gauss-Newton step
     contact_steps: int = 2                # Gauss-Newton steps on the rotations per outer iteration
     attraction_margin: float = 0.3        # fast: pull kept pairs to (1 - margin) * threshold
     untangle_steps: int = 4               # fast: rigid steps before the loop while a vertex is deep inside
     untangle_depth: float = 0.01          # fast: ... deeper than this (m)
-    separation_steps: int = 6
+    separation_steps: int = 6             # fast: final rigid push-out steps while deeper than separation_depth (0: off)
     separation_depth: float = 0.001       # fast: push out only what is deeper than this (m)
     repulsion_margin: float = 0.0005      # fast: push penetrating vertices this far outside (m)
     motion_weight: float = 1e-4           # fast: damping per m^2 of vertex motion in the rigid steps
