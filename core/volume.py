@@ -84,7 +84,13 @@ def volume_correction(layout, vertices, target_volumes, triangles, fraction=1.0,
         n = len(V)
         onehot = sp.csr_matrix((area, (layout.label, np.arange(n))), shape=(p, n))
         M = onehot @ W     # M[P, q] = sum over P's vertices of area * W[:, q]
-        s = np.linalg.solve(M + 1e-12 * np.eye(p), dV)
+        held = move is not None and np.any(np.bincount(layout.label, weights=area, minlength=p) <= 0.0)
+        if not held:
+            s = np.linalg.solve(M + 1e-12 * np.eye(p), dV)
+        else:
+            # a part whose vertices are all held cannot carry its change: least squares
+            # (minimum norm) instead of a singular solve
+            s = np.linalg.lstsq(M, dV, rcond=1e-9)[0]
         off = W @ s
         return normals * (off if move is None else off * move)[:, None]
     A = np.bincount(layout.label, weights=area, minlength=p)

@@ -217,6 +217,34 @@ def test_blended_volume_correction_is_smooth_across_seams():
     assert jumps["blended"] < 0.5 * jumps["per part"]   # measured 1.6 vs 4.1 mm
 
 
+def test_volume_correction_leaves_held_vertices_and_still_sets_each_volume():
+    # the local contact step resets volumes around contacts: the vertices a contact holds
+    # stay put and the rest of each part carries its change (the flesh a contact displaces
+    # bulges elsewhere); a part held everywhere does not blow up its neighbours
+    from bl_ext.user_default.contact_shape_transfer.core.volume import part_volumes, volume_correction
+    from bl_ext.user_default.contact_shape_transfer.core.warm_start import blend_weights
+
+    rest, polys, parts = tube.tube((0.3, 0.3, 0.3), radius=0.05, ring_vertices=16, rings_per_part=8)
+    lay = core.part_layout(polys, parts, "p0")
+    target = part_volumes(lay, rest) * np.array([1.0, 1.1, 1.0])
+    W = blend_weights(lay, polys)
+    mid = lay.members[lay.index("p1")]
+    held = np.zeros(len(rest), dtype=bool)
+    held[mid[: len(mid) // 3]] = True     # a third of the middle part is pressed by a contact
+    for weights in (None, W):
+        X = rest.copy()
+        for _ in range(4):
+            X = X + volume_correction(lay, X, target, lay.triangles, weights=weights, fixed=held)
+        assert np.array_equal(X[held], rest[held])
+        assert np.abs(part_volumes(lay, X) / target - 1).max() < 0.003
+        free_mid = np.setdiff1d(mid, np.flatnonzero(held))
+        assert np.linalg.norm(X[free_mid] - rest[free_mid], axis=1).max() > 0.002   # moved instead
+    everything = np.zeros(len(rest), dtype=bool)
+    everything[mid] = True
+    d = volume_correction(lay, rest, target, lay.triangles, weights=W, fixed=everything)
+    assert np.all(np.isfinite(d)) and np.abs(d).max() < 0.05 and not d[mid].any()
+
+
 def test_heal_seams_smooths_a_turned_joint_and_nothing_else():
     from bl_ext.user_default.contact_shape_transfer.core import minimize_fast
     from bl_ext.user_default.contact_shape_transfer.core.energy import EnergyModel
@@ -255,3 +283,37 @@ def test_progress_reports_each_iteration_and_cancels_without_a_result(minimizer)
                            progress=lambda k, n: calls.append(k) or k >= 2)
     assert calls == [1, 2]  # stopped before iteration 2 ran
     assert core.Cancelled is core.errors.Cancelled  # one class for the whole core
+
+
+def test_rigid_steps_leave_flexion_crease_overlaps_to_the_local_step():
+    # belly flesh inside a thigh near the hips (both border the hips) is a crease overlap: the
+    # rigid steps do not turn the leg out of it; a hand inside the belly is not, nor is belly
+    # flesh inside the thigh far from the hips
+    from types import SimpleNamespace
+
+    from bl_ext.user_default.contact_shape_transfer.core import body_data as bd, minimize_fast, parts
+    from bl_ext.user_default.contact_shape_transfer.core.collision import Penetrations
+
+    topo = bd.load_topology()
+    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
+    V = bd.load_body("fat_male").rest
+    model = SimpleNamespace(layout=lay, collision=CollisionModel(lay))
+    belly, thigh, hips, hand = (lay.index(n) for n in ("belly", "thigh.L", "hips", "hand.L"))
+    seams = parts.seam_joints(V, parts.seam_vertices(lay))
+
+    def nearest_to(part, point):
+        m = lay.members[part]
+        return int(m[np.argmin(np.linalg.norm(V[m] - point, axis=1))])
+
+    (jb, _), (jt, _) = seams[(belly, hips)], seams[(thigh, hips)]
+    near_belly, near_thigh = nearest_to(belly, jb), nearest_to(thigh, jt)
+    far_thigh = lay.members[thigh][np.argmin(V[lay.members[thigh], 2])]   # at the knee
+    a_hand = lay.members[hand][0]
+    pen = Penetrations(vertex=np.array([near_belly, near_belly, a_hand]),
+                       part=np.array([thigh, thigh, belly]),
+                       nearest=V[[near_thigh, far_thigh, near_belly]],
+                       depth=np.array([0.05, 0.05, 0.03]))
+    kept = minimize_fast.rigid_penetrations(model, V, pen)
+    assert kept.vertex.tolist() == [near_belly, a_hand]
+    assert kept.part.tolist() == [thigh, belly]
+    assert np.allclose(kept.nearest, V[[far_thigh, near_belly]])
