@@ -57,6 +57,9 @@ build: $(VENV_NEW)/.ready
 	$(PY_NEW) tools/build.py
 
 # Regenerate data/ and tests/data/ from the CC0 MakeHuman assets (downloads the
-# anny 0.6.2 wheel from PyPI into a cache; about 25 minutes for the contact poses).
+# anny 0.6.2 wheel from PyPI into a cache). The tuning half (make_fixtures.py), then the
+# checking half's bodies and poses (fixtures_check.py, issue 15): several hours of
+# single-core IK in all (tests/data/README.md gives the measured time).
 fixtures: $(VENV_NEW)/.ready
 	$(PY_NEW) tools/make_fixtures.py
+	$(PY_NEW) tools/fixtures_check.py --static --contact

@@ -583,6 +583,44 @@ def format_mocap(section) -> str:
     return "\n".join(lines)
 
 
+def skip_reason(case) -> str | None:
+    """Why ``run_case`` would skip a case (the same tests), or None."""
+    source, target, pose = case[:3]
+    if pose not in body_data.list_poses(source):
+        return f"no {pose} pose for {source}"
+    if pose not in body_data.list_poses(target):
+        return f"no {pose} ground truth for {target}"
+    return None
+
+
+def format_case_list(cases, sources=()) -> str:
+    """Cases per half, run and skipped (with the reason, counted per pose); then the poses
+    some body has that a source lacks (no case at all: its own ground truth is missing)."""
+    lines = []
+    for name in ("tuning", "checking"):
+        part = [c for c in cases if half(c) == name]
+        skipped = [(c, skip_reason(c)) for c in part]
+        skipped = [(c, r) for c, r in skipped if r]
+        lines.append(f"{name} half: {len(part) - len(skipped)} cases run, {len(skipped)} skipped")
+        per_pose: dict = {}
+        for c, r in skipped:
+            per_pose.setdefault(c[2], []).append(c[1])
+        for pose, targets in sorted(per_pose.items()):
+            lines.append(f"  skipped {pose}: {len(targets)} (no ground truth on "
+                         f"{', '.join(sorted(set(targets)))})")
+        poses: dict = {}
+        for c in part:
+            if not skip_reason(c):
+                poses[c[2]] = poses.get(c[2], 0) + 1
+        lines.append("  run per pose: " + ", ".join(f"{p} {n}" for p, n in sorted(poses.items())))
+    every = {p for b in body_data.list_bodies() for p in body_data.list_poses(b)}
+    for source in sources:
+        lacking = sorted(every - set(body_data.list_poses(source)))
+        if lacking:
+            lines.append(f"source {source} lacks (no cases): {', '.join(lacking)}")
+    return "\n".join(lines)
+
+
 def parse_args(argv):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -601,6 +639,8 @@ def parse_args(argv):
     ap.add_argument("--half", choices=("all", "tuning", "checking"), default="all",
                     help="tuning: bodies and poses the settings were chosen on; checking: the rest")
     ap.add_argument("--output", help="JSON path (default bench/results/<timestamp>.json and latest.json)")
+    ap.add_argument("--list", action="store_true",
+                    help="print the cases per half and the skipped ones (why), run nothing")
     ap.add_argument("--mocap", choices=("with", "only", "none"), default=None,
                     help="the motion-capture section (CMU walk onto fat male, child, fat female): "
                          "after the cases (default in full mode), alone, or not (default --quick)")
@@ -639,6 +679,9 @@ def main(argv=None) -> int:
         cases = []
     if args.half != "all":
         cases = [c for c in cases if half(c) == args.half]
+    if args.list:
+        print(format_case_list(cases, split(args.sources) or SOURCES))
+        return 0
     for note in notes.values():
         print(f"note: {note}")
     log(f"{len(cases)} cases x {len(methods)} methods, cycles: {frames} frames")

@@ -166,18 +166,28 @@ def _hand_vs_body(topo, body, pose, side):
     """(max depth inside, min gap outside) in mm of one hand against the rest of the
     posed body, closed: that arm's vertices are replaced by its unposed arm moved 2 m
     out sideways (the seam becomes a thin tube away from everything). Ray parity with a
-    majority of three directions; depth/gap = distance to the nearest surface point."""
+    majority of three directions; depth/gap = distance to the nearest surface point.
+    ``side`` "leg.L"/"leg.R": the distal half of that thigh, the leg moved 2 m down."""
     from mathutils import Vector
     from mathutils.bvhtree import BVHTree
 
     V = bd.skin(topo, body, pose)
-    arm_parts = {f"{p}.{side}" for p in ("upperarm", "forearm", "hand")}
+    if side.startswith("leg"):
+        s = side[-1]
+        arm_parts = {f"{p}.{s}" for p in ("thigh", "shin", "foot")}
+        away = np.array([0.0, 0.0, -2.0])
+        th = topo.parts[f"thigh.{s}"]
+        probe = th[body.rest[th, 2] < np.median(body.rest[th, 2])]
+    else:
+        arm_parts = {f"{p}.{side}" for p in ("upperarm", "forearm", "hand")}
+        away = np.array([2.0 if side == "L" else -2.0, 0.0, 0.0])
+        probe = topo.parts[f"hand.{side}"]
     arm = np.concatenate([topo.parts[p] for p in arm_parts])
     rot0 = pose.rotations.copy()
     rot0[:, [j for j, p in enumerate(topo.bone_parts) if p in arm_parts]] = 0.0
     V0 = bd.skin(topo, body, bd.Pose("x", body.name, rot0, pose.root_translation, True))
     Vb = V.copy()
-    Vb[arm] = V0[arm] + np.array([2.0 if side == "L" else -2.0, 0.0, 0.0])
+    Vb[arm] = V0[arm] + away
     q = topo.polygons
     tris = np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]])
     tree = BVHTree.FromPolygons(Vb.tolist(), tris.tolist())
@@ -186,7 +196,7 @@ def _hand_vs_body(topo, body, pose, side):
     dirs = [Vector(v).normalized() for v in ((0.5773, 0.5774, 0.5773), (-0.3, 0.2, 0.93),
                                              (0.41, -0.83, 0.37))]
     depth, gap = 0.0, np.inf
-    for p in V[topo.parts[f"hand.{side}"]]:
+    for p in V[probe]:
         votes = 0
         for d in dirs:
             o, hits = Vector(p), 0
@@ -288,7 +298,8 @@ def test_checking_contact_poses_touch_without_entering(topo):
     sides = {"hand_on_hip": "R", "hand_on_head": "R", "hand_on_chest": "R", "hand_on_cheek": "R",
              "hand_on_opposite_thigh": "R", "seated_hands_on_knees": "LR",
              "seated_hand_on_opposite_knee": "R", "hand_on_belly": "R", "hand_on_shoulder": "R",
-             "sitting": "LR"}
+             "sitting": "LR", "arms_crossed": "LR", "hands_clasped": "LR", "clapping": "LR",
+             "hand_on_lower_back": "R", "hand_on_thigh": "R", "legs_crossed": ("leg.L", "L", "R")}
     checked = 0
     for name in bd.list_bodies():
         b = bd.load_body(name)
@@ -301,4 +312,8 @@ def test_checking_contact_poses_touch_without_entering(topo):
                 depth, gap = _hand_vs_body(topo, b, pose, side)
                 assert depth < 8.0 and (depth > 0 or gap < 5.0), (name, pname, side, depth, gap)
                 checked += 1
+            if sides[pname] == "R":   # the free left hand is inside nothing (the shared
+                # arms_down angle puts the obese female's arms 11.6 mm into the trunk)
+                depth, _ = _hand_vs_body(topo, b, pose, "L")
+                assert depth == 0.0, (name, pname, "free hand L", depth)
     assert checked >= 10

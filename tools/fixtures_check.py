@@ -47,7 +47,20 @@ TUNING_POSES = ("a_pose", "arms_down", "walk", "run", "hand_on_belly", "hand_on_
                 "arms_crossed", "sitting")
 FREE_POSES = ("arms_forward", "arms_up", "t_pose", "knee_raise", "squat")
 CONTACT_POSES = ("hand_on_hip", "hand_on_chest", "hand_on_head", "hand_on_cheek",
-                 "hand_on_opposite_thigh", "seated_hands_on_knees", "seated_hand_on_opposite_knee")
+                 "hand_on_opposite_thigh", "seated_hands_on_knees", "seated_hand_on_opposite_knee",
+                 # issue 15, second batch: hand to hand, the lower back, the own thigh
+                 "hands_clasped", "clapping", "hand_on_lower_back", "hand_on_thigh", "legs_crossed")
+# ArmIK attributes per pose (fixtures_ik.solve_pose ``options``): the lower back is reached
+# from upper arms extended backward and rotated inward, not from the forward grid.
+POSE_OPTIONS = {"hand_on_lower_back": {"start_grid": "behind", "multistart": "best"},
+                "hand_on_thigh": {"start_grid": "low", "multistart": "best"},
+                **{p: {"multistart": "best"} for p in ("hands_clasped", "clapping", "legs_crossed",
+                                                      "seated_hand_on_opposite_knee",
+                                                      "hand_on_opposite_thigh")}}
+TUNING_CONTACT = ("hand_on_belly", "hand_on_shoulder", "arms_crossed", "sitting")
+# the two bench sources first: their solutions warm-start the others
+ALL_BODIES = ("average_male", "fat_male") + tuple(b for b in TUNING_BODIES if b not in (
+    "average_male", "fat_male")) + tuple(CHECK_BODIES)
 CLEARANCE = 0.008   # metres: the arms_down acceptance of make_fixtures
 
 
@@ -108,7 +121,28 @@ def limb_clearance(topo, body, rotations, geo, limbs):
         idx = [th[z < np.percentile(z, 50)], P[f"shin.{s}"], P[f"foot.{s}"]]
     # open at the limb's seam; the rim faces give no opinion (signs flip at an open border)
     surf = geo.open_surface(V, topo.polygons, labels, [topo.part_names.index(m) for m in moved])
-    d, _, _ = surf.signed_distance(V[np.concatenate(idx)], max_dist=0.3)
+    pts = V[np.concatenate(idx)]
+    d, _, _ = surf.signed_distance(pts, max_dist=0.3)
+    neg = np.flatnonzero(d < 0)
+    if len(neg):
+        # The sign of the nearest face's normal is wrong where the nearest point is on an
+        # edge or a vertex between faces facing apart (measured: -234 mm on the very tall
+        # thin body's squat, more than the limbs' length allows). A point is inside only
+        # if ray parity says so on the closed body whose moved limbs are replaced by their
+        # rest limbs moved 2 m away (the seams become thin tubes away from everything).
+        rot0 = np.array(rotations, dtype=np.float64, copy=True)
+        mparts = set(moved)
+        rot0[:, [j for j, bp in enumerate(topo.bone_parts) if bp in mparts]] = 0.0
+        V0 = bd.skin(topo, body, bd.Pose("r", body.name, rot0, pose.root_translation, False))
+        Vt = V.copy()
+        for m in moved:
+            side = m.rsplit(".", 1)[1]
+            away = ([2.0 if side == "L" else -2.0, 0.0, 0.0] if m.split(".")[0] in ("upperarm", "forearm", "hand")
+                    else [0.0, 0.0, -2.0])
+            Vt[P[m]] = V0[P[m]] + np.array(away)
+        closed = geo.Surface(Vt, geo.tris_of(topo.polygons))
+        outside = ~closed.inside(pts[neg])
+        d[neg[outside]] = -d[neg[outside]]
     return float(d.min())
 
 
@@ -151,13 +185,49 @@ def contact_pose(rig, name, down, topo, body):
         raise_r(forward=30.0, elbow=70.0)
         return base, [("R", lambda V: (lambda b: b[np.argmax(V[b] @ (-X - 0.7 * Y))])(band(P["head"], V, 0.3, 0.5)))]
     if name == "hand_on_opposite_thigh":  # standing, right palm on the front of the left thigh
-        return base, [("R", lambda V: _along(V, P["thigh.L"], P["shin.L"], 0.55, -Y - 0.4 * X))]
+        # issue 15: upright, the mid-thigh (0.55) is out of the right arm's reach except
+        # through the belly (forearm 6.5-26 mm inside on all 5 bodies tried): the trunk
+        # leans 20 deg forward and turns 15 deg to the left, the palm goes higher (0.4)
+        base[0, rig.index["spine04"]] = fp.compose(deg(20.0) * -X, deg(15.0) * Z)
+        return base, [("R", lambda V: _along(V, P["thigh.L"], P["shin.L"], 0.4, -Y - 0.4 * X))]
+    if name == "hand_on_thigh":       # standing, right palm on the outer front of the right thigh
+        return base, [("R", lambda V: _along(V, P["thigh.R"], P["shin.R"], 0.35, -X - 0.8 * Y))]
+    if name == "hand_on_lower_back":  # right palm on the right side of the lower back
+        def lower_back(V):
+            idx = band(P["belly"], V, 0.0, 0.5)
+            idx = idx[(V[idx, 0] < -0.02 * s) & (V[idx, 0] > -0.08 * s)]
+            return idx[np.argmax(V[idx, 1])]       # the back faces +Y
+        return base, [("R", lower_back)]
+    if name in ("hands_clasped", "clapping"):
+        # hand to hand: the left palm centre goes to a point on the midline (x = 0) facing
+        # -X, then the right palm onto the left palm (two rounds). Clasped: in front of the
+        # lower belly; clapping: in front of the chest, arms further out.
+        part, t, ahead = (("belly", 0.3, 0.10) if name == "hands_clasped" else ("chest", 0.5, 0.22))
+        palm_l = _palm_vertex(topo, body, "L")
+
+        def meet(V):
+            idx = P[part]
+            z = V[idx, 2]
+            point = np.array([0.0015, V[idx, 1].min() - ahead * s, z.min() + t * (z.max() - z.min())])
+            return point, X
+        return base, [("L", meet), ("R", lambda V: palm_l)]
+    if name == "legs_crossed":        # seated, the hollow of the left knee on the right thigh
+        base = fp.sitting_legs(rig, base)   # near its knee; the palms on the thighs (LegIK)
+
+        def top(side, frac):
+            return lambda V: _along(V, P[f"thigh.{side}"], P[f"shin.{side}"], frac, Z)
+        return base, [("leg.L", top("R", 0.75)), ("L", top("L", 0.45)), ("R", top("R", 0.35))]
     if name in ("seated_hands_on_knees", "seated_hand_on_opposite_knee"):
         base = fp.sitting_legs(rig, base)
         if name == "seated_hands_on_knees":
             return base, [("L", knee("L", 0.0)), ("R", knee("R", 0.0))]
         return base, [("R", knee("L", -0.3))]
     raise KeyError(name)
+
+
+def _palm_vertex(topo, body, side):
+    import fixtures_ik
+    return int(fixtures_ik.ArmIK(topo, body, side, None).palm_contact)
 
 
 def _along(V, idx, toward, frac, dirn):
@@ -226,35 +296,137 @@ def solve_contact(args, geo, log):
     topo, bodies, rig = load_all()
     down = float(np.load(bd._find(f"pose_{mf.REFERENCE}_arms_down.npz"))["arm_down_angle"])
     names = [n for n in args.bodies.split(",") if n in bodies]
+    cache = _WarmCache(args.warm_cache)
     for pname in args.poses.split(","):
-        x_ref = None
+        x_ref = cache.get(pname)
+        if x_ref is None and args.warm_from in bodies:
+            x_ref = warm_from_solution(ik, topo, bodies[args.warm_from], rig, down, pname,
+                                       args.crossed_first)
         for name in names:
+            if name in TUNING_BODIES and pname in TUNING_POSES:
+                continue   # the tuning half: make_fixtures.py solves it, never rewritten here
             try:
-                x_ref = _solve_one(ik, topo, bodies[name], rig, geo, down, pname, x_ref, log)
+                x_ref = _solve_one(ik, topo, bodies[name], rig, geo, down, pname, x_ref, log,
+                                   args.crossed_first)
+                cache.put(pname, x_ref)
             except Exception as exc:   # log and go on: one bad case must not stop the batch
                 log(f"{pname} {name} FAILED: {type(exc).__name__}: {exc}")
 
 
-def _solve_one(ik, topo, b, rig, geo, down, pname, x_ref, log):
-    """Solve, check and save one contact case; returns the warm start for the next body."""
-    name = b.name
-    t = time.time()
+class _WarmCache:
+    """Warm starts (the first clean solution's IK parameters per pose) kept in a JSON file
+    between runs, so that a batch split over several processes or runs starts every body
+    but the first from a solution, as one run in a row does (``--warm-cache``)."""
+
+    def __init__(self, path):
+        import json
+        self.path = pathlib.Path(path) if path else None
+        self.data = json.loads(self.path.read_text()) if self.path and self.path.exists() else {}
+
+    def get(self, pose):
+        x = self.data.get(pose)
+        return None if x is None else {k: np.array(v) for k, v in x.items()}
+
+    def put(self, pose, x_ref):
+        import json
+        if self.path is None or x_ref is None or pose in self.data:
+            return
+        if self.path.exists():   # another run may have added poses meanwhile
+            self.data = dict(json.loads(self.path.read_text()), **self.data)
+        self.data[pose] = {k: np.asarray(v).tolist() for k, v in x_ref.items() if v is not None}
+        self.path.write_text(json.dumps(self.data))
+
+
+_FREE_ARM = {}
+
+
+def free_arm_angle(topo, body, rig, down):
+    """The arms_down angle of a contact pose's arms before the IK (the arm not solved keeps
+    it): the shared one, or on a body whose arms it puts into the trunk the largest angle
+    that keeps them 8 mm clear (the arms_down rule). Only the obese female needs it (its
+    arms_down is dropped: -11.6 mm): before, its one-arm contact poses had the free arm
+    11 mm inside the hips, which the acceptance (solved arms only) did not see."""
+    if body.name not in _FREE_ARM:
+        import fixtures_geometry as geo
+        angle = down
+        if mf.arm_clearance(topo, body, fp.arms_down(rig, down), geo) < CLEARANCE:
+            lo, hi = 0.0, down
+            for _ in range(10):
+                mid = 0.5 * (lo + hi)
+                ok = mf.arm_clearance(topo, body, fp.arms_down(rig, mid), geo) >= CLEARANCE
+                lo, hi = (mid, hi) if ok else (lo, mid)
+            angle = lo
+        _FREE_ARM[body.name] = angle
+    return _FREE_ARM[body.name]
+
+
+def _definition(ik, topo, b, rig, down, pname, crossed_first):
+    """(base rotations, targets, IK options, arms_crossed variants) of one contact case."""
+    down = free_arm_angle(topo, b, rig, down)
+    variants = [0]
     if pname in CONTACT_POSES:
         base, targets = contact_pose(rig, pname, down, topo, b)
+        options = POSE_OPTIONS.get(pname)
     else:   # a tuning-half contact pose on a new body: the tuning half's definition
         base = fp.arms_down(rig, down)
         if pname == "sitting":
             base = fp.sitting_legs(rig, base)
-        targets = ik.pose_targets(topo, b, pname)
-    rot, root, info, xs = ik.solve_pose(topo, b, pname, base, rig, geo, targets, x_init=x_ref)
+        if pname == "arms_crossed":   # its target variants in turn, as in make_fixtures
+            variants = list(range(crossed_first, len(ik.CROSSED_FRACS)))
+        targets = ik.pose_targets(topo, b, pname, variants[0])
+        options = ik.CROSSED_OPTIONS[variants[0]] if pname == "arms_crossed" else None
+    return base, targets, options, variants
+
+
+def warm_from_solution(ik, topo, b, rig, down, pname, crossed_first):
+    """IK parameters that reproduce body ``b``'s stored solution of ``pname`` (a warm
+    start for the other bodies, instead of a multi-start); None if it has none."""
+    from scipy.spatial.transform import Rotation as R
+    if pname not in bd.list_poses(b.name):
+        return None
+    rot = bd.load_pose(b.name, pname).rotations
+    base, targets, _, _ = _definition(ik, topo, b, rig, down, pname, crossed_first)
+    out = {}
+    for side, _ in targets:
+        k = ik.make_ik(topo, b, side, rig)
+
+        def rel(j):
+            return (R.from_rotvec(rot[0, j]) * R.from_rotvec(base[0, j]).inv()).as_rotvec()
+        wrist = rel(k.b_wr) if isinstance(k, ik.LegIK) else rot[0, k.b_wr]
+        out[side] = np.concatenate([rel(k.b_up), [rel(k.b_el) @ k.el_axis, rot[0, k.b_tw] @ k.tw_axis],
+                                    wrist])
+    return out
+
+
+def _solve_one(ik, topo, b, rig, geo, down, pname, x_ref, log, crossed_first=0):
+    """Solve, check and save one contact case; returns the warm start for the next body."""
+    name = b.name
+    t = time.time()
+    base, targets, options, variants = _definition(ik, topo, b, rig, down, pname, crossed_first)
+    rot, root, info, xs = ik.solve_pose(topo, b, pname, base, rig, geo, targets, x_init=x_ref,
+                                        options=options)
     clean = ik.is_clean(info)
     if not clean and x_ref is not None:   # the warm start fell into a bad minimum
-        rot2, root2, info2, xs2 = ik.solve_pose(topo, b, pname, base, rig, geo, targets)
+        rot2, root2, info2, xs2 = ik.solve_pose(topo, b, pname, base, rig, geo, targets,
+                                                options=options)
+        if ik.is_clean(info2) or ik.badness(info2) < ik.badness(info):
+            rot, root, info, xs = rot2, root2, info2, xs2
+        clean = ik.is_clean(info)
+    for v in variants[1:]:
+        if clean:
+            break
+        targets = ik.pose_targets(topo, b, pname, v)
+        rot2, root2, info2, xs2 = ik.solve_pose(topo, b, pname, base, rig, geo, targets,
+                                                options=ik.CROSSED_OPTIONS[v])
+        log(f"  {pname} {name} variant {v}: badness {ik.badness(info2):.1f} mm")
         if ik.is_clean(info2) or ik.badness(info2) < ik.badness(info):
             rot, root, info, xs = rot2, root2, info2, xs2
         clean = ik.is_clean(info)
     if clean and x_ref is None:
         x_ref = xs
+    angle = free_arm_angle(topo, b, rig, down)
+    if angle != down:
+        info["free_arm_down_deg"] = float(np.degrees(angle))
     info["solve_seconds"] = time.time() - t
     mf.record({(name, pname): dict(info, clean=clean)})
     log(f"{pname} {name} [{'clean' if clean else 'NOT CLEAN: dropped'}]: "
@@ -273,8 +445,17 @@ def main(argv=None):
     ap.add_argument("--static", action="store_true")
     ap.add_argument("--contact", action="store_true")
     ap.add_argument("--free", help="with --static: only these contact-free poses (bodies kept)")
-    ap.add_argument("--poses", default=",".join(CONTACT_POSES))
-    ap.add_argument("--bodies", default=",".join(("average_male", "fat_male") + tuple(CHECK_BODIES)))
+    ap.add_argument("--poses", default=",".join(TUNING_CONTACT + CONTACT_POSES),
+                    help="contact poses (default: the tuning half's on the new bodies and the "
+                         "new ones on every body)")
+    ap.add_argument("--bodies", default=",".join(ALL_BODIES),
+                    help="bodies, in the order solved (the first clean one warm-starts the rest)")
+    ap.add_argument("--crossed-first", type=int, default=3,
+                    help="first arms_crossed variant tried on the new bodies (fixtures_ik."
+                         "CROSSED_FRACS; default: the issue-15 variant only)")
+    ap.add_argument("--warm-cache", help="JSON file of warm starts shared between runs")
+    ap.add_argument("--warm-from", default="average_male",
+                    help="warm-start every body from this body's stored solution (if any)")
     args = ap.parse_args(argv)
     import fixtures_geometry as geo
 

@@ -104,31 +104,63 @@ class ArmIK:
         opened = geo.open_surface(V, self.topo.polygons, self.topo.labels(), arm_parts)
         return closed, opened, V
 
+    # multi-start grid (degrees): upper-arm flexion (forward; negative = backward), swing
+    # across the body (about the vertical), elbow bend. ``behind`` (the hand on the lower
+    # back) swaps it for upper arms extended backward and rotated inward, ``low`` (a hand on
+    # the own thigh) for arms near their hanging start.
+    START_GRID = dict(front=((20.0, 50.0, 80.0), (0.0, 35.0), (30.0, 80.0)),
+                      behind=((-20.0, -40.0), (60.0, 90.0), (80.0, 110.0)),
+                      low=((0.0, 15.0), (0.0, 20.0), (0.0, 30.0)))
+    start_grid = "front"
+    limb_margin = 0.01   # metres the forearm / distal upper arm are pushed clear (not the acceptance)
+    # "full": a 25-evaluation solve from every start guess, then the best refined; "best":
+    # only the guess with the lowest starting cost is refined (the issue-15 poses: a tenth
+    # of the time on the shared machine; a case it leaves unclean is dropped all the same)
+    multistart = "full"
+
     def starts(self):
         """Initial guesses: upper arm raised forward and across by a few amounts, elbow bent."""
         inward = 1.0 if self.side == "R" else -1.0   # +Z swings the forward right arm across
         out = []
-        for flex in (20.0, 50.0, 80.0):
-            for add in (0.0, 35.0):
-                for elbow in (30.0, 80.0):
+        flexes, adds, elbows = self.START_GRID[self.start_grid]
+        for flex in flexes:
+            for add in adds:
+                for elbow in elbows:
                     r = fp.compose(np.radians(add) * inward * fp.UP,
                                    np.radians(flex) * np.array([-1.0, 0.0, 0.0]))
                     out.append(np.concatenate([r, [np.radians(elbow), 0.0, 0.0, 0.0, 0.0]]))
         return out
 
     up_limit = np.pi   # bound on each upper-arm rotation-vector component (rad)
+    twist_limit = np.radians(90.0)   # forearm twist bound (rad)
 
-    def solve(self, base, root, target, target_normal, surf, x0=None, max_nfev=200):
+    def solve(self, base, root, target, target_normal, surf, x0=None, max_nfev=200, free=False):
+        """``free``: the target is a point in space (hand to hand: the first hand goes to a
+        point, the second onto it): the palm centre goes to ``target`` itself instead of
+        onto the nearest surface, the palm still faces ``-target_normal``."""
+        if x0 is None and self.multistart == "best":   # refine the best guess only
+            costs = [float(np.sum(self._residuals(base, root, target, target_normal, surf, g, free)(g) ** 2))
+                     for g in self.starts()]
+            x0 = self.starts()[int(np.argmin(costs))]
         if x0 is None:   # multi-start: a short solve from each guess, then refine the best
             best = None
             for guess in self.starts():
-                x = self.solve(base, root, target, target_normal, surf, guess, max_nfev=25)
+                x = self.solve(base, root, target, target_normal, surf, guess, max_nfev=25, free=free)
                 if best is None or self.last.cost < best[1]:
                     best = (x, self.last.cost)
             x0 = best[0]
-        nh, nl = len(self.hand_check), len(self.limb[::2])
         x0 = np.zeros(8) if x0 is None else x0
+        residuals = self._residuals(base, root, target, target_normal, surf, x0, free)
+        tw = self.twist_limit
+        lo = np.array([-self.up_limit] * 3 + [np.radians(-40), -tw] + [-1.2] * 3)
+        hi = np.array([self.up_limit] * 3 + [np.radians(100), tw] + [1.2] * 3)
+        res = least_squares(residuals, np.clip(x0, lo, hi), bounds=(lo, hi),
+                            diff_step=1e-3, max_nfev=max_nfev, x_scale=1.0)
+        self.last = res
+        return res.x
 
+    def _residuals(self, base, root, target, target_normal, surf, x0, free):
+        nh, nl = len(self.hand_check), len(self.limb[::2])
         T = np.eye(3) - np.outer(target_normal, target_normal)
 
         def residuals(x):
@@ -139,26 +171,110 @@ class ArmIK:
             palm_sd, _, _ = surf.signed_distance(pts[self.palm_in_hand], max_dist=0.5)
             palm_sd = np.minimum(palm_sd, 0.5)   # inf = no opinion (beyond 0.5 m or an open rim)
             c = pts[self.palm_in_hand].mean(0)
-            r_tan = 1.0 * (T @ (c - target))                 # palm centred on the target
-            r_gap = 3.0 * np.atleast_1d(palm_sd.min() - 0.0005)  # nearest palm vertex touches
+            if free:                                         # palm centre on the point
+                r_tan, r_gap = 3.0 * (c - target), np.zeros(1)
+            else:
+                r_tan = 1.0 * (T @ (c - target))             # palm centred on the target
+                r_gap = 3.0 * np.atleast_1d(palm_sd.min() - 0.0005)  # nearest palm vertex touches
             r_nrm = 0.02 * (n + target_normal)               # palm faces the surface
             r_hand = 3.0 * np.maximum(0.0, -sd[:nh])          # hand stays outside
-            r_limb = 1.0 * np.maximum(0.0, 0.01 - sd[nh:nh + nl])  # arm 1 cm clear
+            r_limb = 1.0 * np.maximum(0.0, self.limb_margin - sd[nh:nh + nl])  # arm clear
             r_reg = 0.01 * (x - x0)
             return np.concatenate([r_tan, r_gap, r_nrm, r_hand, r_limb, r_reg])
+        return residuals
 
-        lo = np.array([-self.up_limit] * 3 + [np.radians(-40), np.radians(-90)] + [-1.2] * 3)
-        hi = np.array([self.up_limit] * 3 + [np.radians(100), np.radians(90)] + [1.2] * 3)
-        res = least_squares(residuals, np.clip(x0, lo, hi), bounds=(lo, hi),
-                            diff_step=1e-3, max_nfev=max_nfev, x_scale=1.0)
-        self.last = res
-        return res.x
+
+class LegIK(ArmIK):
+    """The same solver on a leg (legs crossed, issue 15): hip rotation (3, composed onto
+    the base), knee hinge (1), shin twist (1, within 15 deg), ankle (3). The "palm" is a
+    patch on the back of the distal thigh (the hollow of the knee that rests on the other
+    thigh), the "hand" the distal half of the thigh (at most 8 mm deep), the "limb" the
+    shin and foot (at most 3 mm inside anything): the same acceptance, ``CLEAN``.
+    ``side`` is "leg.L" or "leg.R"."""
+
+    START_GRID = dict(front=((15.0, 30.0), (15.0, 30.0), (0.0, 20.0)))
+    twist_limit = np.radians(15.0)
+    up_limit = 1.5
+
+    def __init__(self, topo, body, side, rig):   # noqa: D107 (no ArmIK.__init__: other bones)
+        bd = _bd()
+        s = side.split(".")[1]
+        self.topo, self.body, self.side, self.leg = topo, body, side, s
+        self.rig = fp.Rig(topo.bone_names, body.bone_heads, body.bone_tails)
+        self.ref_rig = rig
+        ix = self.rig.index
+        self.b_up, self.b_el = ix[f"upperleg01.{s}"], ix[f"lowerleg01.{s}"]
+        self.b_tw, self.b_wr = ix[f"lowerleg02.{s}"], ix[f"foot.{s}"]
+        self.el_axis = self.rig.flex_axis(f"lowerleg01.{s}", -fp.FRONT)
+        self.tw_axis = self.rig.dir(f"lowerleg02.{s}")
+        self.lift_axis = self.rig.flex_axis(f"upperleg01.{s}")
+        P = topo.parts
+        self.parts = [f"thigh.{s}", f"shin.{s}", f"foot.{s}"]
+        self.arm = np.concatenate([P[p] for p in self.parts])
+        rest = body.rest
+        th = P[f"thigh.{s}"]
+        self.hand = th[rest[th, 2] < np.median(rest[th, 2])]           # distal half
+        c0 = _along(rest, th, P[f"shin.{s}"], 0.8, np.array([0.0, 1.0, 0.0]))
+        self.palm = self.hand[np.linalg.norm(rest[self.hand] - rest[c0], axis=1) < 0.04 * body.height / 1.73]
+        self.palm_contact = c0
+        self.palm_normal = np.array([0.0, 1.0, 0.0])                   # the back of the thigh
+        self.limb = np.concatenate([P[f"shin.{s}"], P[f"foot.{s}"]])
+        self.hand_check = np.union1d(self.hand[::3], self.palm)
+        self.check = np.concatenate([self.hand_check, self.limb[::2]])
+        self.palm_in_hand = np.flatnonzero(np.isin(self.hand_check, self.palm))
+        self.Wc = topo.weights[self.check]
+        self._bd = bd
+
+    def rotations(self, base, x):
+        rot = base.copy()
+        rot[0, self.b_up] = fp.compose(x[0:3], base[0, self.b_up])
+        rot[0, self.b_el] = fp.compose(x[3] * self.el_axis, base[0, self.b_el])
+        rot[0, self.b_tw] = x[4] * self.tw_axis
+        rot[0, self.b_wr] = fp.compose(x[5:8], base[0, self.b_wr])
+        return rot
+
+    def pose_check(self, rot, root):
+        bd = self._bd
+        G = bd.bone_transforms(self.topo.bone_parents, self.body.bone_heads, rot, root)
+        pts = bd.skin_vertices(self.Wc, self.body.rest[self.check], G)[0]
+        return pts, G[0, self.b_up, :, :3] @ self.palm_normal
+
+    def body_surface(self, rot, root, geo):
+        """As ArmIK's, the leg's unposed vertices moved 2 m down (a tube below the hip)."""
+        bd = self._bd
+        V = bd.skin(self.topo, self.body, bd.Pose("s", self.body.name, rot, root, True))
+        rot0 = rot.copy()
+        rot0[:, [self.b_up, self.b_el, self.b_tw, self.b_wr]] = 0.0
+        V0 = bd.skin(self.topo, self.body, bd.Pose("s", self.body.name, rot0, root, True))
+        Vt = V.copy()
+        Vt[self.arm] = V0[self.arm] + np.array([0.0, 0.0, -2.0])
+        closed = geo.Surface(Vt, geo.tris_of(self.topo.polygons))
+        parts = [self.topo.part_names.index(p) for p in self.parts]
+        opened = geo.open_surface(V, self.topo.polygons, self.topo.labels(), parts)
+        return closed, opened, V
+
+    def starts(self):
+        """Thigh lifted and swung toward the other leg by a few amounts, knee bent more."""
+        across = -1.0 if self.leg == "L" else 1.0   # -Z swings the forward left thigh inward
+        out = []
+        lifts, adds, knees = self.START_GRID["front"]
+        for lift in lifts:
+            for add in adds:
+                for knee in knees:
+                    r = fp.compose(np.radians(add) * across * fp.UP, np.radians(lift) * self.lift_axis)
+                    out.append(np.concatenate([r, [np.radians(knee), 0.0, 0.0, 0.0, 0.0]]))
+        return out
+
+
+def make_ik(topo, body, side, rig):
+    """ArmIK for "L"/"R", LegIK for "leg.L"/"leg.R"."""
+    return (LegIK if side.startswith("leg") else ArmIK)(topo, body, side, rig)
 
 
 def measure(topo, body, side, rot, root, geo):
     """Palm gap and hand depth (mm) on the closed 'body' of one arm, by ray parity too."""
     bd = _bd()
-    ik = ArmIK(topo, body, side, None)
+    ik = make_ik(topo, body, side, None)
     V = bd.skin(topo, body, bd.Pose("m", body.name, rot, root, True))
     closed, surf, _ = ik.body_surface(rot, root, geo)
     sd, _, _ = surf.signed_distance(V[ik.hand], max_dist=0.3)
@@ -188,14 +304,20 @@ def _along(V, idx, toward, frac, dirn):
     return band[np.argmax(V[band] @ dirn)]
 
 
-def solve_pose(topo, body, pose_name, base, rig, geo, targets, x_init=None):
-    """targets: list of (side, function(V_posed) -> target vertex index), solved in turn,
-    repeated for two rounds so that mutually dependent arms settle."""
+def solve_pose(topo, body, pose_name, base, rig, geo, targets, x_init=None, options=None):
+    """targets: list of (side, function(V_posed) -> target vertex index, or a
+    (point, outward normal) pair for a target in space), solved in turn, repeated for two
+    rounds so that mutually dependent arms settle. ``options``: ArmIK attributes for this
+    pose (``start_grid``, ``limb_margin``)."""
     bd = _bd()
     rot = base.copy()
-    iks = {s: ArmIK(topo, body, s, rig) for s, _ in targets}
+    options = dict(options or {})
+    rounds = options.pop("rounds", 2 if len(targets) > 1 else 1)
+    iks = {s: make_ik(topo, body, s, rig) for s, _ in targets}
+    for ik in iks.values():
+        for k, v in options.items():
+            setattr(ik, k, v)
     xs = dict(x_init) if x_init else {s: None for s, _ in targets}
-    rounds = 2 if len(targets) > 1 else 1
     for _ in range(rounds):
         for side, pick in targets:
             ik = iks[side]
@@ -203,11 +325,15 @@ def solve_pose(topo, body, pose_name, base, rig, geo, targets, x_init=None):
             V = bd.skin(topo, body, bd.Pose("t", body.name, rot, root, True))
             _, surf, Vb = ik.body_surface(rot, root, geo)
             vi = pick(V)
-            _, nrm, loc = surf.signed_distance(Vb[vi][None], max_dist=0.1)
+            free = isinstance(vi, tuple)
+            if free:   # a point in space and the outward normal the palm faces against
+                loc, nrm = np.asarray(vi[0])[None], np.asarray(vi[1])[None]
+            else:
+                _, nrm, loc = surf.signed_distance(Vb[vi][None], max_dist=0.1)
             arm_bones = [ik.b_up, ik.b_el, ik.b_tw, ik.b_wr]
             base_side = rot.copy()           # the other arm as solved so far
             base_side[:, arm_bones] = base[:, arm_bones]
-            x = ik.solve(base_side, root, loc[0], nrm[0], surf, x0=xs[side])
+            x = ik.solve(base_side, root, loc[0], nrm[0], surf, x0=xs[side], free=free)
             xs[side] = x
             rot = ik.rotations(base_side, x)
     root = bd.ground_root_translation(topo, body, rot)
@@ -218,7 +344,15 @@ def solve_pose(topo, body, pose_name, base, rig, geo, targets, x_init=None):
     return rot, root, info, xs
 
 
-CROSSED_FRACS = ((0.8, 0.45), (0.9, 0.55), (0.65, 0.4))   # tried in turn until clean
+CROSSED_FRACS = ((0.8, 0.45), (0.9, 0.55), (0.65, 0.4), (0.8, 0.45), (0.6, 0.45))   # tried in turn until clean
+# Variants 3 and 4 (issue 15): with the first three the right palm stopped 8-27 mm short of
+# the left upper arm on five of seven bodies (the left forearm, crossing above, starts at
+# the left elbow, next to the right palm's spot). 3: the first spot with the forearms
+# pushed only 3 mm (not 1 cm) apart and a third round (crossed forearms lie on each other);
+# 4: the same, the right palm higher up the left upper arm (0.6) and both palms on the
+# outer side (lateral weight 1.2 against the front). The acceptance (CLEAN) is unchanged.
+CROSSED_LATERAL = (0.6, 0.6, 0.6, 0.6, 1.2)
+CROSSED_OPTIONS = ({}, {}, {}, {"limb_margin": 0.003, "rounds": 3}, {"limb_margin": 0.003, "rounds": 3})
 
 
 def pose_targets(topo, body, pose_name, variant=0):
@@ -239,10 +373,10 @@ def pose_targets(topo, body, pose_name, variant=0):
         q = heads[H["upperarm01.L"]] + np.array([-0.035, -0.045, 0.045]) * s
         return _snap(V, np.concatenate([P["chest"], P["upperarm.L"]]), q)
 
-    def upperarm_pick(other, frac):
+    def upperarm_pick(other, frac, lateral=0.6):
         out = np.array([1.0 if other == "L" else -1.0, 0.0, 0.0])
         return lambda V: _along(V, P[f"upperarm.{other}"], P[f"forearm.{other}"], frac,
-                                np.array([0.0, -1.0, 0.0]) + 0.6 * out)
+                                np.array([0.0, -1.0, 0.0]) + lateral * out)
 
     def thigh_pick(side):
         return lambda V: _along(V, P[f"thigh.{side}"], P[f"shin.{side}"], 0.6,
@@ -255,7 +389,8 @@ def pose_targets(topo, body, pose_name, variant=0):
     if pose_name == "arms_crossed":
         # the right forearm crosses low (hand near the left elbow), the left one above it
         fr, fl = CROSSED_FRACS[variant]
-        return [("R", upperarm_pick("L", fr)), ("L", upperarm_pick("R", fl))]
+        lateral = CROSSED_LATERAL[variant]
+        return [("R", upperarm_pick("L", fr, lateral)), ("L", upperarm_pick("R", fl, lateral))]
     if pose_name == "sitting":
         return [("L", thigh_pick("L")), ("R", thigh_pick("R"))]
     raise KeyError(pose_name)
@@ -291,13 +426,14 @@ def badness(info):
 
 
 def make_contact_poses(topo, bodies, rig, down, save_pose, geo, poses=None, log=print,
-                       drop=None, crossed_first=0):
+                       drop=None, crossed_first=0, warm=None):
     """Solve, check and save each contact pose per body. ``drop(body, pose)`` is called for
-    arms_crossed solutions that are not clean (they are not saved)."""
+    arms_crossed solutions that are not clean (they are not saved). ``warm(pose)``: IK
+    parameters to start the first body from (else it gets a multi-start)."""
     poses = poses or ("hand_on_belly", "hand_on_shoulder", "arms_crossed", "sitting")
     results = {}
     for pname in poses:
-        x_ref = None
+        x_ref = warm(pname) if warm else None
         order = sorted(bodies.values(), key=lambda b: b.name != "average_male")
         for b in order:   # the average male first; the others start from its solution
             t = time.time()
@@ -305,15 +441,17 @@ def make_contact_poses(topo, bodies, rig, down, save_pose, geo, poses=None, log=
             if pname == "sitting":
                 base = fp.sitting_legs(rig, base)
             v0 = crossed_first if pname == "arms_crossed" else 0
+            opts = CROSSED_OPTIONS[v0] if pname == "arms_crossed" else None
             rot, root, info, xs = solve_pose(topo, b, pname, base, rig, geo,
-                                             pose_targets(topo, b, pname, v0), x_init=x_ref)
+                                             pose_targets(topo, b, pname, v0), x_init=x_ref,
+                                             options=opts)
             x_init_used = x_ref is not None
             if not x_init_used:
                 x_ref = xs
             clean = is_clean(info)
             if not clean and x_init_used:   # the warm start fell into a bad minimum: multi-start
                 rot2, root2, info2, _ = solve_pose(topo, b, pname, base, rig, geo,
-                                                   pose_targets(topo, b, pname))
+                                                   pose_targets(topo, b, pname, v0), options=opts)
                 if is_clean(info2) or badness(info2) < badness(info):
                     rot, root, info = rot2, root2, info2
                 clean = is_clean(info)
@@ -321,7 +459,8 @@ def make_contact_poses(topo, bodies, rig, down, save_pose, geo, poses=None, log=
             while not clean and pname == "arms_crossed" and variant < len(CROSSED_FRACS):
                 # other contact spots on the upper arms (nearer / farther from the elbows)
                 rot2, root2, info2, _ = solve_pose(topo, b, pname, base, rig, geo,
-                                                   pose_targets(topo, b, pname, variant))
+                                                   pose_targets(topo, b, pname, variant),
+                                                   options=CROSSED_OPTIONS[variant])
                 log(f"  {pname} {b.name} variant {variant}: badness {badness(info2):.1f} mm")
                 if is_clean(info2) or badness(info2) < badness(info):
                     rot, root, info = rot2, root2, info2

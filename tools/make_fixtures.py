@@ -134,7 +134,15 @@ def build_body(mpfb, obj, kept, joints, factors):
 
 
 def write(path: pathlib.Path, **arrays):
+    """Save compressed; an existing file with the same arrays is left untouched (zip
+    entries carry a time stamp: rewriting identical data would still change the bytes)."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists():
+        with np.load(path) as old:
+            if set(old.files) == set(arrays) and all(
+                    old[k].dtype == np.asarray(v).dtype and np.array_equal(old[k], np.asarray(v))
+                    for k, v in arrays.items()):
+                return
     np.savez_compressed(path, **arrays)
 
 
@@ -181,6 +189,8 @@ def main(argv=None):
                     help="bodies whose contact poses are solved (comma-separated)")
     ap.add_argument("--crossed-first", type=int, default=0,
                     help="first arms_crossed target variant to try (fixtures_ik.CROSSED_FRACS)")
+    ap.add_argument("--warm-from", help="warm-start the first body from this body's stored "
+                    "solution (e.g. average_male when it is not among --bodies)")
     args = ap.parse_args(argv)
     import fixtures_geometry as geo
 
@@ -197,9 +207,17 @@ def main(argv=None):
         (out_dir(body, pose) / f"pose_{body}_{pose}.npz").unlink(missing_ok=True)
 
     solve_for = {n: bodies[n] for n in args.bodies.split(",")}
+    warm = None
+    if args.warm_from:   # start from that body's stored solutions (not re-solved here)
+        sys.modules.setdefault("make_fixtures", sys.modules[__name__])   # not loaded twice
+        import fixtures_check
+
+        def warm(pname):
+            return fixtures_check.warm_from_solution(fixtures_ik, topo, bodies[args.warm_from], rig,
+                                                     down, pname, args.crossed_first)
     results = fixtures_ik.make_contact_poses(topo, solve_for, rig, down, save_pose, geo,
                                              poses=tuple(args.poses.split(",")), drop=drop,
-                                             crossed_first=args.crossed_first)
+                                             crossed_first=args.crossed_first, warm=warm)
     record(results)
     print(f"all done in {time.time() - t0:.1f} s")
     return 0
