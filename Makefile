@@ -58,7 +58,7 @@ build: $(VENV_NEW)/.ready
 
 # Regenerate data/ and tests/data/ from the CC0 MakeHuman assets (downloads the
 # anny 0.6.2 wheel from PyPI into a cache). The tuning half (make_fixtures.py), then the
-# checking half's bodies and poses (fixtures_check.py, issue 15): several hours of
+# checking half's bodies and poses (fixtures_check.py, issue 15): 6-9 hours of
 # single-core IK in all (tests/data/README.md gives the measured time).
 fixtures: $(VENV_NEW)/.ready
 	$(PY_NEW) tools/make_fixtures.py

@@ -203,14 +203,16 @@ def contact_pose(rig, name, down, topo, body):
         # -X, then the right palm onto the left palm (two rounds). Clasped: in front of the
         # lower belly; clapping: in front of the chest, arms further out.
         part, t, ahead = (("belly", 0.3, 0.10) if name == "hands_clasped" else ("chest", 0.5, 0.22))
-        palm_l = _palm_vertex(topo, body, "L")
+        palm_l = _palm_vertices(topo, body, "L")
 
         def meet(V):
             idx = P[part]
             z = V[idx, 2]
             point = np.array([0.0015, V[idx, 1].min() - ahead * s, z.min() + t * (z.max() - z.min())])
             return point, X
-        return base, [("L", meet), ("R", lambda V: palm_l)]
+        # the right palm centre onto the left one, facing it: a point target too (a surface
+        # target lets the palm touch the thin hand from its back: measured 26.7 mm palm gap)
+        return base, [("L", meet), ("R", lambda V: (V[palm_l].mean(0), -X))]
     if name == "legs_crossed":        # seated, the hollow of the left knee on the right thigh
         base = fp.sitting_legs(rig, base)   # near its knee; the palms on the thighs (LegIK)
 
@@ -225,9 +227,9 @@ def contact_pose(rig, name, down, topo, body):
     raise KeyError(name)
 
 
-def _palm_vertex(topo, body, side):
+def _palm_vertices(topo, body, side):
     import fixtures_ik
-    return int(fixtures_ik.ArmIK(topo, body, side, None).palm_contact)
+    return fixtures_ik.ArmIK(topo, body, side, None).palm
 
 
 def _along(V, idx, toward, frac, dirn):

@@ -176,7 +176,8 @@ class ArmIK:
             else:
                 r_tan = 1.0 * (T @ (c - target))             # palm centred on the target
                 r_gap = 3.0 * np.atleast_1d(palm_sd.min() - 0.0005)  # nearest palm vertex touches
-            r_nrm = 0.02 * (n + target_normal)               # palm faces the surface
+            # palm faces the surface (10x firmer for a point target: a hand to meet)
+            r_nrm = (0.2 if free else 0.02) * (n + target_normal)
             r_hand = 3.0 * np.maximum(0.0, -sd[:nh])          # hand stays outside
             r_limb = 1.0 * np.maximum(0.0, self.limb_margin - sd[nh:nh + nl])  # arm clear
             r_reg = 0.01 * (x - x0)
