@@ -532,16 +532,22 @@ class Batch:
         names = {"source": f"source '{source.name}'", "posed": f"posed source '{posed.name}'",
                  "target": f"target '{target.name}'" if fit is None
                  else f"the template fit of target '{target.name}'"}
+        # the target object's rotation: its axes are candidate ups (a target object turned any way)
+        self.target_axes = mio.object_rotation(target)
         try:
+            # a rig or object turned off Z by its static transform: refused (as in the add-on)
+            mio.check_standing_objects([("source", source), ("source rig", mio.armature_of(source)),
+                                        ("posed source", posed), ("posed source rig", mio.armature_of(posed))])
             layout = core.validate(src_rest, frames_v[0], tgt_rest, polygons, parts, root, settings,
-                                   names=names)
-            for k in sorted({len(frames_v) // 2, len(frames_v) - 1}):   # a rig scaled later on
-                core.placement.check_posed_scale(src_rest, frames_v[k], polygons, names)
-        except core.TransferError as exc:
+                                   names=names, target_axes=self.target_axes)
+            # every solved frame, as the add-on: a rig scaled or torn at any frame (~2 ms a frame)
+            core.placement.check_posed_frames(src_rest, frames_v, polygons, names, solved, settings.ground_height)
+        except (core.TransferError, mio.MeshInputError) as exc:
             raise BatchError(str(exc))
         # how the target was turned onto the source (core does the same inside transfer_pose)
         try:   # the source must stand (PlacementError)
-            self.placement = core.placement.place(src_rest, frames_v[0], tgt_rest, polygons, settings, names).lines
+            self.placement = core.placement.place(src_rest, frames_v[0], tgt_rest, polygons, settings, names,
+                                                  target_axes=self.target_axes).lines
         except core.TransferError as exc:
             raise BatchError(str(exc))
         for line in self.placement:
@@ -586,7 +592,7 @@ class Batch:
                     entry["frames"].append(solved[i])
                     entry["max_pairs"] = max(entry["max_pairs"], len(gr))
                 r = core.transfer_pose(src_rest, frames_v[i], tgt_rest, polygons, parts, root,
-                                       settings, contacts=groups)
+                                       settings, contacts=groups, target_axes=self.target_axes)
                 out[i] = r.vertices
                 per_frame.append({"frame": solved[i], "seconds": time.perf_counter() - tf,
                                   "iterations": int(r.iterations), "threshold_m": float(r.threshold),
@@ -602,16 +608,26 @@ class Batch:
         if not self.args.no_metrics:
             t = time.perf_counter()
             ev = self.metrics.Evaluator(tgt_rest, polygons, parts, root, settings.ground_height, layout)
+            rows = []
             for entry, v in zip(per_frame_out, frames_out):
                 kept = [g for g in entry.get("_groups", []) if g.keep and not g.is_ground and len(g)]
                 pairs = np.concatenate([g.pairs for g in kept]) if kept else np.zeros((0, 2), np.int64)
                 labels = np.concatenate([[j] * len(g) for j, g in enumerate(kept)]) if kept else None
-                m = ev(v, contact_pairs=pairs, threshold=entry.get("threshold_m"), contact_groups=labels)
+                m = ev(v, contact_pairs=pairs, threshold=entry.get("threshold_m"), contact_groups=labels,
+                       per_vertex=True)
+                rows.append(m)
                 entry["metrics"] = {k: val for k, val in m.items()
-                                    if k not in ("penetration_by_pair", "volume_error_per_part")}
+                                    if k not in ("penetration_by_pair", "volume_error_per_part", "per_vertex")}
                 # kept groups the result gives up (which, how far): never silently dropped
                 entry["metrics"]["unmet_contacts"] = self.metrics.unmet_contacts(
                     v, entry.get("_groups", []), entry.get("threshold_m"), settings.ground_height)
+            # what the add-on's results carry: per-vertex checks over every written frame, worst pair
+            self.checks = self.metrics.worst_per_vertex([m["per_vertex"] for m in rows])
+            self.worst_pair = self.metrics.worst_pair(rows, written)
+            w = self.worst_pair
+            self.log("worst pair: " + (f"{w['inner']} inside {w['outer']}, {w['depth_mm']:.1f} mm deep "
+                                       f"({w['vertices']} vertices, frame {w['frame']})" if w
+                                       else "no part inside another"))
             self.timings["metrics_seconds"] = time.perf_counter() - t
         for entry in per_frame:
             entry.pop("_groups", None)
@@ -651,7 +667,8 @@ class Batch:
         try:
             r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
                                         settings=settings, contacts=groups, progress=step,
-                                        root_origin=root_origin, keep_unfiltered=False, **kwargs)
+                                        root_origin=root_origin, keep_unfiltered=False,
+                                        target_axes=self.target_axes, **kwargs)
         except core.TransferError as exc:
             raise BatchError(str(exc))
         self.animation_options = kwargs
@@ -741,6 +758,8 @@ class Batch:
                      "solved": np.asarray(solved), "vertices": frames_out.astype(np.float32),
                      "target": target.name, "solved_vertices": solved_out.astype(np.float32),
                      "fingerprint": json.dumps(fingerprint), "report": json.dumps(report)}
+            if getattr(self, "checks", None) is not None:   # merged into the merge's result attributes
+                chunk["check_inside_mm"], chunk["check_contact"] = self.checks
         self.write_outputs(target, written, frames_out, report, chunk,
                            setup=self.mesh_io.setup_key('ANIMATION' if a.frames else 'POSE', source, posed,
                                                         target, None if a.frames else written[0]))
@@ -853,6 +872,7 @@ class Batch:
                 "contacts_kept_percent_min": worst("contacts_kept_percent", min),
                 "volume_error_max_percent": worst("volume_error_max_percent"),
                 "unmet_contacts": _worst_unmet(per_frame),
+                "worst_pair": getattr(self, "worst_pair", None),
                 **(seq or {}),
             },
             "timings": self.timings,
@@ -903,6 +923,11 @@ class Batch:
         try:
             t = time.perf_counter()
             obj = self.mesh_io.write_result(target, frames, vertices, setup, name=a.result_name)
+            checks = getattr(self, "checks", None)
+            if checks is not None and len(checks[0]) == len(obj.data.vertices):   # not --fit (template-sized)
+                # Show Problems works on the batch's result too
+                self.mesh_io.write_check_attributes(obj, *self.checks)
+                report["check_attributes"] = [self.mesh_io.INSIDE_ATTRIBUTE, self.mesh_io.CONTACT_ATTRIBUTE]
             scene = bpy.context.scene
             if len(frames) > 1:
                 scene.frame_start, scene.frame_end = frames[0], frames[-1]
@@ -1097,6 +1122,11 @@ class Batch:
                   "per_frame": [e for r in reports for e in r.get("per_frame", [])],
                   "summary": {"frames": len(frames), "seconds_total": sum(r["summary"]["seconds_total"] for r in reports)},
                   "timings": {}}
+        if all("check_inside_mm" in c for c in chunks):   # the chunks' checks, worst over all of them
+            self.checks = self.metrics.worst_per_vertex(
+                [{"inside_depth_mm": c["check_inside_mm"], "contact": c["check_contact"]} for c in chunks])
+        pairs = [r["summary"].get("worst_pair") for r in reports if r.get("summary", {}).get("worst_pair")]
+        report["summary"]["worst_pair"] = max(pairs, key=lambda w: w["depth_mm"]) if pairs else None
         inputs = reports[0].get("inputs") or {}
         setup = "ANIMATION:" + "|".join(str(inputs.get(k, "")) for k in ("source", "posed_source", "target"))
         self._rules = []

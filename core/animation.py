@@ -485,7 +485,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                        warm_start=True, pin_weight=1.0, pin_tolerance=0.0005, clearance=1.0,
                        clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
                        never_attract=None, filter_hold=True, filter_target="result",
-                       scale_root_motion=True, root_origin=None, keep_unfiltered=True):
+                       scale_root_motion=True, root_origin=None, keep_unfiltered=True,
+                       target_axes=None):
     """Give every frame of the posed source the target's shape (see the module docstring).
 
     source_rest, target_rest (n, 3); source_frames (f, n, 3); metres, Z up.
@@ -521,6 +522,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     beyond the result. keep_unfiltered=False filters the result in place
     (``AnimationResult.unfiltered`` is None; the same frames): a long bake holds one
     result, not two.
+    target_axes: optional (3, 3) rotation of the Target's object (as ``transfer_pose``).
     """
     t_start = time.perf_counter()
     s = as_settings(settings)
@@ -543,9 +545,9 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     rest_arr = inputs.points("source rest", source_rest)
     n = rest_arr.shape[0]
     P = _frames_array("source frames", source_frames, n)
-    layout = validate(source_rest, P[0], target_rest, polygons, parts, root, s)
+    layout = validate(source_rest, P[0], target_rest, polygons, parts, root, s, target_axes=target_axes)
     src_rest = rest_arr
-    placed = target_alignment(src_rest, np.asarray(target_rest, dtype=np.float64))
+    placed = target_alignment(src_rest, np.asarray(target_rest, dtype=np.float64), axes=target_axes)
     target = placed.target   # the frames' transfer_pose then finds it aligned
     na = inputs.mask("never_attract", never_attract, layout.n_vertices)
     if contacts is None:

@@ -188,6 +188,24 @@ def mask(role, a, n):
     return m
 
 
+def rotation(role, a):
+    """A (3, 3) proper rotation (None stays None), e.g. an object's world rotation."""
+    if a is None:
+        return None
+    if isinstance(a, (str, bytes, Mapping) + _SETLIKE):
+        raise errors.InputTypeError(f"{role}: expected a (3, 3) rotation matrix, got {kind_of(a)}")
+    try:
+        R = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise errors.InputTypeError(f"{role}: not a (3, 3) rotation matrix ({exc})") from None
+    if R.shape != (3, 3) or not np.isfinite(R).all():
+        raise errors.InputTypeError(f"{role}: expected a finite (3, 3) rotation matrix, got {kind_of(R)}")
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+        raise errors.InputTypeError(f"{role}: not a rotation (orthonormal, determinant 1): {np.round(R, 3).tolist()}; "
+                                    "pass the object's world matrix without scale (matrix_world.to_quaternion())")
+    return R
+
+
 def callback(role, f):
     """None or a callable."""
     if f is not None and not callable(f):

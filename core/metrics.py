@@ -446,6 +446,32 @@ class Evaluator:
         return out
 
 
+def worst_per_vertex(per_vertex_rows):
+    """What a result shows over several frames, from ``Evaluator(..., per_vertex=True)``
+    rows' "per_vertex": (inside_mm (n,) float32: the deepest inside another part at any
+    frame, contact (n,) int8: -1 where a pair is lost at any frame, else 1 where one is
+    kept at any frame, else 0)."""
+    inside = np.max([r["inside_depth_mm"] for r in per_vertex_rows], axis=0).astype(np.float32)
+    states = np.stack([r["contact"] for r in per_vertex_rows])
+    contact = np.where((states < 0).any(axis=0), -1, np.where((states > 0).any(axis=0), 1, 0)).astype(np.int8)
+    return inside, contact
+
+
+def worst_pair(rows, frames=None):
+    """The deepest part pair over metric rows (``Evaluator`` results; ``frames``: their
+    frame numbers): {"inner", "outer", "depth_mm", "vertices", "frame"}, or None when no
+    part is inside another."""
+    best = None
+    for k, row in enumerate(rows):
+        pair = row.get("penetration_worst_pair")
+        if pair and (best is None or row["penetration_worst_pair_depth_mm"] > best["depth_mm"]):
+            inner, outer = pair.split(">", 1)
+            best = {"inner": inner, "outer": outer, "depth_mm": float(row["penetration_worst_pair_depth_mm"]),
+                    "vertices": int(row.get("penetration_by_pair", {}).get(pair, 0)),
+                    "frame": None if frames is None else int(frames[k])}
+    return best
+
+
 def evaluate(result_vertices, target_rest, polygons, parts, root, ground_truth=None,
              contact_pairs=None, threshold: float | None = None, ground: float = 0.0,
              contact_groups=None) -> dict:

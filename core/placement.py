@@ -10,16 +10,17 @@ moved onto the Source before the solve:
 - ``target_alignment`` fits the Target's rest onto the Source's rest (same
   topology: a rigid Kabsch fit over all vertices, no scale) and keeps of that
   fit what can be read exactly: the Target's *up* (the direction the fit turns
-  into Z; snapped to the nearest world axis when within ``AXIS_SNAP_DEGREES``,
-  as Y-up data and quarter turns are) and its *facing* (a rotation about Z, the
+  into Z, which is the nearest world axis or axis of the Target's object within
+  ``AXIS_SNAP_DEGREES``: upright, Y-up data, quarter turns, an object turned any
+  way; near none, PlacementError) and its *facing* (a rotation about Z, the
   horizontal Kabsch fit of the tilted Target). Two different bodies in the
-  same stance fit within 1° of tilt (a belly shifts the fit; measured on the 7
-  fixture bodies: 0.0-0.94°, yaw 0.000°), so an upright Target is never tilted
-  by that residual. The Target is turned about its own centroid; its position
-  does not matter to the solver.
+  same stance fit within 1° of tilt (a belly shifts the fit; measured on the 14
+  fixture bodies: 0.0-0.94°, yaw 0.000°), so that residual is never applied: it
+  would stay in the result (1.8-4.3 mm mean). The Target is turned about its own
+  centroid; its position does not matter to the solver.
 - ``check_upright`` refuses a Source whose standard pose does not stand along Z
-  (lying, upside down): the ground and "up" come from the scene, and a lying
-  standard pose cannot be read unambiguously.
+  (lying, leaning, upside down): the ground and "up" come from the scene, and such
+  a standard pose cannot be read unambiguously.
 - ``check_heights`` refuses a Target/Source height ratio outside
   [1 / max_height_ratio, max_height_ratio] (an unapplied object scale, a
   centimetre file), naming both heights and the likely cause.
@@ -40,8 +41,9 @@ from .mesh import polygon_half_edges
 
 #: A measured direction within this many degrees of a world axis is that axis.
 AXIS_SNAP_DEGREES = 3.0
-#: The Source's standard pose stands if its long axis is within this of Z.
-UPRIGHT_DEGREES = 20.0
+#: The Source's standard pose stands if its long axis is within this of Z (1.0-2.1° on the
+#: 14 fixture bodies: their posture; a rig tilted more is refused, not solved tilted).
+UPRIGHT_DEGREES = 5.0
 #: ... and the vertex centroid is above this fraction of its height (0.585-0.600 on the
 #: 7 MakeHuman fixture bodies standing, 0.40-0.415 upside down).
 UPRIGHT_CENTROID_FRACTION = 0.45
@@ -128,15 +130,6 @@ def axis_name(direction):
     return "({:.2f}, {:.2f}, {:.2f})".format(*d)
 
 
-def _snap(direction):
-    d = np.asarray(direction, dtype=np.float64)
-    d = d / np.linalg.norm(d)
-    for a in _AXES.values():
-        if np.degrees(np.arccos(np.clip(np.dot(d, a), -1.0, 1.0))) <= AXIS_SNAP_DEGREES:
-            return np.asarray(a, dtype=np.float64)
-    return d
-
-
 def long_axis(vertices):
     """The body's measured up: (unit axis (3,), degrees from +Z, centroid fraction).
 
@@ -165,15 +158,20 @@ def check_upright(vertices, names=None):
 
     Standing: its long axis within UPRIGHT_DEGREES of Z and its centroid above
     UPRIGHT_CENTROID_FRACTION of its height. The message names the measured up axis.
+    Where it stands is not checked: a rig lifted off the ground whose motion floats is
+    what the scene shows (its result floats with it, without ground contacts), and one
+    lifted while its clip is put on the ground (Load Motion) is fine.
     """
     who = _label(names, "source", "the Source")
     axis, deg, frac = long_axis(vertices)
     if min(deg, 180.0 - deg) > UPRIGHT_DEGREES:
+        lying = min(deg, 180.0 - deg) > 30.0
         raise errors.PlacementError(
             f"{who} does not stand upright in its standard pose: its long (feet-to-head) axis points "
-            f"along {axis_name(axis)}, {min(deg, 180.0 - deg):.0f}° from Z. The ground and up come from the "
-            "scene (Z up): stand the Source's standard pose upright (rotate its object or rig), or apply the "
-            "rotation of data exported Y-up")
+            f"along {axis_name(axis)}, {min(deg, 180.0 - deg):.0f}° from Z"
+            + ("" if lying else f" (a standing body's is within {UPRIGHT_DEGREES:g}°)")
+            + ". The ground and up come from the scene (Z up): stand the Source's standard pose upright "
+            "(rotate its object or rig back), or apply the rotation of data exported Y-up")
     if frac < UPRIGHT_CENTROID_FRACTION:
         raise errors.PlacementError(
             f"{who} stands upside down in its standard pose (its centroid is at {frac:.2f} of its height; "
@@ -181,14 +179,50 @@ def check_upright(vertices, names=None):
     return axis
 
 
-def target_alignment(source_rest, target_rest, names=None):
-    """The Target's rest turned into the Source's frame (a Placement; see the module docstring)."""
+def _candidate_axes(axes=None):
+    """World axes, then the six axes of ``axes`` (a rotation: the Target object's), unit rows."""
+    out = [np.asarray(a, dtype=np.float64) for a in _AXES.values()]
+    if axes is not None:
+        A = np.asarray(axes, dtype=np.float64)
+        out += [sign * A[:, k] for k in range(3) for sign in (1.0, -1.0)]
+    return np.array(out)
+
+
+def read_up(estimate, axes=None):
+    """The exact up of a measured one: the nearest world axis or axis of ``axes`` within
+    AXIS_SNAP_DEGREES, or None when none is that near."""
+    d = np.asarray(estimate, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    candidates = _candidate_axes(axes)
+    cos = candidates @ d
+    k = int(np.argmax(cos))
+    if np.degrees(np.arccos(np.clip(cos[k], -1.0, 1.0))) <= AXIS_SNAP_DEGREES:
+        return candidates[k] / np.linalg.norm(candidates[k])
+    return None
+
+
+def target_alignment(source_rest, target_rest, names=None, axes=None):
+    """The Target's rest turned into the Source's frame (a Placement; see the module docstring).
+
+    axes: optional (3, 3) rotation of the Target's object (its world matrix without scale):
+    its axes are candidate ups besides the world's. Raises PlacementError when the measured
+    up is near none of them (a tilt read from the shape alone would be a guess)."""
     S = np.asarray(source_rest, dtype=np.float64)
     T = np.asarray(target_rest, dtype=np.float64)
     who = _label(names, "target", "the Target")
     src = _label(names, "source", "the Source")
     R = kabsch(T, S)
-    up = _snap(R.T @ np.array([0.0, 0.0, 1.0]))          # the Target's up, in its own coordinates
+    measured = R.T @ np.array([0.0, 0.0, 1.0])          # the Target's up, in its own coordinates
+    up = read_up(measured, axes)
+    if up is None:
+        off = float(np.degrees(np.arccos(np.clip(measured[2] / np.linalg.norm(measured), -1.0, 1.0))))
+        raise errors.PlacementError(
+            f"{who} is tilted {off:.0f}° from Z (its up, measured by fitting it onto {src}, points along "
+            f"{axis_name(measured)}), not along a world axis" + (" or one of its object's axes" if axes is not None
+                                                                 else "")
+            + f": its up can be read exactly only within {AXIS_SNAP_DEGREES:g}° of one (two bodies fit "
+            "within about 1°, so a tilt read from the shape alone would be a guess). Turn the Target's object, "
+            "not its mesh (any rotation of the object is fine), or apply only quarter turns to the mesh")
     tilt = _rotation_between(up, np.array([0.0, 0.0, 1.0]))
     center = T.mean(axis=0)
     tilted = (T - center) @ tilt.T
@@ -254,7 +288,38 @@ def check_heights(source_height, target_height, max_ratio=3.0, names=None):
         "for true extremes)")
 
 
-def check_posed_scale(source_rest, source_posed, polygons, names=None):
+#: A posed source whose lowest vertex is more than this below the ground (metres) is sunk
+#: into it (a rig moved down): the ground would push the result out. Motion capture puts
+#: feet a few centimetres under the floor; a body lying on the ground is on it.
+MAX_SINK = 0.10
+
+
+def check_posed_frames(source_rest, frames, polygons, names=None, frame_numbers=None, ground=None):
+    """``check_posed_scale`` on every frame (f, n, 3) of a motion, the message naming the
+    first bad frame (``frame_numbers``: the scene's, default 0-based). A few milliseconds a
+    frame: the add-on and the batch run it on every frame they solve, so a rig scaled or
+    turned (about the wrong pivots) at any frame is refused. With ``ground`` (metres), a
+    frame sunk more than MAX_SINK below it is refused too (PlacementError). How the posed
+    source stands or lies is not checked: that is the motion (a fall is legitimate), and
+    so is a motion above the ground (a jump; a lifted rig floats as the scene shows).
+    Returns the ratios."""
+    out = []
+    E = polygon_half_edges(polygons)[::4]
+    for k, frame in enumerate(frames):
+        number = frame_numbers[k] if frame_numbers is not None else k
+        out.append(check_posed_scale(source_rest, frame, polygons, names, frame=number, edges=E))
+        if ground is not None:
+            low = float(np.min(np.asarray(frame)[:, 2]))
+            if low < ground - MAX_SINK:
+                who = _label(names, "posed", "the posed source")
+                raise errors.PlacementError(
+                    f"{who} at frame {number} is {ground - low:.2f} m below the ground (its lowest vertex at "
+                    f"z = {low:.3g} m, the ground at {ground:.3g} m): the ground would push the result out of it. "
+                    "Move the rig up onto the ground, or set Ground Height to its feet")
+    return out
+
+
+def check_posed_scale(source_rest, source_posed, polygons, names=None, frame=None, edges=None):
     """Raise UnitsError when the posed source is not its rest's size or shape: the median
     edge length ratio (a pose barely changes it: 0.99-1.01 on the fixture poses) outside
     [1 / MAX_POSED_SCALE, MAX_POSED_SCALE] (an armature object scaled with its mesh), or
@@ -263,7 +328,7 @@ def check_posed_scale(source_rest, source_posed, polygons, names=None):
     # every 4th half-edge (each edge appears twice on a closed mesh): 13k of the 53k on the
     # MakeHuman mesh; the ratio and the mean change agree with all edges' within 0.004 on
     # the fixture poses, in a quarter of the time
-    E = polygon_half_edges(polygons)[::4]
+    E = polygon_half_edges(polygons)[::4] if edges is None else edges
     S = np.asarray(source_rest, dtype=np.float64)
     P = np.asarray(source_posed, dtype=np.float64)
 
@@ -273,7 +338,7 @@ def check_posed_scale(source_rest, source_posed, polygons, names=None):
 
     rest, posed = lengths(S), lengths(P)
     ratio = float(np.median(posed) / max(np.median(rest), 1e-30))
-    who = _label(names, "posed", "the posed source")
+    who = _label(names, "posed", "the posed source") + (f" at frame {frame}" if frame is not None else "")
     src = _label(names, "source", "the Source")
     if 1.0 / MAX_POSED_SCALE <= ratio <= MAX_POSED_SCALE:
         change = float(np.mean(np.abs(posed / np.maximum(rest, 1e-30) - 1.0)))
@@ -292,18 +357,21 @@ def check_posed_scale(source_rest, source_posed, polygons, names=None):
         + "Apply the scale to the rig and the mesh")
 
 
-def place(source_rest, source_posed, target_rest, polygons, settings=None, names=None, upright=True):
+def place(source_rest, source_posed, target_rest, polygons, settings=None, names=None, upright=True,
+          target_axes=None):
     """All placement checks, then the Target in the solve frame (a Placement).
 
     source_rest, source_posed, target_rest: (n, 3) metres in the scene; names:
-    optional {"source", "posed", "target"} -> how messages name them ("Source 'Walker'").
+    optional {"source", "posed", "target"} -> how messages name them ("Source 'Walker'");
+    target_axes: optional (3, 3) rotation of the Target's object (``target_alignment``).
     Raises PlacementError (Source not upright; upright=False skips that check: core's
-    validate does, as test primitives lie along X) and UnitsError (heights, posed scale).
+    validate does, as test primitives lie along X; the Target's up not readable) and
+    UnitsError (heights, posed scale).
     """
     max_ratio = getattr(settings, "max_height_ratio", 3.0) if settings is not None else 3.0
     if upright:
         check_upright(source_rest, names)
     check_posed_scale(source_rest, source_posed, polygons, names)
-    pl = target_alignment(source_rest, target_rest, names)
+    pl = target_alignment(source_rest, target_rest, names, target_axes)
     check_heights(pl.source_height, pl.target_height, max_ratio, names)
     return pl

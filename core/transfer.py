@@ -68,14 +68,16 @@ class TransferResult:
 
 
 def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
-                  contacts=None, never_attract=None, on_iteration=None, progress=None):
+                  contacts=None, never_attract=None, on_iteration=None, progress=None, target_axes=None):
     """Give the posed source the target's shape, keeping its kept contacts, without
     interpenetration.
 
     source_rest, source_posed, target_rest: (n, 3) metres, Z up, ground at
     settings.ground_height, the source's standard pose standing; the target may stand,
     face or lie any way (it is turned onto the source's rest first, see
-    ``core.placement``; the result is where the posed source is); polygons: shared
+    ``core.placement``; the result is where the posed source is; target_axes: optional
+    (3, 3) rotation of the Target's object, whose axes are candidate ups besides the
+    world's: a Target object turned any way is read exactly); polygons: shared
     (m, k) array or list of n-gons; parts:
     mapping part name -> vertex indices (each vertex in one part); root: root part.
     contacts: list of ContactGroup (default: ``detect_contacts`` with its defaults;
@@ -98,7 +100,7 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     key = _topology_key(polygons, parts, root)
     cached = _TOPOLOGY_CACHE.get(key)
     layout = validate(source_rest, source_posed, target_rest, polygons, parts, root, s,
-                      layout=cached["layout"] if cached else None)
+                      layout=cached["layout"] if cached else None, target_axes=target_axes)
     if contacts is not None:
         contacts = inputs.contacts(contacts, layout.n_vertices, layout.names)
     never_attract = inputs.mask("never_attract", never_attract, layout.n_vertices)
@@ -110,7 +112,7 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
             "blend": blend_weights(layout, polygons)}
     src_rest = np.asarray(source_rest, dtype=np.float64)
     posed = np.asarray(source_posed, dtype=np.float64)
-    placed = target_alignment(src_rest, np.asarray(target_rest, dtype=np.float64))
+    placed = target_alignment(src_rest, np.asarray(target_rest, dtype=np.float64), axes=target_axes)
     target = placed.target
     if contacts is None:
         contacts = _detect(src_rest, posed, layout, s, never_attract)

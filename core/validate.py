@@ -19,7 +19,8 @@ def _points(name, a):
 
 
 def validate(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
-             contacts=None, source_polygons=None, target_polygons=None, layout=None, names=None):
+             contacts=None, source_polygons=None, target_polygons=None, layout=None, names=None,
+             target_axes=None):
     """Check the inputs of ``transfer_pose``; return the PartLayout.
 
     layout: the PartLayout of this exact topology if already validated (skips the
@@ -40,6 +41,9 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
     scale). Whether the Source stands is the scene's question: ``core.placement.place``
     (the add-on and the batch call it) refuses a lying Source.
     names: optional {"source", "posed", "target"} -> how those messages name them.
+    target_axes: optional (3, 3) rotation of the Target's object: its axes are candidate
+    ups (``core.placement.target_alignment``; PlacementError when the Target's up is near
+    none of them nor a world axis).
     """
     from .contacts import kept_pairs
 
@@ -95,5 +99,6 @@ def validate(source_rest, source_posed, target_rest, polygons, parts, root, sett
             "the mesh must be closed and consistently oriented")
     if contacts is not None:
         kept_pairs(inputs.contacts(contacts, n, lay.names), n)
-    place(sr, sp_, tr, polygons, settings, names, upright=False)   # UnitsError
+    place(sr, sp_, tr, polygons, settings, names, upright=False,
+          target_axes=inputs.rotation("target_axes", target_axes))   # UnitsError, the Target's up
     return lay

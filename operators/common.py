@@ -89,6 +89,7 @@ class Inputs:
     fit: object = None
     character_rest: np.ndarray = None
     character_polygons: object = None
+    target_axes: np.ndarray = None   # the Target object's world rotation: its axes are candidate ups
 
     @property
     def vertex_count(self):
@@ -180,7 +181,7 @@ def gather_inputs(settings, need_parts=True, for_fit=False) -> Inputs:
         parts, root = source_parts(settings, source)
     inputs = Inputs(source=source, posed_source=posed, target=target,
                     source_rest=mesh_io.rest_vertices(source), target_rest=None,
-                    polygons=polygons, parts=parts, root=root)
+                    polygons=polygons, parts=parts, root=root, target_axes=mesh_io.object_rotation(target))
     if for_fit or other:
         inputs.character_rest = mesh_io.rest_vertices(target)
         inputs.character_polygons = mesh_io.polygons(target)
@@ -198,6 +199,14 @@ def gather_inputs(settings, need_parts=True, for_fit=False) -> Inputs:
     else:
         inputs.target_rest = inputs.character_rest if for_fit else mesh_io.rest_vertices(target)
     return inputs
+
+
+def check_source_placement(inputs):
+    """A Source-side object (the Source, the Posed Source, their rigs) turned off Z by its
+    own static transform is refused (``mesh_io.check_standing_objects``)."""
+    mesh_io.check_standing_objects([
+        ("Source", inputs.source), ("Source rig", mesh_io.armature_of(inputs.source)),
+        ("Posed Source", inputs.posed_source), ("Posed Source rig", mesh_io.armature_of(inputs.posed_source))])
 
 
 def _report_error(operator, error):

@@ -16,8 +16,8 @@ import numpy as np
 from .. import core
 from . import mesh_io
 from .jobs import StepJob
-from .common import (ObjectsPoll, gather_inputs, plural, reports_errors, select_vertices_in_edit_mode,
-                     settings_of)
+from .common import (ObjectsPoll, check_source_placement, gather_inputs, plural, reports_errors,
+                     select_vertices_in_edit_mode, settings_of)
 from .solver import checked_settings
 from .transfer import TransferDriver
 
@@ -97,7 +97,8 @@ class DetectJob(StepJob):
         self.inputs = gather_inputs(settings)
         self.settings = checked_settings(settings)
         self.layout = core.parts.part_layout(self.inputs.polygons, self.inputs.parts, self.inputs.root)
-        # ground contacts are along Z: a lying Source is refused here as by the transfer
+        # ground contacts are along Z: a lying or tilted Source is refused here as by the transfer
+        check_source_placement(self.inputs)
         core.placement.check_upright(self.inputs.source_rest, {"source": f"Source '{self.inputs.source.name}'"})
         self.posed_name = self.inputs.posed_source.name
         self.detected = 0  # frames detected (worker thread)

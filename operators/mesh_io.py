@@ -380,6 +380,68 @@ def armature_of(obj):
     return None
 
 
+def object_rotation(obj) -> np.ndarray:
+    """The object's world rotation (3, 3), without its scale."""
+    return np.array(obj.matrix_world.to_quaternion().to_matrix(), dtype=np.float64)
+
+
+#: A static object whose axes are all further than this from world Z is tilted (degrees).
+MAX_OBJECT_TILT = 1.0
+_TRANSFORM_PATHS = ("rotation_euler", "rotation_quaternion", "rotation_axis_angle", "delta_rotation_euler",
+                    "delta_rotation_quaternion", "matrix_world", "matrix_basis", "matrix_parent_inverse")
+
+
+def _object_fcurves(obj):
+    animation = obj.animation_data
+    action = animation.action if animation is not None else None
+    curves = list(animation.drivers) if animation is not None else []
+    if action is None:
+        return curves
+    if hasattr(action, "slots"):
+        from bpy_extras import anim_utils
+
+        slot = animation.action_slot
+        bag = anim_utils.action_get_channelbag_for_slot(action, slot) if slot is not None else None
+        return curves + (list(bag.fcurves) if bag is not None else [])
+    return curves + list(action.fcurves)
+
+
+def moves_by_itself(obj) -> bool:
+    """True when the object's rotation is animated (keys or drivers on it, a constraint,
+    or the same for a parent): its tilt is then motion (a fall), not placement."""
+    while obj is not None:
+        if len(obj.constraints) or any(c.data_path in _TRANSFORM_PATHS for c in _object_fcurves(obj)):
+            return True
+        obj = obj.parent
+    return False
+
+
+def object_tilt(obj) -> float:
+    """Degrees between world Z and the nearest of the object's own axes (0: it stands on an
+    axis: upright, turned about Z, or a quarter turn such as Y-up data)."""
+    R = object_rotation(obj)
+    return float(np.degrees(np.arccos(np.clip(np.abs(R[2, :]).max(), -1.0, 1.0))))
+
+
+def check_standing_objects(roles):
+    """Raise MeshInputError when a Source-side object (role -> object: the Source, the Posed
+    Source and their armatures) is turned off Z by its own static transform: a rig or object
+    turned to lean or lie is a placement error (the ground and up are the scene's), unlike a
+    motion that lies down (animated, see ``moves_by_itself``), which is the motion."""
+    seen = set()
+    for role, obj in roles:
+        if obj is None or obj.name in seen:
+            continue
+        seen.add(obj.name)
+        tilt = object_tilt(obj)
+        if tilt > MAX_OBJECT_TILT and not moves_by_itself(obj):
+            raise MeshInputError(
+                f"{role} '{obj.name}' is tilted {tilt:.1f}° off Z by its object transform (none of its axes is "
+                "along Z): the ground and up come from the scene, so a Source rig or object turned to lean or lie "
+                "is refused (a motion that lies down, animated, is fine). Turn it back upright (Alt+R clears its "
+                "rotation), or apply the rotation to its data if that is how it should stand")
+
+
 def _bone_parts_from_anchors(bones, anchors):
     """bone name -> part, inheriting down the hierarchy from anchored bones."""
     parts = {}

@@ -19,7 +19,7 @@ import numpy as np
 from .. import core
 from ..core import metrics
 from . import mesh_io
-from .common import gather_inputs, plural
+from .common import check_source_placement, gather_inputs, plural
 from .jobs import StepJob
 
 #: At most this many frames of a bake are evaluated for the report (metrics cost ~0.1 s a frame).
@@ -188,11 +188,13 @@ class TransferJob(StepJob):
                              "posed": f"Posed Source '{inp.posed_source.name}'",
                              "target": (f"Target '{inp.target.name}'" if inp.fit is None
                                         else f"the template fit of Target '{inp.target.name}'")}
+        check_source_placement(inp)   # a rig or object turned off Z: refused, not solved tilted
         core.validate(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons, inp.parts,
-                      inp.root, self.settings, names=self.object_names)
+                      inp.root, self.settings, names=self.object_names, target_axes=inp.target_axes)
         # the Source must stand; how core.transfer_pose will turn the Target, for the report
         self.placement = core.placement.place(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons,
-                                              self.settings, self.object_names).lines
+                                              self.settings, self.object_names,
+                                              target_axes=inp.target_axes).lines
         self.names = (inp.source.name, inp.posed_source.name, inp.target.name)
         self._near = self.character_evaluator = None
         if inp.fit is not None:
@@ -281,9 +283,10 @@ class TransferJob(StepJob):
     def read_frame(self, scene, frame):
         _source, posed, _target = self._objects()
         vertices = mesh_io.posed_vertices(posed, frame=frame, scene=scene)
-        if not self.posed:   # a scaled rig: refused before the solve (core.placement)
-            core.placement.check_posed_scale(self.inputs.source_rest, vertices,
-                                             self.inputs.polygons, self.object_names)
+        # every frame solved, as the batch (a rig scaled, torn or sunk into the ground at any
+        # frame: refused before the solve; ~2 ms a frame; core.placement.check_posed_frames)
+        core.placement.check_posed_frames(self.inputs.source_rest, [vertices], self.inputs.polygons,
+                                          self.object_names, [frame], self.settings.ground_height)
         return vertices
 
     def work(self):
@@ -324,7 +327,7 @@ class TransferJob(StepJob):
             try:
                 result = core.transfer_pose(inp.source_rest, posed, inp.target_rest, inp.polygons,
                                             inp.parts, inp.root, self.settings, contacts=groups,
-                                            progress=progress)
+                                            progress=progress, target_axes=inp.target_axes)
             except core.errors.Cancelled:
                 break  # Esc within the pose: this frame is dropped, nothing half-written
             self.iteration = self.iterations = 0
@@ -363,7 +366,8 @@ class TransferJob(StepJob):
                                              progress=progress, filter_strength=self.filter_strength,
                                              warm_iterations=self.warm_iterations,
                                              scale_root_motion=self.scale_root_motion,
-                                             keep_unfiltered=False)   # filtered in place: one copy
+                                             keep_unfiltered=False,   # filtered in place: one copy
+                                             target_axes=inp.target_axes)
         finally:
             frames.close()   # the temporary file goes; its frame count stays (progress)
         self.solve_seconds = time.perf_counter() - t0
@@ -481,9 +485,7 @@ class TransferJob(StepJob):
                     unmet[u["parts"]] = dict(u, frame=frames[i])
         # What the artist sees on the result: the worst over the evaluated frames (deepest
         # inside per vertex; a contact lost at any of them is lost).
-        inside = np.max([r["per_vertex"]["inside_depth_mm"] for r in rows], axis=0)
-        states = np.stack([r["per_vertex"]["contact"] for r in rows])
-        contact = np.where((states < 0).any(axis=0), -1, np.where((states > 0).any(axis=0), 1, 0))
+        inside, contact = metrics.worst_per_vertex([r["per_vertex"] for r in rows])
         mesh_io.write_check_attributes(obj, inside, contact)
         worst_pen = max(rows, key=lambda r: r["max_depth_nonadjacent_mm"])
         worst_pair = max(zip(sample, rows), key=lambda fr: fr[1]["penetration_worst_pair_depth_mm"])

@@ -123,7 +123,7 @@ def test_a_scaled_rig_that_deforms_an_unscaled_mesh_is_refused(demo_blend):
     bpy.context.scene.frame_set(FRAME)
     # the bones then turn about pivots 100 times too close: the walk is torn (edges 13-15 % off)
     _run_expecting_error(bpy.ops.shape_transfer.transfer_pose,
-                         "Posed Source 'average_male' is distorted: its edges differ in length by",
+                         f"Posed Source 'average_male' at frame {FRAME} is distorted: its edges differ in length by",
                          "Source 'average_male''s standard pose", "scaled armature object")
 
 
@@ -159,3 +159,57 @@ def test_the_demo_segmentation_from_armature_weights_is_one_piece_per_part(demo_
     report = mesh_io.partition_report(len(settings.source.data.vertices), parts,
                                       mesh_io.edges(settings.source), root, mesh_io.polygons(settings.source))
     assert report.island_parts == [] and report.ok, report.problems()
+
+
+OBLIQUE = [Matrix.Rotation(math.radians(30), 4, 'X'), Matrix.Rotation(math.radians(37), 4, (0.3, -0.8, 0.5)),
+           Matrix.Translation((1.0, -2.0, 0.7)) @ Matrix.Rotation(math.radians(-121), 4, (0.6, 0.6, -0.5))]
+
+
+@pytest.mark.parametrize("index", range(len(OBLIQUE)))
+def test_a_target_object_tilted_any_way_gives_the_aligned_result(demo_blend, aligned, index):
+    """Not quarter turns: read from the shape alone, the Target kept the fit's residual tilt
+    (1.8-4.3 mm mean off); the object's own axes give its up exactly."""
+    settings = open_demo(demo_blend)
+    _turn(settings.target, OBLIQUE[index])
+    shown, lines = _transfer(settings)
+    assert _mean_mm(shown, aligned) < 1.0
+    assert any(line.startswith("Placement: Target 'fat_male' was") for line in lines), lines
+
+
+def test_a_tilt_applied_to_the_target_mesh_is_refused_naming_it(demo_blend):
+    settings = open_demo(demo_blend)
+    target = settings.target
+    target.data.transform(OBLIQUE[1] @ target.matrix_world)   # the tilt in the coordinates themselves
+    target.matrix_world = Matrix.Identity(4)
+    bpy.context.view_layer.update()
+    bpy.context.scene.frame_set(FRAME)
+    _run_expecting_error(bpy.ops.shape_transfer.transfer_pose, "Target 'fat_male' is tilted 32° from Z",
+                         "Turn the Target's object, not its mesh")
+
+
+@pytest.mark.parametrize("degrees", [3.0, 30.0])
+def test_a_tilted_source_rig_is_refused_but_an_animated_fall_is_the_motion(demo_blend, degrees):
+    settings = open_demo(demo_blend)
+    rig = mesh_io.armature_of(settings.source)
+    _turn(rig, Matrix.Rotation(math.radians(degrees), 4, (1.0, 1.0, 0.0)))
+    bpy.context.scene.frame_set(FRAME)
+    _run_expecting_error(bpy.ops.shape_transfer.transfer_pose, f"is tilted {degrees:.1f}° off Z by its object",
+                         "average_male")
+    _run_expecting_error(bpy.ops.shape_transfer.detect_contacts, f"is tilted {degrees:.1f}° off Z")
+    # the same rotation keyed on the rig (a fall animated on the object) is motion: not this refusal
+    rig.keyframe_insert("rotation_euler", frame=1)
+    assert mesh_io.moves_by_itself(rig) and mesh_io.moves_by_itself(settings.source)
+
+
+def test_a_rig_scaled_at_a_later_frame_is_refused_naming_that_frame(demo_blend):
+    settings = open_demo(demo_blend)
+    rig = mesh_io.armature_of(settings.source)
+    settings.use_scene_range = False
+    settings.frame_start, settings.frame_end = 1, 3
+    settings.iterations = 1
+    rig.keyframe_insert("scale", frame=2)
+    rig.scale = (0.01, 0.01, 0.01)
+    rig.keyframe_insert("scale", frame=3)
+    bpy.context.scene.frame_set(1)
+    # before: only the first frame read was checked; every frame solved is now (as the batch)
+    _run_expecting_error(bpy.ops.shape_transfer.bake_animation, "Posed Source 'average_male' at frame 3 is")

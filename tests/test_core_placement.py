@@ -173,3 +173,70 @@ def test_a_part_of_two_islands_is_refused_naming_both_sizes():
 def test_the_fixture_segmentation_has_one_piece_per_part():
     topo = body_data.load_topology()
     assert core.parts.part_islands(topo.polygons, topo.labels()) == {}
+
+
+def rot(axis, degrees):
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    t = np.radians(degrees)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(t) * K + (1 - np.cos(t)) * K @ K
+
+
+def random_rotation(rng):
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@pytest.mark.parametrize("body", ["child", "fat_female"])
+def test_any_rotation_of_the_target_object_gives_the_aligned_result(case, body):
+    """Tilts that are not quarter turns: the fit's residual tilt (up to 0.94° between the fixture
+    bodies) used to stay in the Target, 1.8-4.3 mm mean off; read along the object's axes it is exact."""
+    topo, source, posed, _target, _ = case
+    target = body_data.load_body(body).rest
+    aligned = core.transfer_pose(source, posed, target, topo.polygons, topo.parts, topo.root, FAST)
+    rng = np.random.default_rng(4242)
+    for R in [rot([1, 0, 0], 30), rot([0.3, -0.8, 0.5], 37), random_rotation(rng)]:
+        moved = target @ R.T + rng.uniform(-3, 3, 3)
+        res = core.transfer_pose(source, posed, moved, topo.polygons, topo.parts, topo.root, FAST, target_axes=R)
+        assert mean_mm(res.vertices, aligned.vertices) < 1.0, np.round(R, 3)
+    # the same tilt in the coordinates themselves: up read from the shape alone would be a guess
+    with pytest.raises(errors.PlacementError, match=r"Target 'T' is tilted 3[678]° from Z .* not along a world axis"):
+        placement.place(source, posed, target @ rot([1, 0, 0], 37).T, topo.polygons, names={"target": "Target 'T'"})
+    with pytest.raises(errors.PlacementError, match=r"is tilted 3[678]° from Z"):
+        core.transfer_pose(source, posed, target @ rot([1, 0, 0], 37).T, topo.polygons, topo.parts, topo.root, FAST)
+    with pytest.raises(errors.InputTypeError, match="target_axes: not a rotation"):
+        core.validate(source, posed, target, topo.polygons, topo.parts, topo.root, target_axes=np.eye(3) * 2)
+
+
+def test_a_source_rig_turned_about_z_moves_the_result_and_a_tilted_one_is_refused(case):
+    topo, source, posed, target, aligned = case
+    R, shift = rot([0, 0, 1], 37), np.array([1.5, -2.0, 0.0])
+    res = core.transfer_pose(source @ R.T + shift, posed @ R.T + shift, target, topo.polygons, topo.parts,
+                             topo.root, FAST)
+    assert mean_mm(res.vertices, aligned.vertices @ R.T + shift) < 1.0
+    tilted = rot([1, 1, 0], 10)
+    with pytest.raises(errors.PlacementError, match=r"does not stand upright.*\d+° from Z \(a standing body's is "
+                                                    r"within 5°\)"):
+        placement.place(source @ tilted.T, posed @ tilted.T, target, topo.polygons, core.Settings())
+    # lifted off the ground: the motion floats, as the scene shows (no refusal, no ground contacts);
+    # sunk into it: refused, naming the frame
+    placement.place(source + [0, 0, 0.3], posed + [0, 0, 0.3], target, topo.polygons, core.Settings())
+    placement.check_posed_frames(source, [posed + [0, 0, 0.3]], topo.polygons, ground=0.0)
+    with pytest.raises(errors.PlacementError, match=r"posed source at frame 4 is 0.3\d m below the ground"):
+        placement.check_posed_frames(source, [posed, posed - [0, 0, 0.3]], topo.polygons, frame_numbers=[3, 4],
+                                     ground=0.0)
+
+
+def test_every_frame_of_a_motion_is_checked_and_the_bad_frame_named(case):
+    topo, source, posed, target, _ = case
+    frames = np.stack([posed, posed, posed * 0.01])
+    with pytest.raises(errors.UnitsError, match=r"posed source at frame 7 is 0\.0099? times the size"):
+        placement.check_posed_frames(source, frames, topo.polygons, frame_numbers=[5, 6, 7])
+    # a fall is the motion: a frame lying on the ground passes
+    lying = posed @ rot([1, 0, 0], 90).T
+    ratios = placement.check_posed_frames(source, np.stack([posed, lying]), topo.polygons)
+    assert max(abs(r - 1.0) for r in ratios) < 0.01
