@@ -540,15 +540,13 @@ class Batch:
                                         ("posed source", posed), ("posed source rig", mio.armature_of(posed))])
             layout = core.validate(src_rest, frames_v[0], tgt_rest, polygons, parts, root, settings,
                                    names=names, target_axes=self.target_axes)
-            # every solved frame, as the add-on: a rig scaled or torn at any frame (~2 ms a frame)
-            core.placement.check_posed_frames(src_rest, frames_v, polygons, names, solved, settings.ground_height)
-        except (core.TransferError, mio.MeshInputError) as exc:
-            raise BatchError(str(exc))
-        # how the target was turned onto the source (core does the same inside transfer_pose)
-        try:   # the source must stand (PlacementError)
+            # the source must stand (PlacementError); how the target was turned onto the source
+            # (core does the same inside transfer_pose)
             self.placement = core.placement.place(src_rest, frames_v[0], tgt_rest, polygons, settings, names,
                                                   target_axes=self.target_axes).lines
-        except core.TransferError as exc:
+            # every solved frame, as the add-on: a rig scaled, torn or sunk at any frame (~2 ms a frame)
+            core.placement.check_posed_frames(src_rest, frames_v, polygons, names, solved, settings.ground_height)
+        except (core.TransferError, mio.MeshInputError) as exc:
             raise BatchError(str(exc))
         for line in self.placement:
             self.log(line)
