@@ -505,14 +505,19 @@ MOCAP_FPS = 30
 
 
 def mocap_frames(clip, body, fps):
-    """The clip on ``body``'s MPFB2 cmu_mb rig, as Load Motion puts it (leg IK, levelled,
-    grounded, stance foot locked): (f, n, 3) vertices and seconds."""
+    """The clip on ``body``'s MPFB2 cmu_mb rig, as Load Motion puts it (leg IK, hands kept
+    out of the body, levelled, grounded, stance foot locked): (f, n, 3) vertices and seconds."""
     from contact_shape_transfer.core import bone_maps, mocap
+
+    from contact_shape_transfer.core.mesh import triangulate, vertex_normals
 
     t0 = time.perf_counter()
     data = body_data.load_rig("cmu_mb")
     rig = mocap.Rig(data.bone_names, data.bone_parents, data.heads[body.name], data.tails[body.name])
-    m = mocap.retarget(clip, rig, bone_maps.map_bones(clip.joints, rig.names), fps)
+    bone_map = bone_maps.map_bones(clip.joints, rig.names)
+    m = mocap.retarget(clip, rig, bone_map, fps)
+    normals = vertex_normals(body.rest, triangulate(body_data.load_topology().polygons))
+    mocap.clear_arms(rig, m, bone_map, body.rest, data.weights, normals)
     soles = np.flatnonzero(body.rest[:, 2] < body.rest[:, 2].min() + 0.02)
     mocap.ground(rig, m, body.rest[soles], data.weights[soles].toarray())
     frames = mocap.pose_points(rig, m, body.rest, data.weights)

@@ -401,6 +401,146 @@ def _leg_ik(R_world, G, rig, bones, clip_pos, clip_hips, clip_pelvis, rig_pelvis
     R_world[:, knee_b] = _align(R_world[:, knee_b], shin, T - K)
 
 
+def _subtree(parents, root: int) -> np.ndarray:
+    """(b,) bool: ``root`` and its descendants (parents precede children)."""
+    inside = np.zeros(len(parents), dtype=bool)
+    inside[root] = True
+    for j, p in enumerate(parents):
+        if p >= 0 and inside[p]:
+            inside[j] = True
+    return inside
+
+
+def clear_arms(rig: Rig, motion: Motion, bone_map: BoneMap, points: np.ndarray, weights,
+               normals: np.ndarray, margin: float = 0.005, reach: float = 0.08,
+               max_angle: float = np.radians(30.0)) -> Motion:
+    """Keep the forearms and hands out of the trunk and thighs (in place, and return it).
+
+    Rotations copied onto other proportions swing the arms where the actor's were, but
+    from other shoulders: CMU 12_01's shoulders are 1.9x its hip joints' width apart, the
+    MPFB2 average male's 1.7x, and its trunk is longer (the wrists hang at the hips, not
+    below them), so its hands went 42-46 mm into its thighs at every swing — a real actor's
+    hand never does. Per frame, each upper arm is turned away from the body (about the
+    shoulder, in the plane of the shoulder-to-forearm vector and the pelvis's outward
+    axis) by the smallest angle (up to ``max_angle``) that leaves every forearm and hand
+    point at least ``margin`` metres outside the trunk and thighs; the angles are then
+    widened and smoothed over 0.2 s (never below a frame's own), so the arm does not pop.
+    Forearm and hand keep their rotations relative to the upper arm.
+
+    ``points`` (n, 3) rest vertices in armature space, ``weights`` (n, b) their skin weights
+    (dense or scipy sparse, rows summing to 1), ``normals`` (n, 3) their rest vertex
+    normals. The trunk and thighs are the points whose largest weight is on a bone under
+    the hips but not under the shins or the chest (``Spine1``); the arm points, under the
+    forearm. Inside is judged against the nearest trunk/thigh point and its normal (a
+    signed distance; points farther than ``reach`` from every body point are outside).
+    Rigs without those bones are left as they are."""
+    from scipy.spatial import cKDTree
+
+    canon = {bone_map.canonical[j]: bone_map.pairs[j][0] for j in bone_map.pairs if j in bone_map.canonical}
+    need = ("Hips", "Spine1", "LeftLeg", "RightLeg", "LeftArm", "LeftForeArm", "RightArm", "RightForeArm")
+    if any(n not in canon for n in need):
+        motion.info["arm_clearance_deg"] = None
+        return motion
+    index = {n: i for i, n in enumerate(rig.names)}
+    b = {n: index[canon[n]] for n in need}
+    W = weights.toarray() if hasattr(weights, "toarray") else np.asarray(weights, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
+    dominant = W.argmax(axis=1)
+    def under(n):
+        return _subtree(rig.parents, b[n])
+
+    body_bones = under("Hips") & ~under("LeftLeg") & ~under("RightLeg") & ~under("Spine1")
+    body = np.flatnonzero(body_bones[dominant])
+    G = body_data.bone_transforms(rig.parents, rig.heads, motion.rotations, motion.root_translation)
+    f = len(G)
+    G0 = G.copy()
+    G0[..., 3] = 0.0
+    B = body_data.skin_vertices(W[body], points[body], G)             # (f, k, 3)
+    N = body_data.skin_vertices(W[body], normals[body], G0)
+    N /= np.maximum(np.linalg.norm(N, axis=2, keepdims=True), 1e-12)
+    trees = [cKDTree(B[t]) for t in range(f)]
+    lows, highs = B.min(axis=1), B.max(axis=1)
+    hips = b["Hips"]
+    side_sign = {"Left": np.sign(rig.heads[b["LeftArm"], 0] - rig.heads[hips, 0]) or 1.0}
+    side_sign["Right"] = -side_sign["Left"]
+    R_world = G[..., :3]
+    applied = {}
+    for side in ("Left", "Right"):
+        arm = b[f"{side}Arm"]
+        sel = np.flatnonzero(under(f"{side}ForeArm")[dominant])
+        if not len(sel) or not len(body):
+            continue
+        A = body_data.skin_vertices(W[sel], points[sel], G)            # (f, k, 3)
+        S = np.einsum("fij,j->fi", G[:, arm, :, :3], rig.heads[arm]) + G[:, arm, :, 3]
+        out = R_world[:, hips] @ np.array([side_sign[side], 0.0, 0.0])
+        v = A.mean(axis=1) - S
+        axis = np.cross(v, out)
+        axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+        need_angle = np.zeros(f)
+        for t in range(f):
+            box = np.all((A[t] >= lows[t] - reach) & (A[t] <= highs[t] + reach), axis=1)
+            d = np.full(len(A[t]), np.inf)
+            i = np.zeros(len(A[t]), dtype=np.int64)
+            if box.any():
+                d[box], i[box] = trees[t].query(A[t][box], distance_upper_bound=reach)
+            ok = np.flatnonzero(np.isfinite(d))
+            if not len(ok):
+                continue
+            sd = np.sum((A[t][ok] - B[t][i[ok]]) * N[t][i[ok]], axis=1)
+            if sd.min() >= margin:
+                continue
+            # the points that can decide it (the others are well outside), about the shoulder
+            X0 = A[t][ok[sd < margin + 0.03]] - S[t]
+            lever = max(float(np.linalg.norm(np.cross(axis[t], X0), axis=1).max()), 1e-3)
+
+            def gap(angle):
+                X = Rotation.from_rotvec(axis[t] * angle).apply(X0) + S[t]
+                dd, ii = trees[t].query(X, distance_upper_bound=reach)
+                good = np.isfinite(dd)
+                if not good.any():
+                    return np.inf
+                return float(np.min(np.sum((X[good] - B[t][ii[good]]) * N[t][ii[good]], axis=1))) - margin
+
+            # secant-like steps outwards (the gap grows with the angle), then bisection
+            lo, g = 0.0, float(sd.min()) - margin
+            hi = None
+            angle = min(max_angle, 1.2 * -g / lever)
+            for _ in range(8):
+                g = gap(angle)
+                if g >= 0:
+                    hi = angle
+                    break
+                lo = angle
+                if angle >= max_angle:
+                    break
+                angle = min(max_angle, angle + max(1.5 * -g / lever, np.radians(1.0)))
+            if hi is None:
+                need_angle[t] = max_angle
+                continue
+            for _ in range(3):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if gap(mid) < 0 else (lo, mid)
+            need_angle[t] = hi
+        if not need_angle.any():
+            applied[side] = 0.0
+            continue
+        w = max(1, int(round(0.2 * motion.fps)))
+        padded = np.pad(need_angle, w, mode="edge")
+        widened = np.lib.stride_tricks.sliding_window_view(padded, 2 * w + 1).max(axis=1)
+        k = np.exp(-0.5 * (np.arange(-w, w + 1) / (w / 2.0)) ** 2)
+        angle = np.convolve(np.pad(widened, w, mode="edge"), k / k.sum(), mode="valid")
+        angle = np.maximum(angle, need_angle)
+        turn = Rotation.from_rotvec(axis * angle[:, None]).as_matrix()
+        parent = rig.parents[arm]
+        new_world = turn @ R_world[:, arm]
+        local = new_world if parent < 0 else np.swapaxes(R_world[:, parent], -1, -2) @ new_world
+        motion.rotations[:, arm] = Rotation.from_matrix(local).as_rotvec()
+        applied[side] = float(np.degrees(angle.max()))
+    motion.info["arm_clearance_deg"] = applied
+    return motion
+
+
 def pose_points(rig: Rig, motion: Motion, points: np.ndarray, weights) -> np.ndarray:
     """Points (k, 3, armature space) skinned by ``weights`` (k, b; rows sum to 1) on every
     frame of the motion: (f, k, 3) metres."""

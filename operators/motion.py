@@ -115,25 +115,38 @@ def rig_of(armature_object) -> mocap.Rig:
                      tails=np.array([tuple(b.tail_local) for b in order], dtype=np.float64))
 
 
-def sole_points(mesh_object, armature_object, rig: mocap.Rig):
-    """The rest mesh's lowest vertices (within SOLE_BAND of the lowest) in armature space,
-    with their skin weights over the rig's bones (rows normalised)."""
+def skin_of(mesh_object, armature_object, rig: mocap.Rig):
+    """The rest mesh in armature space: (points (n, 3), skin weights (n, b) over the rig's
+    bones (rows normalised; unweighted vertices get all-zero rows), vertex normals (n, 3))."""
+    from ..core.mesh import triangulate, vertex_normals
+
     world = mesh_io.rest_vertices(mesh_object)
-    low = np.flatnonzero(world[:, 2] < world[:, 2].min() + SOLE_BAND)
     names, weights = mesh_io.vertex_group_weights(mesh_object, names=None)
     bone_index = {n: i for i, n in enumerate(rig.names)}
-    W = np.zeros((len(low), len(rig.names)))
+    W = np.zeros((len(world), len(rig.names)))
     for g, name in enumerate(names):
         if name in bone_index:
-            W[:, bone_index[name]] = weights[low, g]
+            W[:, bone_index[name]] = weights[:, g]
     total = W.sum(axis=1)
-    keep = total > 0
+    W[total > 0] /= total[total > 0, None]
+    inv = np.linalg.inv(np.array(armature_object.matrix_world))
+    points = world @ inv[:3, :3].T + inv[:3, 3]
+    normals = vertex_normals(points, triangulate(mesh_io.polygons(mesh_object)))
+    return points, W, normals
+
+
+def sole_points(mesh_object, armature_object, rig: mocap.Rig, skin=None):
+    """The rest mesh's lowest vertices (within SOLE_BAND of the lowest) in armature space,
+    with their skin weights over the rig's bones (rows normalised). ``skin``: ``skin_of``'s
+    result if the caller has it."""
+    world = mesh_io.rest_vertices(mesh_object)
+    low = np.flatnonzero(world[:, 2] < world[:, 2].min() + SOLE_BAND)
+    points, W, _ = skin_of(mesh_object, armature_object, rig) if skin is None else skin
+    keep = W[low].sum(axis=1) > 0
     if not keep.any():
         raise MotionError(f"'{mesh_object.name}': its lowest vertices have no weights of "
                           f"armature '{armature_object.name}'")
-    inv = np.linalg.inv(np.array(armature_object.matrix_world))
-    points = world[low[keep]] @ inv[:3, :3].T + inv[:3, 3]
-    return points, W[keep] / total[keep, None]
+    return points[low[keep]], W[low[keep]]
 
 
 def _bone_basis(armature_object, rig: mocap.Rig, motion: mocap.Motion):
@@ -203,7 +216,7 @@ def key_motion(armature_object, rig: mocap.Rig, motion: mocap.Motion, first_fram
 
 
 def load_motion(context, mesh_object, filepath, clip_preset=None, rig_preset=None, rest="AUTO",
-                ground=True, first_frame=None):
+                ground=True, first_frame=None, clear_arms=True):
     """Put the BVH clip onto the armature deforming ``mesh_object``; returns a dict for the
     report: armature, action, previous action, frames, mapping, scale, warnings.
     Raises MotionError (nothing changed) for bad input."""
@@ -228,8 +241,11 @@ def load_motion(context, mesh_object, filepath, clip_preset=None, rig_preset=Non
     fps = scene.render.fps / scene.render.fps_base
     motion = mocap.retarget(clip, rig, bone_map, fps, rest=rest)
     warnings = []
+    skin = skin_of(mesh_object, armature_object, rig) if clear_arms or ground else None
+    if clear_arms:
+        mocap.clear_arms(rig, motion, bone_map, *skin)
     if ground:
-        points, weights = sole_points(mesh_object, armature_object, rig)
+        points, weights = sole_points(mesh_object, armature_object, rig, skin)
         mocap.ground(rig, motion, points, weights, np.array(armature_object.matrix_world))
     if abs(motion.floor_gap) > 0.35:
         where = "above" if motion.floor_gap > 0 else "below"
@@ -279,6 +295,10 @@ class CST_OT_load_motion(bpy.types.Operator):
     ground: bpy.props.BoolProperty(name="Put on the Ground", default=True,
                                    description="Move the clip up or down so that the lowest sole "
                                                "vertex of its lowest frame is at z = 0")
+    clear_arms: bpy.props.BoolProperty(name="Keep Hands Out of the Body", default=True,
+                                       description="Turn the upper arms out where the copied swing "
+                                                   "would put a hand or forearm inside the trunk or "
+                                                   "thighs of this body (other proportions than the actor's)")
 
     @classmethod
     def poll(cls, context):
@@ -307,7 +327,8 @@ class CST_OT_load_motion(bpy.types.Operator):
         obj = settings.posed_source or settings.source
         try:
             out = load_motion(context, obj, self.filepath, _preset(self.clip_preset),
-                              _preset(self.rig_preset), self.rest, self.ground)
+                              _preset(self.rig_preset), self.rest, self.ground,
+                              clear_arms=self.clear_arms)
         except MotionError as error:
             self.report({'ERROR'}, str(error))
             return {'CANCELLED'}
