@@ -381,6 +381,43 @@ def _restore_volumes(layout, frames, target_volumes, hold=None, tolerance=0.005,
     return out
 
 
+def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, reach=0.02, rounds=2):
+    """Undo the filter where it sinks a part into another (in place on ``frames``).
+
+    The post-pass moves each vertex on its own: where two parts pass close (a fat walker's
+    thighs, an arm swinging past the belly) the smoothed frame can put a vertex deeper
+    inside another part than the solve left it. Per frame, vertices deeper than ``depth``
+    metres inside another part (``collision``: the solver's repulsion, the same rule as the
+    metrics) or below ``ground`` (None: no ground), and every vertex within ``reach`` metres
+    of them (the surface they are in), are blended back to the unfiltered frame with the
+    hold's smooth falloff (``weights_of``), up to ``rounds`` times. Returns the number of
+    frames changed."""
+    from scipy.spatial import cKDTree
+
+    changed = 0
+    n = frames.shape[1]
+    for t in range(len(frames)):
+        touched = False
+        for _ in range(rounds):
+            X = frames[t]
+            pen = collision.penetrations(X)
+            mask = np.zeros(n, dtype=bool)
+            deep = pen.vertex[pen.depth > depth]
+            mask[deep] = True
+            if ground is not None:
+                mask |= X[:, 2] < ground - depth
+            if not mask.any():
+                break
+            if len(deep):
+                near = cKDTree(X).query_ball_point(X[np.unique(deep)], reach)
+                mask[np.unique(np.concatenate([np.asarray(k, dtype=np.int64) for k in near]))] = True
+            w = weights_of(mask)
+            frames[t] += w[:, None] * (unfiltered[t] - X)
+            touched = True
+        changed += touched
+    return changed
+
+
 def _pose_groups(groups, frame):
     """The groups occurring at ``frame`` as plain ContactGroups (for transfer_pose)."""
     out = []
@@ -619,6 +656,20 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
         # Held (planted) vertices keep their unfiltered place while their neighbours
         # are filtered: at stance handovers that changed a foot's volume by up to 6 %.
         R = _restore_volumes(layout, R, part_volumes(layout, target), hold, copy=False)
+        if resolve_depth > 0:
+            # the filter must not undo what the solve fixed: where it sinks a part into
+            # another deeper than resolve_depth, that neighbourhood keeps its solved place
+            if model is not None:
+                collision = model.collision
+            else:
+                from .collision import CollisionModel
+                collision = CollisionModel(layout, s.joint_radius_factor)
+                collision.ignore_rest_overlaps(target)
+            if weights is None:
+                from .mesh import uniform_laplacian
+                weights = _hold_weights(uniform_laplacian(layout.n_vertices, polygons))
+            _guard_depth(collision, R, unfiltered, weights, resolve_depth,
+                         s.ground_height if s.use_ground else None)
     met = frame_metrics(R, s.ground_height, frame_pairs, threshold, pinned)
     for t in range(done):
         met[t]["repulsion"] = float(energies[t]["repulsion"][-1])

@@ -95,8 +95,11 @@ def test_blender_plays_exactly_the_retargeted_pose(loaded):
     body = body_data.load_body("average_male")
     clip = motion.read_clip(CLIP)
     r = motion.rig_of(rig)
-    m = mocap.retarget(clip, r, bone_maps.map_bones(clip.joints, r.names), FPS)
-    points, weights = motion.sole_points(source, rig, r)
+    bone_map = bone_maps.map_bones(clip.joints, r.names)
+    m = mocap.retarget(clip, r, bone_map, FPS)
+    skin = motion.skin_of(source, rig, r)
+    mocap.clear_arms(r, m, bone_map, *skin)
+    points, weights = motion.sole_points(source, rig, r, skin)
     mocap.ground(r, m, points, weights, np.array(rig.matrix_world))
     # The demo's bones are the topology's, some renamed ('foot.L' -> 'foot_bone.L').
     index = {n: i for i, n in enumerate(r.names)}
@@ -227,6 +230,44 @@ def test_the_ankles_go_where_the_clips_are_and_the_knees_do_not_cross():
             assert (clip_feet - feet).min() > 0.02, (clip_feet - feet).min()
 
 
+def _hand_depth(layout, frames):
+    """Deepest forearm or hand vertex inside the trunk or a leg over the frames, mm."""
+    worst = 0.0
+    for frame in frames:
+        pen = core.metrics.penetration(layout, frame)
+        for pair, depth in pen["depth_by_pair_mm"].items():
+            inner, outer = pair.split(">")
+            if inner.split(".")[0] in ("hand", "forearm") and outer.split(".")[0] in (
+                    "hips", "belly", "thigh", "shin"):
+                worst = max(worst, depth)
+    return worst
+
+
+def test_the_hands_swing_past_the_thighs_not_through_them(loaded):
+    """The copied arm swing on the average male's proportions (narrower shoulders and a
+    longer trunk than the actor's) put its hands 42-46 mm into its thighs; clear_arms turns
+    the upper arms out by a few degrees where that happens. Every 4th frame measured."""
+    topology = body_data.load_topology()
+    layout = core.part_layout(topology.polygons, topology.parts, topology.root)
+    body = body_data.load_body("average_male")
+    rig, data = _cmu_rig()
+    clip = motion.read_clip(CLIP)
+    bone_map = bone_maps.map_bones(clip.joints, rig.names)
+    normals = core.mesh.vertex_normals(body.rest, core.mesh.triangulate(topology.polygons))
+    depth = {}
+    for clear in (False, True):
+        m = mocap.retarget(clip, rig, bone_map, FPS)
+        if clear:
+            mocap.clear_arms(rig, m, bone_map, body.rest, data.weights, normals)
+        depth[clear] = _hand_depth(layout, mocap.pose_points(rig, m, body.rest, data.weights)[::4])
+    assert depth[False] > 20.0 and depth[True] <= 1.0, depth
+    turned = m.info["arm_clearance_deg"]
+    assert 0.0 < max(turned.values()) < 10.0, turned     # a few degrees, not another motion
+    # the demo's MakeHuman rig, as Load Motion put the clip on it (the fixture's frames)
+    _source, _rig, V = loaded
+    assert _hand_depth(layout, V[::4]) <= 1.0
+
+
 def test_add_demo_characters_with_the_cmu_rig_plays_the_clip():
     assert bpy.ops.shape_transfer.add_demo_characters(motion='CMU') == {'FINISHED'}
     settings = bpy.context.scene.shape_transfer
@@ -248,17 +289,20 @@ def test_add_demo_characters_with_the_cmu_rig_plays_the_clip():
 
 def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
     """10 frames of the CMU walk on the cmu_mb rig (posed in numpy exactly as Blender plays
-    it, see above) onto the fat male, every frame measured (core.metrics; part volumes by
-    core.volume.part_volumes): part volumes within 2 % of the target's, foot skating
-    <= 2 mm/frame on planted feet, nothing under the ground. Depth: NOT within the issue's
-    2 mm — the source's own thighs overlap 30-50 mm on these frames (its narrow gait) and
-    the result keeps some of it (measured 5.0 mm with the old per-part closure, 7.3 mm with
-    the paper's closure of session 4); held here at 8 mm so a regression shows."""
+    it, see above, hands kept out of the body) onto the fat male, every frame measured
+    (core.metrics; part volumes by core.volume.part_volumes): part volumes within 2 % of the
+    target's, foot skating <= 2 mm/frame on planted feet, nothing under the ground, no vertex
+    deeper than 2 mm inside another part (issue #16's bounds). Before the hands were kept
+    out of the source's thighs (42-46 mm inside them) this bake ended 5.0-7.3 mm deep; the
+    filter's depth guard keeps the post-pass from sinking the hands back in."""
     topology = body_data.load_topology()
     source, target = body_data.load_body("average_male"), body_data.load_body("fat_male")
     rig, data = _cmu_rig()
     clip = motion.read_clip(CLIP)
-    m = mocap.retarget(clip, rig, bone_maps.map_bones(clip.joints, rig.names), 24)
+    bone_map = bone_maps.map_bones(clip.joints, rig.names)
+    m = mocap.retarget(clip, rig, bone_map, 24)
+    normals = core.mesh.vertex_normals(source.rest, core.mesh.triangulate(topology.polygons))
+    mocap.clear_arms(rig, m, bone_map, source.rest, data.weights, normals)
     soles = np.flatnonzero(source.rest[:, 2] < 0.02)
     mocap.ground(rig, m, source.rest[soles], data.weights[soles].toarray())
     frames = mocap.pose_points(rig, m, source.rest, data.weights)[4:14]
@@ -275,7 +319,7 @@ def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
     skating = res.sequence_metrics()["foot_skating_mm_per_frame"]
     assert worst["volume"] <= 2.0 and worst["ground"] <= 2.0, worst
     assert skating is not None and skating <= 2.0, skating
-    assert worst["depth"] <= 8.0, worst   # issue #16 asks 2 mm: not met (docs/mocap.md)
+    assert worst["depth"] <= 2.0, worst
 
 
 def test_a_long_bake_shows_the_frame_count_and_the_time_left():
