@@ -390,11 +390,11 @@ def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, 
     metres inside another part (``collision``: the solver's repulsion, the same rule as the
     metrics) or below ``ground`` (None: no ground), and every vertex within ``reach`` metres
     of them (the surface they are in), are blended back to the unfiltered frame with the
-    hold's smooth falloff (``weights_of``), up to ``rounds`` times. Returns the number of
-    frames changed."""
+    hold's smooth falloff (``weights_of``), up to ``rounds`` times. Returns the indices of
+    the frames changed."""
     from scipy.spatial import cKDTree
 
-    changed = 0
+    changed = []
     n = frames.shape[1]
     for t in range(len(frames)):
         touched = False
@@ -414,8 +414,9 @@ def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, 
             w = weights_of(mask)
             frames[t] += w[:, None] * (unfiltered[t] - X)
             touched = True
-        changed += touched
-    return changed
+        if touched:
+            changed.append(t)
+    return np.array(changed, dtype=np.int64)
 
 
 def _pose_groups(groups, frame):
@@ -668,8 +669,13 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             if weights is None:
                 from .mesh import uniform_laplacian
                 weights = _hold_weights(uniform_laplacian(layout.n_vertices, polygons))
-            _guard_depth(collision, R, unfiltered, weights, resolve_depth,
-                         s.ground_height if s.use_ground else None)
+            guarded = _guard_depth(collision, R, unfiltered, weights, resolve_depth,
+                                   s.ground_height if s.use_ground else None)
+            if len(guarded):
+                # the blend bends the skin between solved and filtered places, as the hold
+                # does (a fat female's hand lost 7.4 % at a swing): volumes once more
+                R[guarded] = _restore_volumes(layout, R[guarded], part_volumes(layout, target),
+                                              None if hold is None else hold[guarded], copy=False)
     met = frame_metrics(R, s.ground_height, frame_pairs, threshold, pinned)
     for t in range(done):
         met[t]["repulsion"] = float(energies[t]["repulsion"][-1])
