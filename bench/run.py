@@ -605,6 +605,10 @@ def parse_args(argv):
                     help="the motion-capture section (CMU walk onto fat male, child, fat female): "
                          "after the cases (default in full mode), alone, or not (default --quick)")
     ap.add_argument("--mocap-frames", type=int, help="first N frames of the clip (default: all)")
+    ap.add_argument("--topology", choices=("with", "only", "none"), default=None,
+                    help="the cross-topology section (bench/topology.py: remeshed targets x contact poses, "
+                         "a remeshed source): after the cases (default in full mode), alone, or not "
+                         "(default --quick)")
     return ap.parse_args(argv)
 
 
@@ -635,8 +639,16 @@ def main(argv=None) -> int:
     cases = build_cases(args.quick, split(args.sources) or SOURCES, split(args.targets), split(args.poses))
     if args.mocap is None:
         args.mocap = "none" if args.quick else "with"
+    if args.topology is None:
+        args.topology = "none" if args.quick else "with"
+    if args.topology == "only":
+        cases = []
+        if args.mocap != "only":
+            args.mocap = "none"
     if args.mocap == "only":
         cases = []
+        if args.topology != "only":
+            args.topology = "none"
     if args.half != "all":
         cases = [c for c in cases if half(c) == args.half]
     for note in notes.values():
@@ -670,6 +682,10 @@ def main(argv=None) -> int:
         finally:
             rig.close()
     mocap_section = run_mocap(frame_limit=args.mocap_frames) if args.mocap != "none" else None
+    topology_section = None
+    if args.topology != "none":
+        from contact_shape_transfer.bench import topology as topology_bench
+        topology_section = topology_bench.run_section(log=lambda s: log(f"  topology: {s[:160]}"))
     total = time.perf_counter() - t_start
 
     summary = summarize(results, methods)
@@ -707,6 +723,9 @@ def main(argv=None) -> int:
     if mocap_section is not None:
         say(format_mocap(mocap_section))
         say()
+    if topology_section is not None:
+        say(topology_bench.format_section(topology_section))
+        say()
     versus = format_paper_vs_fast(results)
     if versus:
         say(versus)
@@ -730,6 +749,7 @@ def main(argv=None) -> int:
         "machine": machine_info(), "load_average_at_start": load_start, "total_seconds": total, "notes": list(notes.values()),
         "summary": summary, "summary_by_half": halves, "half": args.half, "cases": results,
         "mocap": mocap_section,
+        "topology": topology_section,
     }
     if args.output:
         paths = [pathlib.Path(args.output)]

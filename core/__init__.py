@@ -24,5 +24,5 @@ from .animation import check_animation_options
 from .errors import SettingsError, InputTypeError
 from .face_sets import compare_polygons
 from . import metrics, body_data
-from . import template_fit, binding
+from . import template_fit, binding, settle, source_fit
 from . import placement

@@ -14,9 +14,10 @@ its nearest part (least-squares rotation and translation of that part's template
 vertices, Kabsch). ``Binding.far`` marks them; ``evaluate`` reports nothing, the
 caller says how many (``Binding.far_count``).
 
-Each character vertex also gets the part label of the template vertex with the
-largest barycentric weight: the part labels carried through the binding (for
-measuring penetration, contacts and volumes on the character's own mesh).
+Each character vertex also gets the part label of its nearest template vertex (with
+the character's polygons, every part then made one piece: ``clean_labels``): the part
+labels carried through the binding (for measuring penetration, contacts and volumes on
+the character's own mesh, and for ``core.settle``).
 
 Units: metres. No bpy; numpy, scipy and mathutils' BVHTree.
 """
@@ -80,11 +81,41 @@ def _frames(vertices, normals, tris, weights):
     return q, np.stack([tan, cross(nrm, tan), nrm], axis=1)
 
 
+def clean_labels(labels, polygons, passes: int = 5):
+    """Part labels (m,) with every part one connected piece: each smaller piece of a part
+    (``core.parts.part_islands``: carried labels leave a few, e.g. 23 vertices of the hips
+    inside the belly of the decimated child) takes the label most of its neighbours outside
+    it have. Returns a new array."""
+    from .mesh import unique_edges
+    from .parts import part_islands
+    lab = np.asarray(labels, dtype=np.int64).copy()
+    n = len(lab)
+    e = unique_edges(polygons)
+    A = sp.csr_matrix((np.ones(2 * len(e)), (np.concatenate([e[:, 0], e[:, 1]]),
+                                            np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n))
+    p = int(lab.max()) + 1
+    for _ in range(passes):
+        islands = part_islands(polygons, lab, p)
+        if not islands:
+            break
+        for q, pieces in islands.items():
+            for piece in pieces[1:]:
+                inside = np.zeros(n, dtype=bool)
+                inside[piece] = True
+                nb = np.unique(A[piece].indices)
+                nb = nb[~inside[nb] & (lab[nb] != q)]
+                if len(nb):
+                    lab[piece] = np.bincount(lab[nb], minlength=p).argmax()
+    return lab
+
+
 def bind(character_rest, template_fitted, template_polygons, template_labels,
-         max_distance: float = 0.03) -> Binding:
+         max_distance: float = 0.03, character_polygons=None) -> Binding:
     """Bind character vertices (m, 3) to the fitted template (n, 3) and its polygons.
     ``template_labels`` (n,) part ids; ``max_distance`` metres: farther vertices
-    follow their nearest part rigidly."""
+    follow their nearest part rigidly. With ``character_polygons`` the carried labels
+    are cleaned so each part is one piece (``clean_labels``; a part layout of the
+    character needs that)."""
     P = np.asarray(character_rest, dtype=np.float64)
     V = np.asarray(template_fitted, dtype=np.float64)
     lab = np.asarray(template_labels, dtype=np.int64)
@@ -107,7 +138,13 @@ def bind(character_rest, template_fitted, template_polygons, template_labels,
     w /= np.maximum(w.sum(1, keepdims=True), 1e-12)
     q, F = _frames(V, vertex_normals(V, tris), tv, w)
     offsets = np.einsum("mij,mj->mi", F, P - q)
-    labels = lab[tv[np.arange(m), np.argmax(w, axis=1)]]
+    # the label of the nearest template vertex (the fit's rule): the corner of largest
+    # weight gave jagged seams on a decimated mesh, whose part closure then changed the
+    # hips' volume by 6.9 % when sitting (1.2 % with these)
+    from scipy.spatial import cKDTree
+    labels = lab[cKDTree(V).query(P)[1]]
+    if character_polygons is not None:
+        labels = clean_labels(labels, character_polygons)
     far = dist > max_distance
     return Binding(triangles=tv, weights=w, offsets=offsets, labels=labels, far=far,
                    far_points=P[far].copy(), template_triangles=tris, template_rest=V.copy(),
@@ -169,62 +206,140 @@ def evaluate(binding: Binding, template_posed) -> np.ndarray:
     return out
 
 
+def on_template(binding: Binding, template_posed) -> np.ndarray:
+    """(m, 3) the bound points themselves on a deformed template (n, 3): each character
+    vertex at its barycentric point of its template triangle, without its offset."""
+    V = np.asarray(template_posed, dtype=np.float64)
+    if V.shape != binding.template_rest.shape:
+        raise BindingError(f"the binding was made on a template of {len(binding.template_rest)} "
+                           f"vertices, got {len(V)}")
+    return _operators(binding)["W"] @ V
+
+
 def parts_of(binding: Binding, part_names):
     """Mapping part name -> character vertex indices (the labels carried through)."""
     return {name: np.flatnonzero(binding.labels == k) for k, name in enumerate(part_names)}
 
 
-def _polygon_normals(P, polygons):
-    """(m, 3) Newell normals (unnormalised, twice the area vector) of the polygons."""
-    from .mesh import _polygon_arrays
-    corners, starts, sizes = _polygon_arrays(polygons)
-    poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
-    nxt = starts[poly] + (np.arange(len(corners)) - starts[poly] + 1) % sizes[poly]
-    a, b = P[corners], P[corners[nxt]]
-    c = cross(a, b)
-    return np.stack([np.bincount(poly, weights=c[:, k], minlength=len(sizes)) for k in range(3)], axis=1)
+class FlipCheck:
+    """Flipped faces of one character bound to a template, with everything that does not
+    depend on the pose computed once (the polygon arrays, the rest orientations).
+
+    ``check(character_posed, template_posed)`` returns, per character polygon, (f,) bool
+    arrays ``flipped`` (the face's Newell normal, as Blender shades it, agreed with the
+    interpolated template normals at its corners at rest and disagrees after the
+    deformation) and ``carried`` (a corner is bound to a template triangle sharing a
+    vertex with one of the template's own flipped polygons, ``template_polygons`` else
+    its triangles: the solver's fold, carried through), and the (t,) bool mask of the
+    template's flipped polygons."""
+
+    def __init__(self, binding: Binding, character_polygons, character_rest, template_polygons=None):
+        from .mesh import _polygon_arrays
+        self.binding = binding
+        self.corners, self.starts, self.sizes = _polygon_arrays(character_polygons)
+        self.poly = np.repeat(np.arange(len(self.sizes), dtype=np.int64), self.sizes)
+        nxt = self.starts[self.poly] + (np.arange(len(self.corners)) - self.starts[self.poly] + 1) % self.sizes[self.poly]
+        self.next = self.corners[nxt]
+        ttri = binding.template_triangles
+        tpolys = ttri if template_polygons is None else template_polygons
+        self.tc, tstarts, self.tsizes = _polygon_arrays(tpolys)
+        self.tpoly = np.repeat(np.arange(len(self.tsizes), dtype=np.int64), self.tsizes)
+        tn = tstarts[self.tpoly] + (np.arange(len(self.tc)) - tstarts[self.tpoly] + 1) % self.tsizes[self.tpoly]
+        self.tnext = self.tc[tn]
+        self.rest_side = self._side(character_rest, binding.template_rest) > 0
+        self.rest_tside = self._template_side(binding.template_rest) > 0
+
+    def _sum(self, values, poly, count):
+        return np.stack([np.bincount(poly, weights=values[:, k], minlength=count) for k in range(3)], axis=1)
+
+    def _side(self, P, V):
+        P = np.asarray(P, dtype=np.float64)
+        V = np.asarray(V, dtype=np.float64)
+        b = self.binding
+        fn = self._sum(cross(P[self.corners], P[self.next]), self.poly, len(self.sizes))
+        _, F = _frames(V, vertex_normals(V, b.template_triangles), b.triangles, b.weights)
+        tn = self._sum(F[:, 2][self.corners], self.poly, len(self.sizes))
+        return np.einsum("ij,ij->i", fn, tn)
+
+    def _template_side(self, V):
+        V = np.asarray(V, dtype=np.float64)
+        vn = vertex_normals(V, self.binding.template_triangles)[self.tc]
+        tn = self._sum(vn, self.tpoly, len(self.tsizes))
+        fn = self._sum(cross(V[self.tc], V[self.tnext]), self.tpoly, len(self.tsizes))
+        return np.einsum("ij,ij->i", fn, tn)
+
+    def areas(self, P):
+        """(f,) polygon areas, square metres (half the Newell vector's norm)."""
+        P = np.asarray(P, dtype=np.float64)
+        return 0.5 * np.linalg.norm(self._sum(cross(P[self.corners], P[self.next]), self.poly,
+                                              len(self.sizes)), axis=1)
+
+    def __call__(self, character_posed, template_posed):
+        flipped = self.rest_side & (self._side(character_posed, template_posed) <= 0)
+        t_flip = self.rest_tside & (self._template_side(template_posed) <= 0)
+        # a character vertex bound to a template triangle touching a flipped one moves with the fold
+        fold = np.zeros(len(self.binding.template_rest), dtype=bool)
+        fold[self.tc[t_flip[self.tpoly]]] = True
+        bad_vertex = fold[self.binding.triangles].any(axis=1)
+        carried = np.bincount(self.poly, weights=bad_vertex[self.corners].astype(float),
+                              minlength=len(self.sizes)) > 0
+        return flipped, carried, t_flip
+
+
+def flip_mask(character_polygons, character_rest, character_posed, binding: Binding,
+              template_posed, template_polygons=None):
+    """``FlipCheck`` for one pose: (flipped, carried, template flipped), see there."""
+    return FlipCheck(binding, character_polygons, character_rest, template_polygons)(character_posed,
+                                                                                    template_posed)
 
 
 def flipped_faces(character_polygons, character_rest, character_posed, binding: Binding,
                   template_posed, template_polygons=None) -> dict:
     """Character polygons whose normal (Newell's, as Blender shades the face) turned
-    against the bound template normal: the face agreed with the interpolated template
-    normals at its corners at rest and disagrees after the deformation. ``count``: all
-    of them; ``template_flips``: the template's own polygons (``template_polygons``,
-    else its triangles) that turned against their interpolated vertex normals (the
-    solver's folds); ``introduced``: the character's
-    flips none of whose corners is bound to a template triangle sharing a vertex with a
-    template flip, i.e. the flips the binding introduced rather than carried through."""
-    from .mesh import _polygon_arrays
-    corners, starts, sizes = _polygon_arrays(character_polygons)
-    poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
-    ttri = binding.template_triangles
+    against the bound template normal (``flip_mask``). ``count``: all of them;
+    ``template_flips``: the template's own polygons (``template_polygons``, else its
+    triangles) that turned against their interpolated vertex normals (the solver's folds);
+    ``introduced``: the character's flips none of whose corners is bound to a template
+    triangle sharing a vertex with a template flip, i.e. the flips the binding introduced
+    rather than carried through."""
+    check = FlipCheck(binding, character_polygons, character_rest, template_polygons)
+    flipped, carried, t_flip = check(character_posed, template_posed)
+    intro = flipped & ~carried
+    area = check.areas(character_posed)[intro]
+    return {"count": int(flipped.sum()), "introduced": int(intro.sum()),
+            "template_flips": int(t_flip.sum()),
+            "introduced_max_area_mm2": float(area.max() * 1e6) if len(area) else 0.0,
+            "introduced_area_mm2": float(area.sum() * 1e6)}
 
-    def side(P, V):
-        P = np.asarray(P, dtype=np.float64)
-        V = np.asarray(V, dtype=np.float64)
-        fn = _polygon_normals(P, character_polygons)
-        _, F = _frames(V, vertex_normals(V, ttri), binding.triangles, binding.weights)
-        nrm = F[:, 2][corners]
-        tn = np.stack([np.bincount(poly, weights=nrm[:, k], minlength=len(sizes)) for k in range(3)], axis=1)
-        return np.einsum("ij,ij->i", fn, tn)
 
-    tpolys = ttri if template_polygons is None else template_polygons
-    tc, _, tsizes = _polygon_arrays(tpolys)
-    tpoly = np.repeat(np.arange(len(tsizes), dtype=np.int64), tsizes)
+# --- the template's points on the character ------------------------------------------------
 
-    def template_side(V):
-        V = np.asarray(V, dtype=np.float64)
-        vn = vertex_normals(V, ttri)[tc]
-        tn = np.stack([np.bincount(tpoly, weights=vn[:, k], minlength=len(tsizes)) for k in range(3)], axis=1)
-        return np.einsum("ij,ij->i", _polygon_normals(V, tpolys), tn)
+@dataclass
+class SurfacePoints:
+    """Points of a mesh's surface: (k, 3) vertex ids of a triangle and (k, 3) barycentric
+    weights each; ``distance`` (k,) metres from the point they were found for."""
 
-    flipped = (side(character_rest, binding.template_rest) > 0) & (side(character_posed, template_posed) <= 0)
-    t_flip = (template_side(binding.template_rest) > 0) & (template_side(template_posed) <= 0)
-    # a character vertex bound to a template triangle touching a flipped one moves with the fold
-    fold = np.zeros(len(binding.template_rest), dtype=bool)
-    fold[tc[t_flip[tpoly]]] = True
-    bad_vertex = fold[binding.triangles].any(axis=1)
-    carried = np.bincount(poly, weights=bad_vertex[corners].astype(float), minlength=len(sizes)) > 0
-    return {"count": int(flipped.sum()), "introduced": int((flipped & ~carried).sum()),
-            "template_flips": int(t_flip.sum())}
+    triangles: np.ndarray
+    weights: np.ndarray
+    distance: np.ndarray
+
+    def evaluate(self, vertices) -> np.ndarray:
+        """(k, 3) positions of the points on the mesh's (deformed) vertices."""
+        V = np.asarray(vertices, dtype=np.float64)
+        return np.einsum("kc,kcj->kj", self.weights, V[self.triangles])
+
+
+def surface_points(points, vertices, polygons) -> SurfacePoints:
+    """The nearest point of the mesh (vertices, polygons) to each of ``points`` (k, 3):
+    where a template vertex sits on the character's surface (with ``points`` the fitted
+    template and the mesh the character's rest). On the posed character, ``evaluate``
+    gives where that point went: the source's contact points on the character's own
+    surface, independent of how far the character's nearest vertex is."""
+    from .template_fit import _nearest, _tree, barycentric
+    V = np.asarray(vertices, dtype=np.float64)
+    tris = triangulate(polygons)
+    _, loc, _, tri, dist = _nearest(_tree(V, tris), np.asarray(points, dtype=np.float64), 1e9)
+    tv = tris[tri]
+    w = np.clip(barycentric(loc, V[tv[:, 0]], V[tv[:, 1]], V[tv[:, 2]]), 0.0, None)
+    w /= np.maximum(w.sum(1, keepdims=True), 1e-12)
+    return SurfacePoints(triangles=tv, weights=w, distance=dist)

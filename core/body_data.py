@@ -341,3 +341,25 @@ def load_remeshed(name: str) -> Remeshed:
     polys = [corners[a:a + k] for a, k in zip(starts, sizes)]
     return Remeshed(name=name, body=_str(z["body"]), vertices=z["vertices"].astype(np.float64),
                     polygons=polys, modifiers=_str(z["modifiers"]))
+
+
+def remeshed_weights(topology: Topology, remeshed: Remeshed) -> sp.csr_matrix:
+    """(m, b) skin weights of a remeshed body's vertices: the hm08 weights interpolated
+    at each vertex's nearest point on its body's hm08 rest surface (what Blender's Data
+    Transfer of vertex groups gives a remeshed character): the remesh's own rig."""
+    from .binding import surface_points
+    sp_pts = surface_points(remeshed.vertices, load_body(remeshed.body).rest, topology.polygons)
+    m = len(remeshed.vertices)
+    W = sp.csr_matrix((sp_pts.weights.ravel(), (np.repeat(np.arange(m), 3), sp_pts.triangles.ravel())),
+                      shape=(m, topology.vertex_count))
+    return (W @ topology.weights).tocsr()
+
+
+def skin_remeshed(topology: Topology, remeshed: Remeshed, pose: Pose, weights=None) -> np.ndarray:
+    """A remeshed body posed by its own skin weights (``remeshed_weights``) and its body's
+    bones: (m, 3) for a one-frame pose, else (f, m, 3), metres."""
+    body = load_body(remeshed.body)
+    W = remeshed_weights(topology, remeshed) if weights is None else weights
+    G = bone_transforms(topology.bone_parents, body.bone_heads, pose.rotations, pose.root_translation)
+    out = skin_vertices(W, remeshed.vertices, G)
+    return out[0] if out.shape[0] == 1 else out

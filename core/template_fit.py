@@ -87,7 +87,9 @@ class FitSettings:
 class FitResult:
     """vertices: (n, 3) fitted template, metres. character_labels: (m,) part id per
     character vertex (nearest fitted template vertex). alignment: (scale, R (3, 3),
-    t (3,)) mapping template rest to the aligned start, x -> scale R x + t.
+    t (3,)) mapping template rest to the aligned start, x -> scale R x + t. prepose:
+    (n, 3, 4) per-vertex blended bone transforms of the skinned pre-pose applied after
+    the alignment (None without one; ``unpose`` undoes it).
     stages: per stage dict alpha, iterations, matched (share of template vertices
     with a correspondence), mean_mm (mean template-to-character distance of the
     matches). seconds: wall time; cpu_seconds: this process's CPU time (the wall
@@ -97,6 +99,7 @@ class FitResult:
     character_labels: np.ndarray
     alignment: tuple
     stages: list = field(default_factory=list)
+    prepose: np.ndarray = None
     seconds: float = 0.0
     cpu_seconds: float = 0.0
 
@@ -276,13 +279,76 @@ def _labels_from_template(template_pts, template_labels, character):
     return template_labels[cKDTree(template_pts).query(character)[1]]
 
 
+def _rotation_between(A, B):
+    """Rotation (3, 3) taking the offsets A (k, 3) onto the directions of B (k, 3): the
+    shortest arc for one offset, the least-squares rotation (Kabsch) for several."""
+    if len(A) == 1:
+        a = A[0] / max(np.linalg.norm(A[0]), 1e-12)
+        b = B[0] / max(np.linalg.norm(B[0]), 1e-12)
+        v, c = np.cross(a, b), float(a @ b)
+        if c < -1.0 + 1e-9:                                   # opposite: any perpendicular axis
+            axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+            axis /= np.linalg.norm(axis)
+            return 2.0 * np.outer(axis, axis) - np.eye(3)
+        K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+        return np.eye(3) + K + K @ K / (1.0 + c)
+    U, _, Vt = np.linalg.svd(A.T @ B)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+
+
+def prepose_transforms(bone_parents, template_heads, character_heads):
+    """Per bone (b, 3, 4) world transforms x -> R_j (x - h_j) + c_j putting the template's
+    bones on the character's: each bone's rotation takes the offsets to its children's
+    heads (template) onto the character's (the shortest arc for one child, Kabsch for
+    several: no twist is recovered along a single-child bone); a bone without children
+    turns as its parent. Heads: (b, 3) metres, the same bones in the same order."""
+    parents = np.asarray(bone_parents, dtype=np.int64)
+    h = np.asarray(template_heads, dtype=np.float64)
+    c = np.asarray(character_heads, dtype=np.float64)
+    b = len(parents)
+    R = np.tile(np.eye(3), (b, 1, 1))
+    done = np.zeros(b, dtype=bool)
+    for j in range(b):                                        # parents precede children
+        kids = np.flatnonzero(parents == j)
+        A, B = h[kids] - h[j], c[kids] - c[j]
+        ok = (np.linalg.norm(A, axis=1) > 1e-6) & (np.linalg.norm(B, axis=1) > 1e-6)
+        if ok.any():
+            R[j] = _rotation_between(A[ok], B[ok])
+            done[j] = True
+        elif parents[j] >= 0:
+            R[j] = R[parents[j]]
+    G = np.concatenate([R, (c - np.einsum("bij,bj->bi", R, h))[:, :, None]], axis=2)
+    return G
+
+
+def _blend(weights, G):
+    """(n, 3, 4) per-vertex blended bone transforms (linear blend skinning)."""
+    b = G.shape[0]
+    return np.asarray(weights @ G.reshape(b, 12)).reshape(-1, 3, 4)
+
+
+def unpose(vertices, blended):
+    """Undo a linear-blend pre-pose: each vertex through the inverse of its blended
+    transform ((n, 3, 4), ``FitResult.prepose``): the fitted template in the template's
+    own rest pose (what the solver takes as the Target when the character stands in
+    another pose than the Source's rest)."""
+    V = np.asarray(vertices, dtype=np.float64)
+    M, t = blended[:, :, :3], blended[:, :, 3]
+    return np.linalg.solve(M, (V - t)[:, :, None])[:, :, 0]
+
+
 def fit_template(template_rest, template_polygons, template_labels, character_rest,
                  character_polygons, settings: FitSettings | None = None,
                  template_landmarks=None, character_landmarks=None, on_stage=None,
-                 should_stop=None, progress=None) -> FitResult:
+                 should_stop=None, progress=None, prepose=None) -> FitResult:
     """Fit the template (n vertices, its polygons and (n,) part labels) onto the
     character (m vertices, its polygons). Optional landmarks: (k, 3) template and
-    character positions of the same joints (metres). on_stage(index, count, info):
+    character positions of the same joints (metres). prepose: optional (weights (n, b)
+    skin weights of the template, bone_parents (b,)), with the landmarks the heads of
+    those b bones: the template is first skinned onto the character's joints
+    (``prepose_transforms``), for a character in another pose (a T-pose character, an
+    A-pose template); the result is in the character's pose. on_stage(index, count, info):
     progress hook; should_stop(): returns True to cancel (raises FitError).
     progress(done, total): called before each ICP iteration (``done`` of at most
     ``total`` = stages x iterations; a stage may stop early) and once at the end;
@@ -309,6 +375,22 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     n_parts = int(labels.max()) + 1
     scale, R, t = align(T0, C)
     rest = scale * T0 @ R.T + t                                # aligned template, the ICP's rest
+    tl = cl = blended = None
+    if template_landmarks is not None and character_landmarks is not None:
+        tl = scale * np.asarray(template_landmarks, dtype=np.float64) @ R.T + t
+        cl = np.asarray(character_landmarks, dtype=np.float64)
+        if tl.shape != cl.shape:
+            raise FitError(f"{len(tl)} template landmarks but {len(cl)} character landmarks")
+    if prepose is not None:
+        weights, parents = prepose
+        if tl is None or len(tl) != len(parents) or weights.shape != (n, len(parents)):
+            raise FitError(f"a pre-pose needs the heads of all {len(parents)} bones as landmarks of both "
+                           f"and ({n}, {len(parents)}) skin weights (got "
+                           f"{None if tl is None else len(tl)} landmarks, weights {weights.shape})")
+        # the aligned template's bones turned onto the character's: a skinned pre-pose
+        blended = _blend(weights, prepose_transforms(parents, tl, cl))
+        rest = np.einsum("nij,nj->ni", blended[:, :, :3], rest) + blended[:, :, 3]
+        tl = cl                                                # the joints are the character's now
     rest_h = np.hstack([rest, np.ones((n, 1))])
     height = np.ptp(C[:, 2])
     c_normals = vertex_normals(C, c_tris)
@@ -319,11 +401,7 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     back = np.arange(m) if m <= s.max_back_points else np.linspace(0, m - 1, s.max_back_points).astype(np.int64)
 
     lm_rows = lm_targets = None
-    if template_landmarks is not None and character_landmarks is not None:
-        tl = scale * np.asarray(template_landmarks, dtype=np.float64) @ R.T + t
-        cl = np.asarray(character_landmarks, dtype=np.float64)
-        if tl.shape != cl.shape:
-            raise FitError(f"{len(tl)} template landmarks but {len(cl)} character landmarks")
+    if tl is not None:
         # each landmark: the 8 nearest template vertices, inverse-distance weights (the
         # joint is inside the body: the constraint moves that ring like the joint)
         d, nb = cKDTree(rest).query(tl, k=8)
@@ -418,7 +496,7 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     if progress is not None and progress(n_stage * s.iterations, n_stage * s.iterations):
         raise Cancelled("template fit cancelled")
     return FitResult(vertices=cur, character_labels=c_label, alignment=(scale, R, t),
-                     stages=stages, seconds=time.perf_counter() - t0,
+                     stages=stages, prepose=blended, seconds=time.perf_counter() - t0,
                      cpu_seconds=time.process_time() - c0)
 
 
