@@ -195,8 +195,8 @@ def source_case(topo, template, name, target_name, poses, log=print):
               # the driven template against the body's own hm08 mesh in the pose (includes the
               # fit's correspondence error)
               "posed_template_error_mm": float(np.linalg.norm(tposed - truth, axis=1).mean() * MM),
-              "cross_vs_same_mm": float(np.linalg.norm(res["cross"]["vertices"] - res["same"]["vertices"],
-                                                       axis=1).mean() * MM),
+              # the two results against each other (PVE: mean translations removed)
+              "cross_vs_same_mm": metrics.pve(res["cross"]["vertices"], res["same"]["vertices"]),
               **{k: {kk: vv for kk, vv in v.items() if kk != "vertices"} for k, v in res.items()}}
         log(json.dumps(pr))
         row["poses"].append(pr)

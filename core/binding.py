@@ -15,7 +15,8 @@ vertices, Kabsch). ``Binding.far`` marks them; ``evaluate`` reports nothing, the
 caller says how many (``Binding.far_count``).
 
 Each character vertex also gets the part label of its nearest template vertex (with
-the character's polygons, every part then made one piece: ``clean_labels``): the part
+the character's polygons, then one majority vote over its neighbours, ``smooth_labels``,
+and every part made one piece, ``clean_labels``): the part
 labels carried through the binding (for measuring penetration, contacts and volumes on
 the character's own mesh, and for ``core.settle``).
 
@@ -31,7 +32,7 @@ import scipy.sparse as sp
 
 from .errors import TransferError
 from .inside import bvh_class
-from .mesh import cross, triangulate, vertex_normals
+from .mesh import cross, triangulate, unique_edges, vertex_normals
 
 MM = 1000.0
 
@@ -81,12 +82,28 @@ def _frames(vertices, normals, tris, weights):
     return q, np.stack([tan, cross(nrm, tan), nrm], axis=1)
 
 
+def smooth_labels(labels, polygons, passes: int = 1):
+    """Part labels (m,) after ``passes`` majority votes: each vertex takes the label most
+    common among itself and its neighbours (ties to the lower part id). Straightens the
+    zigzag seams a label transfer leaves on another triangulation."""
+    lab = np.asarray(labels, dtype=np.int64).copy()
+    n = len(lab)
+    e = unique_edges(polygons)
+    A = sp.csr_matrix((np.ones(2 * len(e)), (np.concatenate([e[:, 0], e[:, 1]]),
+                                            np.concatenate([e[:, 1], e[:, 0]]))), shape=(n, n))
+    A = A + sp.identity(n, format="csr")
+    p = int(lab.max()) + 1
+    for _ in range(passes):
+        votes = A @ sp.csr_matrix((np.ones(n), (np.arange(n), lab)), shape=(n, p))
+        lab = np.asarray(votes.argmax(axis=1)).ravel().astype(np.int64)
+    return lab
+
+
 def clean_labels(labels, polygons, passes: int = 5):
     """Part labels (m,) with every part one connected piece: each smaller piece of a part
     (``core.parts.part_islands``: carried labels leave a few, e.g. 23 vertices of the hips
     inside the belly of the decimated child) takes the label most of its neighbours outside
     it have. Returns a new array."""
-    from .mesh import unique_edges
     from .parts import part_islands
     lab = np.asarray(labels, dtype=np.int64).copy()
     n = len(lab)
@@ -138,13 +155,14 @@ def bind(character_rest, template_fitted, template_polygons, template_labels,
     w /= np.maximum(w.sum(1, keepdims=True), 1e-12)
     q, F = _frames(V, vertex_normals(V, tris), tv, w)
     offsets = np.einsum("mij,mj->mi", F, P - q)
-    # the label of the nearest template vertex (the fit's rule): the corner of largest
-    # weight gave jagged seams on a decimated mesh, whose part closure then changed the
-    # hips' volume by 6.9 % when sitting (1.2 % with these)
+    # the label of the nearest template vertex (the fit's rule), then with the character's
+    # polygons one majority vote and one piece per part: the corner of largest weight gave
+    # zigzag seams whose part closure changed the decimated child's hips by 6.9 % when
+    # sitting, the nearest vertex alone the fat male's neck by 3.4 % (0.5-1.0 % with both)
     from scipy.spatial import cKDTree
     labels = lab[cKDTree(V).query(P)[1]]
     if character_polygons is not None:
-        labels = clean_labels(labels, character_polygons)
+        labels = clean_labels(smooth_labels(labels, character_polygons), character_polygons)
     far = dist > max_distance
     return Binding(triangles=tv, weights=w, offsets=offsets, labels=labels, far=far,
                    far_points=P[far].copy(), template_triangles=tris, template_rest=V.copy(),

@@ -377,10 +377,22 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     rest = scale * T0 @ R.T + t                                # aligned template, the ICP's rest
     tl = cl = blended = None
     if template_landmarks is not None and character_landmarks is not None:
-        tl = scale * np.asarray(template_landmarks, dtype=np.float64) @ R.T + t
+        h = np.asarray(template_landmarks, dtype=np.float64)
         cl = np.asarray(character_landmarks, dtype=np.float64)
-        if tl.shape != cl.shape:
-            raise FitError(f"{len(tl)} template landmarks but {len(cl)} character landmarks")
+        if h.shape != cl.shape:
+            raise FitError(f"{len(h)} template landmarks but {len(cl)} character landmarks")
+        if len(h) >= 3:
+            # the joints say which way the character faces better than its outline (a T-pose
+            # character's principal axis and mean distance mislead the facing): yaw by a
+            # least-squares 2-D rotation of the horizontal joint offsets, centroids matched
+            a = scale * (h - h.mean(0))
+            b = cl - cl.mean(0)
+            theta = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a[:, :2] * b[:, :2]).sum())
+            R = _rot_z(theta)
+            t = cl.mean(0) - scale * h.mean(0) @ R.T
+            t[2] = C[:, 2].min() - (scale * T0 @ R.T)[:, 2].min()
+            rest = scale * T0 @ R.T + t
+        tl = scale * h @ R.T + t
     if prepose is not None:
         weights, parents = prepose
         if tl is None or len(tl) != len(parents) or weights.shape != (n, len(parents)):
