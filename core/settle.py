@@ -191,7 +191,8 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
           template_polygons=None, unfold_passes: int = 3):
     """The character's vertices (m, 3) for a solved template (n, 3): the binding
     evaluated, then (with a ``settler``) the folds the binding introduced relaxed (up to
-    ``unfold_passes`` passes, each one ring wider, while flips remain) and the
+    ``unfold_passes`` passes, each one ring wider, while flips remain; a pass is kept only
+    if it lowers their count) and the
     penetrations pushed out. Returns (vertices, SettleReport or None)."""
     from . import binding as bn
     out = bn.evaluate(binding, template_posed)

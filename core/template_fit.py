@@ -11,7 +11,11 @@ feet, in a pose close to the template's). Three steps:
 2. Optional landmarks: joint positions of the template and the character (e.g. bone
    heads of both armatures) enter the first stages as soft point constraints on the
    template vertices nearest to each template joint (barycentric weights of the
-   ``landmark_rows``), a coarse per-part pre-pose.
+   ``landmark_rows``); they also set the yaw. With ``prepose`` (the template's skin
+   weights and bone parents, the landmarks the heads of all its bones) the template is
+   first skinned onto the character's joints (``prepose_transforms``): a character in
+   another pose than the template's (measured in docs/topology.md: it does not reach the
+   fit's bounds for a T-pose character and an A-pose template).
 3. Non-rigid ICP with a stiffness schedule (Amberg, Romdhani, Vetter 2007, "Optimal
    step nonrigid ICP"): one affine transform X_i (4 x 3) per template vertex; the
    energy is  alpha^2 ||(M (x) G) X||^2  (neighbouring transforms alike; M the edge
