@@ -14,9 +14,10 @@ its nearest part (least-squares rotation and translation of that part's template
 vertices, Kabsch). ``Binding.far`` marks them; ``evaluate`` reports nothing, the
 caller says how many (``Binding.far_count``).
 
-Each character vertex also gets the part label of its nearest template vertex (with
-the character's polygons, then one majority vote over its neighbours, ``smooth_labels``,
-and every part made one piece, ``clean_labels``): the part
+Each character vertex also gets a part label: given the character's polygons, that of
+its nearest template vertex, then one majority vote over its neighbours
+(``smooth_labels``) and every part made one piece (``clean_labels``); without them, that of
+the bound triangle's corner of largest weight (the earlier rule): the part
 labels carried through the binding (for measuring penetration, contacts and volumes on
 the character's own mesh, and for ``core.settle``).
 
@@ -159,10 +160,13 @@ def bind(character_rest, template_fitted, template_polygons, template_labels,
     # polygons one majority vote and one piece per part: the corner of largest weight gave
     # zigzag seams whose part closure changed the decimated child's hips by 6.9 % when
     # sitting, the nearest vertex alone the fat male's neck by 3.4 % (0.5-1.0 % with both)
-    from scipy.spatial import cKDTree
-    labels = lab[cKDTree(V).query(P)[1]]
+    # (without the character's polygons: the corner of largest weight, as before)
     if character_polygons is not None:
+        from scipy.spatial import cKDTree
+        labels = lab[cKDTree(V).query(P)[1]]
         labels = clean_labels(smooth_labels(labels, character_polygons), character_polygons)
+    else:
+        labels = lab[tv[np.arange(m), np.argmax(w, axis=1)]]
     far = dist > max_distance
     return Binding(triangles=tv, weights=w, offsets=offsets, labels=labels, far=far,
                    far_points=P[far].copy(), template_triangles=tris, template_rest=V.copy(),
