@@ -72,3 +72,29 @@ def test_the_in_place_smoothing_equals_the_copying_one_with_held_vertices():
         R2 = R.copy()
         got = smooth_corrections(base, R2, 0.6, hold, falloff, in_place=True)
         assert got is R2 and np.array_equal(got, expect)
+
+
+def test_the_depth_guard_reads_the_solved_frames_when_the_filter_works_in_place(monkeypatch):
+    """A streamed run filters in place, so the guard after the filter must get the solved
+    frames from elsewhere (a frame file on disk); both runs must guard alike, and the
+    volume pass over the guarded frames must take the hold masks of those frames."""
+    topo = body_data.load_topology()
+    src, tgt = body_data.load_body("average_male"), body_data.load_body("fat_female")
+    F = body_data.skin(topo, src, body_data.load_pose("average_male", "walk"))[:4]
+    s = core.Settings(max_iterations=2)
+    real = animation._guard_depth
+    seen = []
+
+    def every_frame_guarded(collision, frames, solved, weights_of, depth, ground=None, **kw):
+        seen.append(np.stack([solved[t] for t in range(len(frames))]))
+        real(collision, frames, solved, weights_of, depth, ground, **kw)
+        return np.arange(len(frames), dtype=np.int64)   # the volume pass runs on all of them
+
+    monkeypatch.setattr(animation, "_guard_depth", every_frame_guarded)
+    full = animation.transfer_animation(src.rest, F, tgt.rest, topo.polygons, topo.parts, topo.root, s)
+    streamed = animation.transfer_animation(src.rest, F, tgt.rest, topo.polygons, topo.parts, topo.root, s,
+                                            keep_unfiltered=False)
+    assert len(seen) == 2 and np.array_equal(seen[0], seen[1])
+    assert np.array_equal(seen[0], full.unfiltered)     # the solved frames, not the filtered ones
+    assert not np.array_equal(full.frames, full.unfiltered)
+    assert np.array_equal(streamed.frames, full.frames)
