@@ -813,10 +813,11 @@ class Batch:
         binding = importlib.import_module(self.pkg.__name__ + ".core.binding")
         fit, mio = self.fit, self.mesh_io
         t = time.perf_counter()
-        out = np.stack([fit.character_world(target, binding.evaluate(fit.binding, fit.to_local(target, v)))
-                        for v in frames_out])
+        out, settled_mm = fit.drive(target, frames_out, mio.rest_vertices(target), mio.polygons(target), root,
+                                    settings.ground_height)
         self.timings["binding_seconds"] = time.perf_counter() - t
-        section = {"vertices": int(out.shape[1]), "far_vertices": fit.binding.far_count, "fit": self.fit_info}
+        section = {"vertices": int(out.shape[1]), "far_vertices": fit.binding.far_count, "fit": self.fit_info,
+                   "settled_from_mm": settled_mm}
         if not self.args.no_metrics:
             ev = self.metrics.Evaluator(mio.rest_vertices(target), mio.polygons(target),
                                         binding.parts_of(fit.binding, fit.part_names), root, settings.ground_height)

@@ -56,7 +56,7 @@ def compute_fit(template_rest, template_polygons, labels, part_names, character_
     far = inspect.signature(binding.bind).parameters["max_distance"].default
     scale = max(float(np.cbrt(abs(np.linalg.det(matrix[:3, :3])))), 1e-9)
     bound = binding.bind(local(character_rest), local(fit.vertices), template_polygons, labels,
-                         max_distance=far / scale)
+                         max_distance=far / scale, character_polygons=character_polygons)
     report = template_fit.fit_report(fit.vertices, template_polygons, labels, character_rest,
                                      character_polygons, bound.labels, part_names, limit_mm=FIT_LIMIT_MM)
     error_mm = template_fit.surface_distances(fit.vertices, character_rest,

@@ -197,6 +197,7 @@ class TransferJob(StepJob):
                                               target_axes=inp.target_axes).lines
         self.names = (inp.source.name, inp.posed_source.name, inp.target.name)
         self._near = self.character_evaluator = None
+        self.settled_mm = 0.0
         if inp.fit is not None:
             self._measure_on_character(inp)
         # A bake streams its frames: read one at a time into a temporary file (float64, as
@@ -429,12 +430,9 @@ class TransferJob(StepJob):
     def _drive_character(self, target, solved):
         """The character's own vertices (f, m, 3), world space, for solved templates (f, n, 3):
         the binding (``core.binding``) evaluated in the character's local space."""
-        from ..core import binding
-
-        fit = self.inputs.fit
-        out = np.empty((len(solved), len(self.inputs.character_rest), 3), dtype=np.float64)
-        for i, vertices in enumerate(solved):
-            out[i] = fit.character_world(target, binding.evaluate(fit.binding, fit.to_local(target, vertices)))
+        inp = self.inputs
+        out, self.settled_mm = inp.fit.drive(target, solved, inp.character_rest, inp.character_polygons,
+                                             inp.root, self.settings.ground_height)
         return out
 
     def _write(self, scene):
@@ -467,6 +465,8 @@ class TransferJob(StepJob):
             fit_lines = [f"Character: {plural(len(inp.character_rest), 'vertex', 'vertices')} of "
                          f"'{inp.target.name}' driven through its template fit; "
                          + far_line(inp.fit.binding.far_count),
+                         f"Settled on the character's own surface: up to {self.settled_mm:.1f} mm inside "
+                         "another part or the ground before, pushed out",
                          "Fit: " + inp.fit.report.get("text", "no fit report")]
         count = len(frames)
         sample = sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int)))
