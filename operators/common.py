@@ -270,6 +270,18 @@ def select_vertices_in_edit_mode(context, obj, indices):
     bmesh.update_edit_mesh(obj.data, loop_triangles=False, destructive=False)
 
 
+def free_to_run(cls, context, settings, need_object_mode=True):
+    """The polls' common tail: no transfer, detection or fit running (one at a time) and,
+    for operators that read or write meshes, Object Mode. Sets the poll message."""
+    if settings.running:
+        cls.poll_message_set("A transfer, detection or fit is running (Esc cancels it)")
+        return False
+    if need_object_mode and context.mode != 'OBJECT':
+        cls.poll_message_set("Switch to Object Mode first")
+        return False
+    return True
+
+
 class ObjectsPoll:
     """Mix-in: enabled once Source, Posed Source and Target are picked."""
 
@@ -283,13 +295,7 @@ class ObjectsPoll:
         if missing:
             cls.poll_message_set(f"Pick {', '.join(missing)} first")
             return False
-        if settings.running:
-            cls.poll_message_set("A transfer or contact detection is running (Esc cancels it)")
-            return False
-        if context.mode != 'OBJECT':
-            cls.poll_message_set("Switch to Object Mode first")
-            return False
-        return True
+        return free_to_run(cls, context, settings)
 
 
 class SourcePoll:
@@ -301,7 +307,4 @@ class SourcePoll:
         if settings is None or settings.source is None:
             cls.poll_message_set("Pick the Source first")
             return False
-        if settings.running:
-            cls.poll_message_set("A transfer or contact detection is running (Esc cancels it)")
-            return False
-        return True
+        return free_to_run(cls, context, settings, need_object_mode=False)

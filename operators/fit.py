@@ -19,7 +19,7 @@ import bpy
 import numpy as np
 
 from . import fit_store, mesh_io
-from .common import gather_inputs, part_labels, settings_of
+from .common import free_to_run, gather_inputs, part_labels, settings_of
 from .fit_store import far_line
 from .jobs import StepJob
 from .transfer import TransferDriver
@@ -163,13 +163,7 @@ class CST_OT_fit_template(TransferDriver, bpy.types.Operator):
         if settings is None or settings.source is None or settings.target is None:
             cls.poll_message_set("Pick the Source and the Target first")
             return False
-        if settings.running:
-            cls.poll_message_set("A transfer, detection or fit is running (Esc cancels it)")
-            return False
-        if context.mode != 'OBJECT':
-            cls.poll_message_set("Switch to Object Mode first")
-            return False
-        return True
+        return free_to_run(cls, context, settings)
 
     def make_job(self, context):
         return FitJob(context, force=self.force)

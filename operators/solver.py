@@ -429,7 +429,7 @@ class TransferJob(StepJob):
 
     def _drive_character(self, target, solved):
         """The character's own vertices (f, m, 3), world space, for solved templates (f, n, 3):
-        the binding (``core.binding``) evaluated in the character's local space."""
+        the binding evaluated and settled on the character's own surface (``StoredFit.drive``)."""
         inp = self.inputs
         out, self.settled_mm = inp.fit.drive(target, solved, inp.character_rest, inp.character_polygons,
                                              inp.root, self.settings.ground_height)
