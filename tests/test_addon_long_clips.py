@@ -75,7 +75,11 @@ def test_esc_while_finding_contacts_changes_nothing(demo_blend):
     driver = StandIn('ANIMATION', list(range(1, 9)))
     driver.start_job(bpy.context)
     job = driver.job
-    state, seen = _run(driver, job, esc_when=lambda j: j.detecting is not None)
+    # Esc once the status has shown the detection's progress (pressing it the moment
+    # detection starts left no tick to show it on a fast machine); no such status: no Esc,
+    # the bake finishes and the first assertion fails
+    state, seen = _run(driver, job, esc_when=lambda j: j.detecting is not None and bpy.context.scene
+                       .shape_transfer.status.startswith("Finding contacts: frame "))
     assert state == {'CANCELLED'} and not job.solved
     assert any(s.startswith("Finding contacts: frame ") and s.endswith(" of 8") for s in seen)
     assert driver.reports == [('WARNING', "Cancelled before any frame was solved: nothing changed")]
