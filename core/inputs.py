@@ -37,14 +37,22 @@ def _xyz(row):
     return "(" + ", ".join(f"{float(x):.6g}" for x in row) + ")"
 
 
+def _as_array(role, a, expected, noun=None):
+    """np.asarray(a), or InputTypeError for what is never an array of numbers: None,
+    strings, mappings, sets (unordered: the hint says to sort), ragged nesting.
+    ``expected`` completes "expected ...", ``noun`` completes "not ..." (default: expected)."""
+    if a is None or isinstance(a, (str, bytes, Mapping) + _SETLIKE):
+        hint = " (sort it: sorted(...))" if isinstance(a, _SETLIKE) else ""
+        raise errors.InputTypeError(f"{role}: expected {expected}, got {kind_of(a)}{hint}")
+    try:
+        return np.asarray(a)
+    except (TypeError, ValueError) as exc:
+        raise errors.InputTypeError(f"{role}: not {noun or expected} ({exc})") from None
+
+
 def numeric_array(role, a, what="numbers"):
     """``a`` as a float64 array; InputTypeError for None, strings, objects, bools, complex."""
-    if a is None or isinstance(a, (str, bytes, Mapping) + _SETLIKE):
-        raise errors.InputTypeError(f"{role}: expected an array of {what}, got {kind_of(a)}")
-    try:
-        arr = np.asarray(a)
-    except (TypeError, ValueError) as exc:
-        raise errors.InputTypeError(f"{role}: not an array of {what} ({exc})") from None
+    arr = _as_array(role, a, f"an array of {what}")
     if arr.dtype.kind not in "iuf":
         hint = " (a None or a non-number inside, or rows of different lengths?)" if arr.dtype.kind == "O" else ""
         raise errors.InputTypeError(
@@ -87,12 +95,7 @@ def points(role, a, n=None, check_numbers=True):
 def shaped(role, a, cols, kinds="iuf", what="an array"):
     """A cheap check for the geometry primitives (no copy, no value scan): ``a`` is an
     (k, cols) array whose dtype kind is in ``kinds``; returns np.asarray(a)."""
-    if a is None or isinstance(a, (str, bytes, Mapping) + _SETLIKE):
-        raise errors.InputTypeError(f"{role}: expected {what} of shape (k, {cols}), got {kind_of(a)}")
-    try:
-        arr = np.asarray(a)
-    except (TypeError, ValueError) as exc:
-        raise errors.InputTypeError(f"{role}: not {what} ({exc})") from None
+    arr = _as_array(role, a, f"{what} of shape (k, {cols})", noun=what)
     if arr.ndim != 2 or arr.shape[1] != cols or (arr.size and arr.dtype.kind not in kinds):
         raise errors.InputTypeError(f"{role}: expected {what} of shape (k, {cols}), got {kind_of(arr)}")
     return arr
@@ -117,13 +120,7 @@ def frames(role, a, n=None):
 
 def integer_array(role, a, what="vertex indices"):
     """``a`` as an int64 array; InputTypeError unless it holds integers (an empty list is fine)."""
-    if a is None or isinstance(a, (str, bytes, Mapping) + _SETLIKE):
-        extra = " (sort it: sorted(...))" if isinstance(a, _SETLIKE) else ""
-        raise errors.InputTypeError(f"{role}: expected a sequence or array of {what}, got {kind_of(a)}{extra}")
-    try:
-        arr = np.asarray(a)
-    except (TypeError, ValueError) as exc:
-        raise errors.InputTypeError(f"{role}: not an array of {what} ({exc})") from None
+    arr = _as_array(role, a, f"a sequence or array of {what}", noun=f"an array of {what}")
     if arr.size == 0:
         return arr.astype(np.int64)
     if arr.dtype.kind not in "iu":
