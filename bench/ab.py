@@ -49,7 +49,12 @@ def clip_frames(pkg, body_name, fps=30):
     body = body_data.load_body(body_name)
     data = body_data.load_rig("cmu_mb")
     rig = mocap.Rig(data.bone_names, data.bone_parents, data.heads[body.name], data.tails[body.name])
-    m = mocap.retarget(clip, rig, bone_maps.map_bones(clip.joints, rig.names), fps)
+    bone_map = bone_maps.map_bones(clip.joints, rig.names)
+    m = mocap.retarget(clip, rig, bone_map, fps)
+    # as bench/run.py's mocap_frames (Load Motion): the hands kept out of the body
+    mesh = imp(pkg.__name__ + ".core.mesh")
+    normals = mesh.vertex_normals(body.rest, mesh.triangulate(body_data.load_topology().polygons))
+    mocap.clear_arms(rig, m, bone_map, body.rest, data.weights, normals)
     soles = np.flatnonzero(body.rest[:, 2] < body.rest[:, 2].min() + 0.02)
     mocap.ground(rig, m, body.rest[soles], data.weights[soles].toarray())
     return mocap.pose_points(rig, m, body.rest, data.weights)
