@@ -12,7 +12,6 @@ vertices farther than ``joint_radius_factor`` seam radii from the joint count
 """
 
 from dataclasses import dataclass
-from itertools import repeat
 
 import numpy as np
 
@@ -22,12 +21,6 @@ from .parts import closing_triangles, seam_vertices
 
 # first search radius for the nearest surface point of a penetrating vertex (m)
 NEAR_SEARCH = 0.02
-# proxy surfaces (CollisionModel.reuse): a part's last built tree stands in for its new
-# surface when, after the best rigid fit, no surface vertex is farther than this (m) from it;
-# a point's answer there holds when no surface is within that distance plus PROXY_SLACK
-# (m; BVHTree works in float32)
-PROXY_MAX_RESIDUAL = 0.01
-PROXY_SLACK = 1e-5
 
 
 @dataclass
@@ -51,10 +44,6 @@ class Penetrations:
 
 class CollisionModel:
     """Per-part closed surfaces of a topology, rebuilt for each vertex configuration."""
-
-    #: let a part's last built tree stand in for a new surface where the answer is certain
-    #: (``_outside_by_proxy``); False builds a tree for every surface queried
-    reuse = True
 
     def __init__(self, layout, joint_radius_factor=1.5):
         self.layout = layout
@@ -87,8 +76,6 @@ class CollisionModel:
         self._seam_sizes = sizes
         self.ignore = np.zeros((layout.n_parts, n), dtype=bool)
         self._last = None   # the last fresh snapshot: its trees serve parts that did not move
-        self._ref = {}      # part -> (its last built tree, the surface vertices it was built on)
-        self._had_inside = np.ones(layout.n_parts, dtype=bool)   # at the part's last query
 
     def fresh(self):
         """A copy sharing the topology's surfaces and seams, with nothing ignored."""
@@ -96,8 +83,6 @@ class CollisionModel:
         other = copy.copy(self)
         other.ignore = np.zeros_like(self.ignore)
         other._last = None
-        other._ref = {}
-        other._had_inside = np.ones_like(self._had_inside)
         return other
 
     def ignore_rest_overlaps(self, rest_vertices):
@@ -155,62 +140,17 @@ class CollisionModel:
             return last
         return None
 
-    def _tree(self, snap, q, build=True):
-        """Part q's tree of ``snap``: its own, the previous snapshot's if that surface is the
-        same, else built (None if not ``build``)."""
+    def _tree(self, snap, q):
         tree = snap["trees"].get(q)
         if tree is None:
             last = snap.get("last")
             if last is not None and q in last["trees"] and np.array_equal(last["sv"][q], snap["sv"][q]):
                 tree = last["trees"][q]   # local steps move a few parts: the others keep their trees
-            elif not build:
-                return None
             else:
                 # the triangle lists are kept as lists (faster to pass than arrays)
                 tree = bvh_class().FromPolygons(snap["sv"][q].tolist(), self._surf[q][1], all_triangles=True)
-                self._ref[q] = (tree, snap["sv"][q])
             snap["trees"][q] = tree
         return tree
-
-    def _outside_by_proxy(self, snap, q, P, extent):
-        """True when none of the points P (k, 3) (in the snapshot's frame) is inside part q's
-        surface of ``snap``, decided on the part's last built tree instead of a new one.
-
-        A tree costs more to build (~1 ms for a 1,000-vertex part) than a few hundred ray
-        casts, and most queries find nothing inside most parts. The part's new surface is
-        mapped onto the surface its last tree was built on by the best rigid fit (Kabsch on
-        the surface vertices); if no vertex is then farther than r (<= PROXY_MAX_RESIDUAL)
-        from its old place, no point of any triangle is (triangles are convex combinations),
-        so a point whose mapped image has no old surface within r + PROXY_SLACK (one bounded
-        nearest-point search, which returns at once when nothing is that close) is inside
-        the new surface exactly when its image is inside the old one (moving the surface by
-        less than its distance cannot carry it across); the image's ray parity is then cast
-        on the old tree. False (build the tree and cast there) if there is no old tree, the
-        fit leaves more than PROXY_MAX_RESIDUAL, any image is that close to the old surface,
-        or any image is inside."""
-        fits = snap.setdefault("fits", {})
-        fit = fits.get(q)
-        if fit is None:
-            ref = self._ref.get(q)
-            if ref is None:
-                return False
-            A, B = ref[1], snap["sv"][q]
-            ca, cb = A.mean(axis=0), B.mean(axis=0)
-            U, _, Wt = np.linalg.svd((A - ca).T @ (B - cb))
-            if np.linalg.det(U @ Wt) < 0:
-                U[:, -1] = -U[:, -1]
-            R = U @ Wt                       # B - cb ~ (A - ca) @ R
-            d = B - ((A - ca) @ R + cb)
-            fit = fits[q] = (ref[0], R, ca, cb, float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d)))))
-        tree, R, ca, cb, residual = fit
-        if residual > PROXY_MAX_RESIDUAL:
-            return False
-        Q = (P - cb) @ R.T + ca
-        fn = tree.find_nearest
-        r = residual + PROXY_SLACK
-        if any(f[0] is not None for f in map(fn, Q.tolist(), repeat(r, len(Q)))):
-            return False
-        return not inside_vote_tree(tree, Q, extent).any()
 
     def penetrations(self, vertices, parts=None, candidates=None, snap=None, transforms=None):
         """Penetrations of ``vertices`` (n, 3). parts: restrict to these surfaces;
@@ -277,17 +217,11 @@ class CollisionModel:
             else:
                 R, o = transforms[0][q], transforms[1][q]
             lo, hi = box[q]
+            tree = self._tree(snap, q)
             extent = float(np.linalg.norm(hi - lo))
             P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
-            tree = self._tree(snap, q, build=not self.reuse or self._had_inside[q])
-            if tree is None and self._outside_by_proxy(snap, q, P, extent):
-                self._had_inside[q] = False
-                continue   # nothing inside this part: no tree built
-            if tree is None:
-                tree = self._tree(snap, q)
             inside = inside_vote_tree(tree, P, extent)
             ins = cand[inside]
-            self._had_inside[q] = bool(ins.size)
             if ins.size == 0:
                 continue
             near = np.empty((len(ins), 3))
