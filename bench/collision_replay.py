@@ -11,8 +11,9 @@ included; the CMU walk as ``bench/run.py --mocap`` makes it, frames START.. of t
 onto TARGET), then replays exactly that stream on BEFORE's and AFTER's ``CollisionModel``
 alternately (before, after, after, before, ...), timing the thread's CPU (the queries are
 single-threaded: BLAS threads and other processes do not count), and checks that every
-answer is the same bit for bit (vertices, parts, depths, nearest points). Run-to-run
-spread of the medians here: about 3 %. Folders as for ``bench/ab.py``.
+answer is the same bit for bit (vertices, parts, depths, nearest points). Spread of the
+after/before ratio on the shared machine: about +-5 % (the same code on both sides gave
+0.95-1.05). Folders as for ``bench/ab.py``.
 """
 
 from __future__ import annotations
