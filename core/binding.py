@@ -260,28 +260,39 @@ class FlipCheck:
         self.binding = binding
         self.corners, self.starts, self.sizes = _polygon_arrays(character_polygons)
         self.poly = np.repeat(np.arange(len(self.sizes), dtype=np.int64), self.sizes)
-        nxt = self.starts[self.poly] + (np.arange(len(self.corners)) - self.starts[self.poly] + 1) % self.sizes[self.poly]
-        self.next = self.corners[nxt]
+        local = np.arange(len(self.corners)) - self.starts[self.poly]
+        self.next = self.corners[self.starts[self.poly] + (local + 1) % self.sizes[self.poly]]
+        self.prev = self.corners[self.starts[self.poly] + (local - 1) % self.sizes[self.poly]]
         ttri = binding.template_triangles
         tpolys = ttri if template_polygons is None else template_polygons
         self.tc, tstarts, self.tsizes = _polygon_arrays(tpolys)
         self.tpoly = np.repeat(np.arange(len(self.tsizes), dtype=np.int64), self.tsizes)
         tn = tstarts[self.tpoly] + (np.arange(len(self.tc)) - tstarts[self.tpoly] + 1) % self.tsizes[self.tpoly]
         self.tnext = self.tc[tn]
-        self.rest_side = self._side(character_rest, binding.template_rest) > 0
+        self.rest = np.asarray(character_rest, dtype=np.float64)
+        self.rest_side = self._side(self.rest, binding.template_rest) > 0
+        #: (f,) twice each polygon's rest area (the Newell vector's norm), square metres
+        self.rest_area2 = np.linalg.norm(self.newell(character_rest), axis=1)
         self.rest_tside = self._template_side(binding.template_rest) > 0
 
     def _sum(self, values, poly, count):
         return np.stack([np.bincount(poly, weights=values[:, k], minlength=count) for k in range(3)], axis=1)
 
-    def _side(self, P, V):
+    def newell(self, P):
+        """(f, 3) Newell vectors of the character's polygons (twice the area times the normal)."""
         P = np.asarray(P, dtype=np.float64)
-        V = np.asarray(V, dtype=np.float64)
+        return self._sum(cross(P[self.corners], P[self.next]), self.poly, len(self.sizes))
+
+    def reference(self, template_posed):
+        """(f, 3) each character polygon's reference normal on a (deformed) template: the sum
+        of the interpolated template normals at its corners' bound points (not unit)."""
+        V = np.asarray(template_posed, dtype=np.float64)
         b = self.binding
-        fn = self._sum(cross(P[self.corners], P[self.next]), self.poly, len(self.sizes))
         _, F = _frames(V, vertex_normals(V, b.template_triangles), b.triangles, b.weights)
-        tn = self._sum(F[:, 2][self.corners], self.poly, len(self.sizes))
-        return np.einsum("ij,ij->i", fn, tn)
+        return self._sum(F[:, 2][self.corners], self.poly, len(self.sizes))
+
+    def _side(self, P, V):
+        return np.einsum("ij,ij->i", self.newell(P), self.reference(V))
 
     def _template_side(self, V):
         V = np.asarray(V, dtype=np.float64)
@@ -296,8 +307,11 @@ class FlipCheck:
         return 0.5 * np.linalg.norm(self._sum(cross(P[self.corners], P[self.next]), self.poly,
                                               len(self.sizes)), axis=1)
 
-    def __call__(self, character_posed, template_posed):
-        flipped = self.rest_side & (self._side(character_posed, template_posed) <= 0)
+    def pose(self, template_posed):
+        """The pose-dependent part that does not depend on the character's vertices, for a
+        (deformed) template (n, 3): (reference (f, 3) normals, ``reference``; carried (f,)
+        bool; template flipped (t,) bool), see the class docstring. Compute once per pose
+        when checking several candidate character positions (``core.settle``)."""
         t_flip = self.rest_tside & (self._template_side(template_posed) <= 0)
         # a character vertex bound to a template triangle touching a flipped one moves with the fold
         fold = np.zeros(len(self.binding.template_rest), dtype=bool)
@@ -305,6 +319,13 @@ class FlipCheck:
         bad_vertex = fold[self.binding.triangles].any(axis=1)
         carried = np.bincount(self.poly, weights=bad_vertex[self.corners].astype(float),
                               minlength=len(self.sizes)) > 0
+        return self.reference(template_posed), carried, t_flip
+
+    def __call__(self, character_posed, template_posed, pose=None):
+        """(flipped, carried, template flipped); ``pose``: ``self.pose(template_posed)`` if
+        already computed."""
+        ref, carried, t_flip = self.pose(template_posed) if pose is None else pose
+        flipped = self.rest_side & (np.einsum("ij,ij->i", self.newell(character_posed), ref) <= 0)
         return flipped, carried, t_flip
 
 

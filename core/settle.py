@@ -40,7 +40,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .collision import CollisionModel
-from .mesh import unique_edges
+from .mesh import cross, unique_edges
 
 
 @dataclass
@@ -56,6 +56,8 @@ class SettleReport:
     unfolded: int = 0
     rounds: int = 0
     seconds: float = 0.0
+    folds: int = 0
+    folds_left: int = 0
     rounds_detail: list = field(default_factory=list)
 
 
@@ -110,6 +112,7 @@ class Settler:
         from .mesh import _polygon_arrays
         self._corners, _, sizes = _polygon_arrays(polygons)
         self._poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
+        self._edges = unique_edges(polygons)
         self._flip_checks = {}      # binding id -> FlipCheck (built on first ``drive``)
 
     def unfold(self, vertices, flipped, rings=None):
@@ -126,6 +129,105 @@ class Settler:
         ring = _grow(self.A, mask, 1) & ~mask
         free, fixed = np.flatnonzero(mask), np.flatnonzero(ring)
         V[free] = _harmonic(self.A, V[fixed], fixed, free)
+        return V, int(len(free))
+
+    def untangle(self, vertices, bad, check, template_posed, rings: int = 1, floor: float = 0.1,
+                 stiffness: float = 0.01, anchor: float = 1e-4, iterations: int = 200, fixed=None,
+                 pose=None):
+        """Repair flipped faces by moving the vertices of the ``bad`` polygons ((f,) bool) and
+        ``rings - 1`` rings more, the ring around them fixed: minimise
+
+            sum_f relu(floor - s_f / a_f)^2 + stiffness sum_e |d_e - d0_e|^2 / h^2
+                                             + anchor sum_v |x_v - x0_v|^2 / h^2
+
+        over the faces f touching a moved vertex (those not already flipped at rest), with
+        s_f = N_f . r_f the face's Newell vector along its unit reference normal r_f
+        (``check.reference``: the bound template normals, the flip criterion itself), a_f
+        twice its rest area, d_e the edge vectors (d0 the given ones: the displacement
+        spreads like a membrane instead of making a spike) and h the region's mean rest edge
+        length. A face ends with s_f > 0 when the region allows it (its orientation agrees
+        with the template's). ``check``: the ``binding.FlipCheck`` of this character;
+        ``fixed``: optional (m,) bool of vertices that must not move; ``pose``:
+        ``check.pose(template_posed)`` if already computed. Conjugate gradients on the few
+        hundred coordinates, stopped once every face of the region is clearly unfolded
+        (s_f / a_f > floor / 4). Returns (vertices, moved vertex count)."""
+        from scipy.optimize import minimize
+
+        V = np.array(vertices, dtype=np.float64)
+        bad = np.asarray(bad, dtype=bool)
+        if not bad.any():
+            return V, 0
+        corners, nxt, prv, poly = check.corners, check.next, check.prev, check.poly
+        mask = np.zeros(len(V), dtype=bool)
+        mask[corners[bad[poly]]] = True
+        mask = _grow(self.A, mask, rings - 1)
+        if fixed is not None:
+            mask &= ~np.asarray(fixed, dtype=bool)
+        free = np.flatnonzero(mask)
+        if not len(free):
+            return V, 0
+        touch = np.bincount(poly, weights=mask[corners].astype(np.float64), minlength=len(check.sizes)) > 0
+        faces = np.flatnonzero(touch & check.rest_side)
+        fsel = np.zeros(len(check.sizes), dtype=bool)
+        fsel[faces] = True
+        k = np.flatnonzero(fsel[poly])                       # corners of the faces in the energy
+        ref = (check.reference(template_posed) if pose is None else pose[0])[faces]
+        ref /= np.maximum(np.linalg.norm(ref, axis=1, keepdims=True), 1e-15)
+        slot = np.full(len(check.sizes), -1, dtype=np.int64)
+        slot[faces] = np.arange(len(faces))
+        kf = slot[poly[k]]
+        kv, kn, kp = corners[k], nxt[k], prv[k]
+        a = np.maximum(check.rest_area2[faces], 1e-14)
+        e = self._edges
+        e = e[mask[e[:, 0]] | mask[e[:, 1]]]
+        h = max(float(np.linalg.norm(check.rest[e[:, 0]] - check.rest[e[:, 1]], axis=1).mean()), 1e-9)
+        # the few vertices involved, renumbered (the free ones first)
+        used = np.unique(np.concatenate([free, kv, e.ravel()]))
+        used = np.concatenate([free, used[~mask[used]]])
+        local = np.full(len(V), -1, dtype=np.int64)
+        local[used] = np.arange(len(used))
+        kv, kn, kp, e = local[kv], local[kn], local[kp], local[e]
+        X0 = V[used].copy()
+        d0 = X0[e[:, 0]] - X0[e[:, 1]]
+        nf, nfree = len(faces), len(free)
+        w = stiffness / (h * h)
+        rk = ref[kf]
+
+        def positions(y):                                # y: displacements of the free vertices / h
+            P = X0.copy()
+            P[:nfree] += h * y.reshape(-1, 3)
+            return P
+
+        def ratio(P):
+            return np.bincount(kf, weights=np.einsum("ij,ij->i", cross(P[kv], P[kn]), rk), minlength=nf) / a
+
+        def energy(y):
+            P = positions(y)
+            g = np.maximum(floor - ratio(P), 0.0)
+            grad = np.zeros_like(P)
+            np.add.at(grad, kv, (-2.0 * g / a)[kf, None] * cross(rk, P[kp] - P[kn]))
+            d = P[e[:, 0]] - P[e[:, 1]] - d0
+            np.add.at(grad, e[:, 0], 2.0 * w * d)
+            np.add.at(grad, e[:, 1], -2.0 * w * d)
+            total = float((g * g).sum() + w * (d * d).sum() + anchor * (y * y).sum())
+            return total, h * grad[:nfree].ravel() + 2.0 * anchor * y
+
+        state = {}
+
+        def done(y):                                     # every face of the region clearly unfolded
+            if ratio(positions(y)).min() > 0.25 * floor:
+                state["y"] = np.array(y)
+                raise StopIteration
+
+        y = np.zeros(3 * nfree)
+        if ratio(X0).min() <= 0.25 * floor:
+            try:
+                y = minimize(energy, y, jac=True, method="CG", callback=done,
+                             options={"maxiter": int(iterations), "gtol": 1e-10}).x
+            except StopIteration:                        # a scipy that lets the callback's exception out
+                pass
+            y = state.get("y", y)
+        V[free] = X0[:nfree] + h * y.reshape(-1, 3)
         return V, int(len(free))
 
     def pushes(self, V, candidates=None):
@@ -188,12 +290,15 @@ class Settler:
 
 
 def drive(binding, template_posed, settler: Settler | None, character_rest, character_polygons,
-          template_polygons=None, unfold_passes: int = 3):
+          template_polygons=None, unfold_passes: int = 3, method: str = "untangle", matrix=None):
     """The character's vertices (m, 3) for a solved template (n, 3): the binding
-    evaluated, then (with a ``settler``) the folds the binding introduced relaxed (up to
-    ``unfold_passes`` passes, each one ring wider, while flips remain; a pass is kept only
-    if it lowers their count) and the
-    penetrations pushed out. Returns (vertices, SettleReport or None)."""
+    evaluated, then (with a ``settler``) the folds the binding introduced repaired
+    (``fold_repair``: ``Settler.untangle``, or the harmonic fill with ``method`` "relax"),
+    the penetrations pushed out, and the faces the pushes folded (if any) repaired once
+    more. ``character_rest`` and ``template_posed`` are in the binding's space;
+    ``matrix``: optional 4x4 from that space to the settler's (the character's local space
+    to world: the ground is the scene's), the result is then in the settler's space.
+    Returns (vertices, SettleReport or None)."""
     from . import binding as bn
     out = bn.evaluate(binding, template_posed)
     if settler is None:
@@ -202,28 +307,62 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
     if check is None or check.binding is not binding:
         check = settler._flip_checks[id(binding)] = bn.FlipCheck(binding, character_polygons, character_rest,
                                                                  template_polygons)
-
-    def introduced(V):
-        flipped, carried, _ = check(V, template_posed)
-        return flipped & ~carried
-
+    if matrix is None:
+        to_settler = to_binding = lambda X: X  # noqa: E731
+    else:
+        M = np.asarray(matrix, dtype=np.float64)
+        Mi = np.linalg.inv(M)
+        to_settler = lambda X: X @ M[:3, :3].T + M[:3, 3]  # noqa: E731
+        to_binding = lambda X: X @ Mi[:3, :3].T + Mi[:3, 3]  # noqa: E731
     t0 = time.perf_counter()
     raw = out
+    pose = check.pose(template_posed)
+    folds = int(introduced_flips(check, out, template_posed, pose).sum())
+    out, relaxed, left = fold_repair(out, template_posed, settler, check, unfold_passes, method, pose=pose)
+    pushed, rep = settler(to_settler(out))
+    if rep.moved:                      # the pushes can fold a face again: repair it once more
+        back = to_binding(pushed) if matrix is not None else pushed
+        again, more, left = fold_repair(back, template_posed, settler, check, unfold_passes, method, pose=pose)
+        out = again
+        if more:
+            pushed = to_settler(again) if matrix is not None else again
+            relaxed += more
+    rep.folds = folds
+    rep.folds_left = int(left.sum())
+    rep.unfolded = relaxed
+    rep.moved = int(np.any(out != raw, axis=1).sum()) if matrix is None else \
+        int((np.linalg.norm(out - raw, axis=1) > 1e-9).sum())
+    rep.seconds = time.perf_counter() - t0
+    return pushed, rep
+
+
+def introduced_flips(check, vertices, template_posed, pose=None):
+    """(f,) bool: the character's polygons flipped by the binding (``binding.FlipCheck``),
+    not the template's own folds carried through. ``pose``: ``check.pose(template_posed)``."""
+    flipped, carried, _ = check(vertices, template_posed, pose)
+    return flipped & ~carried
+
+
+def fold_repair(vertices, template_posed, settler, check, passes: int = 3, method: str = "untangle",
+                fixed=None, pose=None):
+    """The introduced flipped faces repaired (``Settler.untangle`` or, with method
+    "relax", ``Settler.unfold``): up to ``passes`` passes, each one ring wider, while flips
+    remain; a pass is kept only if it lowers their count. Returns (vertices, moved, the
+    introduced flips left (f,) bool)."""
+    pose = check.pose(template_posed) if pose is None else pose
+    out = vertices
+    bad = introduced_flips(check, out, template_posed, pose)
     relaxed = 0
-    bad = introduced(out)
-    for k in range(unfold_passes):
+    for k in range(passes):
         if not bad.any():
             break
-        # a wider relaxation of an irregular triangulation can fold more faces than it
-        # unfolds (its vertices drift along the surface): keep a pass only if it helps
-        trial, count = settler.unfold(out, bad, rings=settler.fold_rings + k)
-        trial_bad = introduced(trial)
+        if method == "relax":
+            trial, count = settler.unfold(out, bad, rings=settler.fold_rings + k)
+        else:
+            trial, count = settler.untangle(out, bad, check, template_posed, rings=1 + k, fixed=fixed, pose=pose)
+        trial_bad = introduced_flips(check, trial, template_posed, pose)
         if trial_bad.sum() >= bad.sum():
             continue
         out, bad = trial, trial_bad
         relaxed += count
-    out, rep = settler(out)
-    rep.unfolded = relaxed
-    rep.moved = int(np.any(out != raw, axis=1).sum())
-    rep.seconds = time.perf_counter() - t0
-    return out, rep
+    return out, relaxed, bad
