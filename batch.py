@@ -747,7 +747,7 @@ class Batch:
         report = self.report(source, posed, target, parts, root, settings, written, solved,
                              per_frame, contacts, frames_out)
         if self.fit is not None:   # the target's own mesh, driven through the binding
-            frames_out = self.drive_character(target, frames_out, root, settings, report)
+            frames_out = self.drive_character(target, frames_out, root, settings, report, polygons)
         chunk = None
         if a.chunk:
             fingerprint = self.chunk_fingerprint(source, posed, target, parts, root, settings, written,
@@ -806,18 +806,19 @@ class Batch:
         if self.fit.report.get("bad"):
             self.log(f"warning: {self.fit.report['text']}")
 
-    def drive_character(self, target, frames_out, root, settings, report):
+    def drive_character(self, target, frames_out, root, settings, report, template_polygons=None):
         """The solved templates -> the target's own vertices (f, m, 3), and the report's
         ``character`` section measured on its own mesh (part labels carried through the
         binding): deepest vertex inside a non-adjacent part, ground depth, part volumes."""
         binding = importlib.import_module(self.pkg.__name__ + ".core.binding")
         fit, mio = self.fit, self.mesh_io
         t = time.perf_counter()
-        out, settled_mm = fit.drive(target, frames_out, mio.rest_vertices(target), mio.polygons(target), root,
-                                    settings.ground_height)
+        out, settled_mm, folds, folds_left = fit.drive(target, frames_out, mio.rest_vertices(target),
+                                                       mio.polygons(target), root, settings.ground_height,
+                                                       template_polygons=template_polygons)
         self.timings["binding_seconds"] = time.perf_counter() - t
         section = {"vertices": int(out.shape[1]), "far_vertices": fit.binding.far_count, "fit": self.fit_info,
-                   "settled_from_mm": settled_mm}
+                   "settled_from_mm": settled_mm, "folded_faces": folds, "folded_faces_left": folds_left}
         if not self.args.no_metrics:
             ev = self.metrics.Evaluator(mio.rest_vertices(target), mio.polygons(target),
                                         binding.parts_of(fit.binding, fit.part_names), root, settings.ground_height)

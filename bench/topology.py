@@ -14,7 +14,7 @@ ways, correspondence error, fingers apart), the binding (time, far vertices, eva
 time per frame: median of 15, CPU and wall), and for each contact pose the transfer on
 the fitted template driven onto the character's own mesh, judged there (part labels
 carried through the binding), before and after ``core.settle`` (the character's
-surface pushed out of the parts it entered, folds relaxed): depth inside non-adjacent
+surface pushed out of the parts it entered, folds untangled): depth inside non-adjacent
 parts, ground depth, kept contacts three ways (strict: the source's pose-driven pairs
 mapped to the nearest character vertex of each template vertex; mapped: to the point of
 the character's surface where each template vertex sits, ``binding.surface_points``;
@@ -128,7 +128,7 @@ def pose_case(topo, source, ch, fit, b, layout, rest_volumes, near, points, eval
     return {"pose": pose, "solve_s": r.seconds, "solve_cpu_s": solve_cpu, "eval_ms": eval_ms,
             "eval_cpu_ms": eval_cpu_ms, "settle_ms": settle_ms, "settle_cpu_ms": settle_cpu_ms,
             "settle": {"pushed": rep.pushed, "moved": rep.moved, "unfolded": rep.unfolded, "rounds": rep.rounds,
-                       "detail": rep.rounds_detail},
+                       "folds": rep.folds, "folds_left": rep.folds_left, "detail": rep.rounds_detail},
             "binding": raw, "settled": fixed,
             "template": {"depth_nonadjacent_mm": own["max_depth_nonadjacent_mm"],
                          "ground_depth_mm": own["ground_depth_mm"], "kept_percent": own["contacts_kept_percent"],

@@ -40,6 +40,7 @@ BVHTree (``core.inside.bvh_class``) for nearest-point queries, scipy for the res
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -71,7 +72,9 @@ class FitSettings:
     max_distance: per stage distance limit as a fraction of the template height at
     the first stage, shrinking geometrically to ``min_distance`` metres at the last;
     max_normal_angle: largest angle between matched normals; landmark_weight:
-    weight of landmark constraints (only in the stages where alpha >= landmark_until).
+    weight of landmark constraints (only in the stages where alpha >= landmark_until);
+    polish_stiffness: the soft stages run in the character's pose after a fit in the
+    template's pose (``fit_template(..., prepose_space="template")``).
     """
 
     stiffness: tuple = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.25)
@@ -85,6 +88,7 @@ class FitSettings:
     max_normal_angle: float = np.radians(60.0)
     landmark_weight: float = 5.0
     landmark_until: float = 5.0
+    polish_stiffness: tuple = (1.0, 0.5, 0.25)
 
 
 @dataclass
@@ -283,9 +287,10 @@ def _labels_from_template(template_pts, template_labels, character):
     return template_labels[cKDTree(template_pts).query(character)[1]]
 
 
-def _rotation_between(A, B):
+def _rotation_between(A, B, weights=None):
     """Rotation (3, 3) taking the offsets A (k, 3) onto the directions of B (k, 3): the
-    shortest arc for one offset, the least-squares rotation (Kabsch) for several."""
+    shortest arc for one offset, the least-squares rotation (Kabsch) of the unit directions
+    for several, each weighted by ``weights`` (k,) (default 1)."""
     if len(A) == 1:
         a = A[0] / max(np.linalg.norm(A[0]), 1e-12)
         b = B[0] / max(np.linalg.norm(B[0]), 1e-12)
@@ -296,9 +301,24 @@ def _rotation_between(A, B):
             return 2.0 * np.outer(axis, axis) - np.eye(3)
         K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
         return np.eye(3) + K + K @ K / (1.0 + c)
-    U, _, Vt = np.linalg.svd(A.T @ B)
+    a = A / np.maximum(np.linalg.norm(A, axis=1, keepdims=True), 1e-12)
+    b = B / np.maximum(np.linalg.norm(B, axis=1, keepdims=True), 1e-12)
+    w = np.ones(len(A)) if weights is None else np.asarray(weights, dtype=np.float64)
+    U, _, Vt = np.linalg.svd((w[:, None] * a).T @ b)
     d = np.sign(np.linalg.det(Vt.T @ U.T))
     return Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+
+
+TWIST = "kabsch"
+
+
+def _subtree_sizes(parents):
+    """(b,) bones in each bone's subtree, itself included (parents precede children)."""
+    size = np.ones(len(parents))
+    for j in range(len(parents) - 1, -1, -1):
+        if parents[j] >= 0:
+            size[parents[j]] += size[j]
+    return size
 
 
 def prepose_transforms(bone_parents, template_heads, character_heads):
@@ -306,18 +326,25 @@ def prepose_transforms(bone_parents, template_heads, character_heads):
     bones on the character's: each bone's rotation takes the offsets to its children's
     heads (template) onto the character's (the shortest arc for one child, Kabsch for
     several: no twist is recovered along a single-child bone); a bone without children
-    turns as its parent. Heads: (b, 3) metres, the same bones in the same order."""
+    turns as its parent. In the Kabsch fit each child weighs as many bones as its subtree
+    holds: a body of other proportions puts a leaf child's head (a breast bone beside the
+    spine) elsewhere, which alone turned the average male's spine02 by 71 degrees onto the
+    fat male in the same pose. Heads: (b, 3) metres, the same bones in the same order."""
     parents = np.asarray(bone_parents, dtype=np.int64)
     h = np.asarray(template_heads, dtype=np.float64)
     c = np.asarray(character_heads, dtype=np.float64)
     b = len(parents)
     R = np.tile(np.eye(3), (b, 1, 1))
     done = np.zeros(b, dtype=bool)
+    size = _subtree_sizes(parents)
     for j in range(b):                                        # parents precede children
         kids = np.flatnonzero(parents == j)
         A, B = h[kids] - h[j], c[kids] - c[j]
         ok = (np.linalg.norm(A, axis=1) > 1e-6) & (np.linalg.norm(B, axis=1) > 1e-6)
         if ok.any():
+            # the children that carry the bone's rotation: those of a subtree at least half as
+            # large as the largest (the metacarpals of a wrist, not the breasts beside a spine)
+            ok &= size[kids] >= 0.5 * size[kids[ok]].max()
             R[j] = _rotation_between(A[ok], B[ok])
             done[j] = True
         elif parents[j] >= 0:
@@ -345,14 +372,21 @@ def unpose(vertices, blended):
 def fit_template(template_rest, template_polygons, template_labels, character_rest,
                  character_polygons, settings: FitSettings | None = None,
                  template_landmarks=None, character_landmarks=None, on_stage=None,
-                 should_stop=None, progress=None, prepose=None) -> FitResult:
+                 should_stop=None, progress=None, prepose=None, prepose_space: str = "template",
+                 start=None) -> FitResult:
     """Fit the template (n vertices, its polygons and (n,) part labels) onto the
     character (m vertices, its polygons). Optional landmarks: (k, 3) template and
     character positions of the same joints (metres). prepose: optional (weights (n, b)
     skin weights of the template, bone_parents (b,)), with the landmarks the heads of
     those b bones: the template is first skinned onto the character's joints
     (``prepose_transforms``), for a character in another pose (a T-pose character, an
-    A-pose template); the result is in the character's pose. on_stage(index, count, info):
+    A-pose template); the result is in the character's pose. prepose_space: "template"
+    (the character is unposed into the template's pose through the pre-pose's bone
+    rotations, keeping its own bone lengths, the template fitted there and brought back
+    through the inverse of the unposing at each vertex: ``character_space``) or
+    "character" (the skinned template fitted in the character's pose, the earlier way).
+    start: optional (n, 3) template already in place on the character (no alignment,
+    landmarks or pre-pose: the ICP starts there). on_stage(index, count, info):
     progress hook; should_stop(): returns True to cancel (raises FitError).
     progress(done, total): called before each ICP iteration (``done`` of at most
     ``total`` = stages x iterations; a stage may stop early) and once at the end;
@@ -377,9 +411,16 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
         raise FitError(f"polygons index vertices that do not exist (template {t_tris.max()} >= {n} "
                        f"or character {c_tris.max()} >= {m})")
     n_parts = int(labels.max()) + 1
-    scale, R, t = align(T0, C)
-    rest = scale * T0 @ R.T + t                                # aligned template, the ICP's rest
     tl = cl = blended = None
+    if start is not None:
+        scale, R, t = 1.0, np.eye(3), np.zeros(3)
+        rest = np.asarray(start, dtype=np.float64)
+        if rest.shape != T0.shape:
+            raise FitError(f"the start has {len(rest)} vertices, the template {n}")
+        template_landmarks = prepose = None
+    else:
+        scale, R, t = align(T0, C)
+        rest = scale * T0 @ R.T + t                            # aligned template, the ICP's rest
     if template_landmarks is not None and character_landmarks is not None:
         h = np.asarray(template_landmarks, dtype=np.float64)
         cl = np.asarray(character_landmarks, dtype=np.float64)
@@ -403,6 +444,12 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
             raise FitError(f"a pre-pose needs the heads of all {len(parents)} bones as landmarks of both "
                            f"and ({n}, {len(parents)}) skin weights (got "
                            f"{None if tl is None else len(tl)} landmarks, weights {weights.shape})")
+        if prepose_space == "template":
+            return _fit_in_template_pose(T0, template_polygons, labels, C, character_polygons, s,
+                                         np.asarray(template_landmarks, dtype=np.float64), tl, cl, rest,
+                                         weights, parents, on_stage, should_stop, progress, t0, c0)
+        if prepose_space != "character":
+            raise FitError(f"prepose_space must be 'template' or 'character', got {prepose_space!r}")
         # the aligned template's bones turned onto the character's: a skinned pre-pose
         blended = _blend(weights, prepose_transforms(parents, tl, cl))
         rest = np.einsum("nij,nj->ni", blended[:, :, :3], rest) + blended[:, :, 3]
@@ -514,6 +561,91 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     return FitResult(vertices=cur, character_labels=c_label, alignment=(scale, R, t),
                      stages=stages, prepose=blended, seconds=time.perf_counter() - t0,
                      cpu_seconds=time.process_time() - c0)
+
+
+def _apply(blended, points):
+    """Points (k, 3) through per-point affine transforms (k, 3, 4)."""
+    return np.einsum("kij,kj->ki", blended[:, :, :3], points) + blended[:, :, 3]
+
+
+def _invert(blended):
+    """Inverse of per-point affine transforms (k, 3, 4)."""
+    Mi = np.linalg.inv(blended[:, :, :3])
+    return np.concatenate([Mi, -np.einsum("kij,kj->ki", Mi, blended[:, :, 3])[:, :, None]], axis=2)
+
+
+def _relative_transforms(blended, before, after):
+    """The transforms (k, 3, 4) with their translations changed so that each takes
+    ``before`` (k, 3) to ``after``: ``unpose`` of ``after`` still gives ``before``."""
+    out = np.array(blended)
+    out[:, :, 3] = after - np.einsum("kij,kj->ki", blended[:, :, :3], before)
+    return out
+
+
+def _surface_matrix(points, vertices, tris):
+    """Sparse (k, len(vertices)) barycentric rows of each point's nearest point on the mesh."""
+    _, loc, _, tri, _ = _nearest(_tree(vertices, tris), points, 1e9)
+    tv = tris[tri]
+    w = np.clip(barycentric(loc, vertices[tv[:, 0]], vertices[tv[:, 1]], vertices[tv[:, 2]]), 0.0, None)
+    w /= np.maximum(w.sum(1, keepdims=True), 1e-12)
+    k = len(points)
+    return sp.csr_matrix((w.ravel(), (np.repeat(np.arange(k), 3), tv.ravel())), shape=(k, len(vertices)))
+
+
+def character_joints_in_template_pose(bone_parents, rotations, character_heads):
+    """(b, 3) the character's joints with its own bone lengths in the template's pose: each
+    bone's offset to its parent turned back by the parent's pre-pose rotation (``rotations``
+    (b, 3, 3): template -> character, ``prepose_transforms``); roots stay."""
+    parents = np.asarray(bone_parents, dtype=np.int64)
+    c = np.asarray(character_heads, dtype=np.float64)
+    out = c.copy()
+    for j, p in enumerate(parents):                            # parents precede children
+        if p >= 0:
+            out[j] = out[p] + rotations[p].T @ (c[j] - c[p])
+    return out
+
+
+def _fit_in_template_pose(T0, template_polygons, labels, C, character_polygons, settings, heads, tl, cl, rest,
+                          weights, parents, on_stage, should_stop, progress, t0, c0):
+    """``fit_template`` with ``prepose_space="template"``: the character (in another pose)
+    unposed by linear blending into the template's pose (its skin weights: the template's
+    at the nearest point of the skinned pre-pose; each bone turned back by its pre-pose
+    rotation about the character's own joint), the template fitted onto that as onto a
+    character in its own pose (the joints as landmarks), then each fitted vertex taken back
+    through the inverse of the unposing interpolated at its nearest point of the unposed
+    character (``FitResult.prepose``: those inverses, so ``unpose`` gives the fit in the
+    template's pose)."""
+    n = len(T0)
+    G = prepose_transforms(parents, tl, cl)                    # aligned template -> character
+    Rb = G[:, :, :3]
+    joints = character_joints_in_template_pose(parents, Rb, cl)
+    # character pose -> template pose, per bone: x -> R^T (x - c) + c_A
+    U = np.concatenate([np.transpose(Rb, (0, 2, 1)),
+                        (joints - np.einsum("bji,bj->bi", Rb, cl))[:, :, None]], axis=2)
+    c_tris = triangulate(character_polygons)
+    t_tris = triangulate(template_polygons)
+    skinned = _apply(_blend(weights, G), rest)                 # the template skinned onto the character
+    Wc = _surface_matrix(C, skinned, t_tris) @ weights        # character skin weights (m, b)
+    Uc = _blend(Wc, U)
+    unposed = _apply(Uc, C)
+    inner = fit_template(T0, template_polygons, labels, unposed, character_polygons, settings,
+                         template_landmarks=heads, character_landmarks=joints, on_stage=on_stage,
+                         should_stop=should_stop, progress=progress)
+    # back into the character's pose: the inverse of the unposing where each vertex sits
+    back = _invert(np.asarray(_surface_matrix(inner.vertices, unposed, c_tris) @ Uc.reshape(len(C), 12))
+                   .reshape(n, 3, 4))
+    # where the unposing folded the character (linear blending near the shoulders is not
+    # inverted by linear blending) the way back misses the surface: a short soft ICP in the
+    # character's pose from there
+    polish = fit_template(T0, template_polygons, labels, C, character_polygons,
+                          dataclasses.replace(settings, stiffness=settings.polish_stiffness,
+                                              max_distance=settings.min_distance / np.ptp(C[:, 2])),
+                          should_stop=should_stop, start=_apply(back, inner.vertices))
+    vertices = polish.vertices
+    back = _relative_transforms(back, inner.vertices, vertices)
+    return FitResult(vertices=vertices, character_labels=polish.character_labels,
+                     alignment=inner.alignment, stages=inner.stages + polish.stages, prepose=back,
+                     seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
 
 
 def correspondence_error(fitted, template_polygons, original, character):

@@ -159,25 +159,32 @@ class StoredFit:
         m = np.linalg.inv(np.array(character.matrix_world, dtype=np.float64))
         return world_vertices @ m[:3, :3].T + m[:3, 3]
 
-    def drive(self, character, solved_world, character_rest_world, character_polygons, root, ground=0.0):
+    def drive(self, character, solved_world, character_rest_world, character_polygons, root, ground=0.0,
+              template_polygons=None):
         """The character's own vertices (f, m, 3), world metres, for solved templates
-        (f, n, 3, world; ``root`` the root part's name): the binding evaluated in the character's local space, then
-        settled on the character's own surface in world space (``core.settle``: vertices
-        pushed out of other parts and above ``ground``, the rest exactly as bound) -- the
-        solver keeps apart only the template's vertices. Returns (vertices, deepest_mm:
-        the deepest penetration found before settling, over the frames)."""
+        (f, n, 3, world; ``root`` the root part's name): ``core.settle.drive`` -- the binding
+        evaluated in the character's local space, the faces it folded repaired there
+        (``template_polygons``: the Source's, for telling the template's own folds), then
+        settled on the character's own surface in world space (vertices pushed out of other
+        parts and above ``ground``) -- the solver keeps apart only the template's vertices.
+        Returns (vertices, deepest_mm: the deepest penetration found before settling, over
+        the frames; folds: the most faces a frame had folded by the binding, before repair;
+        folds_left: the most after)."""
         from ..core import binding, settle
         from ..core.parts import part_layout
         settler = settle.Settler(
             part_layout(character_polygons, binding.parts_of(self.binding, self.part_names), root),
             character_rest_world, character_polygons, ground=ground)
+        rest_local = self.to_local(character, np.asarray(character_rest_world, dtype=np.float64))
+        matrix = np.array(character.matrix_world, dtype=np.float64)
         out = np.empty((len(solved_world), len(character_rest_world), 3), dtype=np.float64)
-        deepest = 0.0
+        deepest, folds, left = 0.0, 0, 0
         for i, vertices in enumerate(solved_world):
-            bound = self.character_world(character, binding.evaluate(self.binding, self.to_local(character, vertices)))
-            out[i], rep = settler(bound)
+            out[i], rep = settle.drive(self.binding, self.to_local(character, vertices), settler, rest_local,
+                                       character_polygons, template_polygons, matrix=matrix)
             deepest = max(deepest, rep.deepest_mm)
-        return out, deepest
+            folds, left = max(folds, rep.folds), max(left, rep.folds_left)
+        return out, deepest, folds, left
 
 
 def stale_reason(obj, character, template_key) -> str | None:

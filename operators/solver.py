@@ -198,6 +198,7 @@ class TransferJob(StepJob):
         self.names = (inp.source.name, inp.posed_source.name, inp.target.name)
         self._near = self.character_evaluator = None
         self.settled_mm = 0.0
+        self.folds = self.folds_left = 0
         if inp.fit is not None:
             self._measure_on_character(inp)
         # A bake streams its frames: read one at a time into a temporary file (float64, as
@@ -431,8 +432,9 @@ class TransferJob(StepJob):
         """The character's own vertices (f, m, 3), world space, for solved templates (f, n, 3):
         the binding evaluated and settled on the character's own surface (``StoredFit.drive``)."""
         inp = self.inputs
-        out, self.settled_mm = inp.fit.drive(target, solved, inp.character_rest, inp.character_polygons,
-                                             inp.root, self.settings.ground_height)
+        out, self.settled_mm, self.folds, self.folds_left = inp.fit.drive(
+            target, solved, inp.character_rest, inp.character_polygons, inp.root, self.settings.ground_height,
+            template_polygons=inp.polygons)
         return out
 
     def _write(self, scene):
@@ -466,7 +468,10 @@ class TransferJob(StepJob):
                          f"'{inp.target.name}' driven through its template fit; "
                          + far_line(inp.fit.binding.far_count),
                          f"Settled on the character's own surface: up to {self.settled_mm:.1f} mm inside "
-                         "another part or the ground before, pushed out",
+                         "another part or the ground before, pushed out; "
+                         + (f"{plural(self.folds, 'face')} folded by the binding repaired"
+                            + (f", {self.folds_left} left" if self.folds_left else "")
+                            if self.folds else "no face folded by the binding"),
                          "Fit: " + inp.fit.report.get("text", "no fit report")]
         count = len(frames)
         sample = sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int)))

@@ -237,6 +237,9 @@ def test_transfer_onto_the_fitted_character_keeps_its_mesh_and_meets_the_bounds(
                and "far vert" in line for line in lines)
     assert any(line.startswith("Contacts kept: ") and "on the character's surface" in line for line in lines)
     assert any(line.startswith("Fit: fit within") or line.startswith("Fit: fit off") for line in lines)
+    # no face left folded by the binding (issue #13): the faces it folded, if any, were untangled
+    settled = [line for line in lines if line.startswith("Settled on the character's own surface")]
+    assert len(settled) == 1 and "folded by the binding" in settled[0] and " left" not in settled[0]
 
     # judged independently on the character's own mesh (labels carried through the stored binding)
     obj = fit_store.find_fit_object(scene, character)
@@ -355,6 +358,8 @@ def test_batch_fit_reuses_the_stored_fit_and_writes_on_the_character(fitted, tmp
     character = report["character"]
     assert character["vertices"] == len(bd.load_remeshed(CHARACTER).vertices) and character["fit"]["reused"]
     assert character["max_depth_nonadjacent_mm"] is not None
+    # the faces the binding folded are repaired in the batch too (core.settle through StoredFit.drive)
+    assert character["folded_faces_left"] == 0 and character["folded_faces"] >= 0
     bpy.ops.wm.open_mainfile(filepath=str(out), load_ui=False)
     result = bpy.data.objects[report["result_object"]]
     assert len(result.data.vertices) == character["vertices"] and result.data.uv_layers.get("UVMap") is not None

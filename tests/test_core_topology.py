@@ -197,12 +197,11 @@ def test_transfer_onto_the_characters_own_mesh(topo, source, subdiv_fit, subdiv_
     assert pen["ground_depth_mm"] <= 2.0
     assert mapped >= 95.0
     assert vol["max_abs_percent"] <= 3.0
-    # Issue #13 asks for no flip introduced by the binding; after settling, 1-9 of the 53,512
-    # faces remain on these poses (largest 21 mm^2: faces bridging a crease the solver
-    # crushed, docs/topology.md). Bound the share (0.05 %) so a regression shows; the target
-    # of 0 is NOT met.
-    assert flips["introduced"] <= 0.0005 * len(ch.polygons)
-    assert flips["introduced_max_area_mm2"] <= 50.0
+    # issue #13: no flip introduced by the binding. The binding alone folds 6-29 faces here
+    # (faces bridging a crease the solver crushed: groin, armpit, palm, back of the knee,
+    # docs/topology.md); the settle step untangles every one of them
+    assert rep.folds > 0 and rep.folds_left == 0
+    assert flips["introduced"] == 0 and flips["introduced_max_area_mm2"] == 0.0
     # the settle step moves a small share of the character (the creases), never the rest
     assert rep.moved < 0.05 * len(ch.vertices)
 
@@ -279,6 +278,35 @@ def test_settle_unfolds_marked_faces(topo, source):
     assert not np.any(out[~corner] != V[~corner])
 
 
+def test_untangle_repairs_folded_faces_and_moves_only_their_region(topo, source):
+    """A vertex slid past its neighbours folds its faces against the bound template normals
+    (the mesh bound to itself): ``untangle`` moves the folded faces' corners (one ring) until
+    every face agrees again, keeps every other vertex where it was, and leaves the faces that
+    were not folded unfolded."""
+    tris = mesh.triangulate(topo.polygons)
+    b = bn.bind(source.rest, source.rest, topo.polygons, topo.labels())
+    check = bn.FlipCheck(b, topo.polygons, source.rest, topo.polygons)
+    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    s = settle.Settler(layout, source.rest, topo.polygons, rounds=0)
+    vn = mesh.vertex_normals(source.rest, tris)
+    V = source.rest.copy()
+    k = int(np.argmax(source.rest[:, 1] * (np.abs(source.rest[:, 2] - 1.1) < 0.05)))   # on the back
+    e = mesh.unique_edges(topo.polygons)
+    spacing = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)[(e == k).any(axis=1)].mean()
+    tangent = np.cross(vn[k], [0.0, 0.0, 1.0])
+    V[k] += 2.5 * spacing * tangent / np.linalg.norm(tangent)   # past its neighbours
+    bad = settle.introduced_flips(check, V, source.rest)
+    assert bad.sum() >= 2
+    out, moved = s.untangle(V, bad, check, source.rest)
+    assert moved > 0
+    assert not settle.introduced_flips(check, out, source.rest).any()
+    region = np.zeros(len(V), dtype=bool)
+    region[np.concatenate([np.asarray(topo.polygons[f]) for f in np.flatnonzero(bad)])] = True
+    assert np.array_equal(out[~region], V[~region])
+    # the repaired vertex went back toward where it belongs (not pushed further away)
+    assert np.linalg.norm(out[k] - source.rest[k]) < np.linalg.norm(V[k] - source.rest[k])
+
+
 # --- sources of another topology ------------------------------------------------------------------
 
 def test_a_source_of_another_topology_drives_the_template(topo, source):
@@ -343,22 +371,29 @@ def t_pose_character(topo):
 
 
 def test_prepose_fits_a_t_pose_character_with_an_a_pose_template(topo, source, t_pose_character):
-    """The A-pose template skinned onto the T-pose character's bone heads first
-    (``prepose``, yaw from the joints), then the ICP. Measured 1.76 mm mean surface distance
-    and 21.9 mm mean correspondence error (without the pre-pose: 68.6 mm and 461 mm): the
-    issue's bounds (1.5 mm, 10 mm) are NOT met for a character in another pose
-    (docs/topology.md); bounded here so a regression shows."""
+    """The T-pose character unposed into the template's A-pose through the pre-pose's bone
+    rotations (``prepose``, yaw from the joints; ``prepose_space="template"``), the template
+    fitted there, brought back and polished in the T-pose. Measured 0.25 mm mean surface
+    distance and 15.6 mm mean correspondence error (the same character in the A-pose:
+    0.28 mm, 14.6 mm; fitting in the T-pose, the earlier way: 1.76 mm, 21.9 mm): the surface
+    bound (1.5 mm) is met; the correspondence bound (10 mm) is the subdivided fixtures' (the
+    subdivided fat male in a T-pose: 5.9 mm) and this decimated fat female misses it in the
+    A-pose too (docs/topology.md)."""
     ch, verts, heads, truth, body = t_pose_character
     fit = tf.fit_template(source.rest, topo.polygons, topo.labels(), verts, ch.polygons,
                           template_landmarks=source.bone_heads, character_landmarks=heads,
                           prepose=(topo.weights, topo.bone_parents))
     d = tf.fit_distance(fit.vertices, mesh.triangulate(topo.polygons), verts, mesh.triangulate(ch.polygons))
     err = tf.correspondence_error(fit.vertices, topo.polygons, truth, verts)
+    # unposed, the fit is in the template's pose: near the character's own A-pose rest
+    back = tf.fit_distance(tf.unpose(fit.vertices, fit.prepose), mesh.triangulate(topo.polygons), ch.vertices,
+                           mesh.triangulate(ch.polygons))
     print(f"T-pose with pre-pose: surface {d}, correspondence {err.mean() * MM:.2f} mm "
-          f"(p95 {np.percentile(err, 95) * MM:.1f})")
+          f"(p95 {np.percentile(err, 95) * MM:.1f}); unposed vs the A-pose rest {back['mean_mm']:.2f} mm")
     assert fit.prepose is not None and fit.prepose.shape == (len(source.rest), 3, 4)
-    assert d["mean_mm"] <= 2.5
-    assert err.mean() * MM <= 30.0
+    assert d["mean_mm"] <= 1.5
+    assert err.mean() * MM <= 18.0
+    assert back["mean_mm"] <= 5.0
 
 
 def test_prepose_transforms_put_the_bones_on_the_characters_and_unpose_inverts(topo, source):
