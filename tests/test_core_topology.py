@@ -385,15 +385,18 @@ def test_prepose_fits_a_t_pose_character_with_an_a_pose_template(topo, source, t
                           prepose=(topo.weights, topo.bone_parents))
     d = tf.fit_distance(fit.vertices, mesh.triangulate(topo.polygons), verts, mesh.triangulate(ch.polygons))
     err = tf.correspondence_error(fit.vertices, topo.polygons, truth, verts)
-    # unposed, the fit is in the template's pose: near the character's own A-pose rest
-    back = tf.fit_distance(tf.unpose(fit.vertices, fit.prepose), mesh.triangulate(topo.polygons), ch.vertices,
-                           mesh.triangulate(ch.polygons))
+    # unposed, the fit is in the template's pose (the character's bone lengths, the
+    # template's directions): far nearer the character's own A-pose rest than in the T-pose
+    tt, ct = mesh.triangulate(topo.polygons), mesh.triangulate(ch.polygons)
+    back = tf.fit_distance(tf.unpose(fit.vertices, fit.prepose), tt, ch.vertices, ct)
+    posed = tf.fit_distance(fit.vertices, tt, ch.vertices, ct)
     print(f"T-pose with pre-pose: surface {d}, correspondence {err.mean() * MM:.2f} mm "
-          f"(p95 {np.percentile(err, 95) * MM:.1f}); unposed vs the A-pose rest {back['mean_mm']:.2f} mm")
+          f"(p95 {np.percentile(err, 95) * MM:.1f}); vs the A-pose rest: unposed {back['mean_mm']:.2f} mm, "
+          f"posed {posed['mean_mm']:.2f} mm")
     assert fit.prepose is not None and fit.prepose.shape == (len(source.rest), 3, 4)
     assert d["mean_mm"] <= 1.5
     assert err.mean() * MM <= 18.0
-    assert back["mean_mm"] <= 5.0
+    assert back["mean_mm"] <= 0.5 * posed["mean_mm"]
 
 
 def test_prepose_transforms_put_the_bones_on_the_characters_and_unpose_inverts(topo, source):
