@@ -206,6 +206,34 @@ def test_transfer_onto_the_characters_own_mesh(topo, source, subdiv_fit, subdiv_
     assert rep.moved < 0.05 * len(ch.vertices)
 
 
+def test_settle_drive_in_the_characters_local_space(topo, source, subdiv_fit, subdiv_binding):
+    """The add-on's way (``StoredFit.drive``): the binding and the fold repair in the
+    character's local space, the pushes in world space through ``matrix`` -- the same result
+    as driving in world space, for a turned, scaled and moved character."""
+    ch, fit = subdiv_fit
+    b, layout, settler = subdiv_binding
+    posed = bd.skin(topo, source, bd.load_pose("average_male", "sitting"))
+    result = core.transfer_pose(source.rest, posed, fit.vertices, topo.polygons, topo.parts, topo.root)
+    world, rep = settle.drive(b, result.vertices, settler, ch.vertices, ch.polygons, topo.polygons)
+    c, s_ = np.cos(0.5), np.sin(0.5)
+    M = np.array([[2 * c, -2 * s_, 0, 1.0], [2 * s_, 2 * c, 0, -2.0], [0, 0, 2, 0.5], [0, 0, 0, 1]])
+    Mi = np.linalg.inv(M)
+
+    def local(X):
+        return X @ Mi[:3, :3].T + Mi[:3, 3]
+
+    b_local = bn.bind(local(ch.vertices), local(fit.vertices), topo.polygons, topo.labels(), max_distance=0.015,
+                      character_polygons=ch.polygons)
+    out, rep_local = settle.drive(b_local, local(result.vertices), settler, local(ch.vertices), ch.polygons,
+                                  topo.polygons, matrix=M)
+    print(rep, rep_local, np.abs(out - world).max())
+    assert rep.folds > 0 and rep_local.folds == rep.folds and rep_local.folds_left == rep.folds_left == 0
+    # the same up to the iterative repair's rounding (0.14 mm measured, inside the repaired
+    # regions only); every vertex the settle step did not move is the same to 1e-6 m
+    gap = np.linalg.norm(out - world, axis=1)
+    assert gap.max() < 5e-4 and (gap > 1e-6).sum() <= rep.moved
+
+
 def test_fit_report_names_the_part_and_how_far(topo, source, subdiv_fit):
     ch, fit = subdiv_fit
     good = tf.fit_report(fit.vertices, topo.polygons, topo.labels(), ch.vertices, ch.polygons,
