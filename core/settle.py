@@ -6,15 +6,19 @@ ground; the character's vertices lie between the template's (a denser or differe
 laid surface), so in a deep crease (the belly on the thigh when sitting) the
 character's surface can enter a non-adjacent part where no template vertex does:
 2.5-5 mm measured before this step (docs/topology.md). And where the solver crushes
-a crease (armpit, groin, palm) the bound offsets of neighbouring character vertices
-can cross, folding a few faces. ``Settler`` repairs both on the character's mesh,
+a crease (armpit, groin, palm) the character's faces that bridge it (corners bound on
+both sides, the template's normals under them turned by 100-170 degrees) turn over: a
+few faces per pose (the bound offsets are not the cause: without them more flip). ``Settler`` repairs both on the character's mesh,
 after ``binding.evaluate``:
 
-1. **Folds**: the faces the caller marks as flipped (``binding.flip_mask``: the face
-   turned against the bound template normal) are relaxed: their vertices (and
-   ``fold_rings - 1`` rings more) take the harmonic fill of their neighbours (each the
-   mean of its neighbours, the ring around them fixed) -- a crushed crease becomes a
-   smooth membrane a few millimetres wide instead of a fold.
+1. **Folds**: the faces the binding flipped (``binding.FlipCheck``: the face turned
+   against its bound template normals; only those not carried from a fold of the template
+   itself) are untangled (``Settler.untangle``, through ``fold_repair``): their corners
+   (and up to two rings more) move to minimise a penalty on each nearby face's orientation
+   against its bound template normals plus a membrane term on the edges, the ring around
+   them fixed -- the faces bridging a crease the solver crushed (groin, armpit, palm, back
+   of the knee) end on the template's side of it. (``Settler.unfold``, the earlier harmonic
+   fill, is kept as ``method="relax"``: it left 1-9 faces folded per pose.)
 2. **Penetrations**: the character's vertices inside another part's closed surface
    (``core.collision`` on the character's own ``PartLayout``, the part labels carried
    through the binding; overlaps already present in the character's rest shape are
@@ -47,8 +51,9 @@ from .mesh import cross, unique_edges
 class SettleReport:
     """What a ``Settler`` call did: pushed (vertices pushed out of a part or above the
     ground, counted once), deepest_mm (the deepest penetration found, first round),
-    moved (vertices that moved at all), unfolded (vertices relaxed in folds),
-    rounds (penetration rounds run), seconds (wall time)."""
+    moved (vertices that moved at all), unfolded (vertices moved to repair folds),
+    rounds (penetration rounds run), seconds (wall time); with ``drive``: folds (faces the
+    binding flipped, before repair), folds_left (after)."""
 
     pushed: int = 0
     deepest_mm: float = 0.0
