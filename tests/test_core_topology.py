@@ -197,14 +197,41 @@ def test_transfer_onto_the_characters_own_mesh(topo, source, subdiv_fit, subdiv_
     assert pen["ground_depth_mm"] <= 2.0
     assert mapped >= 95.0
     assert vol["max_abs_percent"] <= 3.0
-    # Issue #13 asks for no flip introduced by the binding; after settling, 1-9 of the 53,512
-    # faces remain on these poses (largest 21 mm^2: faces bridging a crease the solver
-    # crushed, docs/topology.md). Bound the share (0.05 %) so a regression shows; the target
-    # of 0 is NOT met.
-    assert flips["introduced"] <= 0.0005 * len(ch.polygons)
-    assert flips["introduced_max_area_mm2"] <= 50.0
+    # issue #13: no flip introduced by the binding. The binding alone folds 6-29 faces here
+    # (faces bridging a crease the solver crushed: groin, armpit, palm, back of the knee,
+    # docs/topology.md); the settle step untangles every one of them
+    assert rep.folds > 0 and rep.folds_left == 0
+    assert flips["introduced"] == 0 and flips["introduced_max_area_mm2"] == 0.0
     # the settle step moves a small share of the character (the creases), never the rest
     assert rep.moved < 0.05 * len(ch.vertices)
+
+
+def test_settle_drive_in_the_characters_local_space(topo, source, subdiv_fit, subdiv_binding):
+    """The add-on's way (``StoredFit.drive``): the binding and the fold repair in the
+    character's local space, the pushes in world space through ``matrix`` -- the same result
+    as driving in world space, for a turned, scaled and moved character."""
+    ch, fit = subdiv_fit
+    b, layout, settler = subdiv_binding
+    posed = bd.skin(topo, source, bd.load_pose("average_male", "sitting"))
+    result = core.transfer_pose(source.rest, posed, fit.vertices, topo.polygons, topo.parts, topo.root)
+    world, rep = settle.drive(b, result.vertices, settler, ch.vertices, ch.polygons, topo.polygons)
+    c, s_ = np.cos(0.5), np.sin(0.5)
+    M = np.array([[2 * c, -2 * s_, 0, 1.0], [2 * s_, 2 * c, 0, -2.0], [0, 0, 2, 0.5], [0, 0, 0, 1]])
+    Mi = np.linalg.inv(M)
+
+    def local(X):
+        return X @ Mi[:3, :3].T + Mi[:3, 3]
+
+    b_local = bn.bind(local(ch.vertices), local(fit.vertices), topo.polygons, topo.labels(), max_distance=0.015,
+                      character_polygons=ch.polygons)
+    out, rep_local = settle.drive(b_local, local(result.vertices), settler, local(ch.vertices), ch.polygons,
+                                  topo.polygons, matrix=M)
+    print(rep, rep_local, np.abs(out - world).max())
+    assert rep.folds > 0 and rep_local.folds == rep.folds and rep_local.folds_left == rep.folds_left == 0
+    # the same up to the iterative repair's rounding (0.14 mm measured, inside the repaired
+    # regions only); every vertex the settle step did not move is the same to 1e-6 m
+    gap = np.linalg.norm(out - world, axis=1)
+    assert gap.max() < 5e-4 and (gap > 1e-6).sum() <= rep.moved
 
 
 def test_fit_report_names_the_part_and_how_far(topo, source, subdiv_fit):
@@ -279,6 +306,35 @@ def test_settle_unfolds_marked_faces(topo, source):
     assert not np.any(out[~corner] != V[~corner])
 
 
+def test_untangle_repairs_folded_faces_and_moves_only_their_region(topo, source):
+    """A vertex slid past its neighbours folds its faces against the bound template normals
+    (the mesh bound to itself): ``untangle`` moves the folded faces' corners (one ring) until
+    every face agrees again, keeps every other vertex where it was, and leaves the faces that
+    were not folded unfolded."""
+    tris = mesh.triangulate(topo.polygons)
+    b = bn.bind(source.rest, source.rest, topo.polygons, topo.labels())
+    check = bn.FlipCheck(b, topo.polygons, source.rest, topo.polygons)
+    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    s = settle.Settler(layout, source.rest, topo.polygons, rounds=0)
+    vn = mesh.vertex_normals(source.rest, tris)
+    V = source.rest.copy()
+    k = int(np.argmax(source.rest[:, 1] * (np.abs(source.rest[:, 2] - 1.1) < 0.05)))   # on the back
+    e = mesh.unique_edges(topo.polygons)
+    spacing = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)[(e == k).any(axis=1)].mean()
+    tangent = np.cross(vn[k], [0.0, 0.0, 1.0])
+    V[k] += 2.5 * spacing * tangent / np.linalg.norm(tangent)   # past its neighbours
+    bad = settle.introduced_flips(check, V, source.rest)
+    assert bad.sum() >= 2
+    out, moved = s.untangle(V, bad, check, source.rest)
+    assert moved > 0
+    assert not settle.introduced_flips(check, out, source.rest).any()
+    region = np.zeros(len(V), dtype=bool)
+    region[np.concatenate([np.asarray(topo.polygons[f]) for f in np.flatnonzero(bad)])] = True
+    assert np.array_equal(out[~region], V[~region])
+    # the repaired vertex went back toward where it belongs (not pushed further away)
+    assert np.linalg.norm(out[k] - source.rest[k]) < np.linalg.norm(V[k] - source.rest[k])
+
+
 # --- sources of another topology ------------------------------------------------------------------
 
 def test_a_source_of_another_topology_drives_the_template(topo, source):
@@ -343,22 +399,32 @@ def t_pose_character(topo):
 
 
 def test_prepose_fits_a_t_pose_character_with_an_a_pose_template(topo, source, t_pose_character):
-    """The A-pose template skinned onto the T-pose character's bone heads first
-    (``prepose``, yaw from the joints), then the ICP. Measured 1.76 mm mean surface distance
-    and 21.9 mm mean correspondence error (without the pre-pose: 68.6 mm and 461 mm): the
-    issue's bounds (1.5 mm, 10 mm) are NOT met for a character in another pose
-    (docs/topology.md); bounded here so a regression shows."""
+    """The T-pose character unposed into the template's A-pose through the pre-pose's bone
+    rotations (``prepose``, yaw from the joints; ``prepose_space="template"``), the template
+    fitted there, brought back and polished in the T-pose. Measured 0.25 mm mean surface
+    distance and 15.6 mm mean correspondence error (the same character in the A-pose:
+    0.28 mm, 14.6 mm; fitting in the T-pose, the earlier way: 1.76 mm, 21.9 mm): the surface
+    bound (1.5 mm) is met; the correspondence bound (10 mm) is the subdivided fixtures' (the
+    subdivided fat male in a T-pose: 5.9 mm) and this decimated fat female misses it in the
+    A-pose too (docs/topology.md)."""
     ch, verts, heads, truth, body = t_pose_character
     fit = tf.fit_template(source.rest, topo.polygons, topo.labels(), verts, ch.polygons,
                           template_landmarks=source.bone_heads, character_landmarks=heads,
                           prepose=(topo.weights, topo.bone_parents))
     d = tf.fit_distance(fit.vertices, mesh.triangulate(topo.polygons), verts, mesh.triangulate(ch.polygons))
     err = tf.correspondence_error(fit.vertices, topo.polygons, truth, verts)
+    # unposed, the fit is in the template's pose (the character's bone lengths, the
+    # template's directions): far nearer the character's own A-pose rest than in the T-pose
+    tt, ct = mesh.triangulate(topo.polygons), mesh.triangulate(ch.polygons)
+    back = tf.fit_distance(tf.unpose(fit.vertices, fit.prepose), tt, ch.vertices, ct)
+    posed = tf.fit_distance(fit.vertices, tt, ch.vertices, ct)
     print(f"T-pose with pre-pose: surface {d}, correspondence {err.mean() * MM:.2f} mm "
-          f"(p95 {np.percentile(err, 95) * MM:.1f})")
+          f"(p95 {np.percentile(err, 95) * MM:.1f}); vs the A-pose rest: unposed {back['mean_mm']:.2f} mm, "
+          f"posed {posed['mean_mm']:.2f} mm")
     assert fit.prepose is not None and fit.prepose.shape == (len(source.rest), 3, 4)
-    assert d["mean_mm"] <= 2.5
-    assert err.mean() * MM <= 30.0
+    assert d["mean_mm"] <= 1.5
+    assert err.mean() * MM <= 18.0
+    assert back["mean_mm"] <= 0.5 * posed["mean_mm"]
 
 
 def test_prepose_transforms_put_the_bones_on_the_characters_and_unpose_inverts(topo, source):
