@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .inside import bvh_class, inside_vote_tree
+from .mesh import closest_points_on_triangles
 from .parts import closing_triangles, seam_vertices
 
 
@@ -42,6 +43,41 @@ class Penetrations:
         return float(np.sum(self.depth ** 2))
 
 
+def body_yaw(vertices):
+    """(3, 3) rotation about Z by the direction of sum_i w_i (v_i - mean)_xy, with w_i a
+    fixed pseudo-random number in [-1, 1] per vertex index: a horizontal direction that turns
+    and moves with the vertices (translation-invariant, equivariant under turns about Z)."""
+    V = np.asarray(vertices, dtype=np.float64)
+    i = np.arange(len(V), dtype=np.float64)
+    w = 2.0 * ((np.sin(i * 12.9898 + 78.233) * 43758.5453) % 1.0) - 1.0
+    a = w @ (V - V.mean(axis=0))
+    if not np.isfinite(a[:2]).all() or np.hypot(a[0], a[1]) == 0.0:
+        return None
+    c, s = a[:2] / np.hypot(a[0], a[1])
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _face_rings(tris):
+    """(f, w) int: for each triangle, itself and every triangle sharing a vertex with it
+    (itself first), padded with -1."""
+    f = len(tris)
+    if f == 0:
+        return np.zeros((0, 1), dtype=np.int64)
+    nv = int(tris.max()) + 1
+    import scipy.sparse as sp
+    inc = sp.csr_matrix((np.ones(3 * f), (np.repeat(np.arange(f), 3), tris.reshape(-1))), shape=(f, nv))
+    adj = (inc @ inc.T).tocsr()
+    adj.setdiag(0)
+    adj.eliminate_zeros()
+    width = int(np.diff(adj.indptr).max(initial=0)) + 1
+    out = np.full((f, width), -1, dtype=np.int64)
+    out[:, 0] = np.arange(f)
+    for i in range(f):
+        nb = adj.indices[adj.indptr[i]:adj.indptr[i + 1]]
+        out[i, 1:1 + len(nb)] = nb
+    return out
+
+
 class CollisionModel:
     """Per-part closed surfaces of a topology, rebuilt for each vertex configuration."""
 
@@ -57,6 +93,8 @@ class CollisionModel:
             remap = np.full(len(aug), -1, dtype=np.int64)
             remap[used] = np.arange(len(used))
             self._surf.append((used, remap[t].tolist()))
+        self._surf_tris = [np.asarray(t, dtype=np.int64).reshape(-1, 3) for _, t in self._surf]
+        self._surf_ring = [_face_rings(t) for t in self._surf_tris]
         # all parts' surface vertices in one array (indices into the augmented vertices),
         # so a snapshot's boxes are a few reductions rather than a loop over parts
         self._surf_index = np.concatenate([used for used, _ in self._surf])
@@ -76,6 +114,7 @@ class CollisionModel:
         self._seam_sizes = sizes
         self.ignore = np.zeros((layout.n_parts, n), dtype=bool)
         self._last = None   # the last fresh snapshot: its trees serve parts that did not move
+        self.ray_rotation = None   # the ray directions' turn (``set_ray_frame``)
 
     def fresh(self):
         """A copy sharing the topology's surfaces and seams, with nothing ignored."""
@@ -85,10 +124,25 @@ class CollisionModel:
         other._last = None
         return other
 
+    def set_ray_frame(self, vertices):
+        """Turn the inside test's ray directions with the body (about Z) from now on.
+
+        Ray parity is exact only away from grazing hits, and which triangles a ray grazes
+        depends on its direction relative to the mesh: with directions fixed in world axes
+        the same scene turned about Z called other vertices inside (a hand vertex 16 mm
+        inside the belly in one and not in the other, measured), so the solve was not
+        equivariant. The turn is that of a horizontal vector fixed to the body: the sum of
+        the centred vertices weighted by a fixed pseudo-random number per vertex index, which
+        turns with the vertices exactly and moves continuously with them (issue 12)."""
+        V = np.asarray(vertices, dtype=np.float64)
+        self.ray_rotation = body_yaw(V)
+        self._last = None
+
     def ignore_rest_overlaps(self, rest_vertices):
         """Never repel a vertex from a part it is already inside in this rest shape
         (e.g. a heavy upper arm sunk into the neck where they touch): that overlap
         belongs to the shape, not to the pose."""
+        self.set_ray_frame(rest_vertices)
         pen = self.penetrations(rest_vertices)
         self.ignore[pen.part, pen.vertex] = True
         self._last = None   # its answer no longer holds with these ignored
@@ -151,6 +205,30 @@ class CollisionModel:
                 tree = bvh_class().FromPolygons(snap["sv"][q].tolist(), self._surf[q][1], all_triangles=True)
             snap["trees"][q] = tree
         return tree
+
+    def _nearest64(self, sv, q, points, face):
+        """Nearest points (k, 3) and distances (k,) on part q's surface (vertices sv) in
+        float64, around the faces a float32 ``find_nearest`` returned.
+
+        The tree is float32 (~1e-7 m on a body 1-2 m from the origin), so the face it
+        returns is one of those within ~1e-7 m of the nearest, a different one for every
+        tiny change of the input, and its location is rounded: near an edge the two faces'
+        nearest points differ by up to 0.05 mm (measured). Every face sharing a vertex with
+        the returned one is measured again exactly and the nearest kept, so depths and push
+        directions follow the vertices continuously (issue 12)."""
+        tris, ring = self._surf_tris[q], self._surf_ring[q]
+        cand = ring[face]                               # (k, w), -1 padded
+        k, w = cand.shape
+        ok = cand >= 0
+        f = np.where(ok, cand, 0).reshape(-1)
+        pts = np.repeat(points, w, axis=0)
+        t = tris[f]
+        near = closest_points_on_triangles(pts, sv[t[:, 0]], sv[t[:, 1]], sv[t[:, 2]])
+        d = np.linalg.norm(pts - near, axis=1).reshape(k, w)
+        d[~ok] = np.inf
+        best = np.argmin(d, axis=1)
+        rows = np.arange(k)
+        return near.reshape(k, w, 3)[rows, best], d[rows, best]
 
     def penetrations(self, vertices, parts=None, candidates=None, snap=None, transforms=None):
         """Penetrations of ``vertices`` (n, 3). parts: restrict to these surfaces;
@@ -220,20 +298,21 @@ class CollisionModel:
             tree = self._tree(snap, q)
             extent = float(np.linalg.norm(hi - lo))
             P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
-            inside = inside_vote_tree(tree, P, extent)
+            inside = inside_vote_tree(tree, P, extent, self.ray_rotation if R is None
+                                      else (None if self.ray_rotation is None else R.T @ self.ray_rotation),
+                                      symmetric=self.ray_rotation is not None)
             ins = cand[inside]
             if ins.size == 0:
                 continue
-            near = np.empty((len(ins), 3))
-            dist = np.empty(len(ins))
+            face = np.empty(len(ins), dtype=np.int64)
             fn = tree.find_nearest
             for k, pt in enumerate(P[inside].tolist()):
                 # a bounded search prunes the tree (penetrations are mostly shallow)
-                loc, _, _, d = fn(pt, NEAR_SEARCH)
+                loc, _, f, _ = fn(pt, NEAR_SEARCH)
                 if loc is None:
-                    loc, _, _, d = fn(pt)
-                near[k] = loc
-                dist[k] = d
+                    loc, _, f, _ = fn(pt)
+                face[k] = f
+            near, dist = self._nearest64(snap["sv"][q], q, P[inside], face)
             if R is not None:
                 near = near @ R.T + o
             out_v.append(ins)

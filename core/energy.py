@@ -33,6 +33,29 @@ _TARGET_CACHE = {}
 TERMS = ("shape", "volume", "repulsion", "ground_repulsion", "attraction", "ground_attraction")
 
 
+def push_residual(depth, margin):
+    """Residual of a vertex ``depth`` metres inside a part or below the ground (depth >= 0)
+    that the rigid steps push ``margin`` metres past the surface, and its slope d r / d depth.
+
+    r = d^2 (d + m) / (d^2 + m^2): d + m once d >> m (the push lands about m outside), and
+    d^2 / m near the surface, so r and its slope are 0 where a vertex enters (issue 12). The
+    plain d + m jumped by m there and made every step depend on which vertices the ray
+    parity calls inside; its push direction (nearest point - vertex) / d turns arbitrarily
+    fast as d -> 0, and with r ~ m that turned the steps: 1e-9 m of noise on the Target
+    moved results by millimetres.
+    """
+    d = np.maximum(np.asarray(depth, dtype=np.float64), 0.0)
+    if margin <= 0:
+        return d, np.ones_like(d)
+    m = float(margin)
+    d2, m2 = d * d, m * m
+    den = d2 + m2
+    num = d2 * (d + m)
+    r = num / den
+    slope = ((3.0 * d2 + 2.0 * m * d) * den - num * 2.0 * d) / (den * den)
+    return r, slope
+
+
 class EnergyModel:
     """Everything one transfer needs to evaluate Eq. 1 and its contact residuals."""
 
@@ -120,19 +143,21 @@ class EnergyModel:
             ln = np.linalg.norm(u, axis=1, keepdims=True)
             u = u / np.where(ln > 0, ln, 1.0)
             sw = np.sqrt(w["repulsion"] * repulsion_scale)
-            rows_r.append(sw * (pen.depth + repulsion_margin))
+            r, slope = push_residual(pen.depth, repulsion_margin)
+            rows_r.append(sw * r)
             if jacobian:
                 Jv = rigid.point_jacobian_rows(lay, v, label[pen.vertex], u, c)
                 Jp = rigid.point_jacobian_rows(lay, pen.nearest, pen.part, u, c)
-                rows_J.append(-sw * (Jv - Jp))
+                rows_J.append(-sw * slope[:, None] * (Jv - Jp))
         if w["ground_repulsion"] > 0:
             idx = np.flatnonzero(V[:, 2] < self.ground)
             if idx.size:
                 sw = np.sqrt(w["ground_repulsion"] * (repulsion_scale if ground_scale is None else ground_scale))
-                rows_r.append(sw * (self.ground - V[idx, 2] + repulsion_margin))
+                r, slope = push_residual(self.ground - V[idx, 2], repulsion_margin)
+                rows_r.append(sw * r)
                 if jacobian:
-                    rows_J.append(-sw * rigid.point_jacobian_rows(lay, V[idx], label[idx],
-                                                                  np.tile(ez, (len(idx), 1)), c))
+                    rows_J.append(-sw * slope[:, None] * rigid.point_jacobian_rows(
+                        lay, V[idx], label[idx], np.tile(ez, (len(idx), 1)), c))
         t = self.threshold * (1.0 - attraction_margin)
         if len(self.pairs) and w["attraction"] > 0:
             d = self.pair_distances(V)

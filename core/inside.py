@@ -60,19 +60,35 @@ def inside_mask_tree(tree, points, extent, direction=RAY_DIRECTION):
     return out
 
 
-def inside_vote_tree(tree, points, extent):
+def inside_vote_tree(tree, points, extent, rotation=None, symmetric=False):
     """Ray parity robust to grazing rays: a ray along an edge or through a vertex can
     count a crossing twice or not at all, so a point is inside when two of three
     unrelated directions say so. Only the points the first direction finds inside are
-    cast again (few, and a false inside would cost a push or a penetration report)."""
+    cast again (few, and a false inside would cost a push or a penetration report).
+    rotation: optional (3, 3), the directions turned with it (the solver turns them with
+    the body, so that a turned scene casts the same rays through the same triangles).
+    symmetric: cast the second direction for every point and the third where the two
+    disagree (a majority of three whatever the first says): otherwise a first ray that
+    grazes an edge and misses a crossing calls the point outside alone, and which edges a
+    ray grazes within float32 rounding changes with any tiny change of the input (a vertex
+    1.1 mm inside the belly was outside in the same scene turned, measured)."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    inside = inside_mask_tree(tree, pts, extent)
+    dirs = (RAY_DIRECTION, SECOND_DIRECTION, THIRD_DIRECTION)
+    if rotation is not None:
+        dirs = tuple(np.asarray(rotation, dtype=np.float64) @ d for d in dirs)
+    inside = inside_mask_tree(tree, pts, extent, dirs[0])
+    if symmetric:
+        second = inside_mask_tree(tree, pts, extent, dirs[1])
+        j = np.flatnonzero(second != inside)
+        if j.size:
+            inside[j] = inside_mask_tree(tree, pts[j], extent, dirs[2])
+        return inside
     k = np.flatnonzero(inside)
     if k.size:
-        second = inside_mask_tree(tree, pts[k], extent, SECOND_DIRECTION)
+        second = inside_mask_tree(tree, pts[k], extent, dirs[1])
         if not second.all():
             j = k[~second]
-            second[~second] = inside_mask_tree(tree, pts[j], extent, THIRD_DIRECTION)
+            second[~second] = inside_mask_tree(tree, pts[j], extent, dirs[2])
         inside[k] = second
     return inside
 

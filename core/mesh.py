@@ -195,3 +195,45 @@ def local_frames(vertices, triangles, anchors, normals=None):
     f2 = f2 / np.where(ln > 0, ln, 1.0)[:, None]
     f3 = cross(f1, f2)
     return np.stack([f1, f2, f3], axis=1)
+
+
+def closest_points_on_triangles(points, a, b, c):
+    """(k, 3) closest point of each point on its triangle (a, b, c) (all (k, 3), metres),
+    in float64 (Ericson's Voronoi regions: a vertex, an edge or the interior).
+
+    mathutils' BVHTree stores float32 coordinates, so its ``find_nearest`` locations are
+    off by ~1e-7 m on a body 1-2 m from the origin, differently for every tiny change of
+    the input: the solver re-projects onto the face it returns (``core.collision``).
+    """
+    P = np.asarray(points, dtype=np.float64)
+    A, B, C = (np.asarray(x, dtype=np.float64) for x in (a, b, c))
+    ab, ac = B - A, C - A
+    ap, bp, cp = P - A, P - B, P - C
+
+    def dot(u, v):
+        return np.einsum("ij,ij->i", u, v)
+
+    d1, d2 = dot(ab, ap), dot(ac, ap)
+    d3, d4 = dot(ab, bp), dot(ac, bp)
+    d5, d6 = dot(ab, cp), dot(ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+
+    def ratio(num, den):
+        return np.clip(num / np.where(den != 0, den, 1.0), 0.0, 1.0)[:, None]
+
+    den = va + vb + vc
+    Q = A + ab * ratio(vb, den) + ac * ratio(vc, den)          # interior
+    # regions in reverse order of precedence: a later assignment wins
+    m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)             # edge bc
+    Q[m] = (B + (C - B) * ratio(d4 - d3, (d4 - d3) + (d5 - d6)))[m]
+    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)                        # edge ac
+    Q[m] = (A + ac * ratio(d2, d2 - d6))[m]
+    m = (d6 >= 0) & (d5 <= d6)                                   # vertex c
+    Q[m] = C[m]
+    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)                        # edge ab
+    Q[m] = (A + ab * ratio(d1, d1 - d3))[m]
+    m = (d3 >= 0) & (d4 <= d3)                                   # vertex b
+    Q[m] = B[m]
+    m = (d1 <= 0) & (d2 <= 0)                                    # vertex a
+    Q[m] = A[m]
+    return Q

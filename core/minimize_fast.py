@@ -342,6 +342,8 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
     before outer iteration k of at most n; returning True raises ``errors.Cancelled``."""
     s = settings
     V = np.array(V0, dtype=np.float64)
+    # the inside test's rays turn with the body: a scene turned about Z gives the same result
+    model.collision.set_ray_frame(V)
 
     def worst(V, pen):
         return _worst_depth(model, V, pen, s)
