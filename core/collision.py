@@ -58,24 +58,18 @@ def body_yaw(vertices):
 
 
 def _face_rings(tris):
-    """(f, w) int: for each triangle, itself and every triangle sharing a vertex with it
-    (itself first), padded with -1."""
+    """For each triangle, itself and every triangle sharing a vertex with it, as CSR
+    arrays (indptr (f + 1,), indices): rings differ in size (a seam fan's centroid is
+    shared by dozens of triangles), so they are not padded."""
     f = len(tris)
     if f == 0:
-        return np.zeros((0, 1), dtype=np.int64)
-    nv = int(tris.max()) + 1
+        return np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
     import scipy.sparse as sp
+    nv = int(tris.max()) + 1
     inc = sp.csr_matrix((np.ones(3 * f), (np.repeat(np.arange(f), 3), tris.reshape(-1))), shape=(f, nv))
     adj = (inc @ inc.T).tocsr()
-    adj.setdiag(0)
-    adj.eliminate_zeros()
-    width = int(np.diff(adj.indptr).max(initial=0)) + 1
-    out = np.full((f, width), -1, dtype=np.int64)
-    out[:, 0] = np.arange(f)
-    for i in range(f):
-        nb = adj.indices[adj.indptr[i]:adj.indptr[i + 1]]
-        out[i, 1:1 + len(nb)] = nb
-    return out
+    adj.sort_indices()
+    return adj.indptr.astype(np.int64), adj.indices.astype(np.int64)
 
 
 class CollisionModel:
@@ -216,19 +210,20 @@ class CollisionModel:
         nearest points differ by up to 0.05 mm (measured). Every face sharing a vertex with
         the returned one is measured again exactly and the nearest kept, so depths and push
         directions follow the vertices continuously (issue 12)."""
-        tris, ring = self._surf_tris[q], self._surf_ring[q]
-        cand = ring[face]                               # (k, w), -1 padded
-        k, w = cand.shape
-        ok = cand >= 0
-        f = np.where(ok, cand, 0).reshape(-1)
-        pts = np.repeat(points, w, axis=0)
-        t = tris[f]
+        tris, (indptr, indices) = self._surf_tris[q], self._surf_ring[q]
+        k = len(face)
+        counts = indptr[face + 1] - indptr[face]
+        row = np.repeat(np.arange(k), counts)
+        first = np.cumsum(counts) - counts
+        cand = indices[np.repeat(indptr[face], counts) + np.arange(int(counts.sum())) - np.repeat(first, counts)]
+        pts = points[row]
+        t = tris[cand]
         near = closest_points_on_triangles(pts, sv[t[:, 0]], sv[t[:, 1]], sv[t[:, 2]])
-        d = np.linalg.norm(pts - near, axis=1).reshape(k, w)
-        d[~ok] = np.inf
-        best = np.argmin(d, axis=1)
-        rows = np.arange(k)
-        return near.reshape(k, w, 3)[rows, best], d[rows, best]
+        d = np.linalg.norm(pts - near, axis=1)
+        # the nearest candidate of each point (rows are grouped by point)
+        order = np.lexsort((d, row))
+        best = order[first]
+        return near[best], d[best]
 
     def penetrations(self, vertices, parts=None, candidates=None, snap=None, transforms=None):
         """Penetrations of ``vertices`` (n, 3). parts: restrict to these surfaces;
