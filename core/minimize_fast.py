@@ -157,7 +157,11 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         M[:-3, -3:] = 0.0
         accepted = False
         for _try in range(5):
-            delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
+            delta = -np.linalg.solve(H + lam * M + 1e-12 * np.eye(len(g)), g)
+            # trust region: at most max_step_angle per part per step
+            big = np.linalg.norm(delta[:-3].reshape(-1, 3), axis=1).max()
+            if big > s.max_step_angle:
+                delta *= s.max_step_angle / big
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
             lab = model.layout.label
@@ -165,7 +169,7 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
             pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
             f1 = _contact_value(model, Vn, pn if creases else rigid_penetrations(model, Vn, pn), s,
                                 no_attract, ground_boost)
-            if f1 + lam_eff * float(delta @ M @ delta) < f0:
+            if f1 + lam * float(delta @ M @ delta) < f0:
                 V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
                 lam = max(lam * 0.5, 0.05)
                 accepted = True
@@ -176,59 +180,6 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
     if moved and exact:
         pen = cm.penetrations(V)
     return V, pen
-
-
-def _damped_step(H, M, g, lam, max_angle):
-    """The damped Gauss-Newton step -(H + l M)^-1 g with the smallest l >= lam whose step
-    turns no part by more than ``max_angle`` (radians); returns (step, l).
-
-    A trust region by damping, not by scaling: a step scaled down to the trust region
-    keeps the direction of the undamped solve, which near-singular directions (a twist the
-    residuals barely see) dominate, so any tiny change of the residuals turned it (issue
-    12). Raising the damping shortens those directions first. l is found to ~1e-12
-    relative (bisection in log l on the eigen-decomposition of H in M's metric, so each
-    trial l costs a product), and the step moves continuously with its inputs."""
-    n = len(g)
-    Hr = H + 1e-12 * np.eye(n)
-    try:
-        Lc = np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        Lc = None
-    if Lc is None:
-        def step(l):
-            d = -np.linalg.solve(Hr + l * M, g)
-            return d, float(np.linalg.norm(d[:-3].reshape(-1, 3), axis=1).max())
-    else:
-        # H + l M = L (A + l I) L^T with A = L^-1 H L^-T = Q diag(w) Q^T
-        Li = np.linalg.inv(Lc)
-        A = Li @ Hr @ Li.T
-        w, Q = np.linalg.eigh(0.5 * (A + A.T))
-        B = Li.T @ Q                       # step(l) = -B diag(1 / (w + l)) B^T g
-        c = B.T @ g
-
-        def step(l):
-            d = -B @ (c / (w + l))
-            return d, float(np.linalg.norm(d[:-3].reshape(-1, 3), axis=1).max())
-
-    d, big = step(lam)
-    if big <= max_angle:
-        return d, lam
-    lo, hi = lam, lam
-    for _ in range(60):
-        hi *= 4.0
-        d, big = step(hi)
-        if big <= max_angle:
-            break
-    else:
-        return d * (max_angle / big), hi
-    for _ in range(45):
-        mid = np.sqrt(lo * hi)
-        if step(mid)[1] > max_angle:
-            lo = mid
-        else:
-            hi = mid
-    d, big = step(hi)
-    return (d * min(1.0, max_angle / big) if big > 0 else d), hi
 
 
 def _shape_step(model, V, s):
