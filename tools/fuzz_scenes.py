@@ -14,7 +14,8 @@ through its path and classifies it:
   apart: not silently wrong, but a limit worth knowing);
 - ``solver noise``: off by more than 1 mm, but no more than the aligned scene's own result
   moves when its Target is perturbed by 1e-9 m noise (core cases: the placement is exact,
-  the solver is not continuous at that scale);
+  the solver is not continuous at that scale; since session 6 the solver is continuous on
+  the runner's cases, so this names a case it is still chaotic on, see docs/solver.md);
 - ``silently wrong``: a result off the aligned one, or accepted where the input is wrong;
 - ``user data changed``: the user's objects (mesh, groups, shape keys, transform,
   custom properties) differ before/after;
