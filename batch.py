@@ -792,9 +792,14 @@ class Batch:
                 return False
 
             try:
-                out = fit_ops.compute_fit(mio.rest_vertices(source), polygons, labels, names,
+                template_rest = mio.rest_vertices(source)
+                landmarks, line = fit_ops.rig_landmarks_of(source, target, template_rest)
+                self.log(f"fit: {line}")
+                out = fit_ops.compute_fit(template_rest, polygons, labels, names,
                                           mio.rest_vertices(target), mio.polygons(target),
-                                          np.array(target.matrix_world, dtype=np.float64), progress)
+                                          np.array(target.matrix_world, dtype=np.float64), progress,
+                                          landmarks=landmarks)
+                out[2]["prepose"] = line
             except self.core.TransferError as exc:
                 raise BatchError(f"template fit onto '{target.name}': {exc}")
             obj = fit_store.store_fit(scene, target, source, out[0], out[1], names, out[2], out[3], key,

@@ -28,8 +28,40 @@ from .transfer import TransferDriver
 FIT_LIMIT_MM = 1.5
 
 
+def _rig(armature):
+    """(names, (b,) parent indices, (b, 3) rest heads in world metres) of an armature object."""
+    bones = list(armature.data.bones)
+    index = {b.name: i for i, b in enumerate(bones)}
+    heads = np.array([tuple(b.head_local) for b in bones], dtype=np.float64).reshape(-1, 3)
+    M = np.array(armature.matrix_world, dtype=np.float64)
+    return ([b.name for b in bones], np.array([index[b.parent.name] if b.parent else -1 for b in bones]),
+            heads @ M[:3, :3].T + M[:3, 3])
+
+
+def rig_landmarks_of(source, target, template_rest):
+    """The pre-pose's landmarks from the Source's and the Target's armatures
+    (``core.rig_landmarks``): (RigLandmarks or None, a line for the report saying which
+    were used or why none)."""
+    from ..core import rig_landmarks
+
+    character_rig = mesh_io.armature_of(target)
+    if character_rig is None or character_rig.type != 'ARMATURE':
+        return None, f"'{target.name}' has no armature: fitted without pre-pose"
+    source_rig = mesh_io.armature_of(source)
+    if source_rig is None or source_rig.type != 'ARMATURE':
+        return None, f"the Source '{source.name}' has no armature: fitted without pre-pose"
+    names, weights = mesh_io.vertex_group_weights(source)
+    s_names, s_parents, s_heads = _rig(source_rig)
+    c_names, _, c_heads = _rig(character_rig)
+    marks, why = rig_landmarks.rig_landmarks(s_names, s_parents, s_heads, c_names, c_heads, names, weights,
+                                             template_rest)
+    if marks is None:
+        return None, f"armature '{character_rig.name}': {why}: fitted without pre-pose"
+    return marks, f"pre-posed from {len(marks)} bones of armature '{character_rig.name}'"
+
+
 def compute_fit(template_rest, template_polygons, labels, part_names, character_rest, character_polygons,
-                matrix, progress=None):
+                matrix, progress=None, landmarks=None):
     """Fit, bind and measure (no Blender data: runs in a worker thread, used by the batch too).
 
     World-space inputs (metres, Z up): the template (the Source's rest, its polygons, (n,)
@@ -37,14 +69,19 @@ def compute_fit(template_rest, template_polygons, labels, part_names, character_
     world). Returns (template in the character's local space (n, 3), the binding in that
     space, a JSON-able summary, (n,) per template vertex distance to the character's
     surface in mm). ``progress(done, total)``: see ``core.template_fit.fit_template``
-    (returning True raises ``core.errors.Cancelled``)."""
+    (returning True raises ``core.errors.Cancelled``). ``landmarks``: a
+    ``core.rig_landmarks.RigLandmarks`` (``rig_landmarks_of``) for the pre-pose, or None."""
     import inspect
 
     from ..core import binding, template_fit
     from ..core.mesh import triangulate
 
+    extra = {}
+    if landmarks is not None:
+        extra = dict(template_landmarks=landmarks.template_heads, character_landmarks=landmarks.character_heads,
+                     prepose=(landmarks.weights, landmarks.parents))
     fit = template_fit.fit_template(template_rest, template_polygons, labels, character_rest,
-                                    character_polygons, progress=progress)
+                                    character_polygons, progress=progress, **extra)
     # stored in the character's local space (moving or scaling it keeps the fit)
     matrix = np.asarray(matrix, dtype=np.float64)
     inverse = np.linalg.inv(matrix)
@@ -65,7 +102,10 @@ def compute_fit(template_rest, template_polygons, labels, part_names, character_
                "parts": report["parts"], "far_vertices": bound.far_count,
                "mean_template_mm": float(error_mm.mean()), "max_template_mm": float(error_mm.max()),
                "seconds": fit.seconds, "cpu_seconds": fit.cpu_seconds,
-               "character_vertices": len(character_rest), "template_vertices": len(template_rest)}
+               "character_vertices": len(character_rest), "template_vertices": len(template_rest),
+               "prepose_bones": 0 if landmarks is None else len(landmarks),
+               "surface_mm": template_fit.fit_distance(fit.vertices, triangulate(template_polygons),
+                                                       character_rest, triangulate(character_polygons))["mean_mm"]}
     return local(fit.vertices), bound, summary, error_mm
 
 
@@ -90,6 +130,7 @@ class FitJob(StepJob):
         self.template_key = fit_store.template_fingerprint(inp.source, self.labels, self.part_names)
         self.character_key = fit_store.mesh_fingerprint(inp.target)
         self.matrix = np.array(inp.target.matrix_world, dtype=np.float64)
+        self.landmarks, self.prepose_line = rig_landmarks_of(inp.source, inp.target, inp.source_rest)
         existing = fit_store.find_fit_object(context.scene, inp.target)
         self.reused = (not force and existing is not None
                        and fit_store.stale_reason(existing, inp.target, self.template_key) is None)
@@ -128,7 +169,9 @@ class FitJob(StepJob):
             return self.cancelled
 
         self.output = compute_fit(inp.source_rest, inp.polygons, self.labels, self.part_names,
-                                  inp.character_rest, inp.character_polygons, self.matrix, progress)
+                                  inp.character_rest, inp.character_polygons, self.matrix, progress,
+                                  landmarks=self.landmarks)
+        self.output[2]["prepose"] = self.prepose_line
 
     def has_output(self):
         return self.output is not None and not self.cancelled
@@ -143,7 +186,7 @@ class FitJob(StepJob):
                                   error_mm, self.template_key, self.character_key)
         self.bad = bool(summary["bad"])
         self.message = (f"'{obj.name}': {summary['text']}; {far_line(summary['far_vertices'])}; "
-                        f"{summary['seconds']:.0f} s")
+                        f"{self.prepose_line}; {summary['seconds']:.0f} s")
 
 
 class CST_OT_fit_template(TransferDriver, bpy.types.Operator):
