@@ -5,7 +5,8 @@ The Source's rig and the character's rig are mapped joint by joint through the b
 presets (``core.bone_maps``: MPFB2/MakeHuman default, cmu_mb, CMU, Mixamo): each canonical
 joint both rigs have becomes one landmark bone, its head the mean of the heads of the
 preset's bones the rig has (MakeHuman's five toe bones -> one ball of the foot), in world
-space, metres. The landmark bones' parents are their nearest landmark ancestors in the
+space, metres. When both rigs fit the same preset, every other bone of the same name (without
+namespace and case) is a landmark bone too. The landmark bones' parents are their nearest landmark ancestors in the
 Source's rig, and the template's skin weights over them are the Source's vertex groups,
 each bone's weight added to its nearest landmark ancestor (itself when it is one): the
 ``prepose=(weights, parents)`` of ``template_fit.fit_template``.
@@ -34,7 +35,7 @@ MIN_LANDMARKS = 12
 class RigLandmarks:
     """b landmark bones, parents first. Heads (b, 3) world metres; weights (n, b) over the
     template's n vertices, rows summing to 1."""
-    canonical: tuple
+    canonical: tuple          # the canonical joint, or the bone's name for an equal-named bone
     source_bones: tuple        # the first Source bone of each joint
     character_bones: tuple     # the first character bone of each joint
     parents: np.ndarray        # (b,) int, -1 = root
@@ -43,7 +44,7 @@ class RigLandmarks:
     weights: np.ndarray
     source_preset: str
     character_preset: str
-    total: int                 # joints of the Source's rig known to its preset
+    total: int                 # joints of the Source's rig known to its preset (no extras)
 
     def __len__(self):
         return len(self.canonical)
@@ -82,6 +83,21 @@ def rig_landmarks(source_names, source_parents, source_heads, character_names, c
     if len(joints) < MIN_LANDMARKS or missing:
         why = f"no {', '.join(missing[:3])}" if missing else f"fewer than {MIN_LANDMARKS}"
         return None, f"{len(joints)} of {len(src)} bones matched ({why})"
+    known = len(src)
+    if sp == cp:
+        # the same rig convention: every other bone of the same name is a landmark too (an
+        # MPFB character onto the MPFB Source gets its spine, neck and fingers)
+        used_s = {bone_maps.normalise(n) for j in joints for n in src[j]}
+        used_c = {bone_maps.normalise(n) for j in joints for n in chr_[j]}
+        have = {}
+        for n in character_names:
+            have.setdefault(bone_maps.normalise(n), n)
+        for n in source_names:
+            key = bone_maps.normalise(n)
+            if key in have and key not in used_s and key not in used_c:
+                joints.append(n)
+                src[n], chr_[n] = [n], [have[key]]
+                used_s.add(key)
     s_index = {n: i for i, n in enumerate(source_names)}
     c_index = {n: i for i, n in enumerate(character_names)}
     s_parents = np.asarray(source_parents, dtype=np.int64)
@@ -135,4 +151,4 @@ def rig_landmarks(source_names, source_parents, source_heads, character_names, c
     return RigLandmarks(canonical=tuple(joints), source_bones=tuple(src[j][0] for j in joints),
                         character_bones=tuple(chr_[j][0] for j in joints), parents=parents,
                         template_heads=t_heads, character_heads=ch_heads, weights=W,
-                        source_preset=sp, character_preset=cp, total=len(src)), ""
+                        source_preset=sp, character_preset=cp, total=known), ""

@@ -80,3 +80,19 @@ def test_too_few_or_unknown_bones_are_refused_with_counts(rig):
     marks, _ = rl.rig_landmarks(*args, names, heads, list(topo.bone_names), W0, body.rest)
     near = np.argmin(np.linalg.norm(marks.template_heads - body.rest[0], axis=1))
     assert marks.weights[0, near] == 1.0
+
+
+def test_the_same_rig_convention_adds_every_equal_named_bone(rig):
+    """An MPFB-named character rig: the 27 joints and every other bone of the same name
+    (spine, fingers ...) are landmarks; the weights are then the Source's own groups."""
+    topo, body = rig
+    W = topo.weights.toarray()
+    upper = [n.upper() for n in topo.bone_names]                 # names compare without case
+    marks, why = rl.rig_landmarks(topo.bone_names, topo.bone_parents, body.bone_heads, upper, body.bone_heads,
+                                  list(topo.bone_names), W, body.rest)
+    assert why == "" and marks.total == 27
+    used = 5 + 5 - 2                                             # five toe bones per foot in one joint
+    assert len(marks) == len(topo.bone_names) - used
+    assert "finger3-2.L" in marks.canonical and marks.character_bones[marks.canonical.index("finger3-2.L")] == "FINGER3-2.L"
+    assert np.allclose(marks.weights.sum(1), 1.0)
+    assert all(0 <= p < k for k, p in enumerate(marks.parents) if k)
