@@ -68,6 +68,25 @@ def blended_motion(weights, R, b, vertices):
     return np.einsum("nij,nj->ni", M[:, :, :3], V) + M[:, :, 3]
 
 
+def _carried_offsets(layout, R, b, prev_source, source):
+    """Translations (p, 3) of the part alignments x -> R x + b (fitted on ``prev_source``)
+    carried to ``source``: each part's correction turns it about its own centroid and
+    offsets it as before, x -> R (x - c) + c + (b + R c' - c') with c' / c the part's
+    centroid in prev_source / source, i.e. b + (I - R)(c - c').
+
+    Applying the fitted x -> R x + b itself to the next frame turns the frame's own travel
+    too: a part that walked d since the fit lands at R d instead of d, off by (R - I) d. A
+    hips correction tilted by a few degrees then lowers (or lifts) the whole body by
+    sin(tilt) x the stride every frame, and what the solve does not undo is carried on:
+    the CMU walk onto the fat female sank 33 cm over 4 m (root 0.69 -> 0.36 m, knees
+    bent into the belly and thighs). Turned about the part's own centroid, a start that
+    only travelled gets exactly its travel."""
+    S0 = np.asarray(prev_source, dtype=np.float64)
+    S1 = np.asarray(source, dtype=np.float64)
+    shift = np.array([S1[idx].mean(axis=0) - S0[idx].mean(axis=0) for idx in layout.members])
+    return b + shift - np.einsum("pij,pj->pi", R, shift)
+
+
 class WarmStart:
     """Builds the starting vertices of frame t from the solved frame t-1."""
 
@@ -89,13 +108,19 @@ class WarmStart:
         energies keep asking for them."""
         R, b = part_alignments(self.layout, prev_source, prev_result)
         A_prev = self.align(prev_source, R, b)
-        A_now = self.align(source, R, b)
+        A_now = self.align(source, R, _carried_offsets(self.layout, R, b, prev_source, source))
         if relax > 0:
-            # relax the articulated correction, not the root's translation: that one
-            # is the target's own stride (a child's planted feet make it shorter)
+            # relax the articulated correction and the root's height, not its travel
+            # over the ground: that one is the target's own stride (a child's planted
+            # feet make it shorter). The height is relaxed too: the cold start stands
+            # on the source's lowest point, and a carried height nothing pulls back
+            # ratchets down (a foot above the ground is pulled down by lowering the
+            # body, one below it pushed up by bending the leg, the cheaper motion)
             S = np.asarray(source, dtype=np.float64)
             root = self.layout.members[self.layout.root]
-            S = S + (A_now[root].mean(axis=0) - S[root].mean(axis=0))
+            shift = A_now[root].mean(axis=0) - S[root].mean(axis=0)
+            shift[2] = 0.0
+            S = S + shift
             A_now = (1.0 - relax) * A_now + relax * S
         offsets = np.asarray(prev_result, dtype=np.float64) - A_prev
         F_prev = local_frames(A_prev, self.triangles, self.anchors)
