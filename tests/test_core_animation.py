@@ -271,3 +271,55 @@ def test_contact_detection_over_frames_reports_progress_and_cancels():
         core.detect_animation_contacts(rest, F, polys, parts, "p0", s,
                                        progress=lambda i, n: calls.append(i) or i >= 1)
     assert calls == [0, 1]
+
+
+# --- the warm start's carried correction ---------------------------------------------------
+
+def _walker(angle_deg=6.0):
+    """The average male's rest as a frame's cold start, a 'result' of it tilted by
+    ``angle_deg`` about x (pitch) through its hips and lowered 1 cm, and the topology."""
+    from scipy.spatial.transform import Rotation
+
+    topo = body_data.load_topology()
+    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
+    cold = body_data.load_body("average_male").rest
+    hips = cold[lay.members[lay.root]].mean(axis=0)
+    tilt = Rotation.from_euler("x", angle_deg, degrees=True).as_matrix()
+    result = (cold - hips) @ tilt.T + hips - [0.0, 0.0, 0.01]
+    return topo, lay, cold, result
+
+
+def test_the_warm_start_carries_a_correction_along_the_frames_travel():
+    """A cold start that only walked on (31 mm along -y: the CMU walk's stride per frame at
+    30 fps) gets the previous result moved by exactly that travel. Carrying the fitted part
+    alignments x -> R x + b themselves turned the travel by the correction's rotation: a
+    6 degree hips tilt lowered the start by 3 mm a frame, and onto the fat female the walk
+    sank 33 cm over the clip (14.9 mm deep, jitter 2.1x the source's)."""
+    from bl_ext.user_default.contact_shape_transfer.core.mesh import frame_anchors
+    from bl_ext.user_default.contact_shape_transfer.core.warm_start import WarmStart
+
+    topo, lay, cold, result = _walker()
+    start = WarmStart(lay, topo.polygons, lay.triangles, frame_anchors(lay.n_vertices, topo.polygons))
+    travel = np.array([0.0, -0.031, 0.0])
+    V = start(cold, result, cold + travel, relax=0.0)
+    assert np.abs(V - (result + travel)).max() < 1e-9
+    # ... and a long walk too (a 4 m clip), not only a step
+    V = start(cold, result, cold + 130 * travel, relax=0.0)
+    assert np.abs(V - (result + 130 * travel)).max() < 1e-9
+
+
+def test_the_warm_start_relaxes_the_height_but_not_the_travel():
+    """relax gives that share of the carried correction back to the cold start each frame:
+    the articulation and the root's height (nothing else pulls a body that sank back up),
+    not the root's travel over the ground (the target's own stride)."""
+    from bl_ext.user_default.contact_shape_transfer.core.mesh import frame_anchors
+    from bl_ext.user_default.contact_shape_transfer.core.warm_start import WarmStart
+
+    topo, lay, cold, _ = _walker()
+    start = WarmStart(lay, topo.polygons, lay.triangles, frame_anchors(lay.n_vertices, topo.polygons))
+    offset = np.array([0.02, -0.05, -0.04])     # the result stands 4 cm lower, 5 cm behind
+    root = lay.members[lay.root]
+    V = start(cold, cold + offset, cold, relax=0.1)
+    moved = V[root].mean(axis=0) - cold[root].mean(axis=0)
+    assert np.allclose(moved[:2], offset[:2], atol=1e-9)
+    assert np.isclose(moved[2], 0.9 * offset[2], atol=1e-9)
