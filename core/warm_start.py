@@ -12,7 +12,9 @@ the offsets are rebuilt in its local frames:
 
     W_t = A_{t-1}(P_t) + F(A_{t-1}(P_t))^T F(A_{t-1}(P_{t-1})) (R_{t-1} - A_{t-1}(P_{t-1}))
 
-so W_t already has the target's shape, the previous frame's contact
+where A_{t-1} turns each part about its own centroid (the cold start's travel since
+t-1 is carried as it is, not turned by the correction: ``_carried_offsets``), so W_t
+already has the target's shape, the previous frame's contact
 corrections, and the new frame's pose; the minimizer then only fixes what the
 motion changed. The correction is measured against the cold start (the
 source's joint angles on the target), not the result of the frame before, so
