@@ -406,7 +406,7 @@ class _HoldMasks:
         return out if dtype is None else out.astype(dtype)
 
 
-def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, reach=0.02, rounds=2):
+def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, reach=0.02, rounds=3):
     """Undo the filter where it sinks a part into another (in place on ``frames``).
 
     The post-pass moves each vertex on its own: where two parts pass close (a fat walker's
@@ -415,19 +415,23 @@ def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, 
     metres inside another part (``collision``: the solver's repulsion, the same rule as the
     metrics) or below ``ground`` (None: no ground), and every vertex within ``reach`` metres
     of them (the surface they are in), are blended back to the unfiltered frame with the
-    hold's smooth falloff (``weights_of``), up to ``rounds`` times. Returns the indices of
-    the frames changed."""
+    hold's smooth falloff (``weights_of``), up to ``rounds`` times; from the second round on,
+    the whole of both parts of each pair still deep goes back with them (a neighbourhood
+    next to a still-filtered rest of its part can end deeper than it started). Returns the
+    indices of the frames changed."""
     from scipy.spatial import cKDTree
 
     changed = []
     n = frames.shape[1]
+    label = collision.layout.label
     for t in range(len(frames)):
         touched = False
-        for _ in range(rounds):
+        for rnd in range(rounds):
             X = frames[t]
             pen = collision.penetrations(X)
             mask = np.zeros(n, dtype=bool)
-            deep = pen.vertex[pen.depth > depth]
+            hit = pen.depth > depth
+            deep = pen.vertex[hit]
             mask[deep] = True
             if ground is not None:
                 mask |= X[:, 2] < ground - depth
@@ -436,6 +440,12 @@ def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, 
             if len(deep):
                 near = cKDTree(X).query_ball_point(X[np.unique(deep)], reach)
                 mask[np.unique(np.concatenate([np.asarray(k, dtype=np.int64) for k in near]))] = True
+                if rnd > 0:
+                    # the neighbourhood alone did not do it: the rest of the two parts is
+                    # still filtered, and the closed surface of the part it is in (its seam
+                    # fans) moves with all of it (an armpit vertex went 1.2 -> 1.8 mm deeper
+                    # as its 2 cm went back): both parts go back to their solved place
+                    mask |= np.isin(label, np.unique(np.concatenate([label[deep], pen.part[hit]])))
             w = weights_of(mask)
             frames[t] += w[:, None] * (unfiltered[t] - X)
             touched = True
