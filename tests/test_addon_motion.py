@@ -287,6 +287,22 @@ def test_add_demo_characters_with_the_cmu_rig_plays_the_clip():
     assert all(np.array_equal(parts[p], topology.parts[p]) for p in topology.part_names)
 
 
+def _cmu_source_frames(fps):
+    """The CMU walk on the average male's cmu_mb rig as Load Motion puts it (leg IK, hands
+    kept out of the body, grounded), posed in numpy exactly as Blender plays it: (f, n, 3)."""
+    topology = body_data.load_topology()
+    source = body_data.load_body("average_male")
+    rig, data = _cmu_rig()
+    clip = motion.read_clip(CLIP)
+    bone_map = bone_maps.map_bones(clip.joints, rig.names)
+    m = mocap.retarget(clip, rig, bone_map, fps)
+    normals = core.mesh.vertex_normals(source.rest, core.mesh.triangulate(topology.polygons))
+    mocap.clear_arms(rig, m, bone_map, source.rest, data.weights, normals)
+    soles = np.flatnonzero(source.rest[:, 2] < 0.02)
+    mocap.ground(rig, m, source.rest[soles], data.weights[soles].toarray())
+    return mocap.pose_points(rig, m, source.rest, data.weights)
+
+
 def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
     """10 frames of the CMU walk on the cmu_mb rig (posed in numpy exactly as Blender plays
     it, see above, hands kept out of the body) onto the fat male, every frame measured
@@ -297,15 +313,7 @@ def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
     filter's depth guard keeps the post-pass from sinking the hands back in."""
     topology = body_data.load_topology()
     source, target = body_data.load_body("average_male"), body_data.load_body("fat_male")
-    rig, data = _cmu_rig()
-    clip = motion.read_clip(CLIP)
-    bone_map = bone_maps.map_bones(clip.joints, rig.names)
-    m = mocap.retarget(clip, rig, bone_map, 24)
-    normals = core.mesh.vertex_normals(source.rest, core.mesh.triangulate(topology.polygons))
-    mocap.clear_arms(rig, m, bone_map, source.rest, data.weights, normals)
-    soles = np.flatnonzero(source.rest[:, 2] < 0.02)
-    mocap.ground(rig, m, source.rest[soles], data.weights[soles].toarray())
-    frames = mocap.pose_points(rig, m, source.rest, data.weights)[4:14]
+    frames = _cmu_source_frames(24)[4:14]
     res = core.transfer_animation(source.rest, frames, target.rest, topology.polygons, topology.parts,
                                   topology.root)
     assert res.frames_done == 10
@@ -320,6 +328,44 @@ def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
     assert worst["volume"] <= 2.0 and worst["ground"] <= 2.0, worst
     assert skating is not None and skating <= 2.0, skating
     assert worst["depth"] <= 2.0, worst
+
+
+def test_a_heavy_target_walks_the_clip_upright_within_the_per_frame_bounds():
+    """The clip's first 24 frames at 30 fps (0.8 s, 0.6 m of walk) onto the fat female,
+    every frame measured. The warm start carried each frame's correction by the fitted
+    x -> R x + b itself, which turned the frame's travel too: a hips correction tilted by a
+    few degrees lowered every start by 3-9 mm, and the solve lifted the feet out of the
+    floor by bending the legs, so the body sank frame by frame: here 78 mm below the
+    posture of the source's joint angles on the target by frame 23, over the whole clip
+    39 cm, with knees in the belly, 14.9 mm deep and 2.1x the source's jitter. Now the
+    root's height stays within 3 cm of that posture's (measured 16 mm here, 22 mm over the
+    whole clip), and the issue's per-frame bounds hold."""
+    from bl_ext.user_default.contact_shape_transfer.core.initial import posed_by_parts
+    from bl_ext.user_default.contact_shape_transfer.core.warm_start import blend_weights
+
+    topology = body_data.load_topology()
+    source, target = body_data.load_body("average_male"), body_data.load_body("fat_female")
+    frames = _cmu_source_frames(FPS)[:24]
+    res = core.transfer_animation(source.rest, frames, target.rest, topology.polygons, topology.parts,
+                                  topology.root)
+    layout = core.part_layout(topology.polygons, topology.parts, topology.root)
+    root = layout.members[layout.root]
+    W = blend_weights(layout, topology.polygons)
+    posture = np.array([posed_by_parts(layout, source.rest, P, target.rest, 0.0, W)[root, 2].mean()
+                        for P in frames])
+    sunk = posture - res.frames[:, root, 2].mean(axis=1)
+    assert np.abs(sunk).max() < 0.03, np.round(sunk * 1000)
+    evaluate = core.metrics.Evaluator(target.rest, topology.polygons, topology.parts, topology.root)
+    worst = {"depth": 0.0, "ground": 0.0, "volume": 0.0}
+    for frame in res.frames:
+        e = evaluate(frame)
+        worst["depth"] = max(worst["depth"], e["max_depth_mm"])
+        worst["ground"] = max(worst["ground"], e["ground_depth_mm"])
+        worst["volume"] = max(worst["volume"], e["volume_error_max_percent"])
+    assert worst["depth"] <= 2.0 and worst["volume"] <= 2.0 and worst["ground"] <= 2.0, worst
+    seq = res.sequence_metrics()
+    assert seq["foot_skating_mm_per_frame"] is not None and seq["foot_skating_mm_per_frame"] <= 2.0, seq
+    assert seq["jitter_mm_per_frame2"] <= 1.2 * core.metrics.jitter(frames), seq
 
 
 def test_a_long_bake_shows_the_frame_count_and_the_time_left():
