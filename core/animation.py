@@ -454,6 +454,28 @@ def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, 
     return np.array(changed, dtype=np.int64)
 
 
+def _planted_start(layout, V, pinned, targets, weights_of):
+    """The warm start with its planted parts where their pins say (a new (n, 3) array).
+
+    A cold start follows the source's root travel scaled to the target's legs, so its
+    planted foot slides by (1 - scale) x the root's travel (2 mm a frame for a shorter
+    target), and the carried correction slides with it. Each part with pinned vertices
+    moves horizontally by their mean offset to their targets (``pinned`` (k,), ``targets``
+    (k, 3), metres), fading into its neighbours with ``weights_of`` (the filter hold's
+    falloff): the solve then starts with the feet planted. Without it a start whose
+    other terms the solve's iteration could not improve on was returned as it was, feet
+    2 mm off their pins (a walk onto the obese female skated 1.6 mm/frame, 0.3 before)."""
+    out = np.array(V, dtype=np.float64, copy=True)
+    lab = layout.label[pinned]
+    for q in np.unique(lab).tolist():
+        sel = lab == q
+        d = np.zeros(3)
+        d[:2] = (targets[sel, :2] - V[pinned[sel], :2]).mean(axis=0)
+        w = weights_of(layout.label == q)
+        out += w[:, None] * d
+    return out
+
+
 def _pose_groups(groups, frame):
     """The groups occurring at ``frame`` as plain ContactGroups (for transfer_pose)."""
     out = []
@@ -620,6 +642,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     R = np.empty((f, layout.n_vertices, 3))
     energies, seconds, iters, pinned, frame_pairs = [], [], [], [], []
     prev_ground = None
+    falloff = None
     partial = False
     done = 0
     P_prev = None
@@ -654,6 +677,11 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             model.set_pins(pv, R[t - 1][pv] + (P_t[pv] - P_prev[pv]))
             base_now = _cold_start(layout, src_rest, P_t, target, s, starter.weights, stride[t])
             V0 = starter(base_prev, R[t - 1], base_now, relax)
+            if len(pv) and pin_weight > 0:
+                if falloff is None:
+                    from .mesh import uniform_laplacian
+                    falloff = _hold_weights(uniform_laplacian(layout.n_vertices, polygons))
+                V0 = _planted_start(layout, V0, pv, model.pin_targets, falloff)
             V, history, it = run(model, V0, s_warm)
             # contacts the few warm iterations left unresolved (a foot landing) get
             # more, one at a time, up to the cold start's budget

@@ -323,3 +323,22 @@ def test_the_warm_start_relaxes_the_height_but_not_the_travel():
     moved = V[root].mean(axis=0) - cold[root].mean(axis=0)
     assert np.allclose(moved[:2], offset[:2], atol=1e-9)
     assert np.isclose(moved[2], 0.9 * offset[2], atol=1e-9)
+
+
+def test_a_shorter_heavy_target_starts_each_frame_with_its_feet_planted():
+    """The cold start follows the source's root travel scaled to the target's legs, so its
+    planted foot slides by (1 - scale) x that travel; the warm start moves each pinned part
+    onto its pins. Without that, once the carried correction fit so well that one warm
+    iteration could not lower its energy, the start was returned with the feet 1.8-2.2 mm
+    off their pins: the walk onto the obese female skated 1.59 mm/frame (0.31 before the
+    warm start's carry was fixed, 0.24 with both)."""
+    topo = body_data.load_topology()
+    src, tgt = body_data.load_body("average_male"), body_data.load_body("obese_female")
+    P = body_data.skin(topo, src, body_data.load_pose("average_male", "walk"))[:6]
+    res = animation.transfer_animation(src.rest, P, tgt.rest, topo.polygons, topo.parts, topo.root)
+    assert sum(len(p) for p in res.pinned) > 300
+    for t in range(1, len(P)):
+        pv = res.pinned[t]
+        moved = (res.frames[t][pv] - res.frames[t - 1][pv])[:, :2]
+        assert np.linalg.norm(moved - (P[t][pv] - P[t - 1][pv])[:, :2], axis=1).mean() <= 0.0005, t
+    assert res.sequence_metrics()["foot_skating_mm_per_frame"] <= 0.6
