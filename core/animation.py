@@ -406,7 +406,7 @@ class _HoldMasks:
         return out if dtype is None else out.astype(dtype)
 
 
-def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, reach=0.02, rounds=2):
+def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, reach=0.02, rounds=3):
     """Undo the filter where it sinks a part into another (in place on ``frames``).
 
     The post-pass moves each vertex on its own: where two parts pass close (a fat walker's
@@ -415,19 +415,23 @@ def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, 
     metres inside another part (``collision``: the solver's repulsion, the same rule as the
     metrics) or below ``ground`` (None: no ground), and every vertex within ``reach`` metres
     of them (the surface they are in), are blended back to the unfiltered frame with the
-    hold's smooth falloff (``weights_of``), up to ``rounds`` times. Returns the indices of
-    the frames changed."""
+    hold's smooth falloff (``weights_of``), up to ``rounds`` times; from the second round on,
+    the whole of both parts of each pair still deep goes back with them (a neighbourhood
+    next to a still-filtered rest of its part can end deeper than it started). Returns the
+    indices of the frames changed."""
     from scipy.spatial import cKDTree
 
     changed = []
     n = frames.shape[1]
+    label = collision.layout.label
     for t in range(len(frames)):
         touched = False
-        for _ in range(rounds):
+        for rnd in range(rounds):
             X = frames[t]
             pen = collision.penetrations(X)
             mask = np.zeros(n, dtype=bool)
-            deep = pen.vertex[pen.depth > depth]
+            hit = pen.depth > depth
+            deep = pen.vertex[hit]
             mask[deep] = True
             if ground is not None:
                 mask |= X[:, 2] < ground - depth
@@ -436,12 +440,40 @@ def _guard_depth(collision, frames, unfiltered, weights_of, depth, ground=None, 
             if len(deep):
                 near = cKDTree(X).query_ball_point(X[np.unique(deep)], reach)
                 mask[np.unique(np.concatenate([np.asarray(k, dtype=np.int64) for k in near]))] = True
+                if rnd > 0:
+                    # the neighbourhood alone did not do it: the rest of the two parts is
+                    # still filtered, and the closed surface of the part it is in (its seam
+                    # fans) moves with all of it (an armpit vertex went 1.2 -> 1.8 mm deeper
+                    # as its 2 cm went back): both parts go back to their solved place
+                    mask |= np.isin(label, np.unique(np.concatenate([label[deep], pen.part[hit]])))
             w = weights_of(mask)
             frames[t] += w[:, None] * (unfiltered[t] - X)
             touched = True
         if touched:
             changed.append(t)
     return np.array(changed, dtype=np.int64)
+
+
+def _planted_start(layout, V, pinned, targets, weights_of):
+    """The warm start with its planted parts where their pins say (a new (n, 3) array).
+
+    A cold start follows the source's root travel scaled to the target's legs, so its
+    planted foot slides by (1 - scale) x the root's travel (2 mm a frame for a shorter
+    target), and the carried correction slides with it. Each part with pinned vertices
+    moves horizontally by their mean offset to their targets (``pinned`` (k,), ``targets``
+    (k, 3), metres), fading into its neighbours with ``weights_of`` (the filter hold's
+    falloff): the solve then starts with the feet planted. Without it a start whose
+    other terms the solve's iteration could not improve on was returned as it was, feet
+    2 mm off their pins (a walk onto the obese female skated 1.6 mm/frame, 0.3 before)."""
+    out = np.array(V, dtype=np.float64, copy=True)
+    lab = layout.label[pinned]
+    for q in np.unique(lab).tolist():
+        sel = lab == q
+        d = np.zeros(3)
+        d[:2] = (targets[sel, :2] - V[pinned[sel], :2]).mean(axis=0)
+        w = weights_of(layout.label == q)
+        out += w[:, None] * d
+    return out
 
 
 def _pose_groups(groups, frame):
@@ -610,6 +642,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     R = np.empty((f, layout.n_vertices, 3))
     energies, seconds, iters, pinned, frame_pairs = [], [], [], [], []
     prev_ground = None
+    falloff = None
     partial = False
     done = 0
     P_prev = None
@@ -644,6 +677,11 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             model.set_pins(pv, R[t - 1][pv] + (P_t[pv] - P_prev[pv]))
             base_now = _cold_start(layout, src_rest, P_t, target, s, starter.weights, stride[t])
             V0 = starter(base_prev, R[t - 1], base_now, relax)
+            if len(pv) and pin_weight > 0:
+                if falloff is None:
+                    from .mesh import uniform_laplacian
+                    falloff = _hold_weights(uniform_laplacian(layout.n_vertices, polygons))
+                V0 = _planted_start(layout, V0, pv, model.pin_targets, falloff)
             V, history, it = run(model, V0, s_warm)
             # contacts the few warm iterations left unresolved (a foot landing) get
             # more, one at a time, up to the cold start's budget
