@@ -19,6 +19,7 @@ from bl_ext.user_default.contact_shape_transfer.core import rig_landmarks as rl
 from bl_ext.user_default.contact_shape_transfer.core import template_fit as tf
 from bl_ext.user_default.contact_shape_transfer.core.mesh import triangulate
 from bl_ext.user_default.contact_shape_transfer.operators import fit, fit_store, mesh_io
+from test_addon_mesh_io import armature_object
 from test_addon_topology import ngon_object
 
 CHARACTER = "fat_female_decimate"
@@ -47,17 +48,9 @@ def t_pose_rig(name, heads, style):
                  for joint, names in mixamo.items() if any(n in heads for n in mpfb.get(joint, ()))}
     else:
         bones = heads
-    armature = bpy.data.armatures.new(name)
-    rig = bpy.data.objects.new(name, armature)
-    bpy.context.scene.collection.objects.link(rig)
-    bpy.context.view_layer.objects.active = rig
-    with bpy.context.temp_override(active_object=rig, object=rig, selected_objects=[rig]):
-        bpy.ops.object.mode_set(mode='EDIT')
-        for bone, head in bones.items():
-            eb = armature.edit_bones.new(bone)
-            eb.head, eb.tail = head.tolist(), (head + (0.0, 0.0, 0.05)).tolist()
-        bpy.ops.object.mode_set(mode='OBJECT')
-    return rig
+    return armature_object(name, [(bone, None, np.asarray(head).tolist(),
+                                   (np.asarray(head) + (0.0, 0.0, 0.05)).tolist())
+                                  for bone, head in bones.items()])
 
 
 def build_scene(rig_style):

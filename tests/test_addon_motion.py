@@ -303,6 +303,19 @@ def _cmu_source_frames(fps):
     return mocap.pose_points(rig, m, source.rest, data.weights)
 
 
+def _worst_over_frames(target, topology, frames):
+    """The worst depth inside another part, depth below the ground (mm) and part volume
+    error (%) over every frame of a result on ``target``."""
+    evaluate = core.metrics.Evaluator(target.rest, topology.polygons, topology.parts, topology.root)
+    worst = {"depth": 0.0, "ground": 0.0, "volume": 0.0}
+    for frame in frames:
+        e = evaluate(frame)
+        worst["depth"] = max(worst["depth"], e["max_depth_mm"])
+        worst["ground"] = max(worst["ground"], e["ground_depth_mm"])
+        worst["volume"] = max(worst["volume"], e["volume_error_max_percent"])
+    return worst
+
+
 def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
     """10 frames of the CMU walk on the cmu_mb rig (posed in numpy exactly as Blender plays
     it, see above, hands kept out of the body) onto the fat male, every frame measured
@@ -317,13 +330,7 @@ def test_a_short_bake_of_the_clip_meets_the_per_frame_bounds():
     res = core.transfer_animation(source.rest, frames, target.rest, topology.polygons, topology.parts,
                                   topology.root)
     assert res.frames_done == 10
-    evaluate = core.metrics.Evaluator(target.rest, topology.polygons, topology.parts, topology.root)
-    worst = {"depth": 0.0, "ground": 0.0, "volume": 0.0}
-    for frame in res.frames:
-        e = evaluate(frame)
-        worst["depth"] = max(worst["depth"], e["max_depth_mm"])
-        worst["ground"] = max(worst["ground"], e["ground_depth_mm"])
-        worst["volume"] = max(worst["volume"], e["volume_error_max_percent"])
+    worst = _worst_over_frames(target, topology, res.frames)
     skating = res.sequence_metrics()["foot_skating_mm_per_frame"]
     assert worst["volume"] <= 2.0 and worst["ground"] <= 2.0, worst
     assert skating is not None and skating <= 2.0, skating
@@ -355,13 +362,7 @@ def test_a_heavy_target_walks_the_clip_upright_within_the_per_frame_bounds():
                         for P in frames])
     sunk = posture - res.frames[:, root, 2].mean(axis=1)
     assert np.abs(sunk).max() < 0.03, np.round(sunk * 1000)
-    evaluate = core.metrics.Evaluator(target.rest, topology.polygons, topology.parts, topology.root)
-    worst = {"depth": 0.0, "ground": 0.0, "volume": 0.0}
-    for frame in res.frames:
-        e = evaluate(frame)
-        worst["depth"] = max(worst["depth"], e["max_depth_mm"])
-        worst["ground"] = max(worst["ground"], e["ground_depth_mm"])
-        worst["volume"] = max(worst["volume"], e["volume_error_max_percent"])
+    worst = _worst_over_frames(target, topology, res.frames)
     assert worst["depth"] <= 2.0 and worst["volume"] <= 2.0 and worst["ground"] <= 2.0, worst
     seq = res.sequence_metrics()
     assert seq["foot_skating_mm_per_frame"] is not None and seq["foot_skating_mm_per_frame"] <= 2.0, seq

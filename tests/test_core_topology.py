@@ -278,19 +278,26 @@ def test_settle_pushes_vertices_out_of_non_adjacent_parts_and_moves_nothing_else
     assert int((np.einsum("ij,ij->i", n0, n1) <= 0).sum()) == 0
 
 
-def test_settle_unfolds_marked_faces(topo, source):
-    """Faces folded over (one vertex slid past its neighbours along the surface) are relaxed
-    by the harmonic fill of their ring; nothing beyond their corners moves."""
-    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
-    s = settle.Settler(layout, source.rest, topo.polygons, rounds=0)
-    tris = mesh.triangulate(topo.polygons)
+def _slid_past_neighbours(topo, source, tris):
+    """The source's rest with one vertex on the back slid 2.5 edge lengths along the surface,
+    past its neighbours (its faces fold over); (vertices, that vertex's index)."""
     vn = mesh.vertex_normals(source.rest, tris)
     V = source.rest.copy()
     k = int(np.argmax(source.rest[:, 1] * (np.abs(source.rest[:, 2] - 1.1) < 0.05)))   # on the back
     e = mesh.unique_edges(topo.polygons)
     spacing = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)[(e == k).any(axis=1)].mean()
     tangent = np.cross(vn[k], [0.0, 0.0, 1.0])
-    V[k] += 2.5 * spacing * tangent / np.linalg.norm(tangent)   # past its neighbours
+    V[k] += 2.5 * spacing * tangent / np.linalg.norm(tangent)
+    return V, k
+
+
+def test_settle_unfolds_marked_faces(topo, source):
+    """Faces folded over (one vertex slid past its neighbours along the surface) are relaxed
+    by the harmonic fill of their ring; nothing beyond their corners moves."""
+    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    s = settle.Settler(layout, source.rest, topo.polygons, rounds=0)
+    tris = mesh.triangulate(topo.polygons)
+    V, k = _slid_past_neighbours(topo, source, tris)
     n0, n1 = mesh.face_normals(source.rest, tris), mesh.face_normals(V, tris)
     from_tri = mesh.triangulate(topo.polygons, return_index=True)[1]
     flipped_tri = np.einsum("ij,ij->i", n0, n1) <= 0
@@ -316,13 +323,7 @@ def test_untangle_repairs_folded_faces_and_moves_only_their_region(topo, source)
     check = bn.FlipCheck(b, topo.polygons, source.rest, topo.polygons)
     layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
     s = settle.Settler(layout, source.rest, topo.polygons, rounds=0)
-    vn = mesh.vertex_normals(source.rest, tris)
-    V = source.rest.copy()
-    k = int(np.argmax(source.rest[:, 1] * (np.abs(source.rest[:, 2] - 1.1) < 0.05)))   # on the back
-    e = mesh.unique_edges(topo.polygons)
-    spacing = np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1)[(e == k).any(axis=1)].mean()
-    tangent = np.cross(vn[k], [0.0, 0.0, 1.0])
-    V[k] += 2.5 * spacing * tangent / np.linalg.norm(tangent)   # past its neighbours
+    V, k = _slid_past_neighbours(topo, source, tris)
     bad = settle.introduced_flips(check, V, source.rest)
     assert bad.sum() >= 2
     out, moved = s.untangle(V, bad, check, source.rest)
