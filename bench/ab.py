@@ -86,7 +86,10 @@ def quality(pkg, frames, result, target_name, source_jitter):
     rows = [ev(f) for f in result]
     seq = metrics.sequence_metrics(result)
     return {"depth_mm": max(r["max_depth_mm"] for r in rows),
+            "depth_far_mm": max(r["max_depth_nonadjacent_mm"] for r in rows),
             "ground_mm": max(r["ground_depth_mm"] for r in rows),
+            # the per-frame bounds, as bench/run.py counts them
+            "frames_over": int(sum(r["volume_error_max_percent"] > 2.0 or r["max_depth_mm"] > 2.0 for r in rows)),
             "volume_percent": max(r["volume_error_max_percent"] for r in rows),
             "skating_mm": seq["foot_skating_mm_per_frame"],
             "jitter_ratio": seq["jitter_mm_per_frame2"] / source_jitter}
@@ -121,21 +124,23 @@ def main(argv=None):
         for label, pkg in (("before", before), ("after", after)):
             row[label].update(quality(pkg, frames, results[label], target, source_jitter))
         row["max_vertex_difference_mm"] = diff * 1000.0
+        row["frames"] = len(frames)
         row["ratio_median"] = row["after"]["median_s_per_frame"] / row["before"]["median_s_per_frame"]
         row["ratio_cpu"] = row["after"]["cpu_s_per_frame"] / row["before"]["cpu_s_per_frame"]
         out["targets"][target] = row
         print(json.dumps({target: row}), flush=True)
     print("| target | checkout | median s/frame | wall s/frame | CPU s/frame | load | depth mm | ground mm "
-          "| vol % | skate mm/f | jitter ratio |")
-    print("|---" * 11 + "|")
+          "| vol % | skate mm/f | jitter ratio | frames over |")
+    print("|---" * 12 + "|")
     for target, row in out["targets"].items():
         for label in ("before", "after"):
             m = row[label]
             print(f"| {target} | {label} | {m['median_s_per_frame']:.3f} | {m['wall_s_per_frame']:.3f} | "
                   f"{m['cpu_s_per_frame']:.3f} | {m['load']:.1f} | {m['depth_mm']:.1f} | {m['ground_mm']:.1f} | "
-                  f"{m['volume_percent']:.2f} | {m['skating_mm']:.2f} | {m['jitter_ratio']:.2f} |")
+                  f"{m['volume_percent']:.2f} | {m['skating_mm']:.2f} | {m['jitter_ratio']:.2f} | "
+                  f"{m['frames_over']} of {row['frames']} |")
         print(f"| {target} | after/before | {row['ratio_median']:.2f} | | {row['ratio_cpu']:.2f} | | "
-              f"max vertex difference {row['max_vertex_difference_mm']:.2f} mm | | | | |")
+              f"max vertex difference {row['max_vertex_difference_mm']:.2f} mm | | | | | |")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
