@@ -545,7 +545,20 @@ def pose_points(rig: Rig, motion: Motion, points: np.ndarray, weights) -> np.nda
     """Points (k, 3, armature space) skinned by ``weights`` (k, b; rows sum to 1) on every
     frame of the motion: (f, k, 3) metres."""
     G = body_data.bone_transforms(rig.parents, rig.heads, motion.rotations, motion.root_translation)
-    return body_data.skin_vertices(weights, np.asarray(points, dtype=np.float64), G)
+    P = np.asarray(points, dtype=np.float64)
+    # in blocks of frames: the blended matrices are 12 values per point and frame, 126 MB for
+    # the 1,312 sole points of 1,000 frames (``ground`` skins them three times), 4x the result
+    block = max(1, int(_SKIN_BLOCK_VALUES // max(12 * len(P), 1)))
+    if len(G) <= block:
+        return body_data.skin_vertices(weights, P, G)
+    out = np.empty((len(G), len(P), 3))
+    for a in range(0, len(G), block):
+        out[a:a + block] = body_data.skin_vertices(weights, P, G[a:a + block])
+    return out
+
+
+#: ``pose_points`` skins at most this many blended-matrix values at once (16 MB of float64)
+_SKIN_BLOCK_VALUES = 2 * 2**20
 
 
 def _floor_plane(low: np.ndarray, xy: np.ndarray, min_travel: float = 0.3) -> np.ndarray:
@@ -598,7 +611,11 @@ def ground(rig: Rig, motion: Motion, points: np.ndarray, weights,
 
     def posed_world():
         p = pose_points(rig, motion, points, weights)
-        return np.einsum("ij,fkj->fki", M[:3, :3], p) + M[:3, 3]
+        if np.array_equal(M, np.eye(4)):
+            return p
+        p = p @ M[:3, :3].T
+        p += M[:3, 3]
+        return p
 
     def move(world_delta):
         motion.root_translation = motion.root_translation + world_delta @ Minv.T
@@ -618,6 +635,7 @@ def ground(rig: Rig, motion: Motion, points: np.ndarray, weights,
     motion.info["floor_tilt_mm"] = float(np.ptp(shift) * 1000.0)
     motion.info["snap_max_mm"] = float(np.abs(snap).max() * 1000.0)
     if lock_feet and len(low) > 1:
+        world = None   # free the last (f, k, 3) before posing again
         world = posed_world()
         feet = _feet(points)
         correction = np.zeros((len(low), 3))
@@ -635,6 +653,7 @@ def ground(rig: Rig, motion: Motion, points: np.ndarray, weights,
                 correction[i, :2] = correction[i - 1, :2]
         move(correction)
         motion.info["foot_lock_travel_change_mm"] = float(np.linalg.norm(correction[-1, :2]) * 1000.0)
+    world = None
     world = posed_world()
     motion.info["lowest_per_frame"] = world[..., 2].min(axis=1)
     return motion
