@@ -95,3 +95,26 @@ def test_unknown_names_are_listed_not_guessed():
     assert m.missing == ["RightUpLeg", "RightLeg", "RightFoot"]
     none = bone_maps.map_bones(["a", "b"], ["c", "d"])
     assert (none.clip_preset, len(none), none.unknown) == (None, 0, ["a", "b"])
+
+
+def test_pose_points_skins_long_clips_in_blocks_with_the_same_numbers(monkeypatch):
+    """A long clip's points are skinned a block of frames at a time (the blended matrices of
+    1,312 sole points over 1,000 frames were 126 MB, skinned three times by ``ground``): the
+    same numbers as in one piece, every frame filled, whatever the block size."""
+    data = body_data.load_rig("cmu_mb")
+    rig = mocap.Rig(data.bone_names, data.bone_parents, data.heads["average_male"], data.tails["average_male"])
+    rng = np.random.default_rng(5)
+    f, b = 23, len(rig.names)
+    motion = mocap.Motion(rotations=rng.normal(scale=0.3, size=(f, b, 3)),
+                          root_translation=rng.normal(scale=0.1, size=(f, 3)), fps=30.0, scale=1.0,
+                          rest="SKELETON", clip_frames=np.arange(f, dtype=float))
+    points = rig.heads[:7] + rng.normal(scale=0.05, size=(7, 3))
+    weights = rng.random((7, b))
+    weights /= weights.sum(axis=1, keepdims=True)
+    whole = body_data.skin_vertices(weights, points, body_data.bone_transforms(
+        rig.parents, rig.heads, motion.rotations, motion.root_translation))
+    for frames_per_block in (1, 4, 22, 23, 100):
+        monkeypatch.setattr(mocap, "_SKIN_BLOCK_VALUES", 12 * len(points) * frames_per_block)
+        got = mocap.pose_points(rig, motion, points, weights)
+        assert got.shape == (f, 7, 3)
+        assert np.allclose(got, whole, rtol=0, atol=1e-12), frames_per_block
