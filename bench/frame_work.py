@@ -154,6 +154,12 @@ def instrument(pkg, C):
         C.add("local_rounds", C.cur["q_fresh"] - q0)   # one fresh query per round run
         d = float(np.abs(V2 - V).max()) if V2 is not V else 0.0
         C.add("local_moved_mm", d * 1000.0)
+        if len(model.pairs):
+            dist = model.pair_distances(V2)
+            C.add("local_pairs", len(dist))
+            C.add("local_pairs_unkept", int(np.sum(dist > model.threshold)))
+            C.add("local_pairs_beyond_reach", int(np.sum(dist > model.threshold + s.local_reach)))
+            C.add("local_end_depth_mm", mf._worst_depth(model, V2, pen2, s) * 1000.0)
         if d == 0.0:
             C.add("local_idle")
         return V2, pen2
