@@ -117,14 +117,73 @@ def face_normals(vertices, triangles, normalize=True):
     """Per-triangle normals; unnormalized they are 2 * area * unit normal."""
     v = np.asarray(vertices, dtype=np.float64)
     t = np.asarray(triangles, dtype=np.int64)
-    # one gather of all corners (t, 3, 3): much faster than three strided column gathers
-    T = np.take(v, t, axis=0)
-    a = T[:, 0]
-    fn = cross(T[:, 1] - a, T[:, 2] - a)
+    fn = _face_normals(v, np.ascontiguousarray(t.T))
     if normalize:
         ln = np.linalg.norm(fn, axis=1, keepdims=True)
         fn = fn / np.where(ln > 0, ln, 1.0)
     return fn
+
+
+def _face_normals(v, corners):
+    """(t, 3) unnormalized face normals of v (n, 3) float64, corners (3, t): the corner
+    coordinates gathered one coordinate at a time from contiguous columns (about twice as
+    fast as gathering (t, 3, 3) rows); the same operations as ``cross(b - a, c - a)``."""
+    c = np.ascontiguousarray(v.T)
+    (ax, bx, cx), (ay, by, cy), (az, bz, cz) = ([col[k] for k in corners] for col in c)
+    ex, ey, ez = bx - ax, by - ay, bz - az
+    gx, gy, gz = cx - ax, cy - ay, cz - az
+    fn = np.empty((corners.shape[1], 3))
+    fn[:, 0] = ey * gz - ez * gy
+    fn[:, 1] = ez * gx - ex * gz
+    fn[:, 2] = ex * gy - ey * gx
+    return fn
+
+
+class _Incidence:
+    """The topology-only part of the vertex normals of one triangle array (n vertices):
+    the corners as (3, t) rows, and the (3n, t) 0/1 matrix whose block j sums the
+    triangles at corner j of each vertex. Its rows list the triangles in increasing order,
+    so a product adds them in the order ``np.bincount`` does: the same sums bit for bit."""
+
+    def __init__(self, t, n):
+        self.t = t.copy()
+        self.n = n
+        self.corners = np.ascontiguousarray(t.T)
+        # out-of-range triangles take the plain path (and its errors)
+        self.valid = not t.size or (t.min() >= 0 and t.max() < n)
+        if self.valid:
+            nt = len(t)
+            rows = (self.corners + (np.arange(3, dtype=np.int64) * n)[:, None]).reshape(-1)
+            self.blocks = sp.csr_matrix((np.ones(3 * nt), (rows, np.tile(np.arange(nt), 3))),
+                                        shape=(3 * n, nt))
+            self.blocks.sort_indices()
+
+    def corner_sums(self, w):
+        """(n, ...) the per-vertex sums of per-triangle values w (t, ...): corner 0's sum,
+        plus corner 1's, plus corner 2's (the order ``sum(np.bincount(...))`` adds them)."""
+        n = self.n
+        s = self.blocks @ w
+        return (s[:n] + s[n:2 * n]) + s[2 * n:]
+
+
+# the last few triangle arrays' incidences (a solve uses one or two topologies): checking
+# the triangles against a kept copy costs ~0.05 ms, building an incidence ~5 ms
+_INCIDENCES = []
+
+
+def _incidence(t, n):
+    for inc in _INCIDENCES:
+        if inc.n == n and inc.t.shape == t.shape and np.array_equal(inc.t, t):
+            return inc
+    inc = _Incidence(t, n)
+    _INCIDENCES.insert(0, inc)
+    del _INCIDENCES[4:]
+    return inc
+
+
+# the last vertex normals computed, with a copy of their vertices: a solve asks twice for
+# the normals of the same vertices (the shape term's frames and the volume term's areas)
+_LAST_NORMALS = [None]
 
 
 def vertex_normals(vertices, triangles, return_area=False):
@@ -133,15 +192,43 @@ def vertex_normals(vertices, triangles, return_area=False):
 
     With return_area also the (n,) vertex area in m^2 (a third of the adjacent
     triangle areas), used to turn a volume change into a normal displacement.
+    The last call's answer is kept with a copy of its input and returned (copied) when the
+    same vertices and triangles come again.
     """
     from .inputs import shaped
 
     v = np.asarray(shaped("vertices", vertices, 3, "iuf", "coordinates"), dtype=np.float64)
     t = np.asarray(shaped("triangles", triangles, 3, "iu", "vertex index triples"), dtype=np.int64)
+    inc = _incidence(t, len(v))
+    if not inc.valid:
+        return _plain_vertex_normals(v, t, return_area)
+    last = _LAST_NORMALS[0]
+    if last is not None and last[0] is inc and np.array_equal(last[1], v):
+        normals, fn = last[2], last[3]
+    else:
+        normals, fn = _vertex_normals(v, inc)
+        _LAST_NORMALS[0] = (inc, v.copy(), normals, fn)
+    if return_area:
+        w = 0.5 * np.sqrt(np.einsum("ij,ij->i", fn, fn))
+        return normals.copy(), inc.corner_sums(w) / 3.0
+    return normals.copy()
+
+
+def _vertex_normals(v, inc):
+    """(unit vertex normals (n, 3), unnormalized face normals (t, 3)) of v (n, 3) float64."""
+    fn = _face_normals(v, inc.corners)
+    acc = inc.corner_sums(fn)
+    x, y, z = acc[:, 0], acc[:, 1], acc[:, 2]
+    ln = np.sqrt((x * x + y * y) + z * z)[:, None]   # as np.linalg.norm(acc, axis=1), bit for bit
+    return acc / np.where(ln > 0, ln, 1.0), fn
+
+
+def _plain_vertex_normals(v, t, return_area):
+    """``vertex_normals`` by np.bincount (the reference the fast path equals bit for bit;
+    also the path of triangles indexing outside the vertices, for its errors)."""
     n = len(v)
     fn = face_normals(v, t, normalize=False)
     acc = np.empty((n, 3))
-    # bincount per corner and coordinate is much faster than np.add.at
     corners = [np.ascontiguousarray(t[:, j]) for j in range(3)]
     for c in range(3):
         w = np.ascontiguousarray(fn[:, c])
@@ -174,6 +261,9 @@ def local_frames(vertices, triangles, anchors, normals=None):
     """Per-vertex orthonormal frames (n, 3, 3); rows are f1 = unit normal, f2 = the
     projection of the fixed neighbour anchors[i] on the tangent plane (normalized),
     f3 = f1 x f2. Where the projection vanishes, f2 falls back to a fixed tangent.
+
+    Computed one coordinate at a time over contiguous columns (the same operations, in the
+    same order, as the row-wise form ``_plain_local_frames``; about 3x faster).
     """
     from .inputs import integer_array, shaped
 
@@ -182,12 +272,46 @@ def local_frames(vertices, triangles, anchors, normals=None):
     anchors = integer_array("anchors", anchors)
     if anchors.shape != (len(v),):
         raise errors.InputTypeError(f"anchors: expected ({len(v)},) vertex indices, got shape {anchors.shape}")
+    n = len(v)
+    idx = np.where(anchors >= 0, anchors, np.arange(n))
+    c = np.ascontiguousarray(v.T)
+    N = np.ascontiguousarray(np.asarray(f1, dtype=np.float64).T)
+    nx, ny, nz = N
+    dx, dy, dz = (col[idx] - col for col in c)
+    # np.sum(d * f1, axis=1) adds the three products left to right
+    s = (dx * nx + dy * ny) + dz * nz
+    tx, ty, tz = dx - s * nx, dy - s * ny, dz - s * nz
+    ln = np.sqrt((tx * tx + ty * ty) + tz * tz)
+    bad = ln < 1e-12
+    if np.any(bad):
+        # fixed fallback tangent: the world axis least aligned with the normal
+        fb = np.asarray(f1, dtype=np.float64)[bad]
+        axis = np.eye(3)[np.argmin(np.abs(fb), axis=1)]
+        alt = axis - np.sum(axis * fb, axis=1, keepdims=True) * fb
+        tx[bad], ty[bad], tz[bad] = alt[:, 0], alt[:, 1], alt[:, 2]
+        ln[bad] = np.linalg.norm(alt, axis=1)
+    ln = np.where(ln > 0, ln, 1.0)
+    tx, ty, tz = tx / ln, ty / ln, tz / ln
+    F = np.empty((n, 3, 3))
+    F[:, 0] = f1
+    F[:, 1, 0], F[:, 1, 1], F[:, 1, 2] = tx, ty, tz
+    # f3 = cross(f1, f2)
+    F[:, 2, 0] = ny * tz - nz * ty
+    F[:, 2, 1] = nz * tx - nx * tz
+    F[:, 2, 2] = nx * ty - ny * tx
+    return F
+
+
+def _plain_local_frames(vertices, triangles, anchors, normals=None):
+    """``local_frames`` row-wise (the reference the fast form equals bit for bit)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f1 = _plain_vertex_normals(v, np.asarray(triangles, dtype=np.int64), False) if normals is None else normals
+    anchors = np.asarray(anchors, dtype=np.int64)
     d = v[np.where(anchors >= 0, anchors, np.arange(len(v)))] - v
     f2 = d - np.sum(d * f1, axis=1, keepdims=True) * f1
     ln = np.linalg.norm(f2, axis=1)
     bad = ln < 1e-12
     if np.any(bad):
-        # fixed fallback tangent: the world axis least aligned with the normal
         axis = np.eye(3)[np.argmin(np.abs(f1[bad]), axis=1)]
         alt = axis - np.sum(axis * f1[bad], axis=1, keepdims=True) * f1[bad]
         f2[bad] = alt
