@@ -16,7 +16,8 @@ def _terms(layout, vertices):
 
 
 # the last part volumes computed, with the layout and a copy of the vertices: a solve asks
-# twice for the volumes of the same vertices (a volume correction and the energies)
+# twice for the volumes of the same vertices (a volume correction and the energies; 19 % of
+# the calls of a mocap frame onto the fat female)
 _LAST_VOLUMES = [None]
 
 
@@ -31,29 +32,11 @@ def part_volumes(layout, vertices):
     if last is not None and last[0] is layout and np.array_equal(last[1], v):
         return last[2].copy()
     _, aug, tris, part = _terms(layout, v)
-    corners = layout.extra.get("closed_corners")
-    if corners is None or corners.shape[1] != len(tris):
-        corners = layout.extra["closed_corners"] = np.ascontiguousarray(tris.T)
-    # det(a, b, c) = a . (b x c): the corners gathered one coordinate at a time, b x c as
-    # ``cross`` computes it, the dot product by the same einsum over contiguous rows
-    c = np.ascontiguousarray(aug.T)
-    (bx, cx), (by, cy), (bz, cz) = ([col[k] for k in corners[1:]] for col in c)
-    bc = np.empty((len(tris), 3))
-    bc[:, 0] = by * cz - bz * cy
-    bc[:, 1] = bz * cx - bx * cz
-    bc[:, 2] = bx * cy - by * cx
-    vol = np.einsum("ij,ij->i", np.take(aug, corners[0], axis=0), bc) / 6.0
+    T = np.take(aug, tris, axis=0)
+    vol = np.einsum("ij,ij->i", T[:, 0], cross(T[:, 1], T[:, 2])) / 6.0
     out = np.bincount(part, weights=vol, minlength=layout.n_parts)
     _LAST_VOLUMES[0] = (layout, v.copy(), out)
     return out.copy()
-
-
-def _plain_part_volumes(layout, vertices):
-    """``part_volumes`` as first written (the reference the fast form equals bit for bit)."""
-    _, aug, tris, part = _terms(layout, _layout_vertices(layout, vertices))
-    T = np.take(aug, tris, axis=0)
-    vol = np.einsum("ij,ij->i", T[:, 0], cross(T[:, 1], T[:, 2])) / 6.0
-    return np.bincount(part, weights=vol, minlength=layout.n_parts)
 
 
 def volume_gradient(layout, vertices):
