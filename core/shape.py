@@ -141,16 +141,19 @@ class ShapeModel:
         V = np.asarray(vertices, dtype=np.float64)
         A = self.op.shifted(weight)       # L^T L + weight I, kept per weight
         b = self.op.LT @ self.offsets(V) + weight * V
+        f = np.flatnonzero(free)
+        Af = A[f] if f.size else None      # the free rows, sliced once
         if C is not None and C.shape[0]:
             W = sp.diags(np.asarray(c_weight, dtype=np.float64))
             CtW = (C.T @ W).tocsr()
-            A = (A + CtW @ C).tocsr()
+            # the constraints added to the free rows only: entry by entry the same sums
+            # as adding them to the whole (n, n) matrix first, at a fraction of the cost
+            if f.size:
+                Af = (Af + (CtW @ C).tocsr()[f]).tocsr()
             b = b + CtW @ np.asarray(c_target, dtype=np.float64)
-        f = np.flatnonzero(free)
         if f.size == 0:
             return V.copy()
         fixed = np.flatnonzero(~np.asarray(free, dtype=bool))
-        Af = A[f]                          # the free rows, sliced once
         Aff = Af[:, f]
         rhs = b[f] - Af[:, fixed] @ V[fixed]
         X = V.copy()
