@@ -163,13 +163,16 @@ class CollisionModel:
         """
         V = np.asarray(vertices, dtype=np.float64)
         aug, _, _ = closing_triangles(self.layout, V)
-        SV = aug[self._surf_index]
+        SV = np.take(aug, self._surf_index, axis=0)
         starts, sizes, part = self._surf_starts, self._surf_sizes, self._surf_part
         c = np.add.reduceat(SV, starts, axis=0) / sizes[:, None]
-        d = SV - c[part]
+        d = SV - np.take(c, part, axis=0)
         scatter = np.add.reduceat(np.einsum("ti,tj->tij", d, d), starts, axis=0)
         # principal axes (rows): eigenvectors of each part's 3x3 scatter
         axes = np.linalg.eigh(scatter)[1].transpose(0, 2, 1)
+        # (one batched einsum over axes[part] as indexed, which keeps the axes' transposed
+        # layout: einsum fuses multiply-adds by layout, so a per-part einsum, a matmul or a
+        # contiguous np.take of the axes rounds differently and moves the boxes by 1e-16 m)
         loc = np.einsum("tij,tj->ti", axes[part], d)
         lo = np.minimum.reduceat(loc, starts, axis=0)
         hi = np.maximum.reduceat(loc, starts, axis=0)
@@ -216,9 +219,9 @@ class CollisionModel:
         row = np.repeat(np.arange(k), counts)
         first = np.cumsum(counts) - counts
         cand = indices[np.repeat(indptr[face], counts) + np.arange(int(counts.sum())) - np.repeat(first, counts)]
-        pts = points[row]
-        t = tris[cand]
-        near = closest_points_on_triangles(pts, sv[t[:, 0]], sv[t[:, 1]], sv[t[:, 2]])
+        pts = np.take(points, row, axis=0)
+        t = np.take(tris, cand, axis=0)
+        near = closest_points_on_triangles(pts, *(np.take(sv, t[:, j], axis=0) for j in range(3)))
         d = np.linalg.norm(pts - near, axis=1)
         # the nearest candidate of each point (rows are grouped by point)
         order = np.lexsort((d, row))
@@ -257,11 +260,15 @@ class CollisionModel:
             corners = np.einsum("pkj,pij->pki", corners, R) + o[:, None, :]
             box = np.stack([corners.min(axis=1), corners.max(axis=1)], axis=1)
         # every vertex against every other part's axis-aligned box, at once (p, n)
-        # (comparisons written out per axis: np.all over a length-3 axis is slow)
+        # (comparisons written out per axis, into one buffer, over contiguous coordinate
+        # rows: np.all over a length-3 axis is slow)
         mask = ~self.ignore
+        tmp = np.empty_like(mask)
+        cols = np.ascontiguousarray(V.T)
         for k in range(3):
-            x = V[None, :, k]
-            mask &= (x >= box[:, 0, k, None]) & (x <= box[:, 1, k, None])
+            x = cols[k][None, :]
+            mask &= np.greater_equal(x, box[:, 0, k, None], out=tmp)
+            mask &= np.less_equal(x, box[:, 1, k, None], out=tmp)
         mask[label, np.arange(len(V))] = False
         if candidates is not None:
             mask &= np.asarray(candidates, dtype=bool)[None, :]
@@ -271,8 +278,11 @@ class CollisionModel:
             mask &= only[:, None]
         qi, vi = np.nonzero(mask)   # sorted by part
         # then against the oriented boxes
-        loc = np.einsum("kij,kj->ki", axes[qi], V[vi] - c[qi])
-        ok = np.all((loc >= olo[qi]) & (loc <= ohi[qi]), axis=1)
+        # (np.take for the points: the same values as fancy indexing, about twice as fast;
+        # the axes indexed as before, see ``snapshot``)
+        loc = np.einsum("kij,kj->ki", axes[qi], np.take(V, vi, axis=0) - np.take(c, qi, axis=0))
+        inb = (loc >= np.take(olo, qi, axis=0)) & (loc <= np.take(ohi, qi, axis=0))
+        ok = inb[:, 0] & inb[:, 1] & inb[:, 2]   # (np.all over a length-3 axis is slow)
         # seam neighbours overlap near their joint after skinning: only away from it
         sk = self._seam_of[qi, label[vi]]
         at = np.flatnonzero(ok & (sk >= 0))

@@ -347,15 +347,20 @@ def closest_points_on_triangles(points, a, b, c):
 
     den = va + vb + vc
     Q = A + ab * ratio(vb, den) + ac * ratio(vc, den)          # interior
-    # regions in reverse order of precedence: a later assignment wins
-    m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)             # edge bc
-    Q[m] = (B + (C - B) * ratio(d4 - d3, (d4 - d3) + (d5 - d6)))[m]
-    m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)                        # edge ac
-    Q[m] = (A + ac * ratio(d2, d2 - d6))[m]
+    # regions in reverse order of precedence: a later assignment wins; each region's
+    # point is computed on its own rows only (elementwise: the same values)
+    m = np.flatnonzero((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0))   # edge bc
+    if m.size:
+        e, f = d4[m] - d3[m], d5[m] - d6[m]
+        Q[m] = B[m] + (C[m] - B[m]) * ratio(e, e + f)
+    m = np.flatnonzero((vb <= 0) & (d2 >= 0) & (d6 <= 0))              # edge ac
+    if m.size:
+        Q[m] = A[m] + ac[m] * ratio(d2[m], d2[m] - d6[m])
     m = (d6 >= 0) & (d5 <= d6)                                   # vertex c
     Q[m] = C[m]
-    m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)                        # edge ab
-    Q[m] = (A + ab * ratio(d1, d1 - d3))[m]
+    m = np.flatnonzero((vc <= 0) & (d1 >= 0) & (d3 <= 0))              # edge ab
+    if m.size:
+        Q[m] = A[m] + ab[m] * ratio(d1[m], d1[m] - d3[m])
     m = (d3 >= 0) & (d4 <= d3)                                   # vertex b
     Q[m] = B[m]
     m = (d1 <= 0) & (d2 <= 0)                                    # vertex a
