@@ -262,8 +262,9 @@ def local_frames(vertices, triangles, anchors, normals=None):
     projection of the fixed neighbour anchors[i] on the tangent plane (normalized),
     f3 = f1 x f2. Where the projection vanishes, f2 falls back to a fixed tangent.
 
-    Computed one coordinate at a time over contiguous columns (the same operations, in the
-    same order, as the row-wise form ``_plain_local_frames``; about 3x faster).
+    Computed one coordinate at a time over contiguous columns: the same operations, in the
+    same order, as the row-wise form (d - (d . f1) f1, np.linalg.norm, np.cross), bit for
+    bit, in about half the time.
     """
     from .inputs import integer_array, shaped
 
@@ -300,25 +301,6 @@ def local_frames(vertices, triangles, anchors, normals=None):
     F[:, 2, 1] = nz * tx - nx * tz
     F[:, 2, 2] = nx * ty - ny * tx
     return F
-
-
-def _plain_local_frames(vertices, triangles, anchors, normals=None):
-    """``local_frames`` row-wise (the reference the fast form equals bit for bit)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f1 = _plain_vertex_normals(v, np.asarray(triangles, dtype=np.int64), False) if normals is None else normals
-    anchors = np.asarray(anchors, dtype=np.int64)
-    d = v[np.where(anchors >= 0, anchors, np.arange(len(v)))] - v
-    f2 = d - np.sum(d * f1, axis=1, keepdims=True) * f1
-    ln = np.linalg.norm(f2, axis=1)
-    bad = ln < 1e-12
-    if np.any(bad):
-        axis = np.eye(3)[np.argmin(np.abs(f1[bad]), axis=1)]
-        alt = axis - np.sum(axis * f1[bad], axis=1, keepdims=True) * f1[bad]
-        f2[bad] = alt
-        ln[bad] = np.linalg.norm(alt, axis=1)
-    f2 = f2 / np.where(ln > 0, ln, 1.0)[:, None]
-    f3 = cross(f1, f2)
-    return np.stack([f1, f2, f3], axis=1)
 
 
 def closest_points_on_triangles(points, a, b, c):
