@@ -15,13 +15,28 @@ def _terms(layout, vertices):
     return v, aug, tris, part
 
 
+# the last part volumes computed, with the layout and a copy of the vertices: a solve asks
+# twice for the volumes of the same vertices (a volume correction and the energies; 19 % of
+# the calls of a mocap frame onto the fat female)
+_LAST_VOLUMES = [None]
+
+
 def part_volumes(layout, vertices):
     """(p,) signed volume in m^3 of each closed part (positive for outward-oriented surfaces):
-    the sum over the part's triangles and closing fans of det(a, b, c) / 6."""
-    _, aug, tris, part = _terms(layout, _layout_vertices(layout, vertices))
+    the sum over the part's triangles and closing fans of det(a, b, c) / 6.
+
+    The last call's answer is kept with a copy of its input and returned (copied) when the
+    same layout and vertices come again."""
+    v = _layout_vertices(layout, vertices)
+    last = _LAST_VOLUMES[0]
+    if last is not None and last[0] is layout and np.array_equal(last[1], v):
+        return last[2].copy()
+    _, aug, tris, part = _terms(layout, v)
     T = np.take(aug, tris, axis=0)
     vol = np.einsum("ij,ij->i", T[:, 0], cross(T[:, 1], T[:, 2])) / 6.0
-    return np.bincount(part, weights=vol, minlength=layout.n_parts)
+    out = np.bincount(part, weights=vol, minlength=layout.n_parts)
+    _LAST_VOLUMES[0] = (layout, v.copy(), out)
+    return out.copy()
 
 
 def volume_gradient(layout, vertices):
