@@ -45,16 +45,28 @@ class FittedSource:
 
 
 def fit_source(template_rest, template_polygons, template_labels, source_rest, source_polygons,
-               settings: FitSettings | None = None, max_distance: float = 0.03, **fit_options) -> FittedSource:
+               settings: FitSettings | None = None, max_distance: float = 0.03, matrix=None,
+               **fit_options) -> FittedSource:
     """Fit the template (n vertices, polygons, (n,) part labels) onto the source's rest
     mesh (m vertices, its polygons) and bind the fitted template to the source's
-    surface. ``fit_options``: the landmarks and hooks of ``fit_template``. Raises
-    ``template_fit.FitError`` for bad input."""
+    surface. ``fit_options``: the landmarks and hooks of ``fit_template`` (``progress``).
+    Raises ``template_fit.FitError`` for bad input.
+
+    The fit runs on the given (world, Z up) coordinates. ``matrix`` (4x4, the source
+    object's world matrix): the binding and ``template_rest`` are then in the source's
+    **local** space (``max_distance`` stays world metres), so that a moved, turned or
+    scaled source keeps its fit; ``drive`` then takes local posed vertices."""
     fit = fit_template(template_rest, template_polygons, template_labels, source_rest, source_polygons,
                        settings=settings, **fit_options)
-    b = _binding.bind(fit.vertices, source_rest, source_polygons, fit.character_labels,
-                      max_distance=max_distance)
-    return FittedSource(template_rest=fit.vertices, binding=b, source_labels=fit.character_labels, fit=fit)
+    template, rest, far = fit.vertices, np.asarray(source_rest, dtype=np.float64), max_distance
+    if matrix is not None:
+        M = np.asarray(matrix, dtype=np.float64)
+        inverse = np.linalg.inv(M)
+        template = template @ inverse[:3, :3].T + inverse[:3, 3]
+        rest = rest @ inverse[:3, :3].T + inverse[:3, 3]
+        far = max_distance / max(float(np.cbrt(abs(np.linalg.det(M[:3, :3])))), 1e-9)
+    b = _binding.bind(template, rest, source_polygons, fit.character_labels, max_distance=far)
+    return FittedSource(template_rest=template, binding=b, source_labels=fit.character_labels, fit=fit)
 
 
 def drive(fitted: FittedSource, source_posed) -> np.ndarray:

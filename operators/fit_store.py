@@ -37,6 +37,8 @@ import numpy as np
 from . import mesh_io
 
 OWNER_PROPERTY = "cst_fit"
+#: 'SOURCE' on a Source's fit object (``source_topology``); absent on a Target's.
+ROLE_PROPERTY = "cst_fit_role"
 FITS_PROPERTY = "cst_fits"
 COLLECTION = "Shape Transfer Fits"
 ERROR_ATTRIBUTE = "cst_fit_error_mm"
@@ -111,9 +113,11 @@ def _records(scene, create=False):
     return records
 
 
-def find_fit_object(scene, character):
+def find_fit_object(scene, character, role='TARGET'):
     """The fit object this scene made for ``character`` and still owns (the record points
     at it, it and its mesh carry the token, it is still the character's child), or None.
+    ``role``: 'TARGET' (a Target's fit, the Source's mesh fitted onto it) or 'SOURCE' (a
+    Source's fit, ``source_topology``); a fit object without a role is a Target's.
     Cheap: for drawing."""
     if character is None:
         return None
@@ -124,7 +128,8 @@ def find_fit_object(scene, character):
         obj = record.get("object")
         if (record.get("character") == character and isinstance(obj, bpy.types.Object)
                 and obj.get(OWNER_PROPERTY) == token and obj.type == 'MESH'
-                and obj.data.get(OWNER_PROPERTY) == token and obj.parent == character):
+                and obj.data.get(OWNER_PROPERTY) == token and obj.parent == character
+                and obj.get(ROLE_PROPERTY, 'TARGET') == role):
             return obj
     return None
 
@@ -235,10 +240,11 @@ def _collection(scene):
 
 
 def store_fit(scene, character, source, template_local, binding, part_names, report, error_mm,
-              template_key, character_key):
+              template_key, character_key, role='TARGET'):
     """Create or replace the fit object of ``character`` (see the module docstring); returns it.
     ``template_local`` (n, 3) and ``binding``: in the character's local space; ``error_mm``
-    (n,) per template vertex; ``report``: JSON-able dict."""
+    (n,) per template vertex; ``report``: JSON-able dict. ``source``: the object whose mesh
+    is the template's topology (the Source; for ``role`` 'SOURCE' the Target)."""
     import uuid
 
     mesh = bpy.data.meshes.new_from_object(source, preserve_all_data_layers=False)
@@ -248,12 +254,14 @@ def store_fit(scene, character, source, template_local, binding, part_names, rep
     for key in list(mesh.keys()):
         del mesh[key]
     mesh.vertices.foreach_set("co", np.asarray(template_local, dtype=np.float32).ravel())
-    obj = find_fit_object(scene, character)
+    obj = find_fit_object(scene, character, role)
     if obj is None:
         token = uuid.uuid4().hex
-        obj = bpy.data.objects.new(f"{character.name} template fit", mesh)
+        obj = bpy.data.objects.new(f"{character.name} {'source ' if role == 'SOURCE' else ''}template fit", mesh)
         _collection(scene).objects.link(obj)
         obj[OWNER_PROPERTY] = token
+        if role != 'TARGET':
+            obj[ROLE_PROPERTY] = role
         _records(scene, create=True)[token] = {"object": obj, "character": character}
     else:
         token = obj[OWNER_PROPERTY]
