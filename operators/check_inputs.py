@@ -44,6 +44,14 @@ class CST_OT_check_inputs(bpy.types.Operator):
             self.report({'ERROR'}, "; ".join(problems))
             return {'CANCELLED'}
         source = settings.source
+        from .source_topology import applies
+
+        if applies(settings, context.scene):   # a Source of another topology, through its template fit
+            self.report({'INFO'}, f"Inputs match: Source '{source.name}' and its Posed Source "
+                        f"({plural(len(source.data.vertices), 'vertex', 'vertices')} each) drive the Source's "
+                        f"template fit, of Target '{settings.target.name}''s topology "
+                        f"({plural(len(settings.target.data.vertices), 'vertex', 'vertices')})")
+            return {'FINISHED'}
         notes = []
         for role, obj in (("Posed Source", settings.posed_source), ("Target", settings.target)):
             if role == "Target" and len(obj.data.vertices) != len(source.data.vertices):

@@ -57,10 +57,18 @@ def input_problems(settings, for_fit=False):
     counts = {role: len(obj.data.vertices) for role, obj in meshes.items()}
     sources = {counts[r] for r in ("Source", "Posed Source") if r in counts}
     other_target = "Target" in counts and "Source" in counts and counts["Target"] != counts["Source"]
+    if other_target and not for_fit and len(sources) == 1:
+        from .source_topology import count_problems
+
+        own = count_problems(settings, counts)   # None: the Source has no template fit
+        if own is not None:
+            problems += own
+            other_target = False
     if len(sources) > 1 or (other_target and not for_fit and fit_object_of(settings) is None):
         listing = ", ".join(f"{role} '{meshes[role].name}' has {n}" for role, n in counts.items())
         tail = ("" if len(sources) > 1 else
-                ": the Target has another topology, press Fit Template to drive it through a fitted template")
+                ": the Target has another topology, press Fit Template to drive it through a fitted template"
+                " (a Source of another topology: Fit Template › Source)")
         problems.append(f"vertex counts differ: {listing}{tail}")
     for role, obj in meshes.items():
         if mesh_io.has_negative_scale(obj):
@@ -90,10 +98,18 @@ class Inputs:
     character_rest: np.ndarray = None
     character_polygons: object = None
     target_axes: np.ndarray = None   # the Target object's world rotation: its axes are candidate ups
+    #: a Source of another topology: its stored template fit (``source_topology.StoredSourceFit``;
+    #: then ``source_rest``, ``polygons`` and ``parts`` are the fitted template's)
+    source_fit: object = None
 
     @property
     def vertex_count(self):
         return len(self.source_rest)
+
+    def drive_posed(self, vertices):
+        """The solver's posed source for the Posed Source's evaluated vertices (world): the
+        vertices themselves, or with a Source fit the template they drive."""
+        return vertices if self.source_fit is None else self.source_fit.drive(vertices)
 
 
 def compare_topology(source, role, obj, source_polygons=None):
@@ -167,6 +183,11 @@ def gather_inputs(settings, need_parts=True, for_fit=False) -> Inputs:
     (to make the fit). Raises ``mesh_io.MeshInputError`` naming the objects and counts.
     Reads only.
     """
+    if not for_fit:
+        from . import source_topology
+
+        if source_topology.applies(settings):   # a Source of another topology, through its fit
+            return source_topology.gather(settings)
     problems = input_problems(settings, for_fit=for_fit)
     if problems:
         raise mesh_io.MeshInputError("; ".join(problems))

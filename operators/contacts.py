@@ -125,7 +125,7 @@ class DetectJob(StepJob):
         posed = bpy.data.objects.get(self.posed_name)
         if posed is None:
             raise mesh_io.MeshInputError(f"object {self.posed_name} disappeared during the detection")
-        return mesh_io.posed_vertices(posed, frame=frame, scene=scene)
+        return self.inputs.drive_posed(mesh_io.posed_vertices(posed, frame=frame, scene=scene))
 
     def work(self):
         try:
@@ -260,6 +260,11 @@ class CST_OT_show_contacts(ObjectsPoll, bpy.types.Operator):
         pairs = [decode_pairs(item.pairs) for item in items]
         vertices = np.unique(np.concatenate([p.ravel() for p in pairs] or [np.zeros(0, dtype=np.int64)]))
         vertices = vertices[vertices >= 0]  # -1 stands for the ground
+        from . import source_topology
+
+        if source_topology.applies(settings):   # template vertices -> the Source's vertices bound to them
+            vertices = source_topology.template_vertices_on_source(
+                source_topology.load(source_topology.fit_object(settings), settings.source), vertices)
         n = len(obj.data.vertices)
         if len(vertices) and vertices.max() >= n:
             raise mesh_io.MeshInputError(

@@ -199,6 +199,12 @@ class CST_OT_fit_template(TransferDriver, bpy.types.Operator):
     force: bpy.props.BoolProperty(
         name="Fit Again", default=False,
         description="Fit again even when the stored fit is current (same Target mesh, Source and parts)")
+    role: bpy.props.EnumProperty(
+        name="Fit For", default='TARGET',
+        items=(('TARGET', "Target", "The Target has another topology: fit the Source's mesh onto it"),
+               ('SOURCE', "Source", "The Source (and its Posed Source) has another topology: fit the Target's "
+                                    "mesh, with the parts as its vertex groups, onto the Source")),
+        description="Which character has another topology and gets the template fit")
 
     @classmethod
     def poll(cls, context):
@@ -209,6 +215,10 @@ class CST_OT_fit_template(TransferDriver, bpy.types.Operator):
         return free_to_run(cls, context, settings)
 
     def make_job(self, context):
+        if self.role == 'SOURCE':
+            from .source_topology import SourceFitJob
+
+            return SourceFitJob(context, force=self.force)
         return FitJob(context, force=self.force)
 
     def finish(self, _context, job):
@@ -231,18 +241,28 @@ class CST_OT_show_fit_error(bpy.types.Operator):
 
     show: bpy.props.BoolProperty(name="Show", default=True,
                                  description="On: show the fit in its error colours; off: hide it again")
+    role: bpy.props.EnumProperty(
+        name="Fit Of", default='TARGET',
+        items=(('TARGET', "Target", "The Target's template fit"),
+               ('SOURCE', "Source", "The Source's template fit (a Source of another topology)")),
+        description="Whose template fit to show")
 
     @classmethod
     def poll(cls, context):
         settings = settings_of(context)
-        if settings is None or fit_store.find_fit_object(context.scene, settings.target) is None:
-            cls.poll_message_set("The Target has no template fit: Fit Template first")
+        if settings is None or (fit_store.find_fit_object(context.scene, settings.target) is None
+                                and fit_store.find_fit_object(context.scene, settings.source, 'SOURCE') is None):
+            cls.poll_message_set("Neither the Target nor the Source has a template fit: Fit Template first")
             return False
         return True
 
     def execute(self, context):
         settings = settings_of(context)
-        obj = fit_store.find_fit_object(context.scene, settings.target)
+        owner = settings.source if self.role == 'SOURCE' else settings.target
+        obj = fit_store.find_fit_object(context.scene, owner, self.role)
+        if obj is None:
+            self.report({'ERROR'}, f"The {self.role.title()} has no template fit: Fit Template first")
+            return {'CANCELLED'}
         obj.hide_viewport = not self.show
         views = [area.spaces.active for window in context.window_manager.windows
                  for area in window.screen.areas if area.type == 'VIEW_3D']

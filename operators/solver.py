@@ -184,7 +184,8 @@ class TransferJob(StepJob):
         inp = self.inputs
         # The core checks topology, parts, tree and closed part surfaces, the Source standing
         # and the heights (core.placement) before any work.
-        self.object_names = {"source": f"Source '{inp.source.name}'",
+        self.object_names = {"source": (f"Source '{inp.source.name}'" if inp.source_fit is None
+                                        else f"the template fit of Source '{inp.source.name}'"),
                              "posed": f"Posed Source '{inp.posed_source.name}'",
                              "target": (f"Target '{inp.target.name}'" if inp.fit is None
                                         else f"the template fit of Target '{inp.target.name}'")}
@@ -284,7 +285,8 @@ class TransferJob(StepJob):
 
     def read_frame(self, scene, frame):
         _source, posed, _target = self._objects()
-        vertices = mesh_io.posed_vertices(posed, frame=frame, scene=scene)
+        # a Source of another topology: the template its fit drives (source_topology)
+        vertices = self.inputs.drive_posed(mesh_io.posed_vertices(posed, frame=frame, scene=scene))
         # every frame solved, as the batch (a rig scaled, torn or sunk into the ground at any
         # frame: refused before the solve; ~2 ms a frame; core.placement.check_posed_frames)
         core.placement.check_posed_frames(self.inputs.source_rest, [vertices], self.inputs.polygons,
@@ -536,6 +538,9 @@ class TransferJob(StepJob):
                                              else "no ground contact")
                          + f", jitter {motion['jitter_mm_per_frame2']:.2f} mm/frame²")
         lines += fit_lines
+        from .source_topology import report_lines
+
+        lines += report_lines(inp)
         lines += [f"Placement: {line}" for line in self.placement]
         if self.cancelled:
             lines.insert(1, f"Cancelled: kept {count} of {len(self.frames)} frames")

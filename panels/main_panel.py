@@ -53,7 +53,11 @@ class CST_PT_main(_Sidebar, bpy.types.Panel):
             layout.label(text=f"{plural(len(settings.source.data.vertices), 'vertex', 'vertices')} each",
                          icon='CHECKMARK')
         if target_has_other_topology(settings):
-            _draw_fit(layout, context, settings)
+            from .source_fit import draw_source_fit, draw_source_offer
+
+            if not draw_source_fit(layout, context, settings):   # a Source of another topology
+                _draw_fit(layout, context, settings)
+                draw_source_offer(layout, context, settings)
         row = layout.row(align=True)
         row.operator(CST_OT_check_inputs.bl_idname)
         row.operator("shape_transfer.add_demo_characters", icon='OUTLINER_OB_ARMATURE')
