@@ -153,6 +153,10 @@ def build_parser(core) -> argparse.ArgumentParser:
                    help="the target has another topology (its own vertex count): fit the source's mesh "
                         "onto it, or reuse the fit stored in the scene, and write the result on the "
                         "target's own mesh; the fit is saved in the output .blend (docs/topology.md)")
+    g.add_argument("--fit-source", action="store_true",
+                   help="the source (and posed source) has another topology: fit the target's mesh, with "
+                        "the parts as its vertex groups, onto the source, or reuse the fit stored in the "
+                        "scene; each posed frame drives the fitted template (docs/topology.md)")
     g.add_argument("--motion", metavar="CLIP.bvh",
                    help="first load this BVH clip onto the posed source's armature (Load Motion: "
                         "bone names mapped by preset, scaled, resampled to the scene's rate, "
@@ -350,11 +354,17 @@ class Batch:
         found.setdefault("posed source", found["source"])
         counts = {role: len(o.data.vertices) for role, o in found.items()}
         self.other_topology = counts["target"] != counts["source"] and counts["posed source"] == counts["source"]
-        if len(set(counts.values())) > 1 and not (self.other_topology and a.fit):
+        if a.fit_source and counts["target"] == counts["source"]:
+            raise BatchError(f"--fit-source: source '{found['source'].name}' has the target's {counts['source']} "
+                             "vertices: it needs no template fit (leave out --fit-source)")
+        self.other_source = bool(a.fit_source and self.other_topology)
+        if self.other_source:
+            self.other_topology = False   # the target is the template: not fitted
+        if len(set(counts.values())) > 1 and not (self.other_topology and a.fit) and not self.other_source:
             raise BatchError("vertex counts differ: " + ", ".join(
                 f"{role} '{found[role].name}' has {n}" for role, n in counts.items())
-                + (": the target has another topology, give --fit to drive it through a fitted template"
-                   if self.other_topology else ""))
+                + (": the target has another topology, give --fit to drive it through a fitted template "
+                   "(or --fit-source when the source has another topology)" if self.other_topology else ""))
         for role, obj in found.items():
             if self.mesh_io.has_negative_scale(obj):
                 raise BatchError(f"{role} '{obj.name}' has a negative scale: apply it first")
@@ -362,7 +372,7 @@ class Batch:
         polygons = self.mesh_io.polygons(found["source"])
         for role in ("posed source", "target"):
             obj = found[role]
-            if obj != found["source"] and not (role == "target" and self.other_topology):
+            if obj != found["source"] and not (role == "target" and (self.other_topology or self.other_source)):
                 diff = self.core.face_sets.polygon_difference(
                     polygons, self.mesh_io.polygons(obj), f"source '{found['source'].name}'", f"{role} '{obj.name}'")
                 if diff is not None:
@@ -522,14 +532,16 @@ class Batch:
     # solving
     def solve(self, source, posed, target, parts, root, settings, written, solved, scene):
         core, mio = self.core, self.mesh_io
-        polygons = mio.polygons(source)
+        sfit = getattr(self, "source_fit", None)   # --fit-source: the fitted template is the solver's source
+        polygons = mio.polygons(source if sfit is None else target)
         t = time.perf_counter()
-        src_rest = mio.rest_vertices(source)
+        src_rest = mio.rest_vertices(source) if sfit is None else sfit.template_world()
         fit = getattr(self, "fit", None)
         tgt_rest = mio.rest_vertices(target) if fit is None else fit.template_world(target)
         frames_v = self._read_frames(posed, solved, scene, len(src_rest))
         self.timings["read_seconds"] = time.perf_counter() - t
-        names = {"source": f"source '{source.name}'", "posed": f"posed source '{posed.name}'",
+        names = {"source": f"source '{source.name}'" if sfit is None
+                 else f"the template fit of source '{source.name}'", "posed": f"posed source '{posed.name}'",
                  "target": f"target '{target.name}'" if fit is None
                  else f"the template fit of target '{target.name}'"}
         # the target object's rotation: its axes are candidate ups (a target object turned any way)
@@ -571,7 +583,7 @@ class Batch:
             mode = "animation"
             # root travel is scaled from the scene's first frame, so farmed chunks agree
             first = frames_v[0] if solved[0] == scene.frame_start else \
-                mio.frames_vertices(posed, [scene.frame_start], scene=scene)[0]
+                self._drive(mio.frames_vertices(posed, [scene.frame_start], scene=scene)[0])
             origin = first[np.asarray(parts[root], dtype=np.int64)].mean(axis=0)
             out, per_frame, contacts_used = self._transfer_animation(
                 src_rest, frames_v, tgt_rest, polygons, parts, root, settings, progress, solved, origin)
@@ -638,7 +650,7 @@ class Batch:
         original = scene.frame_current
         try:
             for frame in frames:
-                store.append(self.mesh_io.posed_vertices(posed, frame=frame, scene=scene))
+                store.append(self._drive(self.mesh_io.posed_vertices(posed, frame=frame, scene=scene)))
         finally:
             scene.frame_set(original)
         return store
@@ -715,6 +727,11 @@ class Batch:
         if a.fit and (a.merge or a.merge_manifest):
             raise BatchError("--fit with --merge: merging chunks of a fitted target is not supported yet",
                              EXIT_USAGE)
+        if a.fit_source and (a.fit or a.merge or a.merge_manifest):
+            raise BatchError("--fit-source with " + ("--fit: give one of them (the source or the target has "
+                                                     "another topology, not both yet)" if a.fit else
+                                                     "--merge: merging chunks of a fitted source is not supported yet"),
+                             EXIT_USAGE)
         if a.merge or a.merge_manifest:
             return self.run_merge()
         if not a.output:
@@ -731,7 +748,8 @@ class Batch:
         self.check_output_folders()  # again: a scene opened by the Blender binary is known now
         scene = bpy.context.scene
         source, posed, target = self.objects()
-        parts, root = self.parts(source)
+        # --fit-source: the parts are the template's (the target's vertex groups)
+        parts, root = self.parts(target if self.other_source else source)
         self.check_rule_names(parts)
         if a.motion:
             self.load_motion(posed)
@@ -739,13 +757,17 @@ class Batch:
         self.log(f"{len(written)} frame(s) {written[0]}..{written[-1]}"
                  + (f", solving {solved[0]}..{solved[-1]}" if solved != written else "")
                  + f": '{posed.name}' -> '{target.name}', {len(parts)} parts, root {root}")
-        self.fit = None
+        self.fit = self.source_fit = None
         if self.other_topology:
             self.prepare_fit(source, target, parts)
+        if self.other_source:
+            self.prepare_source_fit(source, target, parts)
         frames_out, per_frame, contacts, tgt_rest, polygons, solved_out = self.solve(
             source, posed, target, parts, root, settings, written, solved, scene)
         report = self.report(source, posed, target, parts, root, settings, written, solved,
                              per_frame, contacts, frames_out)
+        if self.source_fit is not None:
+            report["source_fit"] = self.source_fit_info
         if self.fit is not None:   # the target's own mesh, driven through the binding
             frames_out = self.drive_character(target, frames_out, root, settings, report, polygons)
         chunk = None
@@ -810,6 +832,62 @@ class Batch:
         self.log(f"fit: {self.fit.report.get('text', '?')}; {fit_store.far_line(self.fit.binding.far_count)}")
         if self.fit.report.get("bad"):
             self.log(f"warning: {self.fit.report['text']}")
+
+    def _drive(self, vertices):
+        """--fit-source: the template the posed source's vertices drive; else the vertices."""
+        fit = getattr(self, "source_fit", None)
+        if fit is None:
+            return vertices
+        try:
+            return fit.drive(vertices)
+        except self.core.TransferError as exc:
+            raise BatchError(str(exc))
+
+    def prepare_source_fit(self, source, target, parts):
+        """--fit-source: the source's template fit (the target's mesh fitted onto the source,
+        ``operators/source_topology.py``), reused from the scene when current (same source
+        mesh, target faces and parts), else made now and stored in the scene (saved in the
+        output .blend). Sets ``self.source_fit``."""
+        st = importlib.import_module(self.pkg.__name__ + ".operators.source_topology")
+        fit_store = importlib.import_module(self.pkg.__name__ + ".operators.fit_store")
+        common = importlib.import_module(self.pkg.__name__ + ".operators.common")
+        mio = self.mesh_io
+        names, labels = common.part_labels(parts)
+        key = st.template_key(target, labels, names)
+        scene = bpy.context.scene
+        obj = fit_store.find_fit_object(scene, source, st.ROLE)
+        reason = "no stored fit" if obj is None else st.stale_reason(obj, source, key)
+        t = time.perf_counter()
+        if reason is None:
+            self.log(f"template fit of source '{source.name}': reused ('{obj.name}' in the scene)")
+        else:
+            self.log(f"fitting the template '{target.name}' onto source '{source.name}' ({reason}; about a minute)")
+            shown = [-1]
+
+            def progress(done, total):
+                stage = done * 8 // max(total, 1)
+                if stage != shown[0]:
+                    shown[0] = stage
+                    self.log(f"source fit: step {done} of {total}, {time.perf_counter() - t:.0f} s")
+                return False
+
+            try:
+                out = st.compute_source_fit(mio.rest_vertices(target), mio.polygons(target), labels, names,
+                                            mio.rest_vertices(source), mio.polygons(source),
+                                            np.array(source.matrix_world, dtype=np.float64), progress)
+            except self.core.TransferError as exc:
+                raise BatchError(f"template fit onto source '{source.name}': {exc}")
+            obj = st.store(scene, source, target, out, names, key)
+        self.timings["source_fit_seconds"] = time.perf_counter() - t
+        try:
+            self.source_fit = st.load(obj, source)
+        except mio.MeshInputError as exc:
+            raise BatchError(str(exc))
+        self.source_fit_info = {"object": obj.name, "reused": reason is None,
+                                "source_vertices": len(source.data.vertices), **self.source_fit.report}
+        self.log(f"source fit: {self.source_fit.report.get('text', '?')}")
+        if self.source_fit.report.get("bad"):
+            self.log(f"warning: source fit: {self.source_fit.report['text']}")
 
     def drive_character(self, target, frames_out, root, settings, report, template_polygons=None):
         """The solved templates -> the target's own vertices (f, m, 3), and the report's
