@@ -232,6 +232,10 @@ def test_transfer_from_the_fitted_source_meets_the_bounds(fitted, capfd):
     assert bpy.ops.shape_transfer.transfer_pose() == {'FINISHED'}
     reference = _result(settings)
     distance = np.linalg.norm(shown - reference, axis=1) * 1000
+    # the solver's inputs against the original topology's (vertex i is hm08 vertex i in both)
+    rest_in = np.linalg.norm(template - mesh_io.rest_vertices(settings.source), axis=1) * 1000
+    posed_in = np.linalg.norm(driven - mesh_io.rest_vertices(settings.posed_source), axis=1) * 1000
+    print(f"inputs vs the original topology's: rest mean {rest_in.mean():.1f} mm, posed mean {posed_in.mean():.1f} mm")
     print(f"fitted source vs original-topology source: mean {distance.mean():.1f} mm, "
           f"p95 {np.percentile(distance, 95):.1f} mm, max {distance.max():.1f} mm")
     assert distance.mean() <= 20.0
