@@ -156,30 +156,244 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         M[-3:, :-3] = 0.0
         M[:-3, -3:] = 0.0
         accepted = False
+        lab = model.layout.label
         for _try in range(5):
-            delta = -np.linalg.solve(H + lam * M + 1e-12 * np.eye(len(g)), g)
-            # trust region: at most max_step_angle per part per step
-            big = np.linalg.norm(delta[:-3].reshape(-1, 3), axis=1).max()
-            if big > s.max_step_angle:
-                delta *= s.max_step_angle / big
+            # trust region by damping: at most max_step_angle per part per step
+            delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
-            lab = model.layout.label
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
             pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
             f1 = _contact_value(model, Vn, pn if creases else rigid_penetrations(model, Vn, pn), s,
                                 no_attract, ground_boost)
-            if f1 + lam * float(delta @ M @ delta) < f0:
+            if (f1 + lam_eff * float(delta @ M @ delta) < f0
+                    and not passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn)):
                 V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
                 lam = max(lam * 0.5, 0.05)
                 accepted = True
                 break
-            lam *= 10.0
+            # a rejected step: more damping than the one that gave it (else the trust
+            # region's damping would give the same step again)
+            lam = 10.0 * lam_eff
         if not accepted or f1 < 1e-14:
             break
     if moved and exact:
         pen = cm.penetrations(V)
     return V, pen
+
+
+def _damped_step(H, M, g, lam, max_angle):
+    """The damped Gauss-Newton step -(H + l M)^-1 g with the smallest l >= lam whose step
+    turns no part by more than ``max_angle`` (radians); returns (step, l).
+
+    A trust region by damping, not by scaling: a step scaled down to the trust region
+    keeps the direction of the undamped solve, which near-singular directions (a twist the
+    residuals barely see) dominate, so any tiny change of the residuals turned it (issue
+    12: 1e-9 m of noise moved average -> obese female hand on belly 2.2 mm mean). Raising
+    the damping shortens those directions first, and the step moves continuously with its
+    inputs. l is found by bisection in log l on the eigen-decomposition of H in M's metric
+    (H + l M = L (A + l I) L^T), so each trial l costs a matrix-vector product."""
+    n = len(g)
+    Hr = H + 1e-12 * np.eye(n)
+    try:
+        Lc = np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        Lc = None
+    if Lc is None:
+        def step(l):
+            d = -np.linalg.solve(Hr + l * M, g)
+            return d, float(np.linalg.norm(d[:-3].reshape(-1, 3), axis=1).max())
+    else:
+        Li = np.linalg.inv(Lc)
+        A = Li @ Hr @ Li.T
+        w, Q = np.linalg.eigh(0.5 * (A + A.T))
+        B = Li.T @ Q                       # step(l) = -B diag(1 / (w + l)) B^T g
+        cg = B.T @ g
+
+        def step(l):
+            d = -B @ (cg / (w + l))
+            return d, float(np.linalg.norm(d[:-3].reshape(-1, 3), axis=1).max())
+
+    d, big = step(lam)
+    if big <= max_angle:
+        return d, lam
+    lo, hi = lam, lam
+    for _ in range(60):
+        hi *= 4.0
+        d, big = step(hi)
+        if big <= max_angle:
+            break
+    else:
+        return d * (max_angle / big), hi
+    for _ in range(45):
+        mid = np.sqrt(lo * hi)
+        if step(mid)[1] > max_angle:
+            lo = mid
+        else:
+            hi = mid
+    d, big = step(hi)
+    return (d * min(1.0, max_angle / big) if big > 0 else d), hi
+
+
+#: Most intermediate configurations a rigid trial is tested at (``passes_through``); a
+#: trial that would need more is rejected as too long for its clearance.
+MAX_PATH_SAMPLES = 8
+#: Directions to a part's nearest skin more than 120 degrees apart (cosine below this) are
+#: on opposite sides of it: a limb's two sides are ~180 degrees apart (a tapering one a
+#: little less), while a vertex deep inside near a fold of the skin sees it turn by ~90
+#: degrees without crossing anything (a hand vertex 3.4 cm inside the fat male's upper arm
+#: near the armpit, arms crossed: 91-96 degrees, measured).
+OPPOSITE = -0.5
+
+
+def _part_boxes(model, V):
+    """Per-part axis-aligned boxes of V's vertices, (p, 2, 3) metres."""
+    lay = model.layout
+    cache = getattr(model, "_part_order", None)
+    if cache is None:
+        order = np.argsort(lay.label, kind="stable")
+        starts = np.searchsorted(lay.label[order], np.arange(lay.n_parts))
+        cache = model._part_order = (order, starts)
+    order, starts = cache
+    X = V[order]
+    return np.stack([np.minimum.reduceat(X, starts, axis=0), np.maximum.reduceat(X, starts, axis=0)], axis=1)
+
+
+def _lookup(keys_sorted, values, keys):
+    """values at ``keys`` (rows of values follow keys_sorted) and a found mask."""
+    if not len(keys_sorted):
+        return np.zeros((len(keys),) + values.shape[1:]), np.zeros(len(keys), dtype=bool)
+    i = np.minimum(np.searchsorted(keys_sorted, keys), len(keys_sorted) - 1)
+    found = keys_sorted[i] == keys
+    return np.where(found.reshape((-1,) + (1,) * (values.ndim - 1)), values[i], 0.0), found
+
+
+def _on_caps(model, snap, parts, points):
+    """(k,) bool: points (snapshot frame) lying on a closing cap of their part, not its skin."""
+    from .mesh import closest_points_on_triangles
+
+    cm, lay = model.collision, model.layout
+    out = np.zeros(len(points), dtype=bool)
+    for q in np.unique(parts):
+        nskin = int(np.count_nonzero(lay.tri_part == q))
+        caps = cm._surf_tris[q][nskin:]
+        k = np.flatnonzero(parts == q)
+        if not len(caps):
+            continue
+        sv = snap["sv"][q]
+        P = np.repeat(points[k], len(caps), axis=0)
+        t = np.tile(caps, (len(k), 1))
+        d = np.linalg.norm(P - closest_points_on_triangles(P, sv[t[:, 0]], sv[t[:, 1]], sv[t[:, 2]]), axis=1)
+        out[k] = d.reshape(len(k), len(caps)).min(axis=1) <= 1e-9
+    return out
+
+
+def passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn):
+    """True if the rigid trial V -> Vn (increment ``delta`` about joints ``c``; V is the
+    snapshot's configuration moved by (Rc, oc); ``pen``, ``pn`` the penetrations at both ends)
+    carries a vertex across the middle of another part.
+
+    A trial is tested at its end, and the repulsion pushes a vertex inside a part towards
+    that part's nearest surface: a vertex past the middle is pushed on through. In the
+    U-tube the damped step swung one arm through the other (and, over two steps, into it
+    and out of its far side), ending 2 mm deep with the impossible contact met. Only a
+    part at least as thick as the vertex's own counts: a thinner part's middle is crossed
+    by a thicker one's vertices whenever it sinks into it, which leaves the thinner part
+    half its thickness inside the thicker one, seen by the thicker part's test. A part's
+    thickness h_q is the smallest extent of its oriented box (``CollisionModel.snapshot``).
+    Two tests, from the geometry:
+
+    1. *Sides.* A vertex inside a part at two configurations of the trial (start, end,
+       the samples below) whose nearest points are on that part's skin and whose directions
+       to them, in the part's own frame, are more than 90 degrees apart has crossed between
+       opposite sides of the part: its middle. Nearest points on a closing cap do not count
+       (the body goes on past a cap; a hand deep in the obese female's belly turns from her
+       skin to the cap by ~90-115 degrees while it moves out).
+    2. *Depth along the path*, for a vertex that enters and crosses within one trial: one
+       crossing a part of thickness h along a path sampled every h/2 is at least h/4 deep
+       at a sample. Each pair of non-adjacent parts that can meet within the trial (boxes
+       closer than the sum of their largest vertex displacements D) is sampled along the
+       trial's own path (the increment scaled by j/k) at most max(h_a, h_b)/2 apart in
+       relative motion (D_a + D_b); a vertex deeper inside a part at a sample than at both
+       ends by more than h/4 has passed through. A trial that would need more than
+       ``MAX_PATH_SAMPLES`` samples counts as passing through (too long for its
+       clearance: the caller retries with more damping).
+    """
+    from .rigid import part_transforms
+
+    lay = model.layout
+    p, n = lay.n_parts, len(V)
+    lab = lay.label
+    _, _, olo, ohi, _ = snap["obb"]
+    h = np.min(ohi - olo, axis=1)
+    seen = {"k": np.zeros(0, np.int64), "u": np.zeros((0, 3)), "y": np.zeros((0, 3))}
+
+    def crosses(Vx, px, Rs, os_):
+        # a (vertex, part) seen inside on the opposite side of that part's middle before
+        keep = h[px.part] >= h[lab[px.vertex]]
+        if not keep.any():
+            return False
+        q = px.part[keep]
+        keys = q.astype(np.int64) * n + px.vertex[keep]
+        # nearest points and directions in the snapshot's frame of their part
+        y = np.einsum("kji,kj->ki", Rs[q], px.nearest[keep] - os_[q])
+        u = np.einsum("kji,kj->ki", Rs[q], px.nearest[keep] - Vx[px.vertex[keep]])
+        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+        u_old, found = _lookup(seen["k"], seen["u"], keys)
+        flip = np.flatnonzero(found & (np.einsum("ij,ij->i", u, u_old) < OPPOSITE))
+        if flip.size:
+            y_old, _ = _lookup(seen["k"], seen["y"], keys[flip])
+            skin = ~_on_caps(model, snap, q[flip], y[flip]) & ~_on_caps(model, snap, q[flip], y_old)
+            if skin.any():
+                return True
+        new = ~found
+        o = np.argsort(np.concatenate([seen["k"], keys[new]]), kind="stable")
+        seen["k"] = np.concatenate([seen["k"], keys[new]])[o]
+        seen["u"] = np.concatenate([seen["u"], u[new]])[o]
+        seen["y"] = np.concatenate([seen["y"], y[new]])[o]
+        return False
+
+    R1, o1 = part_transforms(lay, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
+    crosses(V, pen, Rc, oc)
+    if crosses(Vn, pn, R1 @ Rc, np.einsum("pij,pj->pi", R1, oc) + o1):
+        return True
+    moved = np.linalg.norm(Vn - V, axis=1)
+    D = np.zeros(p)
+    np.maximum.at(D, lab, moved)
+    box = _part_boxes(model, V)
+    gap = np.maximum(0.0, np.maximum(box[:, None, 0] - box[None, :, 1], box[None, :, 0] - box[:, None, 1])).max(axis=2)
+    near = (gap <= D[:, None] + D[None, :]) & ~lay.adjacent & ~np.eye(p, dtype=bool)
+    spacing = 0.5 * np.maximum(h[:, None], h[None, :])
+    need = np.where(near, np.ceil((D[:, None] + D[None, :]) / np.maximum(spacing, 1e-9)), 1.0)
+    k = int(need.max())
+    if k <= 1:
+        return False
+    if k > MAX_PATH_SAMPLES + 1:
+        return True
+    involved = np.flatnonzero((need > 1).any(axis=1))
+    cand = np.isin(lab, involved)
+
+    def by_key(px):
+        keys = px.part.astype(np.int64) * n + px.vertex
+        o = np.argsort(keys)
+        return keys[o], px.depth[o]
+
+    k0, d0 = by_key(pen)
+    k1, d1 = by_key(pn)
+    for j in range(1, k):
+        d = delta * (j / k)
+        R, o = part_transforms(lay, d[:3 * p].reshape(p, 3), d[3 * p:], c)
+        Rs, os_ = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
+        Vs = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
+        ps = model.collision.penetrations(Vs, parts=involved, candidates=cand, snap=snap, transforms=(Rs, os_))
+        if not len(ps.vertex):
+            continue
+        keys = ps.part.astype(np.int64) * n + ps.vertex
+        ends = np.maximum(_lookup(k0, d0, keys)[0], _lookup(k1, d1, keys)[0])
+        deeper = (ps.depth > ends + 0.25 * h[ps.part]) & (h[ps.part] >= h[lab[ps.vertex]])
+        if np.any(deeper) or crosses(Vs, ps, Rs, os_):
+            return True
+    return False
 
 
 def _shape_step(model, V, s):
