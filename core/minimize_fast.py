@@ -157,7 +157,14 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         M[:-3, -3:] = 0.0
         accepted = False
         lab = model.layout.label
+        refused = None   # the damping of a step refused by its energy
         for _try in range(5):
+            if refused is not None and lam <= refused:
+                # the trust region's damping still exceeds lam: the same step again, which
+                # was refused (measured: shrinking the region instead, fat male -> fat
+                # female sitting kept 92.2 % of the pairs instead of 98.0 %)
+                lam *= 10.0
+                continue
             # trust region by damping: at most max_step_angle per part per step
             delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
@@ -166,15 +173,18 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
             pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
             f1 = _contact_value(model, Vn, pn if creases else rigid_penetrations(model, Vn, pn), s,
                                 no_attract, ground_boost)
-            if (f1 + lam_eff * float(delta @ M @ delta) < f0
-                    and not passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn)):
-                V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
-                lam = max(lam * 0.5, 0.05)
-                accepted = True
-                break
-            # a rejected step: more damping than the one that gave it (else the trust
-            # region's damping would give the same step again)
-            lam = 10.0 * lam_eff
+            if f1 + lam_eff * float(delta @ M @ delta) >= f0:
+                refused = lam_eff
+                lam *= 10.0
+                continue
+            if passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn):
+                # too long for its path: a shorter step, more damped than this one
+                lam = 10.0 * lam_eff
+                continue
+            V, pen, Rc, oc, moved = Vn, pn, Rn, on, True
+            lam = max(lam * 0.5, 0.05)
+            accepted = True
+            break
         if not accepted or f1 < 1e-14:
             break
     if moved and exact:
