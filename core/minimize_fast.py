@@ -315,10 +315,10 @@ def passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn):
 
     1. *Sides.* A vertex inside a part at two configurations of the trial (start, end,
        the samples below) whose nearest points are on that part's skin and whose directions
-       to them, in the part's own frame, are more than 90 degrees apart has crossed between
-       opposite sides of the part: its middle. Nearest points on a closing cap do not count
-       (the body goes on past a cap; a hand deep in the obese female's belly turns from her
-       skin to the cap by ~90-115 degrees while it moves out).
+       to them, in the part's own frame, are more than 120 degrees apart (``OPPOSITE``) has
+       crossed between opposite sides of the part: its middle. Nearest points on a closing
+       cap do not count (the body goes on past a cap; a hand deep in the obese female's
+       belly turns from her skin to the cap by 111-117 degrees while it moves out).
     2. *Depth along the path*, for a vertex that enters and crosses within one trial: one
        crossing a part of thickness h along a path sampled every h/2 is at least h/4 deep
        at a sample. Each pair of non-adjacent parts that can meet within the trial (boxes
