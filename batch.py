@@ -526,7 +526,7 @@ class Batch:
         t = time.perf_counter()
         src_rest = mio.rest_vertices(source)
         fit = getattr(self, "fit", None)
-        tgt_rest = mio.rest_vertices(target) if fit is None else fit.template_world(target)
+        tgt_rest = mio.rest_vertices(target) if fit is None else fit.solve_world(target)   # template's pose
         frames_v = self._read_frames(posed, solved, scene, len(src_rest))
         self.timings["read_seconds"] = time.perf_counter() - t
         names = {"source": f"source '{source.name}'", "posed": f"posed source '{posed.name}'",
@@ -741,7 +741,7 @@ class Batch:
                  + f": '{posed.name}' -> '{target.name}', {len(parts)} parts, root {root}")
         self.fit = None
         if self.other_topology:
-            self.prepare_fit(source, target, parts)
+            self.prepare_fit(source, target, parts, root)
         frames_out, per_frame, contacts, tgt_rest, polygons, solved_out = self.solve(
             source, posed, target, parts, root, settings, written, solved, scene)
         report = self.report(source, posed, target, parts, root, settings, written, solved,
@@ -763,7 +763,7 @@ class Batch:
                                                         target, None if a.frames else written[0]))
         return EXIT_OK
 
-    def prepare_fit(self, source, target, parts):
+    def prepare_fit(self, source, target, parts, root=None):
         """--fit: the target's template fit, reused from the scene when it is current (same
         target mesh, source and parts), else made now and stored in the scene (so it is
         saved in the output .blend). Sets ``self.fit`` (``fit_store.StoredFit``)."""
@@ -776,7 +776,7 @@ class Batch:
         scene = bpy.context.scene
         polygons = mio.polygons(source)
         obj = fit_store.find_fit_object(scene, target)
-        reason = "no stored fit" if obj is None else fit_store.stale_reason(obj, target, key)
+        reason = "no stored fit" if obj is None else fit_store.stale_reason(obj, target, key, source)
         t = time.perf_counter()
         if reason is None:
             self.log(f"template fit of '{target.name}': reused ('{obj.name}' in the scene)")
@@ -798,12 +798,14 @@ class Batch:
                 out = fit_ops.compute_fit(template_rest, polygons, labels, names,
                                           mio.rest_vertices(target), mio.polygons(target),
                                           np.array(target.matrix_world, dtype=np.float64), progress,
-                                          landmarks=landmarks)
-                out[2]["prepose"] = line
+                                          landmarks=landmarks, root=root)
+                if out[2].setdefault("prepose", line) != line:
+                    self.log(f"fit: {out[2]['prepose']}")
             except self.core.TransferError as exc:
                 raise BatchError(f"template fit onto '{target.name}': {exc}")
             obj = fit_store.store_fit(scene, target, source, out[0], out[1], names, out[2], out[3], key,
-                                      fit_store.mesh_fingerprint(target))
+                                      fit_store.mesh_fingerprint(target), template_pose=out[4],
+                                      rig_key=fit_store.rig_fingerprint(source, target))
         self.timings["fit_seconds"] = time.perf_counter() - t
         self.fit = fit_store.load_fit(obj, polygons)
         self.fit_info = {"object": obj.name, "reused": reason is None, **self.fit.report}

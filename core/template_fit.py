@@ -369,6 +369,27 @@ def unpose(vertices, blended):
     return np.linalg.solve(M, (V - t)[:, :, None])[:, :, 0]
 
 
+def template_pose(vertices, blended, layout, polygons, steps: int = 3):
+    """The fit in the template's pose for the solver (n, 3), metres: ``unpose`` of the fit,
+    then each part's volume (``layout``: the template's ``PartLayout``) restored to the
+    fit's own in the character's pose by a smooth offset along the normals
+    (``volume.volume_correction`` with ``warm_start.blend_weights``, ``steps`` first-order
+    steps). Linear blending does not keep volumes: unposing the T-pose fat female's fit
+    shrank her upper arms by 11-12 % and her chest by 8 % (docs/topology.md); the solver
+    keeps its Target's part volumes, so the character's own would be off by as much."""
+    from .mesh import triangulate as _tri
+    from .volume import part_volumes, volume_correction
+    from .warm_start import blend_weights
+
+    target = part_volumes(layout, vertices)
+    X = unpose(vertices, blended)
+    tris = _tri(polygons)
+    W = blend_weights(layout, polygons)
+    for _ in range(int(steps)):
+        X = X + volume_correction(layout, X, target, tris, weights=W)
+    return X
+
+
 def fit_template(template_rest, template_polygons, template_labels, character_rest,
                  character_polygons, settings: FitSettings | None = None,
                  template_landmarks=None, character_landmarks=None, on_stage=None,

@@ -190,11 +190,12 @@ def gather_inputs(settings, need_parts=True, for_fit=False) -> Inputs:
 
         obj = fit_object_of(settings)
         names, labels = part_labels(parts)
-        reason = fit_store.stale_reason(obj, target, fit_store.template_fingerprint(source, labels, names))
+        reason = fit_store.stale_reason(obj, target, fit_store.template_fingerprint(source, labels, names), source)
         if reason is not None:
             raise mesh_io.MeshInputError(f"Target '{target.name}': {reason}: press Fit Template again")
         inputs.fit = fit_store.load_fit(obj, polygons)
-        inputs.target_rest = mesh_io.check_coordinates(target, inputs.fit.template_world(target),
+        # a pre-posed fit is solved in the template's pose (the binding drives the character)
+        inputs.target_rest = mesh_io.check_coordinates(target, inputs.fit.solve_world(target),
                                                        "its template fit")
     else:
         inputs.target_rest = inputs.character_rest if for_fit else mesh_io.rest_vertices(target)

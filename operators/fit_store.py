@@ -12,10 +12,13 @@ object carries, as ID properties:
 - ``cst_fit`` (also on its mesh): the owner token of the scene's record;
 - the template in float64 (``cst_fit_template``; the mesh's own coordinates are its
   float32 copy, for display) and the binding arrays (``core.binding.Binding``: triangles,
-  weights, offsets, labels, far, far points);
+  weights, offsets, labels, far, far points); for a pre-posed fit (a character in another
+  pose than the Source's) also ``cst_fit_template_pose``, the fit in the template's pose
+  (what the solver takes as the Target; the binding stays in the character's pose);
 - ``cst_fit_character``, ``cst_fit_template_key``: fingerprints (BLAKE2b) of the
   character's mesh (local coordinates and faces) and of the template (the Source's rest
-  mesh, faces and part labels): a fit is reused only while both match;
+  mesh, faces and part labels): a fit is reused only while both match; and
+  ``cst_fit_rigs`` of the armatures the pre-pose came from (bone names and rest heads);
 - ``cst_fit_parts`` (part names, one a line), ``cst_fit_report`` (JSON: ``fit_report``,
   stages, times, far vertices) and the per-vertex fit error as the float attribute
   ``cst_fit_error_mm`` with the colour attribute "Shape Transfer Fit Error".
@@ -67,6 +70,26 @@ def mesh_fingerprint(obj) -> str:
     corners = np.empty(len(mesh.loops), dtype=np.int32)
     mesh.loops.foreach_get("vertex_index", corners)
     return _digest(co, sizes, corners)
+
+
+def rig_fingerprint(source, character) -> str:
+    """What a pre-pose comes from: the bone names and rest heads of the Source's and the
+    character's armatures (``mesh_io.armature_of``), each in its mesh object's local space
+    (so moving a character with its rig keeps the fit; a changed rig asks for a new one).
+    A mesh without an armature contributes its absence."""
+    parts = []
+    for obj in (source, character):
+        rig = mesh_io.armature_of(obj)
+        if rig is None or rig.type != 'ARMATURE':
+            parts.append(np.zeros(0, dtype=np.uint8))
+            continue
+        bones = list(rig.data.bones)
+        heads = np.array([tuple(b.head_local) for b in bones], dtype=np.float64).reshape(-1, 3)
+        M = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64)) @ np.array(rig.matrix_world,
+                                                                                    dtype=np.float64)
+        parts += [np.frombuffer("\n".join(b.name for b in bones).encode(), dtype=np.uint8),
+                  np.round(heads @ M[:3, :3].T + M[:3, 3], 5).astype(np.float32)]
+    return _digest(*parts)
 
 
 def template_fingerprint(source, labels, part_names) -> str:
@@ -148,9 +171,22 @@ class StoredFit:
     binding: object
     part_names: list
     report: dict
+    #: (n, 3) the fit in the template's own pose, local space (a pre-posed fit: the character
+    #: stands in another pose than the Source's; ``core.template_fit.unpose``), or None
+    solve_local: np.ndarray = None
 
     def template_world(self, character):
+        """The fitted template as bound to the character (in the character's pose), world."""
         return mesh_io._to_world(self.template_local, character.matrix_world)
+
+    def solve_world(self, character):
+        """The template the solver takes as the Target (world): the fit in the template's
+        (the Source's) pose when it was pre-posed, else the fit itself. The binding stays
+        the one made in the character's own pose: it is evaluated on the solved template
+        (docs/topology.md, "A transfer onto a pre-posed fit")."""
+        if self.solve_local is None:
+            return self.template_world(character)
+        return mesh_io._to_world(self.solve_local, character.matrix_world)
 
     def character_world(self, character, local_vertices):
         return mesh_io._to_world(local_vertices, character.matrix_world)
@@ -187,12 +223,16 @@ class StoredFit:
         return out, deepest, folds, left
 
 
-def stale_reason(obj, character, template_key) -> str | None:
-    """Why the stored fit cannot be used for ``character`` with this template, or None."""
+def stale_reason(obj, character, template_key, source=None) -> str | None:
+    """Why the stored fit cannot be used for ``character`` with this template, or None.
+    With ``source``: also when the armatures the pre-pose came from changed
+    (``rig_fingerprint``; a fit stored before it was recorded is not asked about it)."""
     if obj.get("cst_fit_character") != mesh_fingerprint(character):
         return f"the mesh of '{character.name}' changed since its template fit"
     if obj.get("cst_fit_template_key") != template_key:
         return "the Source's rest mesh or its parts changed since the template fit"
+    if source is not None and "cst_fit_rigs" in obj and obj["cst_fit_rigs"] != rig_fingerprint(source, character):
+        return f"the armature of '{character.name}' or of the Source changed since its template fit"
     return None
 
 
@@ -221,8 +261,12 @@ def load_fit(obj, template_polygons) -> StoredFit:
                                      "press Fit Template again")
     part_names = [p for p in obj.get("cst_fit_parts", "").split("\n") if p]
     binding = bn.Binding(template_rest=template, **arrays)
+    solve = _get(obj, "cst_fit_template_pose", np.float64, 3) if "cst_fit_template_pose" in obj else None
+    if solve is not None and solve.shape != template.shape:
+        raise mesh_io.MeshInputError(f"the template fit '{obj.name}' is damaged (its template-pose copy has "
+                                     f"{len(solve)} vertices, the fit {len(template)}): press Fit Template again")
     return StoredFit(object_name=obj.name, template_local=template, binding=binding, part_names=part_names,
-                     report=fit_summary(obj))
+                     report=fit_summary(obj), solve_local=solve)
 
 
 def _collection(scene):
@@ -235,10 +279,12 @@ def _collection(scene):
 
 
 def store_fit(scene, character, source, template_local, binding, part_names, report, error_mm,
-              template_key, character_key):
+              template_key, character_key, template_pose=None, rig_key=None):
     """Create or replace the fit object of ``character`` (see the module docstring); returns it.
     ``template_local`` (n, 3) and ``binding``: in the character's local space; ``error_mm``
-    (n,) per template vertex; ``report``: JSON-able dict."""
+    (n,) per template vertex; ``report``: JSON-able dict. ``template_pose``: (n, 3) local,
+    the fit in the template's pose for a pre-posed fit (``cst_fit_template_pose``; the
+    solver's Target), None without one; ``rig_key``: ``rig_fingerprint`` (``cst_fit_rigs``)."""
     import uuid
 
     mesh = bpy.data.meshes.new_from_object(source, preserve_all_data_layers=False)
@@ -271,6 +317,12 @@ def store_fit(scene, character, source, template_local, binding, part_names, rep
     obj.hide_render = True
     obj.hide_select = True
     _put(obj, "cst_fit_template", template_local)
+    if template_pose is not None:
+        _put(obj, "cst_fit_template_pose", template_pose)
+    elif "cst_fit_template_pose" in obj:
+        del obj["cst_fit_template_pose"]
+    if rig_key is not None:
+        obj["cst_fit_rigs"] = rig_key
     meta = {}
     for name, array in _binding_arrays(binding).items():
         meta[name] = [str(array.dtype), list(array.shape)]

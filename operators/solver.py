@@ -236,7 +236,9 @@ class TransferJob(StepJob):
             raise mesh_io.MeshInputError(
                 f"Target '{inp.target.name}': the parts carried onto it through its template fit cannot be "
                 f"measured ({error})") from None
-        self._near = cKDTree(inp.character_rest).query(inp.target_rest)[1]
+        # the template as bound, in the character's own pose (target_rest is the solver's: a
+        # pre-posed fit in the template's pose)
+        self._near = cKDTree(inp.character_rest).query(fit.template_world(inp.target))[1]
 
     # --- progress -------------------------------------------------------------------------
     @property
@@ -472,7 +474,9 @@ class TransferJob(StepJob):
                          + (f"{plural(self.folds, 'face')} folded by the binding repaired"
                             + (f", {self.folds_left} left" if self.folds_left else "")
                             if self.folds else "no face folded by the binding"),
-                         "Fit: " + inp.fit.report.get("text", "no fit report")]
+                         "Fit: " + inp.fit.report.get("text", "no fit report")
+                         + ("" if inp.fit.solve_local is None else
+                            f"; {inp.fit.report.get('prepose', 'pre-posed')}, solved in the Source's pose")]
         count = len(frames)
         sample = sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int)))
         rows, unmet, surface = [], {}, []
