@@ -45,6 +45,11 @@ class RigLandmarks:
     source_preset: str
     character_preset: str
     total: int                 # joints of the Source's rig known to its preset (no extras)
+    #: the character's heads are to be estimated from its shape (``core.shape_prepose``): the
+    #: Source's rig mapped onto itself, for a character without a usable armature; ``note``
+    #: says why it has none
+    from_shape: bool = False
+    note: str = ""
 
     def __len__(self):
         return len(self.canonical)

@@ -41,44 +41,84 @@ def _rig(armature):
 def rig_landmarks_of(source, target, template_rest):
     """The pre-pose's landmarks from the Source's and the Target's armatures
     (``core.rig_landmarks``): (RigLandmarks or None, a line for the report saying which
-    were used or why none)."""
+    were used or why none). A Target without a usable armature gets the Source's rig mapped
+    onto itself with ``from_shape`` set: ``compute_fit`` estimates its joints from its
+    shape (``core.shape_prepose``)."""
     from ..core import rig_landmarks
 
+    source_rig = mesh_io.armature_of(source)
+    source_rig = source_rig if source_rig is not None and source_rig.type == 'ARMATURE' else None
     character_rig = mesh_io.armature_of(target)
     if character_rig is None or character_rig.type != 'ARMATURE':
-        return None, f"'{target.name}' has no armature: fitted without pre-pose"
-    source_rig = mesh_io.armature_of(source)
-    if source_rig is None or source_rig.type != 'ARMATURE':
+        if source_rig is None:
+            return None, (f"'{target.name}' has no armature (and the Source '{source.name}' none for a pre-pose "
+                          "from its shape): fitted without pre-pose")
+        why = f"'{target.name}' has no armature"
+    elif source_rig is None:
         return None, f"the Source '{source.name}' has no armature: fitted without pre-pose"
     names, weights = mesh_io.vertex_group_weights(source)
     s_names, s_parents, s_heads = _rig(source_rig)
-    c_names, _, c_heads = _rig(character_rig)
-    marks, why = rig_landmarks.rig_landmarks(s_names, s_parents, s_heads, c_names, c_heads, names, weights,
-                                             template_rest)
+    if character_rig is not None and character_rig.type == 'ARMATURE':
+        c_names, _, c_heads = _rig(character_rig)
+        marks, why = rig_landmarks.rig_landmarks(s_names, s_parents, s_heads, c_names, c_heads, names, weights,
+                                                 template_rest)
+        if marks is not None:
+            return marks, f"pre-posed from {len(marks)} bones of armature '{character_rig.name}'"
+        why = f"armature '{character_rig.name}': {why}"
+    marks, _ = rig_landmarks.rig_landmarks(s_names, s_parents, s_heads, s_names, s_heads, names, weights,
+                                           template_rest)
     if marks is None:
-        return None, f"armature '{character_rig.name}': {why}: fitted without pre-pose"
-    return marks, f"pre-posed from {len(marks)} bones of armature '{character_rig.name}'"
+        return None, f"{why}: fitted without pre-pose"
+    marks.from_shape, marks.note = True, why
+    return marks, f"{why}: pre-pose from its shape"
+
+
+def shape_landmarks(landmarks, template_rest, character_rest):
+    """``landmarks`` (``from_shape``) with the character's joints estimated from its shape
+    (``core.shape_prepose``), or None when its limbs stand as the template's; and the
+    report's line ("'hero' has no armature: pre-posed from its shape (arms 44° / 45°, ...)")."""
+    import dataclasses
+
+    from ..core import shape_prepose
+
+    limbs = {name: k for k, name in enumerate(landmarks.canonical) if name in shape_prepose.LIMBS}
+    shape = shape_prepose.estimate(template_rest, landmarks.template_heads, landmarks.parents, landmarks.weights,
+                                   limbs, character_rest)
+    if shape.still:
+        return None, (f"{landmarks.note}: its limbs stand as the Source's ({shape.text()}): fitted without "
+                      "pre-pose"), shape
+    return (dataclasses.replace(landmarks, character_heads=shape.character_heads),
+            f"{landmarks.note}: pre-posed from its shape ({shape.text()})", shape)
 
 
 def compute_fit(template_rest, template_polygons, labels, part_names, character_rest, character_polygons,
-                matrix, progress=None, landmarks=None):
+                matrix, progress=None, landmarks=None, root=None):
     """Fit, bind and measure (no Blender data: runs in a worker thread, used by the batch too).
 
     World-space inputs (metres, Z up): the template (the Source's rest, its polygons, (n,)
     part labels, part names) and the character (rest, polygons, its 4x4 ``matrix``
     world). Returns (template in the character's local space (n, 3), the binding in that
     space, a JSON-able summary, (n,) per template vertex distance to the character's
-    surface in mm). ``progress(done, total)``: see ``core.template_fit.fit_template``
+    surface in mm, the fit in the template's pose in local space (n, 3) when pre-posed,
+    else None: what the solver takes as the Target). ``progress(done, total)``: see ``core.template_fit.fit_template``
     (returning True raises ``core.errors.Cancelled``). ``landmarks``: a
-    ``core.rig_landmarks.RigLandmarks`` (``rig_landmarks_of``) for the pre-pose, or None."""
+    ``core.rig_landmarks.RigLandmarks`` (``rig_landmarks_of``) for the pre-pose, or None;
+    ``root``: the root part (of the template's part layout; default the first part)."""
+    import dataclasses
     import inspect
 
     from ..core import binding, template_fit
     from ..core.mesh import triangulate
 
-    extra = {}
+    extra, line = {}, None
+    if landmarks is not None and landmarks.from_shape:
+        landmarks, line, _shape = shape_landmarks(landmarks, template_rest, character_rest)
+        if landmarks is not None:
+            # estimated joints carry the template's proportions: they set the pre-pose's
+            # rotations only, not positions the fit is pulled to
+            extra["settings"] = dataclasses.replace(template_fit.FitSettings(), landmark_weight=0.0)
     if landmarks is not None:
-        extra = dict(template_landmarks=landmarks.template_heads, character_landmarks=landmarks.character_heads,
+        extra.update(template_landmarks=landmarks.template_heads, character_landmarks=landmarks.character_heads,
                      prepose=(landmarks.weights, landmarks.parents))
     fit = template_fit.fit_template(template_rest, template_polygons, labels, character_rest,
                                     character_polygons, progress=progress, **extra)
@@ -104,9 +144,19 @@ def compute_fit(template_rest, template_polygons, labels, part_names, character_
                "seconds": fit.seconds, "cpu_seconds": fit.cpu_seconds,
                "character_vertices": len(character_rest), "template_vertices": len(template_rest),
                "prepose_bones": 0 if landmarks is None else len(landmarks),
+               "prepose_from": "none" if landmarks is None else "shape" if landmarks.from_shape else "armature",
                "surface_mm": template_fit.fit_distance(fit.vertices, triangulate(template_polygons),
                                                        character_rest, triangulate(character_polygons))["mean_mm"]}
-    return local(fit.vertices), bound, summary, error_mm
+    if line is not None:
+        summary["prepose"] = line
+    pose = None
+    if fit.prepose is not None:   # the solver's Target: the fit in the template's pose, volumes kept
+        from ..core.parts import part_layout
+
+        layout = part_layout(template_polygons, {name: np.flatnonzero(np.asarray(labels) == k) for k, name in
+                                                 enumerate(part_names)}, root or part_names[0])
+        pose = local(template_fit.template_pose(fit.vertices, fit.prepose, layout, template_polygons))
+    return local(fit.vertices), bound, summary, error_mm, pose
 
 
 class FitJob(StepJob):
@@ -129,11 +179,12 @@ class FitJob(StepJob):
         self.part_names, self.labels = part_labels(inp.parts)
         self.template_key = fit_store.template_fingerprint(inp.source, self.labels, self.part_names)
         self.character_key = fit_store.mesh_fingerprint(inp.target)
+        self.rig_key = fit_store.rig_fingerprint(inp.source, inp.target)
         self.matrix = np.array(inp.target.matrix_world, dtype=np.float64)
         self.landmarks, self.prepose_line = rig_landmarks_of(inp.source, inp.target, inp.source_rest)
         existing = fit_store.find_fit_object(context.scene, inp.target)
         self.reused = (not force and existing is not None
-                       and fit_store.stale_reason(existing, inp.target, self.template_key) is None)
+                       and fit_store.stale_reason(existing, inp.target, self.template_key, inp.source) is None)
         if self.reused:
             self.phase = 'DONE'
         self.done, self.total = 0, 1
@@ -170,8 +221,8 @@ class FitJob(StepJob):
 
         self.output = compute_fit(inp.source_rest, inp.polygons, self.labels, self.part_names,
                                   inp.character_rest, inp.character_polygons, self.matrix, progress,
-                                  landmarks=self.landmarks)
-        self.output[2]["prepose"] = self.prepose_line
+                                  landmarks=self.landmarks, root=inp.root)
+        self.prepose_line = self.output[2].setdefault("prepose", self.prepose_line)
 
     def has_output(self):
         return self.output is not None and not self.cancelled
@@ -181,9 +232,10 @@ class FitJob(StepJob):
         source, character = objects.get(self.source_name), objects.get(self.character_name)
         if source is None or character is None:
             raise mesh_io.MeshInputError(f"'{self.source_name}' or '{self.character_name}' disappeared during the fit")
-        template_local, bound, summary, error_mm = self.output
+        template_local, bound, summary, error_mm, pose = self.output
         obj = fit_store.store_fit(scene, character, source, template_local, bound, self.part_names, summary,
-                                  error_mm, self.template_key, self.character_key)
+                                  error_mm, self.template_key, self.character_key, template_pose=pose,
+                                  rig_key=self.rig_key)
         self.bad = bool(summary["bad"])
         self.message = (f"'{obj.name}': {summary['text']}; {far_line(summary['far_vertices'])}; "
                         f"{self.prepose_line}; {summary['seconds']:.0f} s")

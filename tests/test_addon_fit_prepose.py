@@ -96,8 +96,9 @@ def test_fit_template_pre_poses_a_t_pose_target_from_its_armature(rig_style):
     """With the Mixamo rig: 24 joints matched (the MPFB rig's 27 less Neck1 and the hip
     joints Mixamo has not); with an MPFB rig also every other bone of the same name (144
     of MakeHuman's 152: the five toe bones of a foot are one joint);
-    pre-posed, within the surface bound (1.5 mm). Without an armature the fit still runs,
-    without pre-pose, and says so."""
+    pre-posed, within the surface bound (1.5 mm). Without an armature the pre-pose comes from
+    her shape. With the MPFB rig and without a rig, Transfer Pose onto the fit then meets
+    issue #13's bounds on her own mesh."""
     settings = build_scene(rig_style)
     summary, d, err_mm = fit_and_measure(settings)
     if rig_style:
@@ -108,15 +109,62 @@ def test_fit_template_pre_poses_a_t_pose_target_from_its_armature(rig_style):
         assert d["character_to_template_mm"] <= 1.5 and d["template_to_character_mm"] <= 1.5
         assert err_mm <= 20.0        # the core's all-bone pre-pose: 15.6 mm (docs/topology.md)
     else:
-        assert summary["prepose"] == "'t_pose_character' has no armature: fitted without pre-pose"
-        assert summary["prepose_bones"] == 0
-        assert np.isfinite(d["mean_mm"])
+        # no armature: her joints estimated from her shape (core.shape_prepose), the Source's
+        # rig onto itself (before: fitted as if in the A-pose, 68 mm / 460 mm)
+        assert summary["prepose"].startswith("'t_pose_character' has no armature: pre-posed from its shape (arms ")
+        assert summary["prepose_from"] == "shape" and summary["prepose_bones"] > 100
+        assert d["mean_mm"] <= 1.5
+        assert d["character_to_template_mm"] <= 1.5 and d["template_to_character_mm"] <= 1.5
+        assert err_mm <= 25.0        # core, measured 19.9 mm (the rigs' 15.7-17.7; docs/topology.md)
     assert summary["surface_mm"] == pytest.approx(d["mean_mm"], rel=1e-3)
+    if rig_style in ("mpfb", None):
+        # Transfer Pose onto the T-pose fit: solved in the template's pose, her own mesh driven
+        assert_bounds(transfer_and_judge(settings))
+    if rig_style == "mixamo":
+        changed_rig_needs_a_new_fit(settings)
 
 
-def test_a_rig_with_few_known_bones_is_fitted_without_pre_pose():
+def changed_rig_needs_a_new_fit(settings):
+    """The fit records the armatures its pre-pose came from: a bone of hers moved asks for a
+    new fit (the transfer says why), moving her with her rig does not."""
+    from bl_ext.user_default.contact_shape_transfer.operators.common import gather_inputs
+
+    rig = settings.target.parent
+    rig.location.x += 0.5                                     # she moves with it: still current
+    bpy.context.view_layer.update()
+    assert fit.FitJob(bpy.context).reused and gather_inputs(settings).fit is not None
+    bpy.context.view_layer.objects.active = rig
+    with bpy.context.temp_override(active_object=rig, object=rig, selected_objects=[rig]):
+        bpy.ops.object.mode_set(mode='EDIT')
+        bone = rig.data.edit_bones["mixamorig:LeftForeArm"]
+        bone.head.z += 0.05
+        bone.tail.z += 0.05
+        bpy.ops.object.mode_set(mode='OBJECT')
+    assert not fit.FitJob(bpy.context).reused
+    with pytest.raises(mesh_io.MeshInputError, match="armature of 't_pose_character' or of the Source changed"):
+        gather_inputs(settings)
+
+
+def transfer_and_judge(settings):
+    """Transfer Pose (the hand on the belly) onto the fitted character as a button does; the
+    result's bounds on her own mesh (``judge_on_character``) and no face left folded."""
+    posed_source(settings)
+    assert bpy.ops.shape_transfer.transfer_pose() == {'FINISHED'}
+    lines = settings.report_lines.split("\n")
+    print("\n".join(lines))
+    settled = [line for line in lines if line.startswith("Settled on the character's own surface")]
+    assert len(settled) == 1 and " left" not in settled[0]
+    result = settings.report_result
+    key = result.data.shape_keys.key_blocks[mesh_io.frame_key_name(bpy.context.scene.frame_current)]
+    shown = np.empty(len(result.data.vertices) * 3, dtype=np.float32)
+    key.data.foreach_get("co", shown)
+    shown = mesh_io._to_world(shown.reshape(-1, 3).astype(np.float64), result.matrix_world)
+    return judge_on_character(settings, shown, fit_store.find_fit_object(bpy.context.scene, settings.target))
+
+
+def test_a_rig_with_few_known_bones_is_not_used_for_the_pre_pose():
     """Landmarks only from bones both rigs name: a rig with three Mixamo bones is refused
-    with the counts, before any fit."""
+    with the counts, before any fit; the pre-pose then comes from her shape."""
     settings = build_scene(None)
     rig = bpy.data.objects.new("few_bones", bpy.data.armatures.new("few_bones"))
     bpy.context.scene.collection.objects.link(rig)
@@ -130,32 +178,108 @@ def test_a_rig_with_few_known_bones_is_fitted_without_pre_pose():
     modifier = settings.target.modifiers.new("Armature", 'ARMATURE')
     modifier.object = rig
     marks, line = fit.rig_landmarks_of(settings.source, settings.target, mesh_io.rest_vertices(settings.source))
-    assert marks is None
+    # not from the rig: from her shape (the Source's rig onto itself, her joints estimated)
+    assert marks is not None and marks.from_shape and marks.source_bones == marks.character_bones
     assert line == ("armature 'few_bones': 3 of 27 bones matched (no LeftUpLeg, LeftLeg, RightUpLeg): "
-                    "fitted without pre-pose")
+                    "pre-pose from its shape")
     assert rl.MIN_LANDMARKS > 3
 
 
-def test_batch_fit_pre_poses_from_the_targets_armature(tmp_path):
+POSE = "hand_on_belly"
+
+
+def posed_source(settings):
+    """A copy of the demo's Source in a contact pose (the hand on the belly): the Posed Source."""
+    from bl_ext.user_default.contact_shape_transfer.operators.demo_characters import body_mesh
+
+    topo = bd.load_topology()
+    posed = bd.skin(topo, bd.load_body("average_male"), bd.load_pose("average_male", POSE))
+    settings.posed_source = body_mesh(f"average_male {POSE}", topo, posed, bpy.context.scene.collection, x=-1.0)
+    return settings.posed_source
+
+
+def judge_on_character(settings, shown, obj):
+    """Issue #13's bounds on the character's own mesh ``shown`` (m, 3, world) with the part
+    labels carried through the stored fit ``obj``: deepest vertex inside a non-adjacent part
+    and below the ground (mm), kept share of the Source's pose-driven contact pairs mapped to
+    the points of the character's surface where the template's vertices sit (the mapped
+    definition, docs/topology.md), the largest part volume error (%) against her rest."""
+    from bl_ext.user_default.contact_shape_transfer import core
+    from bl_ext.user_default.contact_shape_transfer.core import binding as bn
+    from bl_ext.user_default.contact_shape_transfer.core import metrics
+    from bl_ext.user_default.contact_shape_transfer.core.parts import part_layout
+
+    character, source = settings.target, settings.source
+    stored = fit_store.load_fit(obj, mesh_io.polygons(source))
+    rest, polygons = mesh_io.rest_vertices(character), mesh_io.polygons(character)
+    parts = bn.parts_of(stored.binding, stored.part_names)
+    layout = part_layout(polygons, parts, settings.root_part)
+    pen = metrics.penetration(layout, shown)
+    volumes = metrics.Evaluator(rest, polygons, parts, settings.root_part)(shown)["volume_error_max_percent"]
+    src_parts = mesh_io.parts_from_vertex_groups(source, [i.name for i in settings.parts if i.use])
+    groups = core.detect_contacts(mesh_io.rest_vertices(source), mesh_io.posed_vertices(settings.posed_source),
+                                  mesh_io.polygons(source), src_parts, settings.root_part)
+    pairs = np.concatenate([np.asarray(g.pairs).reshape(-1, 2) for g in groups if g.pose_driven and not g.is_ground])
+    points = bn.surface_points(stored.template_world(character), rest, polygons)
+    threshold = core.Settings().threshold(np.ptp(stored.solve_world(character)[:, 2]))
+    kept = metrics.contacts(points.evaluate(shown), pairs, threshold)["kept_percent"]
+    out = {"depth_mm": pen["max_depth_nonadjacent_mm"], "ground_mm": pen["ground_depth_mm"], "kept": kept,
+           "pairs": len(pairs), "volume_percent": volumes}
+    print("on the character:", out)
+    return out
+
+
+def assert_bounds(judged):
+    assert judged["depth_mm"] <= 2.0 and judged["ground_mm"] <= 2.0
+    assert judged["pairs"] > 50 and judged["kept"] >= 95.0
+    assert judged["volume_percent"] <= 3.0
+
+
+def test_batch_fit_pre_poses_and_transfers_onto_the_t_pose_character(tmp_path):
     """``batch.py --fit`` builds the same landmarks when it fits (no stored fit): the log and
-    the report's fit say so. The transfer onto the T-pose fit is then refused by the
-    placement's up check (the fit in the T-pose read as tilted 3 degrees from the A-pose
-    Source): a known limitation (docs/topology.md), marked xfail here, not hidden."""
+    the report's fit say so. The solve runs on the fit in the template's pose (the stored
+    ``cst_fit_template_pose``: before, the T-pose fit was refused by the placement's up check
+    as tilted 3 degrees from the A-pose Source), the binding made in her T-pose drives her
+    own mesh, which meets issue #13's bounds: no vertex deeper than 2 mm inside a
+    non-adjacent part or below the ground, >= 95 % of the contacts kept (mapped), part
+    volumes within 3 %, no face left folded by the binding."""
     import json
 
     from test_batch import batch
 
-    settings = build_scene("mixamo")
+    settings = build_scene("mpfb")
+    posed = posed_source(settings)
     path = tmp_path / "t_pose.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
     out = tmp_path / "fitted.blend"
-    run = batch([path, "--source", settings.source.name, "--posed-source", settings.posed_source.name,
-                 "--target", "t_pose_character", "--frame", "1", "--max-iterations", "3", "--fit",
-                 "--output", out], tmp_path)
-    assert "fit: pre-posed from 24 bones of armature 't_pose_rig'" in run.stderr
+    run = batch([path, "--source", settings.source.name, "--posed-source", posed.name,
+                 "--target", "t_pose_character", "--frame", "1", "--fit", "--output", out], tmp_path, timeout=900)
+    assert "fit: pre-posed from 144 bones of armature 't_pose_rig'" in run.stderr
     assert "fit: fit within 1.5 mm on every part" in run.stderr
-    if run.returncode == 1 and "is tilted" in run.stderr and "Traceback" not in run.stderr:
-        pytest.xfail("the transfer onto a fit in another pose than the Source's is refused by the up check")
     assert run.returncode == 0, run.stderr[-2000:]
-    fit_info = json.loads(out.with_suffix(".json").read_text())["character"]["fit"]
-    assert not fit_info["reused"] and fit_info["prepose_bones"] == 24 and fit_info["surface_mm"] <= 1.5
+    report = json.loads(out.with_suffix(".json").read_text())
+    character = report["character"]
+    fit_info = character["fit"]
+    assert not fit_info["reused"] and fit_info["prepose_bones"] == 144 and fit_info["surface_mm"] <= 1.5
+    print({k: v for k, v in character.items() if k != "fit"})
+    assert character["max_depth_nonadjacent_mm"] <= 2.0 and character["ground_depth_mm"] <= 2.0
+    assert character["volume_error_max_percent"] <= 3.0 and character["folded_faces_left"] == 0
+    # judged again from the output .blend: her own mesh in the result's shape key
+    bpy.ops.wm.open_mainfile(filepath=str(out), load_ui=False)
+    settings = bpy.context.scene.shape_transfer
+    settings.posed_source = bpy.data.objects[posed.name]
+    settings.target = bpy.data.objects["t_pose_character"]
+    result = bpy.data.objects[report["result_object"]]
+    key = result.data.shape_keys.key_blocks[-1]
+    shown = np.empty(len(result.data.vertices) * 3, dtype=np.float32)
+    key.data.foreach_get("co", shown)
+    shown = mesh_io._to_world(shown.reshape(-1, 3).astype(np.float64), result.matrix_world)
+    obj = fit_store.find_fit_object(bpy.context.scene, settings.target)
+    assert obj is not None and "cst_fit_template_pose" in obj
+    assert_bounds(judge_on_character(settings, shown, obj))
+    # the solver's Target is the fit in the template's pose: it stands as the A-pose Source does
+    from bl_ext.user_default.contact_shape_transfer.core import placement
+
+    stored = fit_store.load_fit(obj, mesh_io.polygons(settings.source))
+    fitted = placement.target_alignment(mesh_io.rest_vertices(settings.source), stored.solve_world(settings.target))
+    assert fitted.tilt_degrees <= 1.0

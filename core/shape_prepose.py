@@ -1,0 +1,248 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""A pre-pose from the character's geometry, for a character without a usable armature
+(no bpy; docs/topology.md, "A pre-pose from the character's shape").
+
+The template fit's pre-pose (``template_fit.fit_template(..., prepose=...)``) needs the
+character's joints. Without a rig they are estimated from its mesh: the template (with its
+bones: heads, parents and skin weights, e.g. the Source's rig onto itself through
+``rig_landmarks``) is put on the character by a similarity (``align``: height, facing, feet),
+then each limb of the template is turned about its root joint until it lies on the
+character's limb:
+
+- the upper arms about the shoulder joints (the whole arm), then the forearms about the
+  elbows, then the thighs about the hip joints (the whole leg);
+- each turn is two angles, about the body's forward axis (raising the limb sideways: a
+  T-pose's arms, a leg's spread) and about its lateral axis (forward or back), found by a
+  coarse-to-fine search of a robust two-way distance: the limb's template vertices to the
+  character's vertices, and the character's vertices of the limb's region (beyond the
+  shoulder sideways and above the hips for an arm; on the leg's side and below the hands'
+  reach for a leg) to the template's whole limb, each distance capped at ``CAP`` of the
+  height (a vertex of another limb in the region costs the same wherever the limb is);
+- the character's joints are the template's joints carried by those turns (the template's
+  proportions: the heads only set the pre-pose's rotations, not landmark positions).
+
+The result is the character's joints in world space, for ``fit_template``'s
+``character_landmarks`` with ``prepose``; ``turned_degrees`` says how far each limb was
+turned (a character standing in the template's pose turns by a few degrees: then no
+pre-pose is needed, ``STILL_DEGREES``). Units: metres, degrees in reports, Z up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .template_fit import _rot_z, _yaw
+
+#: Distances in the limb search are capped at this fraction of the height (5 cm at 1.7 m).
+CAP = 0.03
+#: A limb turned less than this (degrees) is a character in the template's pose (the A-pose
+#: fat female and child: 4-6 degrees; a T-pose: 44-61).
+STILL_DEGREES = 10.0
+#: The limbs turned (canonical joint names, ``core.bone_maps``) and the root they hang from.
+LIMBS = ("Hips", "LeftArm", "LeftForeArm", "RightArm", "RightForeArm", "LeftUpLeg", "RightUpLeg")
+#: Points per side of the search's distance terms (regular subsamples beyond it).
+SAMPLE = 1500
+
+
+@dataclass
+class ShapePrePose:
+    """character_heads (b, 3): the template's joints carried onto the character (world
+    metres); turned_degrees: limb name -> angle (degrees) of its turn (the two angles'
+    combined rotation); angles: limb name -> (sideways, forward) degrees; alignment:
+    (scale, R (3, 3), t (3,)) of the template onto the character (x -> scale R x + t);
+    seconds: the search's CPU time."""
+
+    character_heads: np.ndarray
+    turned_degrees: dict = field(default_factory=dict)
+    angles: dict = field(default_factory=dict)
+    alignment: tuple = ()
+    seconds: float = 0.0
+
+    @property
+    def still(self):
+        """Every limb within STILL_DEGREES: the character stands in the template's pose."""
+        return all(a < STILL_DEGREES for a in self.turned_degrees.values())
+
+    def text(self):
+        """'arms 44° / 45°, forearms 3° / 2°, legs 4° / 5°' (left / right)."""
+        def pair(kind):
+            vals = [self.turned_degrees[k] for k in (f"Left{kind}", f"Right{kind}") if k in self.turned_degrees]
+            return " / ".join(f"{v:.0f}°" for v in vals)
+        return ", ".join(f"{label} {pair(kind)}" for label, kind in
+                         (("arms", "Arm"), ("forearms", "ForeArm"), ("legs", "UpLeg")) if pair(kind))
+
+
+def _sample(idx, k=SAMPLE):
+    idx = np.asarray(idx)
+    return idx if len(idx) <= k else idx[np.linspace(0, len(idx) - 1, k).astype(np.int64)]
+
+
+def _turn(sideways, forward):
+    """Rotation (3, 3) in the template's frame (X lateral, Y forward/back, Z up): about Y by
+    ``sideways`` then about X by ``forward`` (degrees). The search turns a limb of side
+    ``side`` (+1 at +X) by ``_turn(-side * a, b)``: a > 0 raises it sideways."""
+    a, b = np.radians(sideways), np.radians(forward)
+    Ry = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(b), -np.sin(b)], [0.0, np.sin(b), np.cos(b)]])
+    return Rx @ Ry
+
+
+def _subtree(parents, j):
+    """Bones in the subtree of bone j (itself included; parents precede children)."""
+    inside = np.zeros(len(parents), dtype=bool)
+    inside[j] = True
+    for k in range(j + 1, len(parents)):
+        if parents[k] >= 0 and inside[parents[k]]:
+            inside[k] = True
+    return inside
+
+
+def align_by_legs(template, character):
+    """Similarity (scale, R, t) of the template onto the character as ``template_fit.align``
+    (height, principal horizontal axis, lowest points) but by the legs alone (the vertices
+    below 30 % of the height): their horizontal centroids matched, and the facing of the two
+    opposite candidates the one with the smaller mean nearest distance of the legs both ways.
+    The arms of a T-pose character against an A-pose template mislead a whole-body distance
+    and move a bounding box's centre (the average male's arms held forward: 14 cm); the
+    feet point forward in any pose. (``align`` turned the T-pose fat female 180 degrees.)"""
+    T = np.asarray(template, dtype=np.float64)
+    C = np.asarray(character, dtype=np.float64)
+    h_t, h_c = np.ptp(T[:, 2]), np.ptp(C[:, 2])
+    s = h_c / h_t
+    base = _yaw(C) - _yaw(T)
+    low_c = C[C[:, 2] < C[:, 2].min() + 0.3 * h_c]
+    low_c = low_c[_sample(np.arange(len(low_c)), 4000)]
+    kc = cKDTree(low_c)
+    best = None
+    for theta in (base, base + np.pi):
+        R = _rot_z(theta)
+        X = s * T @ R.T
+        low_t = X[X[:, 2] < X[:, 2].min() + 0.3 * h_c]
+        low_t = low_t[_sample(np.arange(len(low_t)), 4000)]
+        # the legs' centroids matched (a bounding box's centre moves with arms held forward)
+        t = np.zeros(3)
+        t[:2] = low_c[:, :2].mean(0) - low_t[:, :2].mean(0)
+        t[2] = C[:, 2].min() - X[:, 2].min()
+        low_t = low_t + t
+        d = kc.query(low_t)[0].mean() + cKDTree(low_t).query(low_c)[0].mean()
+        if best is None or d < best[0]:
+            best = (d, s, R, t)
+    return best[1], best[2], best[3]
+
+
+def estimate(template_rest, template_heads, bone_parents, weights, limbs, character_rest) -> ShapePrePose:
+    """The character's joints from its geometry (see the module docstring).
+
+    template_rest (n, 3) and template_heads (b, 3), world metres, Z up; bone_parents (b,)
+    (parents first, -1 = root); weights (n, b) the template's skin weights over those bones;
+    limbs: {"LeftArm", "LeftForeArm", "LeftUpLeg", and the Right ones, "Hips"} -> bone index
+    (the limbs missing are not turned; the arm's and leg's bones must be there for their
+    forearm); character_rest (m, 3) world metres. Returns a ShapePrePose."""
+    import time
+
+    c0 = time.process_time()
+    T0 = np.asarray(template_rest, dtype=np.float64)
+    H0 = np.asarray(template_heads, dtype=np.float64)
+    C = np.asarray(character_rest, dtype=np.float64)
+    parents = np.asarray(bone_parents, dtype=np.int64)
+    W = np.asarray(weights, dtype=np.float64)
+    scale, R, t = align_by_legs(T0, C)
+    # the template's own frame: X its lateral axis (right shoulder or thigh to left), Y
+    # forward or back, Z up; the character put into it (scaled to the template's height)
+    pair = [(limbs[f"Left{k}"], limbs[f"Right{k}"]) for k in ("Arm", "UpLeg")
+            if f"Left{k}" in limbs and f"Right{k}" in limbs]
+    lateral = np.array([1.0, 0.0, 0.0])
+    if pair:
+        d = H0[pair[0][0]] - H0[pair[0][1]]
+        if np.linalg.norm(d[:2]) > 1e-6:
+            lateral = np.array([d[0], d[1], 0.0]) / np.linalg.norm(d[:2])
+    B = np.column_stack([lateral, np.cross([0.0, 0.0, 1.0], lateral), [0.0, 0.0, 1.0]])
+    Cf = (((C - t) @ R) / scale) @ B
+    V = T0 @ B
+    H = H0 @ B
+    height = np.ptp(T0[:, 2])
+    cap = CAP * height
+    tree_c = cKDTree(Cf[_sample(np.arange(len(Cf)), 20000)])
+    hips = H[limbs["Hips"]] if "Hips" in limbs else H.mean(0)
+    turned, angles = {}, {}
+
+    def score(moving, fixed, pivot, Q, region):
+        P = (moving - pivot) @ Q.T + pivot
+        fwd = np.minimum(tree_c.query(P)[0], cap).mean()
+        whole = P if fixed is None else np.vstack([P, fixed])
+        back = np.minimum(cKDTree(whole).query(region)[0], cap).mean() if len(region) else 0.0
+        return fwd + back
+
+    def search(moving, fixed, pivot, region, side, ranges):
+        best = (np.inf, 0.0, 0.0)
+        (s_lo, s_hi), (f_lo, f_hi) = ranges
+        for a in np.arange(s_lo, s_hi + 1e-9, 5.0):                   # sideways, coarse
+            v = score(moving, fixed, pivot, _turn(-side * a, 0.0), region)
+            if v < best[0]:
+                best = (v, a, 0.0)
+        for b in np.arange(f_lo, f_hi + 1e-9, 5.0):                   # forward, coarse
+            v = score(moving, fixed, pivot, _turn(-side * best[1], b), region)
+            if v < best[0]:
+                best = (v, best[1], b)
+        for step in (2.0, 1.0):                                       # both, finer
+            a0, b0 = best[1], best[2]
+            for a in a0 + step * np.arange(-2, 3):
+                for b in b0 + step * np.arange(-2, 3):
+                    v = score(moving, fixed, pivot, _turn(-side * a, b), region)
+                    if v < best[0]:
+                        best = (v, a, b)
+        return best[1], best[2]
+
+    def limb_vertices(j):
+        return np.flatnonzero(W[:, _subtree(parents, j)].sum(1) > 0.5)
+
+    def apply(j, pivot, Q):
+        inside = _subtree(parents, j)
+        sel = W[:, inside].sum(1) > 0.5
+        V[sel] = (V[sel] - pivot) @ Q.T + pivot
+        H[inside] = (H[inside] - pivot) @ Q.T + pivot
+
+    for side_name in ("Left", "Right"):
+        arm, fore = limbs.get(f"{side_name}Arm"), limbs.get(f"{side_name}ForeArm")
+        if arm is None:
+            continue
+        side = 1.0 if H[arm, 0] >= hips[0] else -1.0
+        shoulder = H[arm].copy()
+        out = side * (Cf[:, 0] - hips[0])
+        region = Cf[(out > side * (shoulder[0] - hips[0]) + 0.02 * height) & (Cf[:, 2] > hips[2])]
+        region = region[_sample(np.arange(len(region)))]
+        ids = limb_vertices(arm)
+        a, b = search(V[_sample(ids)], None, shoulder, region, side, ((-60.0, 90.0), (-45.0, 45.0)))   # lowered .. raised
+        Q = _turn(-side * a, b)
+        apply(arm, shoulder, Q)
+        angles[f"{side_name}Arm"] = (a, b)
+        turned[f"{side_name}Arm"] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
+        if fore is None:
+            continue
+        elbow = H[fore].copy()
+        f_ids = limb_vertices(fore)
+        rest_ids = np.setdiff1d(ids, f_ids)
+        a, b = search(V[_sample(f_ids)], V[_sample(rest_ids)], elbow, region, side, ((-45.0, 45.0), (-45.0, 45.0)))
+        Q = _turn(-side * a, b)
+        apply(fore, elbow, Q)
+        angles[f"{side_name}ForeArm"] = (a, b)
+        turned[f"{side_name}ForeArm"] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
+    for side_name in ("Left", "Right"):
+        leg = limbs.get(f"{side_name}UpLeg")
+        if leg is None:
+            continue
+        side = 1.0 if H[leg, 0] >= hips[0] else -1.0
+        hip = H[leg].copy()
+        region = Cf[(side * (Cf[:, 0] - hips[0]) > 0) & (Cf[:, 2] < hip[2] - 0.15 * height)]
+        region = region[_sample(np.arange(len(region)))]
+        a, b = search(V[_sample(limb_vertices(leg))], None, hip, region, side, ((-15.0, 45.0), (-45.0, 45.0)))   # in .. spread
+        Q = _turn(-side * a, b)
+        apply(leg, hip, Q)
+        angles[f"{side_name}UpLeg"] = (a, b)
+        turned[f"{side_name}UpLeg"] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
+    heads = scale * (H @ B.T) @ R.T + t
+    return ShapePrePose(character_heads=heads, turned_degrees=turned, angles=angles, alignment=(scale, R, t),
+                        seconds=time.process_time() - c0)
