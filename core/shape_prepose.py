@@ -10,9 +10,12 @@ then each limb of the template is turned about its root joint until it lies on t
 character's limb:
 
 - the upper arms about the shoulder joints (the whole arm), then the forearms about the
-  elbows, then the thighs about the hip joints (the whole leg);
-- each turn is two angles, about the body's forward axis (raising the limb sideways: a
-  T-pose's arms, a leg's spread) and about its lateral axis (forward or back), found by a
+  elbows, then the hands twisted about the forearm's axis, then the thighs about the hip
+  joints (the whole leg);
+- each turn is two angles (``_swing``), about the body's forward axis made perpendicular
+  to the limb (raising it sideways: a T-pose's arms, a leg's spread) and about the axis
+  perpendicular to both (forward or back; for a raised arm, in the horizontal plane), and
+  the hand's one angle of twist about the forearm (the flat hand and the thumb), found by a
   coarse-to-fine search of a robust two-way distance: the limb's template vertices to the
   character's vertices, and the character's vertices of the limb's region (beyond the
   shoulder sideways and above the hips for an arm; on the leg's side and below the hands'
@@ -42,7 +45,8 @@ CAP = 0.03
 #: fat female and child: 4-6 degrees; a T-pose: 44-61).
 STILL_DEGREES = 10.0
 #: The limbs turned (canonical joint names, ``core.bone_maps``) and the root they hang from.
-LIMBS = ("Hips", "LeftArm", "LeftForeArm", "RightArm", "RightForeArm", "LeftUpLeg", "RightUpLeg")
+LIMBS = ("Hips", "LeftArm", "LeftForeArm", "LeftHand", "RightArm", "RightForeArm", "RightHand", "LeftUpLeg",
+         "LeftLeg", "RightUpLeg", "RightLeg")
 #: Points per side of the search's distance terms (regular subsamples beyond it).
 SAMPLE = 1500
 
@@ -51,7 +55,8 @@ SAMPLE = 1500
 class ShapePrePose:
     """character_heads (b, 3): the template's joints carried onto the character (world
     metres); turned_degrees: limb name -> angle (degrees) of its turn (the two angles'
-    combined rotation); angles: limb name -> (sideways, forward) degrees; alignment:
+    combined rotation); angles: limb name -> (raised, turned forward) degrees of its direction
+    (``_rise``; a hand: (twist, 0)); alignment:
     (scale, R (3, 3), t (3,)) of the template onto the character (x -> scale R x + t);
     seconds: the search's CPU time."""
 
@@ -72,7 +77,8 @@ class ShapePrePose:
             vals = [self.turned_degrees[k] for k in (f"Left{kind}", f"Right{kind}") if k in self.turned_degrees]
             return " / ".join(f"{v:.0f}°" for v in vals)
         return ", ".join(f"{label} {pair(kind)}" for label, kind in
-                         (("arms", "Arm"), ("forearms", "ForeArm"), ("legs", "UpLeg")) if pair(kind))
+                         (("arms", "Arm"), ("forearms", "ForeArm"), ("hands twisted", "Hand"), ("legs", "UpLeg"))
+                         if pair(kind))
 
 
 def _sample(idx, k=SAMPLE):
@@ -80,14 +86,40 @@ def _sample(idx, k=SAMPLE):
     return idx if len(idx) <= k else idx[np.linspace(0, len(idx) - 1, k).astype(np.int64)]
 
 
-def _turn(sideways, forward):
-    """Rotation (3, 3) in the template's frame (X lateral, Y forward/back, Z up): about Y by
-    ``sideways`` then about X by ``forward`` (degrees). The search turns a limb of side
-    ``side`` (+1 at +X) by ``_turn(-side * a, b)``: a > 0 raises it sideways."""
-    a, b = np.radians(sideways), np.radians(forward)
-    Ry = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
-    Rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(b), -np.sin(b)], [0.0, np.sin(b), np.cos(b)]])
-    return Rx @ Ry
+def _swing(direction, sideways, forward):
+    """Rotation (3, 3) of a limb pointing along ``direction`` (the template's frame): about
+    the forward axis made perpendicular to it by ``sideways``, then about their cross product
+    by ``forward`` (degrees). For a hanging limb: sideways in the frontal plane, forward in
+    the sagittal one; for a horizontal arm: up/down and forward/back in the horizontal
+    plane (a T-pose's straightened elbow)."""
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / max(np.linalg.norm(d), 1e-12)
+    u = np.array([0.0, 1.0, 0.0]) - d[1] * d
+    if np.linalg.norm(u) < 1e-6:
+        u = np.array([1.0, 0.0, 0.0]) - d[0] * d
+    u /= np.linalg.norm(u)
+    return _about(np.cross(d, u), forward) @ _about(u, sideways)
+
+
+def _rise(before, after, side):
+    """(raised, forward) degrees between two directions of a limb on side ``side``: the
+    change of its elevation above the horizontal, and of its heading in the horizontal
+    plane away from the body's side (positive toward +Y)."""
+    def elevation(d):
+        return np.degrees(np.arcsin(np.clip(d[2] / max(np.linalg.norm(d), 1e-12), -1.0, 1.0)))
+
+    def heading(d):
+        return np.degrees(np.arctan2(d[1], side * d[0]))
+
+    return float(elevation(after) - elevation(before)), float(heading(after) - heading(before))
+
+
+def _about(axis, degrees):
+    """Rotation (3, 3) by ``degrees`` about the unit ``axis`` (Rodrigues)."""
+    k = np.asarray(axis, dtype=np.float64) / max(np.linalg.norm(axis), 1e-12)
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    a = np.radians(degrees)
+    return np.eye(3) + np.sin(a) * K + (1.0 - np.cos(a)) * K @ K
 
 
 def _subtree(parents, j):
@@ -176,25 +208,28 @@ def estimate(template_rest, template_heads, bone_parents, weights, limbs, charac
         back = np.minimum(cKDTree(whole).query(region)[0], cap).mean() if len(region) else 0.0
         return fwd + back
 
-    def search(moving, fixed, pivot, region, side, ranges):
+    def search(moving, fixed, pivot, region, side, ranges, direction):
+        def turn(a, b):
+            return _swing(direction, -side * a, b)
+
         best = (np.inf, 0.0, 0.0)
         (s_lo, s_hi), (f_lo, f_hi) = ranges
         for a in np.arange(s_lo, s_hi + 1e-9, 5.0):                   # sideways, coarse
-            v = score(moving, fixed, pivot, _turn(-side * a, 0.0), region)
+            v = score(moving, fixed, pivot, turn(a, 0.0), region)
             if v < best[0]:
                 best = (v, a, 0.0)
         for b in np.arange(f_lo, f_hi + 1e-9, 5.0):                   # forward, coarse
-            v = score(moving, fixed, pivot, _turn(-side * best[1], b), region)
+            v = score(moving, fixed, pivot, turn(best[1], b), region)
             if v < best[0]:
                 best = (v, best[1], b)
         for step in (2.0, 1.0):                                       # both, finer
             a0, b0 = best[1], best[2]
             for a in a0 + step * np.arange(-2, 3):
                 for b in b0 + step * np.arange(-2, 3):
-                    v = score(moving, fixed, pivot, _turn(-side * a, b), region)
+                    v = score(moving, fixed, pivot, turn(a, b), region)
                     if v < best[0]:
                         best = (v, a, b)
-        return best[1], best[2]
+        return best[1], best[2], turn(best[1], best[2])
 
     def limb_vertices(j):
         return np.flatnonzero(W[:, _subtree(parents, j)].sum(1) > 0.5)
@@ -215,21 +250,56 @@ def estimate(template_rest, template_heads, bone_parents, weights, limbs, charac
         region = Cf[(out > side * (shoulder[0] - hips[0]) + 0.02 * height) & (Cf[:, 2] > hips[2])]
         region = region[_sample(np.arange(len(region)))]
         ids = limb_vertices(arm)
-        a, b = search(V[_sample(ids)], None, shoulder, region, side, ((-60.0, 90.0), (-45.0, 45.0)))   # lowered .. raised
-        Q = _turn(-side * a, b)
-        apply(arm, shoulder, Q)
-        angles[f"{side_name}Arm"] = (a, b)
-        turned[f"{side_name}Arm"] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
+        f_ids = limb_vertices(fore) if fore is not None else np.zeros(0, dtype=np.int64)
+        rest_ids = np.setdiff1d(ids, f_ids)
+        hand = limbs.get(f"{side_name}Hand")
+        total = {f"{side_name}Arm": np.eye(3), f"{side_name}ForeArm": np.eye(3)}
+        before = {f"{side_name}Arm": (H[fore] if fore is not None else V[ids].mean(0)) - H[arm]}
+        if fore is not None:
+            before[f"{side_name}ForeArm"] = (H[hand] if hand is not None else V[f_ids].mean(0)) - H[fore]
+        # twice: the first upper-arm turn also lines up the template's bent forearm, which the
+        # forearm's turn then straightens; the second corrects the upper arm for it (the
+        # elbows of the T-pose average male: 68 mm off after one pass)
+        for rounds in range(2):
+            direction = (H[fore] if fore is not None else V[ids].mean(0)) - H[arm]
+            reach = ((-60.0, 90.0), (-45.0, 45.0)) if rounds == 0 else ((-20.0, 20.0), (-20.0, 20.0))
+            a, b, Q = search(V[_sample(ids)], None, H[arm].copy(), region, side, reach, direction)
+            apply(arm, H[arm].copy(), Q)                              # sideways: lowered .. raised
+            total[f"{side_name}Arm"] = Q @ total[f"{side_name}Arm"]
+            if fore is None:
+                break
+            elbow = H[fore].copy()
+            direction = (H[hand] if hand is not None else V[f_ids].mean(0)) - elbow
+            reach = ((-45.0, 45.0), (-60.0, 60.0)) if rounds == 0 else ((-20.0, 20.0), (-20.0, 20.0))
+            a, b, Q = search(V[_sample(f_ids)], V[_sample(rest_ids)], elbow, region, side, reach, direction)
+            apply(fore, elbow, Q)
+            total[f"{side_name}ForeArm"] = Q @ total[f"{side_name}ForeArm"]
+        for key, Q in total.items():
+            if key.endswith("ForeArm") and fore is None:
+                continue
+            turned[key] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
+            angles[key] = _rise(before[key], Q @ before[key], side)
         if fore is None:
             continue
         elbow = H[fore].copy()
-        f_ids = limb_vertices(fore)
-        rest_ids = np.setdiff1d(ids, f_ids)
-        a, b = search(V[_sample(f_ids)], V[_sample(rest_ids)], elbow, region, side, ((-45.0, 45.0), (-45.0, 45.0)))
-        Q = _turn(-side * a, b)
-        apply(fore, elbow, Q)
-        angles[f"{side_name}ForeArm"] = (a, b)
-        turned[f"{side_name}ForeArm"] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
+        if hand is None:
+            continue
+        # the hand's twist about the forearm (a T-pose's palms face down, an A-pose's in):
+        # the flat hand and the thumb set it, the round forearm barely
+        wrist = H[hand].copy()
+        axis = wrist - elbow
+        h_ids = limb_vertices(hand)
+        moving, fixed = V[_sample(h_ids)], V[_sample(np.setdiff1d(ids, h_ids))]
+        best = (np.inf, 0.0)
+        for step, centre, reach in ((15.0, 0.0, 180.0), (5.0, None, 10.0), (1.0, None, 4.0)):
+            c = best[1] if centre is None else centre
+            for tw in c + np.arange(-reach, reach + 1e-9, step):
+                v = score(moving, fixed, wrist, _about(axis, tw), region)
+                if v < best[0]:
+                    best = (v, tw)
+        apply(hand, wrist, _about(axis, best[1]))
+        angles[f"{side_name}Hand"] = (best[1], 0.0)
+        turned[f"{side_name}Hand"] = abs(((best[1] + 180.0) % 360.0) - 180.0)
     for side_name in ("Left", "Right"):
         leg = limbs.get(f"{side_name}UpLeg")
         if leg is None:
@@ -238,10 +308,13 @@ def estimate(template_rest, template_heads, bone_parents, weights, limbs, charac
         hip = H[leg].copy()
         region = Cf[(side * (Cf[:, 0] - hips[0]) > 0) & (Cf[:, 2] < hip[2] - 0.15 * height)]
         region = region[_sample(np.arange(len(region)))]
-        a, b = search(V[_sample(limb_vertices(leg))], None, hip, region, side, ((-15.0, 45.0), (-45.0, 45.0)))   # in .. spread
-        Q = _turn(-side * a, b)
+        knee = limbs.get(f"{side_name}Leg")
+        leg_ids = limb_vertices(leg)
+        direction = (H[knee] if knee is not None else V[leg_ids].mean(0)) - hip
+        a, b, Q = search(V[_sample(leg_ids)], None, hip, region, side, ((-15.0, 45.0), (-45.0, 45.0)),
+                         direction)                                   # sideways: in .. spread
         apply(leg, hip, Q)
-        angles[f"{side_name}UpLeg"] = (a, b)
+        angles[f"{side_name}UpLeg"] = _rise(direction, Q @ direction, side)
         turned[f"{side_name}UpLeg"] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
     heads = scale * (H @ B.T) @ R.T + t
     return ShapePrePose(character_heads=heads, turned_degrees=turned, angles=angles, alignment=(scale, R, t),

@@ -248,11 +248,11 @@ def test_batch_fit_pre_poses_and_transfers_onto_the_t_pose_character(tmp_path):
     from test_batch import batch
 
     settings = build_scene("mpfb")
-    posed = posed_source(settings)
+    posed = posed_source(settings).name
     path = tmp_path / "t_pose.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
     out = tmp_path / "fitted.blend"
-    run = batch([path, "--source", settings.source.name, "--posed-source", posed.name,
+    run = batch([path, "--source", settings.source.name, "--posed-source", posed,
                  "--target", "t_pose_character", "--frame", "1", "--fit", "--output", out], tmp_path, timeout=900)
     assert "fit: pre-posed from 144 bones of armature 't_pose_rig'" in run.stderr
     assert "fit: fit within 1.5 mm on every part" in run.stderr
@@ -267,7 +267,7 @@ def test_batch_fit_pre_poses_and_transfers_onto_the_t_pose_character(tmp_path):
     # judged again from the output .blend: her own mesh in the result's shape key
     bpy.ops.wm.open_mainfile(filepath=str(out), load_ui=False)
     settings = bpy.context.scene.shape_transfer
-    settings.posed_source = bpy.data.objects[posed.name]
+    settings.posed_source = bpy.data.objects[posed]
     settings.target = bpy.data.objects["t_pose_character"]
     result = bpy.data.objects[report["result_object"]]
     key = result.data.shape_keys.key_blocks[-1]
