@@ -804,15 +804,7 @@ class Batch:
             self.log(f"template fit of '{target.name}': reused ('{obj.name}' in the scene)")
         else:
             self.log(f"fitting the template onto '{target.name}' ({reason}; about a minute)")
-            shown = [-1]
-
-            def progress(done, total):
-                stage = done * 8 // max(total, 1)
-                if stage != shown[0]:
-                    shown[0] = stage
-                    self.log(f"fit: step {done} of {total}, {time.perf_counter() - t:.0f} s")
-                return False
-
+            progress = self._fit_progress("fit", t)
             try:
                 template_rest = mio.rest_vertices(source)
                 landmarks, line = fit_ops.rig_landmarks_of(source, target, template_rest)
@@ -834,6 +826,18 @@ class Batch:
         self.log(f"fit: {self.fit.report.get('text', '?')}; {fit_store.far_line(self.fit.binding.far_count)}")
         if self.fit.report.get("bad"):
             self.log(f"warning: {self.fit.report['text']}")
+
+    def _fit_progress(self, label, started):
+        """A fit's progress callback that logs about eight lines over the fit (never stops it)."""
+        shown = [-1]
+
+        def progress(done, total):
+            stage = done * 8 // max(total, 1)
+            if stage != shown[0]:
+                shown[0] = stage
+                self.log(f"{label}: step {done} of {total}, {time.perf_counter() - started:.0f} s")
+            return False
+        return progress
 
     def _drive(self, vertices):
         """--fit-source: the template the posed source's vertices drive; else the vertices."""
@@ -864,15 +868,7 @@ class Batch:
             self.log(f"template fit of source '{source.name}': reused ('{obj.name}' in the scene)")
         else:
             self.log(f"fitting the template '{target.name}' onto source '{source.name}' ({reason}; about a minute)")
-            shown = [-1]
-
-            def progress(done, total):
-                stage = done * 8 // max(total, 1)
-                if stage != shown[0]:
-                    shown[0] = stage
-                    self.log(f"source fit: step {done} of {total}, {time.perf_counter() - t:.0f} s")
-                return False
-
+            progress = self._fit_progress("source fit", t)
             try:
                 out = st.compute_source_fit(mio.rest_vertices(target), mio.polygons(target), labels, names,
                                             mio.rest_vertices(source), mio.polygons(source),

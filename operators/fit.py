@@ -5,7 +5,7 @@
 (``core.template_fit``), binds the Target's own vertices to the fitted template
 (``core.binding``) and stores both in the .blend (``fit_store``: an add-on-owned fit
 object parented to the Target; the Target itself is not changed). It is a
-``jobs.StepJob``, driven like the transfer: modal with progress and Esc in the UI,
+``jobs.FitStepJob``, driven like the transfer: modal with progress and Esc in the UI,
 synchronous headless. A fit that is still current (the same Target mesh, the same Source
 and parts) is reused without fitting again. A fit off by more than 1.5 mm on a part
 is stored and reported as a warning naming the part and how far.
@@ -13,15 +13,13 @@ is stored and reported as a warning naming the part and how far.
 
 from __future__ import annotations
 
-import time
-
 import bpy
 import numpy as np
 
 from . import fit_store, mesh_io
 from .common import free_to_run, gather_inputs, part_labels, settings_of
 from .fit_store import far_line
-from .jobs import StepJob
+from .jobs import FitStepJob
 from .transfer import TransferDriver
 
 #: A part whose mean fit distance exceeds this (mm) makes the fit's report a warning.
@@ -159,12 +157,10 @@ def compute_fit(template_rest, template_polygons, labels, part_names, character_
     return local(fit.vertices), bound, summary, error_mm, pose
 
 
-class FitJob(StepJob):
+class FitJob(FitStepJob):
     """Fit, bind and measure in a worker thread; store on the main thread. No frames are
     read (the rest meshes are read in the constructor). ``cancel()`` stops between two
     iterations of the fit: nothing is stored."""
-
-    cancel_status = "Cancelling the fit: nothing is stored…"
 
     def __init__(self, context, force=False):
         super().__init__(context, ())
@@ -185,47 +181,15 @@ class FitJob(StepJob):
         existing = fit_store.find_fit_object(context.scene, inp.target)
         self.reused = (not force and existing is not None
                        and fit_store.stale_reason(existing, inp.target, self.template_key, inp.source) is None)
-        if self.reused:
-            self.phase = 'DONE'
-        self.done, self.total = 0, 1
-        self.stage = "aligning"
-        self.output = None
-        self.message = ""
-        self.bad = False
-        self.started = time.perf_counter()
-
-    @property
-    def fraction(self):
-        return 1.0 if self.phase == 'DONE' else 0.9 * self.done / max(self.total, 1) + (self.phase == 'WRITE') * 0.1
-
-    @property
-    def status(self):
-        if self.phase == 'SOLVE':
-            return (f"Fitting the template onto '{self.character_name}': {self.stage} "
-                    f"(step {min(self.done + 1, self.total)} of {self.total}, "
-                    f"{time.perf_counter() - self.started:.0f} s)")
-        if self.phase == 'WRITE':
-            return "Storing the fit"
-        return "Cancelled" if self.cancelled else "Done"
-
-    def read_frame(self, scene, frame):  # no frames
-        raise AssertionError("the fit reads no frames")
+        self.fitting = f"the template onto '{self.character_name}'"
+        self.start_progress(self.reused)
 
     def work(self):
         inp = self.inputs
-
-        def progress(done, total):
-            self.done, self.total = done, total
-            self.stage = "fitting" if done < total else "binding and measuring"
-            return self.cancelled
-
         self.output = compute_fit(inp.source_rest, inp.polygons, self.labels, self.part_names,
-                                  inp.character_rest, inp.character_polygons, self.matrix, progress,
+                                  inp.character_rest, inp.character_polygons, self.matrix, self.progress,
                                   landmarks=self.landmarks, root=inp.root)
         self.prepose_line = self.output[2].setdefault("prepose", self.prepose_line)
-
-    def has_output(self):
-        return self.output is not None and not self.cancelled
 
     def write(self, scene):
         objects = bpy.data.objects

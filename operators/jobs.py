@@ -18,6 +18,8 @@ Blender data, across steps (undo and file loads make references invalid).
 
 from __future__ import annotations
 
+import time
+
 import bpy
 
 from .. import core
@@ -120,3 +122,48 @@ class StepJob:
             self.cancelled = True
         except Exception as error:  # noqa: BLE001 - re-raised on the main thread by step()
             self.error = error
+
+
+class FitStepJob(StepJob):
+    """A template fit as a job (``fit.FitJob``, ``source_topology.SourceFitJob``): no
+    frames, progress by the fit's iterations (``progress`` is the core's callback), Esc
+    stores nothing. A subclass sets ``fitting`` (what the status names) and calls
+    ``start_progress`` at the end of its constructor; it implements ``work`` and ``write``."""
+
+    cancel_status = "Cancelling the fit: nothing is stored…"
+
+    def start_progress(self, reused):
+        if reused:
+            self.phase = 'DONE'
+        self.done, self.total = 0, 1
+        self.stage = "aligning"
+        self.output = None
+        self.message = ""
+        self.bad = False
+        self.started = time.perf_counter()
+
+    def progress(self, done, total):
+        """The fit's progress callback (worker thread): True asks it to stop."""
+        self.done, self.total = done, total
+        self.stage = "fitting" if done < total else "binding and measuring"
+        return self.cancelled
+
+    @property
+    def fraction(self):
+        return 1.0 if self.phase == 'DONE' else 0.9 * self.done / max(self.total, 1) + (self.phase == 'WRITE') * 0.1
+
+    @property
+    def status(self):
+        if self.phase == 'SOLVE':
+            return (f"Fitting {self.fitting}: {self.stage} "
+                    f"(step {min(self.done + 1, self.total)} of {self.total}, "
+                    f"{time.perf_counter() - self.started:.0f} s)")
+        if self.phase == 'WRITE':
+            return "Storing the fit"
+        return "Cancelled" if self.cancelled else "Done"
+
+    def read_frame(self, scene, frame):  # no frames
+        raise AssertionError("the fit reads no frames")
+
+    def has_output(self):
+        return self.output is not None and not self.cancelled

@@ -20,7 +20,6 @@ template. The Source, the Posed Source and the Target are never written to.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import bpy
@@ -28,7 +27,7 @@ import numpy as np
 
 from . import fit_store, mesh_io
 from .common import part_labels, plural, settings_of
-from .jobs import StepJob
+from .jobs import FitStepJob
 
 ROLE = 'SOURCE'
 #: A part whose mean fit distance exceeds this (mm) makes the fit's report a warning (as a Target's).
@@ -269,12 +268,10 @@ def store(scene, source, template, output, part_names, key):
                                error_mm, key, fit_store.mesh_fingerprint(source), role=ROLE)
 
 
-class SourceFitJob(StepJob):
+class SourceFitJob(FitStepJob):
     """*Fit Template › Source*: fit the Target's mesh (the template) onto the Source in a
     worker thread, store on the main thread (``fit.FitJob``'s machinery: progress, Esc
     stores nothing). A current fit is reused without fitting."""
-
-    cancel_status = "Cancelling the fit: nothing is stored…"
 
     def __init__(self, context, force=False):
         super().__init__(context, ())
@@ -305,43 +302,12 @@ class SourceFitJob(StepJob):
             self.source_rest = mesh_io.rest_vertices(source)
             self.source_polygons = mesh_io.polygons(source)
             self.matrix = np.array(source.matrix_world, dtype=np.float64)
-        else:
-            self.phase = 'DONE'
-        self.done, self.total = 0, 1
-        self.stage = "aligning"
-        self.output = None
-        self.message = ""
-        self.bad = False
-        self.started = time.perf_counter()
-
-    @property
-    def fraction(self):
-        return 1.0 if self.phase == 'DONE' else 0.9 * self.done / max(self.total, 1) + (self.phase == 'WRITE') * 0.1
-
-    @property
-    def status(self):
-        if self.phase == 'SOLVE':
-            return (f"Fitting the template '{self.template_name}' onto Source '{self.source_name}': {self.stage} "
-                    f"(step {min(self.done + 1, self.total)} of {self.total}, "
-                    f"{time.perf_counter() - self.started:.0f} s)")
-        if self.phase == 'WRITE':
-            return "Storing the fit"
-        return "Cancelled" if self.cancelled else "Done"
-
-    def read_frame(self, scene, frame):  # no frames
-        raise AssertionError("the fit reads no frames")
+        self.fitting = f"the template '{self.template_name}' onto Source '{self.source_name}'"
+        self.start_progress(self.reused)
 
     def work(self):
-        def progress(done, total):
-            self.done, self.total = done, total
-            self.stage = "fitting" if done < total else "binding and measuring"
-            return self.cancelled
-
         self.output = compute_source_fit(self.template_rest, self.template_polygons, self.labels, self.part_names,
-                                         self.source_rest, self.source_polygons, self.matrix, progress)
-
-    def has_output(self):
-        return self.output is not None and not self.cancelled
+                                         self.source_rest, self.source_polygons, self.matrix, self.progress)
 
     def write(self, scene):
         objects = bpy.data.objects
