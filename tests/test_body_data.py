@@ -167,17 +167,20 @@ def _hand_vs_body(topo, body, pose, side):
     posed body, closed: that arm's vertices are replaced by its unposed arm moved 2 m
     out sideways (the seam becomes a thin tube away from everything). Ray parity with a
     majority of three directions; depth/gap = distance to the nearest surface point.
-    ``side`` "leg.L"/"leg.R": the distal half of that thigh, the leg moved 2 m down."""
+    ``side`` "leg.L"/"leg.R": the distal half of that thigh, the leg moved 2 m down;
+    "ankle.L"/"ankle.R": the distal half of that shin and the foot, the leg moved so."""
     from mathutils import Vector
     from mathutils.bvhtree import BVHTree
 
     V = bd.skin(topo, body, pose)
-    if side.startswith("leg"):
+    if side.startswith(("leg", "ankle")):
         s = side[-1]
         arm_parts = {f"{p}.{s}" for p in ("thigh", "shin", "foot")}
         away = np.array([0.0, 0.0, -2.0])
-        th = topo.parts[f"thigh.{s}"]
+        th = topo.parts[f"thigh.{s}" if side.startswith("leg") else f"shin.{s}"]
         probe = th[body.rest[th, 2] < np.median(body.rest[th, 2])]
+        if side.startswith("ankle"):
+            probe = np.concatenate([probe, topo.parts[f"foot.{s}"]])
     else:
         arm_parts = {f"{p}.{side}" for p in ("upperarm", "forearm", "hand")}
         away = np.array([2.0 if side == "L" else -2.0, 0.0, 0.0])
@@ -299,7 +302,7 @@ def test_checking_contact_poses_touch_without_entering(topo):
              "hand_on_opposite_thigh": "R", "seated_hands_on_knees": "LR",
              "seated_hand_on_opposite_knee": "R", "hand_on_belly": "R", "hand_on_shoulder": "R",
              "sitting": "LR", "arms_crossed": "LR", "hands_clasped": "LR", "clapping": "LR",
-             "hand_on_lower_back": "R", "hand_on_thigh": "R", "legs_crossed": ("leg.L", "L", "R")}
+             "hand_on_lower_back": "R", "hand_on_thigh": "R", "legs_crossed": ("ankle.L", "L", "R")}
     checked = 0
     for name in bd.list_bodies():
         b = bd.load_body(name)

@@ -52,10 +52,15 @@ CONTACT_POSES = ("hand_on_hip", "hand_on_chest", "hand_on_head", "hand_on_cheek"
                  "hands_clasped", "clapping", "hand_on_lower_back", "hand_on_thigh", "legs_crossed")
 # ArmIK attributes per pose (fixtures_ik.solve_pose ``options``): the lower back is reached
 # from upper arms extended backward and rotated inward, not from the forward grid.
+# Hand to hand stops after the first round if it is clean (``stop_clean``: the right palm,
+# solved last, lies on the left one already); legs_crossed has one round (the leg is solved
+# first and nothing solved after it moves what it touches: each palm goes onto its thigh).
 POSE_OPTIONS = {"hand_on_lower_back": {"start_grid": "behind", "multistart": "best"},
                 "hand_on_thigh": {"start_grid": "low", "multistart": "best"},
-                **{p: {"multistart": "best"} for p in ("hands_clasped", "clapping", "legs_crossed",
-                                                      "seated_hand_on_opposite_knee",
+                "legs_crossed": {"multistart": "best", "rounds": 1},
+                **{p: {"multistart": "best", "stop_clean": True, "normal_weight": 0.2}
+                   for p in ("hands_clasped", "clapping")},
+                **{p: {"multistart": "best"} for p in ("seated_hand_on_opposite_knee",
                                                       "hand_on_opposite_thigh")}}
 TUNING_CONTACT = ("hand_on_belly", "hand_on_shoulder", "arms_crossed", "sitting")
 # the two bench sources first: their solutions warm-start the others
@@ -187,9 +192,14 @@ def contact_pose(rig, name, down, topo, body):
     if name == "hand_on_opposite_thigh":  # standing, right palm on the front of the left thigh
         # issue 15: upright, the mid-thigh (0.55) is out of the right arm's reach except
         # through the belly (forearm 6.5-26 mm inside on all 5 bodies tried): the trunk
-        # leans 20 deg forward and turns 15 deg to the left, the palm goes higher (0.4)
-        base[0, rig.index["spine04"]] = fp.compose(deg(20.0) * -X, deg(15.0) * Z)
-        return base, [("R", lambda V: _along(V, P["thigh.L"], P["shin.L"], 0.4, -Y - 0.4 * X))]
+        # leans 20 deg forward and turns 15 deg to the left, the palm goes higher (0.3).
+        # Forward is +X on spine04 (a bone above its head: -X, as first written, leaned it
+        # 20 deg BACK, the head 0.21 m backward, the right shoulder 0.67 m from the target
+        # at 0.4 for an arm of 0.61 m; forward and at 0.3 it is 0.57 m away: measured on
+        # the average male; solved so: palm gap 6.0 mm, forearm 3.9 mm inside). Now 30 deg
+        # forward and 20 deg left (0.53 m away): the arm hangs more in front of the belly.
+        base[0, rig.index["spine04"]] = fp.compose(deg(30.0) * X, deg(20.0) * Z)
+        return base, [("R", lambda V: _along(V, P["thigh.L"], P["shin.L"], 0.3, -Y - 0.4 * X))]
     if name == "hand_on_thigh":       # standing, right palm on the outer front of the right thigh
         return base, [("R", lambda V: _along(V, P["thigh.R"], P["shin.R"], 0.35, -X - 0.8 * Y))]
     if name == "hand_on_lower_back":  # right palm on the right side of the lower back
@@ -204,27 +214,67 @@ def contact_pose(rig, name, down, topo, body):
         # lower belly; clapping: in front of the chest, arms further out.
         part, t, ahead = (("belly", 0.3, 0.10) if name == "hands_clasped" else ("chest", 0.5, 0.22))
         palm_l = _palm_vertices(topo, body, "L")
+        # The rest hands' thumbs are opposed: their tips stand 47.8 mm out of the palm
+        # (beyond its centroid, along its normal; the fingers 7.4 mm, the heel 18.5 mm; the
+        # average male): two palms cannot meet past them (the first runs: hands 7-19 mm
+        # inside each other). The thumbs are turned into the palm plane, as when clapping.
+        for side in "LR":
+            j, r = _thumb_in(topo, body, side)
+            base[0, j] = r
 
         def meet(V):
             idx = P[part]
             z = V[idx, 2]
             point = np.array([0.0015, V[idx, 1].min() - ahead * s, z.min() + t * (z.max() - z.min())])
             return point, X
-        # the right palm centre onto the left one, facing it: a point target too (a surface
-        # target lets the palm touch the thin hand from its back: measured 26.7 mm palm gap)
-        return base, [("L", meet), ("R", lambda V: (V[palm_l].mean(0), -X))]
-    if name == "legs_crossed":        # seated, the hollow of the left knee on the right thigh
-        base = fp.sitting_legs(rig, base)   # near its knee; the palms on the thighs (LegIK)
 
-        def top(side, frac):
-            return lambda V: _along(V, P[f"thigh.{side}"], P[f"shin.{side}"], frac, Z)
-        return base, [("leg.L", top("R", 0.75)), ("L", top("L", 0.45)), ("R", top("R", 0.35))]
+        def onto_left(V):
+            # the right palm centred on the left one along it, its nearest vertex touching
+            # the left hand ("touch"), facing it firmly. A point target for the centre pulls
+            # the palms' bulges (thenar, heel: 17 mm beyond the centroid) into each other;
+            # a surface target picked as a left-palm vertex let the palm touch the back of
+            # the hand (26.7 mm palm gap, the first definition)
+            Q = V[palm_l]
+            n = np.linalg.svd(Q - Q.mean(0), full_matrices=False)[2][2]
+            return Q.mean(0), (n if n[0] < 0 else -n), "touch"
+        return base, [("L", meet), ("R", onto_left)]
+    if name == "legs_crossed":        # seated, the left ankle on the right thigh near its
+        base = fp.sitting_legs(rig, base)   # knee ("figure four"), the palms on the thighs
+
+        def top(side, frac, lean=0.0):
+            return lambda V: _along(V, P[f"thigh.{side}"], P[f"shin.{side}"], frac, Z + lean * X)
+        # (the first definition, the hollow of the left knee on the right thigh, cannot be
+        # clean: fixtures_ik.AnkleIK). The right palm on the outer top of its thigh, away
+        # from the left shin.
+        return base, [("ankle.L", top("R", 0.8)), ("L", top("L", 0.45)), ("R", top("R", 0.3, -0.5))]
     if name in ("seated_hands_on_knees", "seated_hand_on_opposite_knee"):
         base = fp.sitting_legs(rig, base)
         if name == "seated_hands_on_knees":
             return base, [("L", knee("L", 0.0)), ("R", knee("R", 0.0))]
-        return base, [("R", knee("L", -0.3))]
+        # the trunk turns 20 deg toward the left knee and leans 10 deg forward (upright the
+        # right shoulder is 0.57 m from it, the arm 0.61 m long; solved so on the average
+        # male: palm gap 8.3 mm): 0.48 m. The palm on the top of the knee, as on the own
+        # knees (on its inner top side, -0.3 X, the fingers met the knee first: palm gap
+        # 6.5 mm with the turn, 8.3 mm without)
+        base[0, rig.index["spine04"]] = fp.compose(deg(10.0) * X, deg(20.0) * Z)
+        return base, [("R", knee("L", 0.0))]
     raise KeyError(name)
+
+
+def _thumb_in(topo, body, side):
+    """(bone index, rotation vector) turning the thumb (finger1-1, with its children) about
+    its rest head so that its direction (head of finger1-1 to tail of finger1-3) lies in
+    the plane of the palm (normal: ``ArmIK.palm_normal``)."""
+    import fixtures_ik
+    ix = {n: i for i, n in enumerate(topo.bone_names)}
+    j = ix[f"finger1-1.{side}"]
+    d = body.bone_tails[ix[f"finger1-3.{side}"]] - body.bone_heads[j]
+    d = d / np.linalg.norm(d)
+    n = fixtures_ik.ArmIK(topo, body, side, None).palm_normal
+    d2 = d - (d @ n) * n
+    d2 = d2 / np.linalg.norm(d2)
+    axis = np.cross(d, d2)
+    return j, np.arcsin(min(1.0, np.linalg.norm(axis))) * axis / max(np.linalg.norm(axis), 1e-12)
 
 
 def _palm_vertices(topo, body, side):
@@ -405,12 +455,19 @@ def _solve_one(ik, topo, b, rig, geo, down, pname, x_ref, log, crossed_first=0):
     name = b.name
     t = time.time()
     base, targets, options, variants = _definition(ik, topo, b, rig, down, pname, crossed_first)
-    rot, root, info, xs = ik.solve_pose(topo, b, pname, base, rig, geo, targets, x_init=x_ref,
-                                        options=options)
+
+    def solve_pose(topo, b, pname, base, rig, geo, targets, x_init=None, options=None):
+        out = ik.solve_pose(topo, b, pname, base, rig, geo, targets, x_init=x_init, options=options)
+        if {side for side, _ in targets} == {"R"}:   # the free left hand touches nothing
+            m = ik.measure(topo, b, "L", out[0], out[1], geo)
+            out[2].update(free_hand_inside_L=m["hand_inside"], free_hand_depth_mm_L=m["hand_depth_mm"])
+        return out
+    rot, root, info, xs = solve_pose(topo, b, pname, base, rig, geo, targets, x_init=x_ref,
+                                     options=options)
     clean = ik.is_clean(info)
     if not clean and x_ref is not None:   # the warm start fell into a bad minimum
-        rot2, root2, info2, xs2 = ik.solve_pose(topo, b, pname, base, rig, geo, targets,
-                                                options=options)
+        rot2, root2, info2, xs2 = solve_pose(topo, b, pname, base, rig, geo, targets,
+                                             options=options)
         if ik.is_clean(info2) or ik.badness(info2) < ik.badness(info):
             rot, root, info, xs = rot2, root2, info2, xs2
         clean = ik.is_clean(info)
@@ -418,8 +475,8 @@ def _solve_one(ik, topo, b, rig, geo, down, pname, x_ref, log, crossed_first=0):
         if clean:
             break
         targets = ik.pose_targets(topo, b, pname, v)
-        rot2, root2, info2, xs2 = ik.solve_pose(topo, b, pname, base, rig, geo, targets,
-                                                options=ik.CROSSED_OPTIONS[v])
+        rot2, root2, info2, xs2 = solve_pose(topo, b, pname, base, rig, geo, targets,
+                                             options=ik.CROSSED_OPTIONS[v])
         log(f"  {pname} {name} variant {v}: badness {ik.badness(info2):.1f} mm")
         if ik.is_clean(info2) or ik.badness(info2) < ik.badness(info):
             rot, root, info, xs = rot2, root2, info2, xs2

@@ -132,6 +132,11 @@ class ArmIK:
         return out
 
     up_limit = np.pi   # bound on each upper-arm rotation-vector component (rad)
+    # the closed 'body' (``body_surface``) of the current solve: a negative nearest-face
+    # distance counts only if ray parity on it agrees (set by ``solve_pose``; None: no check)
+    closed = None
+    normal_weight = None   # of the palm-normal residual (None: 0.2 for a point target, else 0.02)
+    parity = True   # solve_pose sets ``closed`` (False: the sessions 1-7 solver, nearest face only)
     twist_limit = np.radians(90.0)   # forearm twist bound (rad)
 
     def solve(self, base, root, target, target_normal, surf, x0=None, max_nfev=200, free=False):
@@ -167,8 +172,12 @@ class ArmIK:
             rot = self.rotations(base, x)
             pts, n = self.pose_check(rot, root)
             sd, _, _ = surf.signed_distance(pts, max_dist=0.05)
+            sd = _parity_sign(sd, pts, self.closed)
+            palm_sd = sd[self.palm_in_hand].copy()
+            far = np.flatnonzero(~np.isfinite(palm_sd))   # beyond 5 cm (or an open rim): look further
+            if len(far):
+                palm_sd[far] = surf.signed_distance(pts[self.palm_in_hand[far]], max_dist=0.5)[0]
             sd = np.minimum(sd, 0.05)
-            palm_sd, _, _ = surf.signed_distance(pts[self.palm_in_hand], max_dist=0.5)
             palm_sd = np.minimum(palm_sd, 0.5)   # inf = no opinion (beyond 0.5 m or an open rim)
             c = pts[self.palm_in_hand].mean(0)
             if free:                                         # palm centre on the point
@@ -177,12 +186,28 @@ class ArmIK:
                 r_tan = 1.0 * (T @ (c - target))             # palm centred on the target
                 r_gap = 3.0 * np.atleast_1d(palm_sd.min() - 0.0005)  # nearest palm vertex touches
             # palm faces the surface (10x firmer for a point target: a hand to meet)
-            r_nrm = (0.2 if free else 0.02) * (n + target_normal)
+            w_nrm = self.normal_weight or (0.2 if free else 0.02)
+            r_nrm = w_nrm * (n + target_normal)
             r_hand = 3.0 * np.maximum(0.0, -sd[:nh])          # hand stays outside
             r_limb = 1.0 * np.maximum(0.0, self.limb_margin - sd[nh:nh + nl])  # arm clear
             r_reg = 0.01 * (x - x0)
             return np.concatenate([r_tan, r_gap, r_nrm, r_hand, r_limb, r_reg])
         return residuals
+
+
+def _parity_sign(sd, pts, closed):
+    """``sd`` with the sign of each negative distance confirmed by ray parity on the closed
+    body: the nearest face's normal is wrong where the nearest point lies on an edge or a
+    vertex between faces facing apart (thin fingers and toes, LBS folds at a bent knee); the
+    contact-free clearance had -234 mm from it (the tall thin female's squat)."""
+    if closed is None:
+        return sd
+    neg = np.flatnonzero(np.isfinite(sd) & (sd < 0))
+    if len(neg):
+        sd = sd.copy()
+        out = neg[~closed.inside(pts[neg])]
+        sd[out] = -sd[out]
+    return sd
 
 
 class LegIK(ArmIK):
@@ -193,7 +218,10 @@ class LegIK(ArmIK):
     shin and foot (at most 3 mm inside anything): the same acceptance, ``CLEAN``.
     ``side`` is "leg.L" or "leg.R"."""
 
-    START_GRID = dict(front=((15.0, 30.0), (15.0, 30.0), (0.0, 20.0)))
+    # thigh lift, swing across, knee: the knee also opens (negative) from the seated 88 deg:
+    # a thigh lifted by 20-35 deg with the knee kept bent swings the shin back into the
+    # other knee (the first grid, knee 0/+20 only: shin/foot 29-85 mm "inside")
+    START_GRID = dict(front=((20.0, 35.0), (20.0, 35.0), (-40.0, -20.0, 0.0)))
     twist_limit = np.radians(15.0)
     up_limit = 1.5
 
@@ -267,8 +295,69 @@ class LegIK(ArmIK):
         return out
 
 
+class AnkleIK(LegIK):
+    """A leg crossed ankle-on-knee ("figure four", issue 15): the outer side of the distal
+    shin rests on the other thigh near its knee. The same bones and solver as ``LegIK``;
+    the "palm" is a patch on the lateral side of the shin above the ankle, the "hand" the
+    distal half of the shin and the foot (at most 8 mm deep), the "limb" the distal half of
+    the thigh and the proximal half of the shin (at most 3 mm inside anything). ``side``
+    is "ankle.L" or "ankle.R".
+
+    Why not thigh over thigh (``LegIK``, the first legs_crossed): with the hollow of the
+    knee on the other thigh near its knee, the crossing thigh starts at hip height and
+    rises over the other thigh along its whole length (their axes are 0.18 m apart at the
+    hips, two radii are 0.15 m): its distal half sinks 33-58 mm into the other thigh
+    (parity-confirmed), more than the 8 mm a hand may; soft thighs flatten there."""
+
+    START_GRID = dict(front=((15.0, 30.0), (60.0, 80.0), (10.0, 30.0)))
+    twist_limit = np.radians(15.0)
+    up_limit = 2.0
+
+    def __init__(self, topo, body, side, rig):   # noqa: D107
+        super().__init__(topo, body, "leg." + side.split(".")[1], rig)
+        self.side = side
+        s, rest, P = self.leg, body.rest, topo.parts
+        out = np.array([1.0 if s == "L" else -1.0, 0.0, 0.0])
+        sh, th = P[f"shin.{s}"], P[f"thigh.{s}"]
+        c0 = _along(rest, sh, P[f"foot.{s}"], 0.85, out)
+        self.palm_contact = c0
+        self.palm = sh[np.linalg.norm(rest[sh] - rest[c0], axis=1) < 0.04 * body.height / 1.73]
+        self.palm_normal = out                                          # the outer ankle
+        z = rest[sh, 2]
+        self.hand = np.concatenate([sh[z < np.median(z)], P[f"foot.{s}"]])
+        zt = rest[th, 2]
+        self.limb = np.concatenate([th[zt < np.median(zt)], sh[z >= np.median(z)]])
+        self.hand_check = np.union1d(self.hand[::3], self.palm)
+        self.check = np.concatenate([self.hand_check, self.limb[::2]])
+        self.palm_in_hand = np.flatnonzero(np.isin(self.hand_check, self.palm))
+        self.Wc = topo.weights[self.check]
+
+    def pose_check(self, rot, root):
+        bd = self._bd
+        G = bd.bone_transforms(self.topo.bone_parents, self.body.bone_heads, rot, root)
+        pts = bd.skin_vertices(self.Wc, self.body.rest[self.check], G)[0]
+        return pts, G[0, self.b_el, :, :3] @ self.palm_normal
+
+    def starts(self):
+        """Thigh lifted, turned out (the shin swings across, toward the other knee) and
+        spread (the knee out), knee bent further."""
+        sgn = 1.0 if self.leg == "L" else -1.0
+        out = []
+        lifts, turns, knees = self.START_GRID["front"]
+        for lift in lifts:
+            for turn in turns:
+                for knee in knees:
+                    r = fp.compose(np.radians(25.0) * sgn * fp.UP,              # knee out
+                                   np.radians(turn) * sgn * np.array([0.0, 1.0, 0.0]),  # shin across
+                                   np.radians(lift) * self.lift_axis)
+                    out.append(np.concatenate([r, [np.radians(knee), 0.0, 0.0, 0.0, 0.0]]))
+        return out
+
+
 def make_ik(topo, body, side, rig):
-    """ArmIK for "L"/"R", LegIK for "leg.L"/"leg.R"."""
+    """ArmIK for "L"/"R", LegIK for "leg.L"/"leg.R", AnkleIK for "ankle.L"/"ankle.R"."""
+    if side.startswith("ankle"):
+        return AnkleIK(topo, body, side, rig)
     return (LegIK if side.startswith("leg") else ArmIK)(topo, body, side, rig)
 
 
@@ -280,8 +369,10 @@ def measure(topo, body, side, rot, root, geo):
     closed, surf, _ = ik.body_surface(rot, root, geo)
     sd, _, _ = surf.signed_distance(V[ik.hand], max_dist=0.3)
     inside = closed.inside(V[ik.hand])
-    sdp, _, _ = surf.signed_distance(V[ik.palm], max_dist=0.3)
-    sdl, _, _ = surf.signed_distance(V[ik.limb], max_dist=0.3)
+    # palm and limb: a negative distance only where ray parity agrees (``_parity_sign``;
+    # the hand's depth above is parity-based already)
+    sdp = _parity_sign(surf.signed_distance(V[ik.palm], max_dist=0.3)[0], V[ik.palm], closed)
+    sdl = _parity_sign(surf.signed_distance(V[ik.limb], max_dist=0.3)[0], V[ik.limb], closed)
     depth = float(max(0.0, -sd[inside].min())) if inside.any() else 0.0
     return dict(palm_gap_mm=1000 * float(sdp.min()), hand_depth_mm=1000 * depth,
                 hand_inside=int(inside.sum()), limb_clearance_mm=1000 * float(sdl.min()))
@@ -309,25 +400,33 @@ def solve_pose(topo, body, pose_name, base, rig, geo, targets, x_init=None, opti
     """targets: list of (side, function(V_posed) -> target vertex index, or a
     (point, outward normal) pair for a target in space), solved in turn, repeated for two
     rounds so that mutually dependent arms settle. ``options``: ArmIK attributes for this
-    pose (``start_grid``, ``limb_margin``)."""
+    pose (``start_grid``, ``limb_margin``), and ``rounds`` / ``stop_clean``."""
     bd = _bd()
     rot = base.copy()
     options = dict(options or {})
     rounds = options.pop("rounds", 2 if len(targets) > 1 else 1)
+    # "stop_clean": no further round once a round's result passes ``is_clean`` (issue 15:
+    # the second round of a two-hand pose doubles a solve of 5-20 minutes on a shared machine)
+    stop_clean = options.pop("stop_clean", False)
     iks = {s: make_ik(topo, body, s, rig) for s, _ in targets}
     for ik in iks.values():
         for k, v in options.items():
             setattr(ik, k, v)
     xs = dict(x_init) if x_init else {s: None for s, _ in targets}
-    for _ in range(rounds):
+    for r in range(rounds):
+        if r and stop_clean and is_clean(_measure_all(topo, body, targets, rot, geo)):
+            break   # the previous round is clean already: another one only costs time
         for side, pick in targets:
             ik = iks[side]
             root = bd.ground_root_translation(topo, body, rot)
             V = bd.skin(topo, body, bd.Pose("t", body.name, rot, root, True))
-            _, surf, Vb = ik.body_surface(rot, root, geo)
+            closed, surf, Vb = ik.body_surface(rot, root, geo)
+            ik.closed = closed if ik.parity else None
             vi = pick(V)
-            free = isinstance(vi, tuple)
-            if free:   # a point in space and the outward normal the palm faces against
+            free = isinstance(vi, tuple) and vi[2:] != ("touch",)
+            if isinstance(vi, tuple):   # a point and the outward normal the palm faces against
+                # (point, normal): the palm centre onto the point; (point, normal, "touch"):
+                # centred on it along the surface, the nearest palm vertex touching
                 loc, nrm = np.asarray(vi[0])[None], np.asarray(vi[1])[None]
             else:
                 _, nrm, loc = surf.signed_distance(Vb[vi][None], max_dist=0.1)
@@ -338,11 +437,17 @@ def solve_pose(topo, body, pose_name, base, rig, geo, targets, x_init=None, opti
             xs[side] = x
             rot = ik.rotations(base_side, x)
     root = bd.ground_root_translation(topo, body, rot)
+    return rot, root, _measure_all(topo, body, targets, rot, geo), xs
+
+
+def _measure_all(topo, body, targets, rot, geo):
+    """``measure`` of every solved limb, keys suffixed with its side."""
+    root = _bd().ground_root_translation(topo, body, rot)
     info = {}
     for side, _ in targets:
         m = measure(topo, body, side, rot, root, geo)
         info.update({f"{k}_{side}": v for k, v in m.items()})
-    return rot, root, info, xs
+    return info
 
 
 CROSSED_FRACS = ((0.8, 0.45), (0.9, 0.55), (0.65, 0.4), (0.8, 0.45), (0.6, 0.45))   # tried in turn until clean
@@ -399,7 +504,10 @@ def pose_targets(topo, body, pose_name, variant=0):
 
 # a solution is clean when the palm touches (gap <= 5 mm), the hand is at most 8 mm deep
 # (set after seeing 6.0 mm on the average male arms_crossed) and the forearm / distal upper arm are not more than 3 mm inside anything
-CLEAN = dict(palm_gap_mm=5.0, hand_depth_mm=8.0, limb_clearance_mm=-3.0)
+CLEAN = dict(palm_gap_mm=5.0, hand_depth_mm=8.0, limb_clearance_mm=-3.0,
+             # the hand of an arm no target moves touches nothing (a one-arm pose; what
+             # tests/test_body_data.py asserts; recorded by fixtures_check since issue 15)
+             free_hand_inside=0)
 
 
 def is_clean(info):
@@ -410,6 +518,8 @@ def is_clean(info):
         if stem == "hand_depth_mm" and v > CLEAN[stem]:
             return False
         if stem == "limb_clearance_mm" and v < CLEAN[stem]:
+            return False
+        if stem == "free_hand_inside" and v > CLEAN[stem]:
             return False
     return True
 
@@ -423,6 +533,8 @@ def badness(info):
             out += max(0.0, v - CLEAN[stem])
         elif stem == "limb_clearance_mm":
             out += max(0.0, CLEAN[stem] - v)
+        elif stem == "free_hand_inside":
+            out += max(0.0, v - CLEAN[stem])
     return out
 
 
