@@ -319,9 +319,11 @@ class AnkleIK(LegIK):
         s, rest, P = self.leg, body.rest, topo.parts
         out = np.array([1.0 if s == "L" else -1.0, 0.0, 0.0])
         sh, th = P[f"shin.{s}"], P[f"thigh.{s}"]
-        c0 = _along(rest, sh, P[f"foot.{s}"], 0.85, out)
+        # (0.85 along with a 4 cm patch, 16 vertices: the patch stayed 7.1 mm off while
+        # the rest of the distal shin sank 10.1 mm into the other thigh, average male)
+        c0 = _along(rest, sh, P[f"foot.{s}"], 0.8, out)
         self.palm_contact = c0
-        self.palm = sh[np.linalg.norm(rest[sh] - rest[c0], axis=1) < 0.04 * body.height / 1.73]
+        self.palm = sh[np.linalg.norm(rest[sh] - rest[c0], axis=1) < 0.06 * body.height / 1.73]
         self.palm_normal = out                                          # the outer ankle
         z = rest[sh, 2]
         self.hand = np.concatenate([sh[z < np.median(z)], P[f"foot.{s}"]])
