@@ -473,7 +473,8 @@ def _solve_one(ik, topo, b, rig, geo, down, pname, x_ref, log, crossed_first=0):
         clean = ik.is_clean(info)
     if not clean and (options or {}).get("multistart") == "best":
         # the best start guess alone left it unclean: every guess (``multistart="full"``;
-        # measured: hand_on_thigh on fat_male / muscular_male, forearm 12.3 / 6.5 mm in)
+        # measured: it made legs_crossed clean on the child; hand_on_thigh on fat_male /
+        # muscular_male stayed unclean, forearm 12.3 / 6.5 mm into the hip)
         rot2, root2, info2, xs2 = solve_pose(topo, b, pname, base, rig, geo, targets,
                                              options=dict(options, multistart="full"))
         log(f"  {pname} {name} every start guess: badness {ik.badness(info2):.1f} mm")
