@@ -439,6 +439,7 @@ def local_contact_solve(model, V, s, pen=None):
     (V, penetrations of V).
     """
     import scipy.sparse as sp
+    from scipy.spatial import cKDTree
 
     cm = model.collision
     n = len(V)
@@ -461,6 +462,7 @@ def local_contact_solve(model, V, s, pen=None):
     # a child's belly 10 cm out to meet them)
     reach = model.threshold + s.local_reach
     held = {}   # vertex -> target position of the latest push-out
+    apart = {}  # vertex -> (other part's vertex, target difference) of a crossing's push-out
     rounds = s.local_contact_rounds
     for rnd in range(rounds + s.local_repair_rounds):
         repair = rnd >= rounds
@@ -491,7 +493,35 @@ def local_contact_solve(model, V, s, pen=None):
             u = pen.nearest[k] - V[v]
             ln = np.linalg.norm(u, axis=1, keepdims=True)
             y = pen.nearest[k] + s.repulsion_margin * u / np.where(ln > 0, ln, 1.0)
-            held.update(zip(v.tolist(), y))
+            # in the repair rounds, two skins crossing (each part inside the other: thighs
+            # pressed together seated) are held apart relative to each other: the vertex at
+            # its target offset from the other part's vertex nearest its nearest point, so
+            # both sides give. Pushed each onto the other's surface as it was, both moved
+            # and crossed again every round (fat male -> old heavy male seated hands on
+            # knees: 2.1-3.1 mm thigh in thigh over 10 rounds; docs/solver.md, "Crossing
+            # skins"). Not in the attraction rounds: there the pairs pull the same flesh
+            # (every round: 6 bench cases broke, sitting 2.3-4.0 mm deep or 11-32 % kept)
+            lab = model.layout.label
+            both = np.zeros((model.layout.n_parts,) * 2, dtype=bool)
+            both[lab[pen.vertex], pen.part] = True
+            mutual = both[pen.part[k], lab[v]] & repair
+            for q in np.unique(pen.part[k][mutual]).tolist():
+                sel = np.flatnonzero(mutual & (pen.part[k] == q))
+                mem = model.layout.members[q]
+                _, near = cKDTree(V[mem]).query(pen.nearest[k[sel]])
+                j = mem[near]
+                for vv, jj, yy in zip(v[sel].tolist(), j.tolist(), y[sel]):
+                    held.pop(vv, None)
+                    apart[vv] = (jj, yy - V[jj])
+            for vv, yy in zip(v[~mutual].tolist(), y[~mutual]):
+                apart.pop(vv, None)
+                held[vv] = yy
+        if apart:
+            av = np.fromiter(apart.keys(), dtype=np.int64, count=len(apart))
+            rows_i.append(av)
+            rows_j.append(np.array([a[0] for a in apart.values()], dtype=np.int64))
+            tg.append(np.array([a[1] for a in apart.values()]))
+            wt.append(np.full(len(av), w))
         if s.use_ground:
             below = np.flatnonzero(V[:, 2] < model.ground)
             for b in below.tolist():

@@ -128,3 +128,15 @@ def test_adult_to_child_hand_on_shoulder(topo):
     print("hand_on_shoulder kept %", m["contacts_kept_percent"], "copy", copy["contacts_kept_percent"])
     assert_bounds(m)
     assert m["contacts_kept_percent"] >= 95.0, m
+
+
+@pytest.mark.skipif(not _have("fat_male", "seated_hands_on_knees"), reason="seated_hands_on_knees fixture not generated yet")
+def test_heavy_seated_inner_thighs_end_apart(topo):
+    """The old heavy male's inner thighs cross, each inside the other, when the fat male's
+    seated pose presses them together: both skins give (the local contact step holds a
+    crossing's vertices apart relative to each other); pushed each onto the other's surface
+    as it was, they crossed again every round and ended 2.1 mm deep."""
+    res, m, copy = transfer(topo, "fat_male", "old_heavy_male", "seated_hands_on_knees")
+    assert copy["max_depth_nonadjacent_mm"] > 2.0, copy
+    assert_bounds(m)
+    assert m["contacts_kept_percent"] >= 95.0, m
