@@ -86,6 +86,19 @@ def point_jacobian_rows(layout, points, point_parts, directions, joint_positions
     return J
 
 
+def _related_pairs(layout):
+    """Part pairs (q, q2), q <= q2, where one is an ancestor of the other (or equal), and
+    the deeper of the two u (their shared vertices are u's subtree): three (k,) arrays in
+    the order q, then q2; kept on the layout."""
+    pr = layout.extra.get("related_pairs")
+    if pr is None:
+        sub = layout.subtree
+        out = [(a, b, b if sub[a, b] else a) for a in range(len(sub)) for b in range(a, len(sub))
+               if sub[a, b] or sub[b, a]]
+        pr = layout.extra["related_pairs"] = tuple(np.array(x, dtype=np.int64) for x in zip(*out))
+    return pr
+
+
 def motion_hessian(layout, vertices, joint_positions):
     """(3p + 3, 3p + 3) matrix H with d^T H d = sum over vertices of |dv|^2 for a
     small increment d (rotation vectors per part about the joints, root translation).
@@ -109,21 +122,22 @@ def motion_hessian(layout, vertices, joint_positions):
     Ns, ss, SS = sub @ N, sub @ s, np.einsum("qr,rij->qij", sub, S)
     H = np.zeros((3 * p + 3, 3 * p + 3))
     I = np.eye(3)
-    for q in range(p):
-        for q2 in range(q, p):
-            if layout.subtree[q, q2]:
-                u = q2          # q is an ancestor of q2 (or equal): shared vertices = subtree of q2
-            elif layout.subtree[q2, q]:
-                u = q
-            else:
-                continue
-            M = SS[u] - np.outer(ss[u], c[q2]) - np.outer(c[q], ss[u]) + Ns[u] * np.outer(c[q], c[q2])
-            B = np.trace(M) * I - M.T
-            H[3 * q:3 * q + 3, 3 * q2:3 * q2 + 3] = B
-            H[3 * q2:3 * q2 + 3, 3 * q:3 * q + 3] = B.T
-        a = ss[q] - Ns[q] * c[q]
-        T = _skew(a)
-        H[3 * q:3 * q + 3, 3 * p:] = T
-        H[3 * p:, 3 * q:3 * q + 3] = T.T
+    # every related pair (q <= q2, one an ancestor of the other) at once, with the same
+    # operations in the same order as one pair at a time (bit for bit)
+    q, q2, u = _related_pairs(layout)
+    cq, cq2, su = c[q], c[q2], ss[u]
+    M = SS[u] - su[:, :, None] * cq2[:, None, :] - cq[:, :, None] * su[:, None, :] \
+        + Ns[u][:, None, None] * (cq[:, :, None] * cq2[:, None, :])
+    tr = (M[:, 0, 0] + M[:, 1, 1]) + M[:, 2, 2]
+    B = tr[:, None, None] * I - np.transpose(M, (0, 2, 1))
+    k = np.arange(3)
+    rows = (3 * q)[:, None, None] + k[None, :, None]
+    cols = (3 * q2)[:, None, None] + k[None, None, :]
+    H[rows, cols] = B
+    H[cols.transpose(0, 2, 1), rows.transpose(0, 2, 1)] = np.transpose(B, (0, 2, 1))   # (wins on the diagonal)
+    a = ss - Ns[:, None] * c
+    T = _skew(a)
+    H[3 * np.arange(p)[:, None, None] + k[None, :, None], 3 * p + k[None, None, :]] = T
+    H[3 * p + k[None, :, None], 3 * np.arange(p)[:, None, None] + k[None, None, :]] = np.transpose(T, (0, 2, 1))
     H[3 * p:, 3 * p:] = N.sum() * I
     return H
