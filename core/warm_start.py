@@ -30,21 +30,41 @@ def part_alignments(layout, source, result):
     """Per-part rigid alignment source -> result (least squares, no scale).
 
     Returns (R (p, 3, 3), b (p, 3)) with result[part] ~= source[part] @ R.T + b.
+    All parts at once: the vertices grouped by part (the members' order), the centroids
+    and the cross-covariances as sums over each group, one batched SVD (the centroids are
+    the per-part means bit for bit; the covariances are added in vertex order, not by a
+    BLAS product, so they round differently, ~1e-16 relative).
     """
     S = np.asarray(source, dtype=np.float64)
     T = np.asarray(result, dtype=np.float64)
-    p = layout.n_parts
-    R = np.tile(np.eye(3), (p, 1, 1))
-    b = np.zeros((p, 3))
-    for q in range(p):
-        idx = layout.members[q]
-        cs, ct = S[idx].mean(axis=0), T[idx].mean(axis=0)
-        H = (S[idx] - cs).T @ (T[idx] - ct)
-        U, _, Vt = np.linalg.svd(H)
-        d = np.sign(np.linalg.det(Vt.T @ U.T))
-        Rq = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-        R[q], b[q] = Rq, ct - Rq @ cs
+    order, starts, counts, lab = _grouped(layout)
+    Sg, Tg = np.take(S, order, axis=0), np.take(T, order, axis=0)
+    cs = np.add.reduceat(Sg, starts, axis=0) / counts[:, None]
+    ct = np.add.reduceat(Tg, starts, axis=0) / counts[:, None]
+    dS, dT = Sg - np.take(cs, lab, axis=0), Tg - np.take(ct, lab, axis=0)
+    H = np.add.reduceat(dS[:, :, None] * dT[:, None, :], starts, axis=0)
+    U, _, Vt = np.linalg.svd(H)
+    VU = np.transpose(Vt, (0, 2, 1)) @ np.transpose(U, (0, 2, 1))
+    d = np.sign(np.linalg.det(VU))
+    D = np.zeros((len(d), 3, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0
+    D[:, 2, 2] = d
+    R = np.transpose(Vt, (0, 2, 1)) @ D @ np.transpose(U, (0, 2, 1))
+    b = ct - np.einsum("pij,pj->pi", R, cs)
     return R, b
+
+
+def _grouped(layout):
+    """The vertices grouped by part (members in order, parts in order): (order (n,),
+    starts (p,), counts (p,), part of each grouped vertex (n,)); kept on the layout."""
+    g = layout.extra.get("grouped")
+    if g is None:
+        order = np.concatenate([np.asarray(m, dtype=np.int64) for m in layout.members])
+        counts = np.array([len(m) for m in layout.members], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        g = layout.extra["grouped"] = (order, starts, counts.astype(np.float64),
+                                       np.repeat(np.arange(len(counts)), counts))
+    return g
 
 
 def blend_weights(layout, polygons, smoothing_steps=6):

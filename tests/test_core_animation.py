@@ -342,3 +342,28 @@ def test_a_shorter_heavy_target_starts_each_frame_with_its_feet_planted():
         moved = (res.frames[t][pv] - res.frames[t - 1][pv])[:, :2]
         assert np.linalg.norm(moved - (P[t][pv] - P[t - 1][pv])[:, :2], axis=1).mean() <= 0.0005, t
     assert res.sequence_metrics()["foot_skating_mm_per_frame"] <= 0.6
+
+
+def test_part_alignments_recover_each_parts_own_rigid_motion():
+    """The per-part alignments (all parts at once since session 8) are the least-squares
+    rigid fits: a body whose every part is moved by its own rotation and offset (plus a
+    little noise) gets those motions back, and they equal a per-part Kabsch fit."""
+    from bl_ext.user_default.contact_shape_transfer.core.warm_start import part_alignments
+
+    topo = body_data.load_topology()
+    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
+    rest = body_data.load_body("fat_female").rest
+    rng = np.random.default_rng(16)
+    Rt = rigid.rotvec_to_matrix(rng.normal(scale=0.6, size=(lay.n_parts, 3)))
+    bt = rng.normal(scale=0.3, size=(lay.n_parts, 3))
+    moved = np.einsum("nij,nj->ni", Rt[lay.label], rest) + bt[lay.label]
+    R, b = part_alignments(lay, rest, moved)
+    assert np.abs(R - Rt).max() < 1e-9 and np.abs(b - bt).max() < 1e-9
+    noisy = moved + rng.normal(scale=2e-3, size=moved.shape)
+    R, b = part_alignments(lay, rest, noisy)
+    for q, idx in enumerate(lay.members):
+        cs, ct = rest[idx].mean(axis=0), noisy[idx].mean(axis=0)
+        U, _, Vt = np.linalg.svd((rest[idx] - cs).T @ (noisy[idx] - ct))
+        d = np.sign(np.linalg.det(Vt.T @ U.T))
+        Rq = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+        assert np.abs(R[q] - Rq).max() < 1e-9 and np.abs(b[q] - (ct - Rq @ cs)).max() < 1e-9
