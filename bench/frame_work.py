@@ -90,7 +90,7 @@ def instrument(pkg, C):
     orig_cs = mf.contact_solve
 
     def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=None, pen=None,
-                      creases=False):
+                      creases=False, **kw):
         where = C.stack[-1] if C.stack else "other"
         tag = "cs@" + where
         C.add(tag)
@@ -103,7 +103,7 @@ def instrument(pkg, C):
         C.trace.append(rec)
         C.in_cs = True
         try:
-            V2, pen2 = orig_cs(model, V, s, steps, exact, attract, ground_boost, pen, creases)
+            V2, pen2 = orig_cs(model, V, s, steps, exact, attract, ground_boost, pen, creases, **kw)
         finally:
             C.stack.pop()
             C.in_cs = False
@@ -141,13 +141,13 @@ def instrument(pkg, C):
 
     orig_local = mf.local_contact_solve
 
-    def local_contact_solve(model, V, s, pen=None):
+    def local_contact_solve(model, V, s, pen=None, **kw):
         C.add("local")
         C.stack.append("local")
         t0 = time.perf_counter()
         q0 = C.cur["q_fresh"]
         try:
-            V2, pen2 = orig_local(model, V, s, pen)
+            V2, pen2 = orig_local(model, V, s, pen, **kw)
         finally:
             C.stack.pop()
         C.add("t_local", time.perf_counter() - t0)
@@ -248,12 +248,12 @@ def instrument(pkg, C):
     orig_cs2 = mf.contact_solve
 
     def contact_solve_tagged(model, V, s, steps, exact=True, attract=True, ground_boost=None, pen=None,
-                             creases=False):
+                             creases=False, **kw):
         phase = "loop" if steps == s.contact_steps and steps != 1 else (
             "push" if creases else "untangle")
         C.stack.append(phase)
         try:
-            return orig_cs2(model, V, s, steps, exact, attract, ground_boost, pen, creases)
+            return orig_cs2(model, V, s, steps, exact, attract, ground_boost, pen, creases, **kw)
         finally:
             C.stack.pop()
 

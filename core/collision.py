@@ -184,11 +184,14 @@ class CollisionModel:
                 "obb": (c, axes, lo, hi, corners), "aabb": aabb}
 
     def last_snapshot(self, vertices):
-        """The snapshot of the last fresh ``penetrations`` call if it was of these
-        vertices (its trees are reused), else None."""
+        """The snapshot of the last fresh ``penetrations`` call, or of the one before it,
+        if it was of these vertices (its trees are reused), else None. (Two are kept: a
+        warm frame's start wins over its iteration on a third of the frames, and its
+        push-out steps then start from the start's surfaces.)"""
         last = self._last
-        if last is not None and np.array_equal(last["V"], vertices):
-            return last
+        for snap in (last, None if last is None else last.get("last")):
+            if snap is not None and np.array_equal(snap["V"], vertices):
+                return snap
         return None
 
     def _tree(self, snap, q):
@@ -237,9 +240,9 @@ class CollisionModel:
         V = np.asarray(vertices, dtype=np.float64)
         full = parts is None and candidates is None
         if snap is None and full:
-            last = self._last
-            if last is not None and "pen" in last and np.array_equal(last["V"], V):
-                return last["pen"]   # the same configuration as the last fresh call: its answer
+            kept = self.last_snapshot(V)
+            if kept is not None and "pen" in kept:
+                return kept["pen"]   # the same configuration as one of the last two fresh calls
         if snap is None:
             snap = self.snapshot(V)
             prev = self._last

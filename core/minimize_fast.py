@@ -113,8 +113,13 @@ def _set_volumes(model, X, s):
     return X
 
 
+#: A push-out step is lengthened, up to this factor, until its linear model brings the
+#: deepest penetration to the surface (``_reach_factor``); 1: the damped Gauss-Newton step.
+PUSH_REACH = 4.0
+
+
 def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=None, pen=None,
-                  creases=False):
+                  creases=False, reach=0.0):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -158,7 +163,8 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         accepted = False
         lab = model.layout.label
         refused = None   # the damping of a step refused by its energy
-        for _try in range(5):
+        long_refused = False
+        for _try in range(6 if reach > 1.0 else 5):
             if refused is not None and lam <= refused:
                 # the trust region's damping still exceeds lam: the same step again, which
                 # was refused (measured: shrinking the region instead, fat male -> fat
@@ -167,6 +173,15 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
                 continue
             # trust region by damping: at most max_step_angle per part per step
             delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
+            if reach > 1.0 and not long_refused:
+                a = _reach_factor(r, J, delta, act, V, model, s, reach)
+                if a > 1.0:
+                    delta = a * delta
+                    longer = True
+                else:
+                    longer = False
+            else:
+                longer = False
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
@@ -174,10 +189,16 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
             f1 = _contact_value(model, Vn, pn if creases else rigid_penetrations(model, Vn, pn), s,
                                 no_attract, ground_boost)
             if f1 + lam_eff * float(delta @ M @ delta) >= f0:
+                if longer:
+                    long_refused = True
+                    continue
                 refused = lam_eff
                 lam *= 10.0
                 continue
             if passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn):
+                if longer:
+                    long_refused = True
+                    continue
                 # too long for its path: a shorter step, more damped than this one
                 lam = 10.0 * lam_eff
                 continue
@@ -190,6 +211,30 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
     if moved and exact:
         pen = cm.penetrations(V)
     return V, pen
+
+
+def _reach_factor(r, J, delta, act, V, model, s, most):
+    """Factor >= 1 (at most ``most``) on the push-out step ``delta`` that brings the
+    linearised residual of every row deeper than separation_depth (penetration rows, then
+    ground rows) to zero, within the trust region; 1 if none."""
+    k = len(act.vertex) if model.weights["repulsion"] > 0 else 0
+    depth = [act.depth[:k]]
+    if model.weights["ground_repulsion"] > 0:
+        below = V[:, 2] < model.ground
+        depth.append(model.ground - V[below, 2])
+    depth = np.concatenate(depth)
+    rows = np.flatnonzero(depth > s.separation_depth)
+    if not rows.size:
+        return 1.0
+    Jd = J[rows] @ delta
+    ok = Jd < -1e-15
+    if not ok.any():
+        return 1.0
+    a = float(np.max(r[rows][ok] / -Jd[ok]))
+    big = float(np.linalg.norm(delta[:-3].reshape(-1, 3), axis=1).max())
+    if big > 0:
+        a = min(a, s.max_step_angle / big)
+    return float(np.clip(a, 1.0, most))
 
 
 def _damped_step(H, M, g, lam, max_angle):
@@ -420,7 +465,7 @@ def _shape_step(model, V, s):
     return V
 
 
-def local_contact_solve(model, V, s, pen=None):
+def local_contact_solve(model, V, s, pen=None, heal=None):
     """Non-rigid contact step: soft constraints solved with the shape term, locally.
 
     A rigid hand on a rounder belly cannot keep all of a thinner source's vertex
@@ -454,7 +499,18 @@ def local_contact_solve(model, V, s, pen=None):
         tier = 2 if wd <= s.local_max_depth else 1 if wd <= 0.002 else 0
         return (tier, kept(V) if tier else 0.0, -wd)
 
-    best = (rank(V, pen), V, pen)
+    def heal_alone(V):
+        V = model.shape.solve_local(V, heal, s.local_proximal_weight)
+        if s.gamma_volume > 0:
+            V = _set_volumes(model, V, s)
+        return V, cm.penetrations(V)
+
+    if heal is not None and _worst_depth(model, V, pen, s) <= s.separation_depth and kept(V) >= 1.0:
+        # nothing to push or pull: the seams are healed alone, as before the step
+        V, pen = heal_alone(V)
+        heal = None
+    # (a state whose seams are still to heal is not returned)
+    best = (rank(V, pen), V, pen) if heal is None else ((-1,), V, pen)
     w = s.local_contact_weight
     t = model.threshold * (1.0 - s.attraction_margin)
     # flesh gives a little, not a limb's length: pairs the rigid phase left farther apart
@@ -535,6 +591,9 @@ def local_contact_solve(model, V, s, pen=None):
             tg.append(np.array(list(held.values())))
             wt.append(np.full(len(hv), w))
         if not rows_i:
+            if heal is not None:
+                V, pen = heal_alone(V)
+                best = (rank(V, pen), V, pen)
             break
         ri, rj = np.concatenate(rows_i), np.concatenate(rows_j)
         k = len(ri)
@@ -547,6 +606,9 @@ def local_contact_solve(model, V, s, pen=None):
         seeds[ri] = True
         seeds[rj[pair]] = True
         free = model.shape.op.grow(seeds, s.local_rings)
+        if heal is not None:
+            free |= heal   # the seams the rigid steps turned, healed by the same solve
+            heal = None
         V = model.shape.solve_local(V, free, s.local_proximal_weight, C, np.concatenate(wt), np.vstack(tg))
         if s.gamma_volume > 0:
             # the flesh that gave gets its part's volume back (the next round fixes what
@@ -573,6 +635,16 @@ def heal_seams(model, V_before, V, s, min_angle=np.radians(2.0)):
     """Shape solve (frames of V fixed) over the seams whose parts turned relative to
     each other by more than ``min_angle`` between V_before and V, and ``seam_rings``
     rings around them; everything else stays put. Returns V itself if none did."""
+    free = seam_region(model, V_before, V, s, min_angle)
+    if free is None:
+        return V
+    return model.shape.solve_local(V, free, s.local_proximal_weight)
+
+
+def seam_region(model, V_before, V, s, min_angle=np.radians(2.0)):
+    """(n,) bool: the vertices ``heal_seams`` frees (the seams whose parts turned relative
+    to each other by more than ``min_angle`` and ``seam_rings`` rings around them), or
+    None if no seam turned that much."""
     from .warm_start import part_alignments
 
     lay = model.layout
@@ -586,9 +658,8 @@ def heal_seams(model, V_before, V, s, min_angle=np.radians(2.0)):
         if np.arccos(np.clip((np.trace(rel) - 1.0) / 2.0, -1.0, 1.0)) > min_angle:
             seeds[loop] = True
     if not seeds.any():
-        return V
-    free = model.shape.op.grow(seeds, s.seam_rings)
-    return model.shape.solve_local(V, free, s.local_proximal_weight)
+        return None
+    return model.shape.op.grow(seeds, s.seam_rings)
 
 
 def minimize(model, V0, settings, on_iteration=None, progress=None):
@@ -619,6 +690,7 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
     # the start competes too: a warm animation frame starts close to its solution, and
     # one iteration's rigid steps can leave it worse than it started
     best = (V, model.energies(V, pen) if e is None else e, pen, V)
+    best_exact = True   # best's penetrations are those of fresh surfaces (the start's are)
     it = 0
     for it in range(1, s.iterations() + 1):
         if progress is not None and progress(it, s.iterations()):
@@ -633,21 +705,27 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         last = it == s.iterations()
         V, pen = contact_solve(model, X, s, s.contact_steps, exact=last)
         e = model.energies(V, pen)
+        exact = last
         if not last and abs(history[-1]["total"] - e["total"]) <= s.tolerance * max(history[-1]["total"], 1e-300):
             pen = model.collision.penetrations(V)   # about to stop: record exact energies
             e = model.energies(V, pen)
+            exact = True
         history.append(e)
         if on_iteration is not None:
             on_iteration(it, V, e)
         if e["total"] < best[1]["total"]:
             best = (V, e, pen, X)
+            best_exact = exact
         prev = history[-2]["total"]
         if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300):
             break
     V, e, pen, X_loop = best   # X_loop: that iteration's state before its rigid steps
     changed = history[-1] is not e
-    if changed:
-        pen = model.collision.penetrations(V)  # an earlier iterate: exact penetrations
+    if changed and not best_exact:
+        # an earlier iterate whose penetrations were those of moved surfaces: exact ones
+        # (the start's are exact already: a warm frame's start wins on a third of the
+        # frames, and asking again cost a fresh query there)
+        pen = model.collision.penetrations(V)
     if s.separation_steps:
         # attraction and repulsion balance with a hand a few mm inside a rounder belly;
         # no penetration wins: rigid push-out steps with the attraction off (one step
@@ -663,7 +741,8 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
                 break
             deep = deep_inside(V, pen)
             V, pen = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
+                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True,
+                                   reach=PUSH_REACH)
             changed = True
             if worst(V, pen) < keep[0]:
                 keep = (worst(V, pen), V, pen)
@@ -688,13 +767,17 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         # seated hips part against the belly left a visible shelf; the rigid steps of a
         # warm animation frame's single iteration raised its shape energy 2-4x); the
         # local contact step then pushes out whatever this moves inside
-        V2 = heal_seams(model, X_loop, V, s)
-        if V2 is not V:
+        heal = seam_region(model, X_loop, V, s)
+        if heal is not None and not s.local_contact_rounds:
+            V2 = model.shape.solve_local(V, heal, s.local_proximal_weight)
             if s.gamma_volume > 0:
                 V2 = _set_volumes(model, V2, s)
             V, pen = V2, model.collision.penetrations(V2)
+            heal = None
+    else:
+        heal = None
     if s.local_contact_rounds:
-        V, pen = local_contact_solve(model, V, s, pen)
+        V, pen = local_contact_solve(model, V, s, pen, heal=heal)
         changed = True
     if changed:
         history.append(model.energies(V, pen))

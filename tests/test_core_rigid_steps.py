@@ -90,3 +90,48 @@ def test_a_step_that_stops_short_of_the_middle_is_not(u_tube, angle):
         # inside the other arm, but less than half its thickness: the repulsion pushes back
         assert len(inside) and 0.005 < pn.depth[pn.part == 0].max() < 0.03
     assert not refused
+
+
+def test_the_reach_factor_brings_the_deepest_row_to_the_surface():
+    """A push-out step's linear model reaches the deepest penetration (issue 16): the damped
+    Gauss-Newton step lowers the sum of squares, so it moves a part by about the mean of its
+    vertices' depths and leaves the deepest about half way (8.4 -> 3.3 -> 1.35 mm over three
+    push-outs onto the fat female, each a trial and a fresh inside query)."""
+    from types import SimpleNamespace
+
+    s = core.Settings()
+    model = SimpleNamespace(weights={"repulsion": 1.0, "ground_repulsion": 0.0}, ground=0.0)
+    act = SimpleNamespace(vertex=np.array([3, 4, 5]), depth=np.array([0.008, 0.002, 0.0005]))
+    p = 2
+    r = np.array([0.0085, 0.0025, 0.0005])
+    J = np.zeros((3, 3 * p + 3))
+    J[:, -1] = [-1.0, -1.0, -1.0]           # the step moves every vertex out by delta[-1]
+    V = np.zeros((6, 3))
+    delta = np.zeros(3 * p + 3)
+    delta[-1] = 0.004                        # the mean of the depths, not the deepest
+    assert np.isclose(minimize_fast._reach_factor(r, J, delta, act, V, model, s, 4.0), 0.0085 / 0.004)
+    assert minimize_fast._reach_factor(r, J, delta, act, V, model, s, 1.5) == 1.5    # at most that
+    delta[0] = 0.2                           # a part turned by 0.2 rad: the trust region caps it
+    assert np.isclose(minimize_fast._reach_factor(r, J, delta, act, V, model, s, 4.0), 0.25 / 0.2)
+    delta[:] = 0.0
+    delta[-1] = 0.01                         # already far enough: the step as it is
+    assert minimize_fast._reach_factor(r, J, delta, act, V, model, s, 4.0) == 1.0
+    shallow = SimpleNamespace(vertex=act.vertex, depth=np.array([0.0009, 0.0005, 0.0001]))
+    assert minimize_fast._reach_factor(r, J, delta, shallow, V, model, s, 4.0) == 1.0
+
+
+def test_a_push_out_step_goes_further_with_the_reach(u_tube):
+    model, V = u_tube
+    lay, cm = model.layout, model.collision
+    s = core.Settings(contact_threshold=0.01, use_ground=False)
+    refused, Vn, _ = trial(model, V, 0.45)   # the far arm's tip ~12 mm inside the other
+    cm.set_ray_frame(Vn)
+    pen = cm.penetrations(Vn)
+    assert 0.008 < pen.depth.max() < 0.02
+    depth = {}
+    for reach in (1.0, minimize_fast.PUSH_REACH):
+        V1, pen1 = minimize_fast.contact_solve(model, Vn, s, 1, exact=True, attract=False, pen=pen,
+                                               creases=True, reach=reach)
+        depth[reach] = pen1.depth.max() if len(pen1.depth) else 0.0
+    assert depth[1.0] > 0.005                                  # about half way out
+    assert depth[minimize_fast.PUSH_REACH] < 0.6 * depth[1.0]

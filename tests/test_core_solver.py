@@ -317,3 +317,52 @@ def test_rigid_steps_leave_flexion_crease_overlaps_to_the_local_step():
     assert kept.vertex.tolist() == [near_belly, a_hand]
     assert kept.part.tolist() == [thigh, belly]
     assert np.allclose(kept.nearest, V[[far_thigh, near_belly]])
+
+
+def test_the_local_contact_step_heals_the_turned_seams_in_its_first_round():
+    """The seams the rigid steps turned are healed by the local contact step's first round
+    (one local solve over both regions, issue 16), not by a solve, a volume correction and
+    an inside query of their own; with nothing to push or pull they are healed alone."""
+    from bl_ext.user_default.contact_shape_transfer.core import minimize_fast
+    from bl_ext.user_default.contact_shape_transfer.core.contacts import kept_pairs
+    from bl_ext.user_default.contact_shape_transfer.core.energy import EnergyModel
+    from bl_ext.user_default.contact_shape_transfer.core.initial import posed_by_parts
+
+    src, posed, tgt, polys, parts = _touching_case()
+    t = 0.02
+    s = core.Settings(contact_threshold=t, use_ground=False)
+    lay = core.part_layout(polys, parts, "p0")
+    groups = core.detect_contacts(src, posed, polys, parts, "p0", s)
+    pairs, ground = kept_pairs(groups, len(src))
+    model = EnergyModel(lay, polys, tgt, s, pairs, ground, t)
+    V0 = posed_by_parts(lay, src, posed, tgt)
+    # the arm's first link alone turned by 12 degrees about its joint: a kink at both of its
+    # seams, away from the contact (the tip stays where it was)
+    c = core.joints(lay, V0)[1]
+    R = tube.rotation_matrix([0.0, 1.0, 0.0], np.radians(12.0))
+    V1 = V0.copy()
+    m = lay.members[1]
+    V1[m] = (V0[m] - c) @ R.T + c
+    heal = minimize_fast.seam_region(model, V0, V1, s)
+    assert heal is not None
+    solves = []
+    solve_local = model.shape.solve_local
+    model.shape.solve_local = lambda *a, **k: solves.append(1) or solve_local(*a, **k)
+    V, pen = minimize_fast.local_contact_solve(model, V1, s, heal=heal)
+    rounds = len(solves)
+    assert np.mean(model.pair_distances(V) <= t) >= 0.95
+    assert (pen.depth.max() if len(pen.depth) else 0.0) <= 0.002
+    # the seam region moved (healed) in the same solves as the contacts
+    assert model.shape.energy(V) < 0.5 * model.shape.energy(V1)
+    solves.clear()
+    model.shape.solve_local = solve_local
+    alone = minimize_fast.heal_seams(model, V0, V1, s)
+    model.shape.solve_local = lambda *a, **k: solves.append(1) or solve_local(*a, **k)
+    minimize_fast.local_contact_solve(model, alone, s)
+    assert rounds <= len(solves)               # healing first took a solve more, or as many
+    # nothing to push or pull (no pairs): the seams are healed alone, as heal_seams does
+    model.pairs = np.zeros((0, 2), dtype=np.int64)
+    model.shape.solve_local = solve_local
+    W, _ = minimize_fast.local_contact_solve(model, V1, s, pen=model.collision.penetrations(V1), heal=heal)
+    ref = minimize_fast._set_volumes(model, minimize_fast.heal_seams(model, V0, V1, s), s)
+    assert np.array_equal(W, ref)
