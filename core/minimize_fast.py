@@ -113,13 +113,8 @@ def _set_volumes(model, X, s):
     return X
 
 
-#: A push-out step is lengthened, up to this factor, until its linear model brings the
-#: deepest penetration to the surface (``_reach_factor``); 1: the damped Gauss-Newton step.
-PUSH_REACH = 4.0
-
-
 def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=None, pen=None,
-                  creases=False, reach=0.0):
+                  creases=False):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -163,8 +158,7 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         accepted = False
         lab = model.layout.label
         refused = None   # the damping of a step refused by its energy
-        long_refused = False
-        for _try in range(6 if reach > 1.0 else 5):
+        for _try in range(5):
             if refused is not None and lam <= refused:
                 # the trust region's damping still exceeds lam: the same step again, which
                 # was refused (measured: shrinking the region instead, fat male -> fat
@@ -173,15 +167,6 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
                 continue
             # trust region by damping: at most max_step_angle per part per step
             delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
-            if reach > 1.0 and not long_refused:
-                a = _reach_factor(r, J, delta, act, V, model, s, reach)
-                if a > 1.0:
-                    delta = a * delta
-                    longer = True
-                else:
-                    longer = False
-            else:
-                longer = False
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
@@ -189,16 +174,10 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
             f1 = _contact_value(model, Vn, pn if creases else rigid_penetrations(model, Vn, pn), s,
                                 no_attract, ground_boost)
             if f1 + lam_eff * float(delta @ M @ delta) >= f0:
-                if longer:
-                    long_refused = True
-                    continue
                 refused = lam_eff
                 lam *= 10.0
                 continue
             if passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn):
-                if longer:
-                    long_refused = True
-                    continue
                 # too long for its path: a shorter step, more damped than this one
                 lam = 10.0 * lam_eff
                 continue
@@ -211,30 +190,6 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
     if moved and exact:
         pen = cm.penetrations(V)
     return V, pen
-
-
-def _reach_factor(r, J, delta, act, V, model, s, most):
-    """Factor >= 1 (at most ``most``) on the push-out step ``delta`` that brings the
-    linearised residual of every row deeper than separation_depth (penetration rows, then
-    ground rows) to zero, within the trust region; 1 if none."""
-    k = len(act.vertex) if model.weights["repulsion"] > 0 else 0
-    depth = [act.depth[:k]]
-    if model.weights["ground_repulsion"] > 0:
-        below = V[:, 2] < model.ground
-        depth.append(model.ground - V[below, 2])
-    depth = np.concatenate(depth)
-    rows = np.flatnonzero(depth > s.separation_depth)
-    if not rows.size:
-        return 1.0
-    Jd = J[rows] @ delta
-    ok = Jd < -1e-15
-    if not ok.any():
-        return 1.0
-    a = float(np.max(r[rows][ok] / -Jd[ok]))
-    big = float(np.linalg.norm(delta[:-3].reshape(-1, 3), axis=1).max())
-    if big > 0:
-        a = min(a, s.max_step_angle / big)
-    return float(np.clip(a, 1.0, most))
 
 
 def _damped_step(H, M, g, lam, max_angle):
@@ -606,7 +561,8 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
         seeds[ri] = True
         seeds[rj[pair]] = True
         free = model.shape.op.grow(seeds, s.local_rings)
-        if heal is not None:
+        healing = heal is not None
+        if healing:
             free |= heal   # the seams the rigid steps turned, healed by the same solve
             heal = None
         V = model.shape.solve_local(V, free, s.local_proximal_weight, C, np.concatenate(wt), np.vstack(tg))
@@ -621,9 +577,12 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
             # the vertices this round constrains stay where the solve put them: the flesh a
             # contact displaces bulges elsewhere (offsetting them along their normals pushed
             # a pressed belly and thigh back into each other every round)
-            V = V + volume_correction(model.layout, V, target, tris,
-                                      normals=vertex_normals(V, tris, return_area=True),
-                                      weights=model.volume_weights, fixed=seeds)
+            # (a round that also healed seams takes volume_steps Newton steps, as the healing
+            # did on its own: with one, seated poses ended 1-2 % off in the healed parts)
+            nrm = vertex_normals(V, tris, return_area=True)
+            for _ in range(s.volume_steps if healing else 1):
+                V = V + volume_correction(model.layout, V, target, tris, normals=nrm,
+                                          weights=model.volume_weights, fixed=seeds)
         pen = cm.penetrations(V)
         r = rank(V, pen)
         if r > best[0]:
@@ -741,8 +700,7 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
                 break
             deep = deep_inside(V, pen)
             V, pen = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True,
-                                   reach=PUSH_REACH)
+                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
             changed = True
             if worst(V, pen) < keep[0]:
                 keep = (worst(V, pen), V, pen)
