@@ -90,3 +90,4 @@ def test_a_step_that_stops_short_of_the_middle_is_not(u_tube, angle):
         # inside the other arm, but less than half its thickness: the repulsion pushes back
         assert len(inside) and 0.005 < pn.depth[pn.part == 0].max() < 0.03
     assert not refused
+
