@@ -99,10 +99,28 @@ PRESETS = {
             "{S}HandIndex1": ("{side}HandIndex1",), "{s}Thumb": ("{side}HandThumb1",),
         }, words=True),
     },
+    # Rigify's deform bones (the DEF- layer of a generated human metarig, what the mesh is
+    # skinned to): DEF-spine is the lowest spine bone (its head at the hips), .004-.006 neck
+    # and head; limbs are split into twist segments (DEF-upper_arm.L, DEF-upper_arm.L.001):
+    # only the first segment of each is the joint (its head is the joint; a segment chain
+    # given one rotation each would turn the limb twice).
+    "RIGIFY": {
+        "Hips": ("DEF-spine",),
+        "LowerBack": ("DEF-spine.001",), "Spine": ("DEF-spine.002",), "Spine1": ("DEF-spine.003",),
+        "Neck": ("DEF-spine.004",), "Neck1": ("DEF-spine.005",), "Head": ("DEF-spine.006",),
+        **_sides({
+            "{s}HipJoint": ("DEF-pelvis.{side}",),
+            "{S}UpLeg": ("DEF-thigh.{side}",), "{S}Leg": ("DEF-shin.{side}",), "{S}Foot": ("DEF-foot.{side}",),
+            "{S}ToeBase": ("DEF-toe.{side}",), "{S}Shoulder": ("DEF-shoulder.{side}",),
+            "{S}Arm": ("DEF-upper_arm.{side}",), "{S}ForeArm": ("DEF-forearm.{side}",),
+            "{S}Hand": ("DEF-hand.{side}",), "{S}HandIndex1": ("DEF-f_index.01.{side}",),
+            "{s}Thumb": ("DEF-thumb.01.{side}",),
+        }),
+    },
 }
 PRESET_LABELS = {
     "CMU": "CMU (cgspeed 2010)", "CMU_2008": "CMU (cgspeed 2008)", "MPFB_CMU_MB": "MPFB2 cmu_mb",
-    "MPFB_DEFAULT": "MPFB2/MakeHuman default", "MIXAMO": "Mixamo",
+    "MPFB_DEFAULT": "MPFB2/MakeHuman default", "MIXAMO": "Mixamo", "RIGIFY": "Rigify (DEF- bones)",
 }
 
 
