@@ -157,6 +157,11 @@ def build_parser(core) -> argparse.ArgumentParser:
                    help="the source (and posed source) has another topology: fit the target's mesh, with "
                         "the parts as its vertex groups, onto the source, or reuse the fit stored in the "
                         "scene; each posed frame drives the fitted template (docs/topology.md)")
+    g.add_argument("--template", metavar="NAME",
+                   help="with --fit and --fit-source (the source and the target both have other "
+                        "topologies): the mesh object, of a third topology with the parts as vertex groups, "
+                        "fitted onto each (default: the scene's Template, else the shipped average body, "
+                        "added to the scene)")
     g.add_argument("--motion", metavar="CLIP.bvh",
                    help="first load this BVH clip onto the posed source's armature (Load Motion: "
                         "bone names mapped by preset, scaled, resampled to the scene's rate, "
@@ -271,6 +276,7 @@ class Batch:
         self.farm_chunks = importlib.import_module(pkg.__name__ + ".farm.chunks")
         self.t0 = time.perf_counter()
         self.timings = {}
+        self.template = None   # --fit with --fit-source: the template of both fits (``both_objects``)
 
     def log(self, msg):
         if not self.args.quiet:
@@ -353,6 +359,9 @@ class Batch:
                 raise BatchError(f"no {role}: give --{role} NAME or --import-{role} FILE", EXIT_USAGE)
         found.setdefault("posed source", found["source"])
         counts = {role: len(o.data.vertices) for role, o in found.items()}
+        self.template = None
+        if a.fit and a.fit_source:   # both of other topologies: a third mesh is the template of both fits
+            return self.both_objects(found, counts)
         self.other_topology = counts["target"] != counts["source"] and counts["posed source"] == counts["source"]
         if a.fit_source and counts["target"] == counts["source"]:
             raise BatchError(f"--fit-source: source '{found['source'].name}' has the target's {counts['source']} "
@@ -379,6 +388,49 @@ class Batch:
                     raise BatchError(f"{role} '{obj.name}' and source '{found['source'].name}' have different "
                                      f"faces ({diff}): they must share one topology")
         return found["source"], found["posed source"], found["target"]
+
+    def both_objects(self, found, counts):
+        """--fit with --fit-source: the template (``--template``, the scene's Template, else the
+        shipped average body added to the scene) of another vertex count than the source's and
+        the target's; the posed source of the source's."""
+        a, mio = self.args, self.mesh_io
+        scene = bpy.context.scene
+        if a.template:
+            template = bpy.data.objects.get(a.template)
+            if template is None or template.type != 'MESH':
+                raise BatchError(f"--template: no mesh object named '{a.template}' in the scene")
+        else:
+            # the Template the scene's stored fits were made with (the add-on's settings are
+            # not registered here), else the shipped body
+            st = importlib.import_module(self.pkg.__name__ + ".operators.source_topology")
+            template = st.recorded_template(scene, found["source"], found["target"])
+            if template is None:
+                template = st.add_template_body(bpy.context)
+                self.log(f"template: the shipped average body added as '{template.name}'")
+        n = len(template.data.vertices)
+        if counts["posed source"] != counts["source"]:
+            raise BatchError(f"vertex counts differ: source '{found['source'].name}' has {counts['source']}, "
+                             f"posed source '{found['posed source'].name}' has {counts['posed source']}: the posed "
+                             "source must be the source's mesh posed")
+        same = [role for role in ("source", "target") if counts[role] == n]
+        if same:
+            raise BatchError(f"--fit with --fit-source: {same[0]} '{found[same[0]].name}' has the template "
+                             f"'{template.name}''s {n} vertices: it needs no template fit (leave out "
+                             f"{'--fit-source' if same[0] == 'source' else '--fit'})")
+        for role, obj in (*found.items(), ("template", template)):
+            if mio.has_negative_scale(obj):
+                raise BatchError(f"{role} '{obj.name}' has a negative scale: apply it first")
+        source, posed = found["source"], found["posed source"]
+        if posed != source:
+            diff = self.core.face_sets.polygon_difference(mio.polygons(source), mio.polygons(posed),
+                                                          f"source '{source.name}'", f"posed source '{posed.name}'")
+            if diff is not None:
+                raise BatchError(f"posed source '{posed.name}' and source '{source.name}' have different "
+                                 f"faces ({diff}): they must share one topology")
+        self.template, self.other_topology, self.other_source = template, True, True
+        self.log(f"source ({counts['source']} vertices) and target ({counts['target']}) both of other "
+                 f"topologies: template '{template.name}' ({n}) fitted onto each")
+        return source, posed, found["target"]
 
     def parts(self, source):
         a, mio = self.args, self.mesh_io
@@ -533,9 +585,10 @@ class Batch:
     def solve(self, source, posed, target, parts, root, settings, written, solved, scene):
         core, mio = self.core, self.mesh_io
         sfit = getattr(self, "source_fit", None)   # --fit-source: the fitted template is the solver's source
-        polygons = mio.polygons(source if sfit is None else target)
+        template = getattr(self, "template", None) or target   # its topology (with --fit too: the template's)
+        polygons = mio.polygons(source if sfit is None else template)
         t = time.perf_counter()
-        src_rest = mio.rest_vertices(source) if sfit is None else sfit.template_world()
+        src_rest = mio.rest_vertices(source) if sfit is None else sfit.solve_world()   # template's pose
         fit = getattr(self, "fit", None)
         tgt_rest = mio.rest_vertices(target) if fit is None else fit.solve_world(target)   # template's pose
         frames_v = self._read_frames(posed, solved, scene, len(src_rest))
@@ -727,11 +780,12 @@ class Batch:
         if a.fit and (a.merge or a.merge_manifest):
             raise BatchError("--fit with --merge: merging chunks of a fitted target is not supported yet",
                              EXIT_USAGE)
-        if a.fit_source and (a.fit or a.merge or a.merge_manifest):
-            raise BatchError("--fit-source with " + ("--fit: give one of them (the source or the target has "
-                                                     "another topology, not both yet)" if a.fit else
-                                                     "--merge: merging chunks of a fitted source is not supported yet"),
+        if a.fit_source and (a.merge or a.merge_manifest):
+            raise BatchError("--fit-source with --merge: merging chunks of a fitted source is not supported yet",
                              EXIT_USAGE)
+        if a.template and not (a.fit and a.fit_source):
+            raise BatchError("--template is for a source and a target both of other topologies: give it with "
+                             "--fit and --fit-source", EXIT_USAGE)
         if a.merge or a.merge_manifest:
             return self.run_merge()
         if not a.output:
@@ -748,8 +802,8 @@ class Batch:
         self.check_output_folders()  # again: a scene opened by the Blender binary is known now
         scene = bpy.context.scene
         source, posed, target = self.objects()
-        # --fit-source: the parts are the template's (the target's vertex groups)
-        parts, root = self.parts(target if self.other_source else source)
+        # --fit-source: the parts are the template's (the target's vertex groups; with --fit the template's)
+        parts, root = self.parts(self.template or (target if self.other_source else source))
         self.check_rule_names(parts)
         if a.motion:
             self.load_motion(posed)
@@ -758,16 +812,18 @@ class Batch:
                  + (f", solving {solved[0]}..{solved[-1]}" if solved != written else "")
                  + f": '{posed.name}' -> '{target.name}', {len(parts)} parts, root {root}")
         self.fit = self.source_fit = None
-        if self.other_topology:
-            self.prepare_fit(source, target, parts, root)
         if self.other_source:
-            self.prepare_source_fit(source, target, parts)
+            self.prepare_source_fit(source, self.template or target, parts, root)
+        if self.other_topology:   # the target's fit: of the source's mesh, or of the template
+            self.prepare_fit(self.template or source, target, parts, root)
         frames_out, per_frame, contacts, tgt_rest, polygons, solved_out = self.solve(
             source, posed, target, parts, root, settings, written, solved, scene)
         report = self.report(source, posed, target, parts, root, settings, written, solved,
                              per_frame, contacts, frames_out)
         if self.source_fit is not None:
             report["source_fit"] = self.source_fit_info
+        if self.template is not None:   # both of other topologies: the template both fits were made with
+            report["template"] = {"object": self.template.name, "vertices": len(self.template.data.vertices)}
         if self.fit is not None:   # the target's own mesh, driven through the binding
             frames_out = self.drive_character(target, frames_out, root, settings, report, polygons)
         chunk = None
@@ -820,6 +876,8 @@ class Batch:
             obj = fit_store.store_fit(scene, target, source, out[0], out[1], names, out[2], out[3], key,
                                       fit_store.mesh_fingerprint(target), template_pose=out[4],
                                       rig_key=fit_store.rig_fingerprint(source, target))
+            if self.template is not None:   # made with the template (both of other topologies): recorded
+                importlib.import_module(pkg + ".operators.source_topology").record_template(obj, source, True)
         self.timings["fit_seconds"] = time.perf_counter() - t
         self.fit = fit_store.load_fit(obj, polygons)
         self.fit_info = {"object": obj.name, "reused": reason is None, **self.fit.report}
@@ -849,11 +907,13 @@ class Batch:
         except self.core.TransferError as exc:
             raise BatchError(str(exc))
 
-    def prepare_source_fit(self, source, target, parts):
-        """--fit-source: the source's template fit (the target's mesh fitted onto the source,
-        ``operators/source_topology.py``), reused from the scene when current (same source
-        mesh, target faces and parts), else made now and stored in the scene (saved in the
-        output .blend). Sets ``self.source_fit``."""
+    def prepare_source_fit(self, source, target, parts, root=None):
+        """--fit-source: the source's template fit (``target``'s mesh -- the target, or with
+        --fit the template -- fitted onto the source, pre-posed from both armatures or the
+        source's shape when the template has an armature; ``operators/source_topology.py``),
+        reused from the scene when current (same source mesh, template faces and parts, rigs),
+        else made now and stored in the scene (saved in the output .blend). Sets
+        ``self.source_fit``."""
         st = importlib.import_module(self.pkg.__name__ + ".operators.source_topology")
         fit_store = importlib.import_module(self.pkg.__name__ + ".operators.fit_store")
         common = importlib.import_module(self.pkg.__name__ + ".operators.common")
@@ -862,7 +922,7 @@ class Batch:
         key = st.template_key(target, labels, names)
         scene = bpy.context.scene
         obj = fit_store.find_fit_object(scene, source, st.ROLE)
-        reason = "no stored fit" if obj is None else st.stale_reason(obj, source, key)
+        reason = "no stored fit" if obj is None else st.stale_reason(obj, source, key, target)
         t = time.perf_counter()
         if reason is None:
             self.log(f"template fit of source '{source.name}': reused ('{obj.name}' in the scene)")
@@ -870,12 +930,18 @@ class Batch:
             self.log(f"fitting the template '{target.name}' onto source '{source.name}' ({reason}; about a minute)")
             progress = self._fit_progress("source fit", t)
             try:
-                out = st.compute_source_fit(mio.rest_vertices(target), mio.polygons(target), labels, names,
+                template_rest = mio.rest_vertices(target)
+                landmarks, line = st.source_prepose(target, source, template_rest)
+                self.log(f"source fit: {line}")
+                out = st.compute_source_fit(template_rest, mio.polygons(target), labels, names,
                                             mio.rest_vertices(source), mio.polygons(source),
-                                            np.array(source.matrix_world, dtype=np.float64), progress)
+                                            np.array(source.matrix_world, dtype=np.float64), progress,
+                                            landmarks=landmarks, root=root)
+                if out[2].setdefault("prepose", line) != line:
+                    self.log(f"source fit: {out[2]['prepose']}")
             except self.core.TransferError as exc:
                 raise BatchError(f"template fit onto source '{source.name}': {exc}")
-            obj = st.store(scene, source, target, out, names, key)
+            obj = st.store(scene, source, target, out, names, key, scene_template=self.template is not None)
         self.timings["source_fit_seconds"] = time.perf_counter() - t
         try:
             self.source_fit = st.load(obj, source)

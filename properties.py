@@ -78,6 +78,14 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         type=bpy.types.Object,
         poll=_is_mesh,
     )
+    template: bpy.props.PointerProperty(
+        name="Template",
+        description=("Only when the Source and the Target both have topologies of their own: a body of a "
+                     "third topology with the parts as vertex groups (e.g. Add Template Body, the shipped "
+                     "average body), fitted onto each; the solver runs on the two fits"),
+        type=bpy.types.Object,
+        poll=_is_mesh,
+    )
 
     # --- segmentation ----------------------------------------------------------------------
     parts: bpy.props.CollectionProperty(

@@ -8,10 +8,10 @@
 import bpy
 
 from . import (check_inputs, contacts, demo_characters, energy_plot, fit, motion, report_colours,
-               segmentation, transfer)
+               segmentation, source_topology, transfer)
 
 _modules = (check_inputs, segmentation, contacts, transfer, energy_plot, report_colours, demo_characters,
-            motion, fit)
+            motion, fit, source_topology)
 
 classes = tuple(cls for module in _modules for cls in module.classes)
 register, unregister = bpy.utils.register_classes_factory(classes)

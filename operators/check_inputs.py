@@ -44,8 +44,18 @@ class CST_OT_check_inputs(bpy.types.Operator):
             self.report({'ERROR'}, "; ".join(problems))
             return {'CANCELLED'}
         source = settings.source
-        from .source_topology import applies
+        from .source_topology import applies, template_of
 
+        template = template_of(settings)
+        if template is not None and applies(settings, context.scene):   # both of other topologies
+            def count(obj):
+                return plural(len(obj.data.vertices), 'vertex', 'vertices')
+
+            self.report({'INFO'}, f"Inputs match: Source '{source.name}' and its Posed Source ({count(source)} "
+                        f"each) drive the Source's fit of the Template '{template.name}' ({count(template)}); "
+                        f"Target '{settings.target.name}' ({count(settings.target)}) is driven through its own fit "
+                        "of the Template")
+            return {'FINISHED'}
         if applies(settings, context.scene):   # a Source of another topology, through its template fit
             self.report({'INFO'}, f"Inputs match: Source '{source.name}' and its Posed Source "
                         f"({plural(len(source.data.vertices), 'vertex', 'vertices')} each) drive the Source's "

@@ -235,6 +235,10 @@ class CST_OT_fit_template(TransferDriver, bpy.types.Operator):
             from .source_topology import SourceFitJob
 
             return SourceFitJob(context, force=self.force)
+        from .source_topology import TemplateTargetFitJob, template_of
+
+        if template_of(settings_of(context)) is not None:   # both of other topologies: the Template's fit
+            return TemplateTargetFitJob(context, force=self.force)
         return FitJob(context, force=self.force)
 
     def finish(self, _context, job):

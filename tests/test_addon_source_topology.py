@@ -268,8 +268,9 @@ def test_batch_fit_source(fitted, tmp_path):
     path = fitted[0]
     common = ["--source", SOURCE, "--posed-source", POSED, "--target", TARGET, "--frame", "1",
               "--max-iterations", "3"]
-    run = batch([path, *common, "--fit", "--fit-source", "--output", tmp_path / "both.blend"], tmp_path)
-    assert run.returncode == 2 and "--fit-source with --fit" in run.stderr
+    run = batch([path, *common, "--fit-source", "--merge", tmp_path / "a.npz", "--output", tmp_path / "m.blend"],
+                tmp_path)
+    assert run.returncode == 2 and "--fit-source with --merge" in run.stderr
     run = batch([path, *common, "--output", tmp_path / "refused.blend"], tmp_path)
     assert run.returncode == 1 and "vertex counts differ" in run.stderr and "Traceback" not in run.stderr
     out = tmp_path / "fitted.blend"
@@ -283,3 +284,60 @@ def test_batch_fit_source(fitted, tmp_path):
     result = bpy.data.objects[report["result_object"]]
     assert len(result.data.vertices) == len(bpy.data.objects[TARGET].data.vertices)
     assert fit_store.find_fit_object(bpy.context.scene, bpy.data.objects[SOURCE], 'SOURCE') is not None
+
+
+def test_a_t_pose_source_is_fitted_with_a_pre_pose_from_its_shape():
+    """The Source's fit gets the pre-pose a Target's fit gets (``source_topology.source_prepose``):
+    the Source is the decimated fat female skinned into her T-pose, without an armature (her
+    joints estimated from her shape), the template (the Target) the demo's average male with
+    its MakeHuman rig, the Posed Source her hand-on-belly pose. The fit meets the surface
+    bound; the solver's Source is the fit in the template's A-pose (``solve_world``); the
+    transfer onto the average male meets the #13 bounds."""
+    from test_addon_fit_prepose import t_pose_character
+    from test_addon_topology import ngon_object
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert bpy.ops.shape_transfer.add_demo_characters() == {'FINISHED'}
+    settings = bpy.context.scene.shape_transfer
+    vertices, polygons, _heads, truth = t_pose_character()
+    topology, remeshed = bd.load_topology(), bd.load_remeshed("fat_female_decimate")
+    source = ngon_object("t_pose_source", vertices, polygons)
+    posed = ngon_object(f"t_pose_source {POSE}", bd.skin_remeshed(topology, remeshed, bd.load_pose("fat_female", POSE)),
+                        polygons)
+    settings.source, settings.posed_source = source, posed
+    settings.target = bpy.data.objects["average_male"]
+    bpy.context.view_layer.update()
+    before = states(settings)
+    assert bpy.ops.shape_transfer.fit_template('EXEC_DEFAULT', True, role='SOURCE') == {'FINISHED'}
+    obj = source_topology.fit_object(settings)
+    summary = fit_store.fit_summary(obj)
+    fit = source_topology.load(obj, source)
+    # the true correspondence: the template and her hm08 mesh share the topology (vertex i is vertex i)
+    error = np.linalg.norm(fit.template_world() - truth, axis=1) * 1000
+    unposed = np.linalg.norm(fit.solve_world() - bd.load_body("fat_female").rest, axis=1) * 1000
+    print(f"T-pose source fit: {summary['prepose']}; surface {summary['surface_mm']:.2f} mm; correspondence "
+          f"mean {error.mean():.1f} mm (p95 {np.percentile(error, 95):.1f}); the solver's source vs her A-pose "
+          f"mean {unposed.mean():.1f} mm; {summary['seconds']:.0f} s")
+    assert summary["prepose_from"] == "shape" and "pre-posed from its shape" in summary["prepose"]
+    assert summary["surface_mm"] <= 1.5 and error.mean() <= 25.0
+    assert fit.solve_local is not None and unposed.mean() <= 40.0
+    assert bpy.ops.shape_transfer.transfer_pose() == {'FINISHED'}
+    lines = settings.report_lines.split("\n")
+    assert any("pre-posed from its shape" in line and "solved in the template's pose" in line for line in lines)
+    for role, state in before.items():
+        assert same_state(state, mesh_state(getattr(settings, role))), role
+    target = settings.target
+    parts = mesh_io.parts_from_vertex_groups(target, [i.name for i in settings.parts if i.use])
+    target_polygons = mesh_io.polygons(target)
+    groups = core.detect_contacts(fit.solve_world(), fit.drive(mesh_io.posed_vertices(posed)), target_polygons,
+                                  parts, settings.root_part)
+    pairs = np.concatenate([np.asarray(g.pairs).reshape(-1, 2) for g in groups if g.pose_driven and not g.is_ground])
+    target_rest = mesh_io.rest_vertices(target)
+    row = metrics.Evaluator(target_rest, target_polygons, parts, settings.root_part)(
+        _result(settings), contact_pairs=pairs, threshold=core.Settings().threshold(np.ptp(target_rest[:, 2])))
+    print(f"from the T-pose source: deepest {row['max_depth_nonadjacent_mm']:.2f} mm, ground "
+          f"{row['ground_depth_mm']:.2f} mm, kept {row['contacts_kept_percent']:.1f} % of {len(pairs)} pairs, "
+          f"volume {row['volume_error_max_percent']:.2f} %")
+    assert row["max_depth_nonadjacent_mm"] <= 2.0 and row["ground_depth_mm"] <= 2.0
+    assert len(pairs) > 50 and row["contacts_kept_percent"] >= 95.0
+    assert row["volume_error_max_percent"] <= 3.0
