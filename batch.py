@@ -780,9 +780,6 @@ class Batch:
         if a.fit and (a.merge or a.merge_manifest):
             raise BatchError("--fit with --merge: merging chunks of a fitted target is not supported yet",
                              EXIT_USAGE)
-        if a.fit_source and (a.merge or a.merge_manifest):
-            raise BatchError("--fit-source with --merge: merging chunks of a fitted source is not supported yet",
-                             EXIT_USAGE)
         if a.template and not (a.fit and a.fit_source):
             raise BatchError("--template is for a source and a target both of other topologies: give it with "
                              "--fit and --fit-source", EXIT_USAGE)
@@ -1202,7 +1199,12 @@ class Batch:
                 "contact_rules": report["contact_rules"],
                 "scene_frames": [int(scene.frame_start), int(scene.frame_end)],
                 "frames": {"written": [written[0], written[-1]], "solved": [solved[0], solved[-1]]},
-                "overlap": int(self.args.overlap), "extension": report["versions"]["extension"]}
+                "overlap": int(self.args.overlap), "extension": report["versions"]["extension"],
+                # the template fits the chunk was solved through (--fit-source, --fit): all chunks
+                # of one merge must share them (compared by run_merge)
+                "fits": {"source": None if getattr(self, "source_fit", None) is None else
+                         fc.coordinates_hash(self.source_fit.solve_world()),
+                         "target": getattr(self, "fit", None) is not None}}
 
     def run_merge(self):
         a = self.args
@@ -1246,6 +1248,14 @@ class Batch:
                                    format=int(data.get("format", -1))))
             loaded[id(chunks[-1])] = data
         # Everything is checked before anything is written (exit 2 with the reason).
+        fits = [(c.fingerprint or {}).get("fits") or {} for c in chunks]
+        if any(f.get("target") for f in fits):
+            raise BatchError("--merge: these chunks were solved through a template fit of the target (--fit): "
+                             "merging them is not supported yet", EXIT_USAGE)
+        if len({f.get("source") for f in fits}) > 1:
+            raise BatchError("--merge: the chunks were solved through different template fits of the source "
+                             f"(--fit-source; {', '.join(os.path.basename(str(c.path)) for c in chunks)}): fit once, "
+                             "save the scene, and run every chunk from it", EXIT_USAGE)
         mine = {"target": target.name, "vertices": len(target.data.vertices),
                 "topology": fc.topology_hash(self.mesh_io.polygons(target)),
                 "target_rest": fc.coordinates_hash(self.mesh_io.rest_vertices(target))}

@@ -268,9 +268,6 @@ def test_batch_fit_source(fitted, tmp_path):
     path = fitted[0]
     common = ["--source", SOURCE, "--posed-source", POSED, "--target", TARGET, "--frame", "1",
               "--max-iterations", "3"]
-    run = batch([path, *common, "--fit-source", "--merge", tmp_path / "a.npz", "--output", tmp_path / "m.blend"],
-                tmp_path)
-    assert run.returncode == 2 and "--fit-source with --merge" in run.stderr
     run = batch([path, *common, "--output", tmp_path / "refused.blend"], tmp_path)
     assert run.returncode == 1 and "vertex counts differ" in run.stderr and "Traceback" not in run.stderr
     out = tmp_path / "fitted.blend"
@@ -284,6 +281,34 @@ def test_batch_fit_source(fitted, tmp_path):
     result = bpy.data.objects[report["result_object"]]
     assert len(result.data.vertices) == len(bpy.data.objects[TARGET].data.vertices)
     assert fit_store.find_fit_object(bpy.context.scene, bpy.data.objects[SOURCE], 'SOURCE') is not None
+
+
+def test_batch_merges_fit_source_chunks(fitted, tmp_path):
+    """``--merge`` of ``--fit-source`` chunks (their frames are in the Target's topology, the
+    template's): two chunks of the walk (the Source driven by its armature) from the scene
+    holding the fit, merged into one result; chunks of a fitted target are still refused."""
+    import json
+
+    from test_batch import batch
+
+    path = fitted[0]
+    chunks = []
+    for lo, hi in ((1, 2), (3, 4)):
+        chunk = tmp_path / f"chunk{lo}.npz"
+        run = batch([path, "--source", SOURCE, "--target", TARGET, "--fit-source", "--frames", f"{lo}-{hi}",
+                     "--overlap", "1", "--max-iterations", "2", "--chunk", chunk,
+                     "--output", tmp_path / f"chunk{lo}.blend"], tmp_path)
+        assert run.returncode == 0, run.stderr[-2000:]
+        chunks.append(chunk)
+    data = np.load(chunks[0])
+    assert json.loads(str(data["fingerprint"]))["fits"]["source"] is not None
+    merged = tmp_path / "merged.blend"
+    run = batch([path, "--target", TARGET, "--merge", *chunks, "--output", merged], tmp_path)
+    assert run.returncode == 0, run.stderr[-2000:]
+    report = json.loads(merged.with_suffix(".json").read_text())
+    assert report["summary"]["frames"] == 4 and report["frames"]["written"] == [1, 4]
+    run = batch([path, "--target", TARGET, "--fit", "--merge", *chunks, "--output", tmp_path / "x.blend"], tmp_path)
+    assert run.returncode == 2 and "--fit with --merge" in run.stderr
 
 
 def test_a_t_pose_source_is_fitted_with_a_pre_pose_from_its_shape():
