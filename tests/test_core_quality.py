@@ -140,3 +140,13 @@ def test_heavy_seated_inner_thighs_end_apart(topo):
     assert copy["max_depth_nonadjacent_mm"] > 2.0, copy
     assert_bounds(m)
     assert m["contacts_kept_percent"] >= 95.0, m
+
+
+def test_fat_to_teen_hand_on_cheek_keeps_the_hand_on_the_face(topo):
+    # the fingers sink into the chin and the jaw, which are thinner than the hand: the
+    # pass-through guard took every rigid step for a crossing of the head's middle and
+    # refused them all (84.3 % kept, 2.2 mm deep; minimize_fast.OPPOSITE_CHORD)
+    res, m, copy = transfer(topo, "fat_male", "teen_female", "hand_on_cheek")
+    assert_bounds(m)
+    assert m["contacts_kept_percent"] >= 95.0, (m, copy)
+    assert m["contacts_kept_percent"] > copy["contacts_kept_percent"], (m, copy)
