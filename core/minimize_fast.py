@@ -577,22 +577,27 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
         if healing:
             free |= heal   # the seams the rigid steps turned, healed by the same solve
             heal = None
+        before = part_volumes(model.layout, V) if s.gamma_volume > 0 else None
         V = model.shape.solve_local(V, free, s.local_proximal_weight, C, np.concatenate(wt), np.vstack(tg))
         if s.gamma_volume > 0:
             # the flesh that gave gets its part's volume back (the next round fixes what
-            # this moves); parts the solve did not touch keep their current volume (zero
-            # offset, unless blended in next to a touched seam)
+            # this moves); parts the solve did not touch get back the volume they had
+            # before it: their seam caps are made of the touched neighbour's vertices, so
+            # the solve changes them too (held at their new volume, the untouched neck of
+            # fat male -> teen female sitting grew 0.3 % a round to 2.05 %)
             tris = model.layout.triangles
             touched = np.zeros(model.layout.n_parts, dtype=bool)
             touched[model.layout.label[free]] = True
-            target = np.where(touched, model.target_volumes, part_volumes(model.layout, V))
+            target = np.where(touched, model.target_volumes, before)
             # the vertices this round constrains stay where the solve put them: the flesh a
             # contact displaces bulges elsewhere (offsetting them along their normals pushed
             # a pressed belly and thigh back into each other every round)
-            # (a round that also healed seams takes volume_steps Newton steps, as the healing
-            # did on its own: with one, seated poses ended 1-2 % off in the healed parts)
+            # volume_steps Newton steps, as _set_volumes: the first-order step misses what
+            # a part's seam cap gets from its neighbour's offsets (one step a round let
+            # that neck grow on by 0.1-0.5 % a round; with one step, a round that also
+            # healed seams left seated poses 1-2 % off in the healed parts)
             nrm = vertex_normals(V, tris, return_area=True)
-            for _ in range(s.volume_steps if healing else 1):
+            for _ in range(max(s.volume_steps, 1)):
                 V = V + volume_correction(model.layout, V, target, tris, normals=nrm,
                                           weights=model.volume_weights, fixed=seeds)
         pen = cm.penetrations(V)
