@@ -254,12 +254,13 @@ MAX_PATH_SAMPLES = 8
 #: degrees without crossing anything (a hand vertex 3.4 cm inside the fat male's upper arm
 #: near the armpit, arms crossed: 91-96 degrees, measured).
 OPPOSITE = -0.5
-#: The chord between two points of a circle of diameter 1 seen from its centre at the
-#: OPPOSITE angle (sin 60 degrees): two skin points closer than this times the vertex's own
-#: part's thickness are the two sides of something thinner than that part (the chin, a
-#: lip), which its vertices cross whenever they sink into it (hand on cheek: 10-30 mm apart
-#: across the 147 mm thick head for a 43 mm thick hand, measured).
-OPPOSITE_CHORD = float(np.sin(0.5 * np.arccos(OPPOSITE)))
+#: A part crossed where its two skin points (the directions OPPOSITE apart) lie less than
+#: this times the vertex's own part's thickness apart is crossed at a feature thinner than
+#: half that part (the chin, a lip), which its vertices cross whenever they sink into it;
+#: not its middle. Hand on cheek: 7-28 mm apart on the 147 mm head for a 43 mm hand. A
+#: round section of thickness t seen at 120 degrees gives t sin 60 degrees = 0.87 t, less
+#: a facet where the surface is a polygon: the U-tube's crossings measured 0.8-1.0 t.
+OPPOSITE_CHORD = 0.5
 
 
 def _part_boxes(model, V):
@@ -359,9 +360,7 @@ def passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn):
         flip = np.flatnonzero(found & (np.einsum("ij,ij->i", u, u_old) < OPPOSITE))
         if flip.size:
             y_old, _ = _lookup(seen["k"], seen["y"], keys[flip])
-            # the part is crossed where it is at least as thick as the vertex's own part:
-            # the two skin points lie that far apart (a round section of thickness t seen
-            # from directions 120 degrees apart: a chord of t sin 60 degrees, OPPOSITE_CHORD)
+            # only where the part is thick compared with the vertex's own (OPPOSITE_CHORD)
             wide = np.linalg.norm(y[flip] - y_old, axis=1) >= OPPOSITE_CHORD * h[lab[px.vertex[keep][flip]]]
             flip, y_old = flip[wide], y_old[wide]
         if flip.size:
