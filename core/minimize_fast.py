@@ -572,8 +572,7 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
         seeds[ri] = True
         seeds[rj[pair]] = True
         free = model.shape.op.grow(seeds, s.local_rings)
-        healing = heal is not None
-        if healing:
+        if heal is not None:
             free |= heal   # the seams the rigid steps turned, healed by the same solve
             heal = None
         before = part_volumes(model.layout, V) if s.gamma_volume > 0 else None
