@@ -254,6 +254,13 @@ MAX_PATH_SAMPLES = 8
 #: degrees without crossing anything (a hand vertex 3.4 cm inside the fat male's upper arm
 #: near the armpit, arms crossed: 91-96 degrees, measured).
 OPPOSITE = -0.5
+#: A part crossed where its two skin points (the directions OPPOSITE apart) lie less than
+#: this times the vertex's own part's thickness apart is crossed at a feature thinner than
+#: half that part (the chin, a lip), which its vertices cross whenever they sink into it;
+#: not its middle. Hand on cheek: 7-28 mm apart on the 147 mm head for a 43 mm hand. A
+#: round section of thickness t seen at 120 degrees gives t sin 60 degrees = 0.87 t, less
+#: a facet where the surface is a polygon: the U-tube's crossings measured 0.8-1.0 t.
+OPPOSITE_CHORD = 0.5
 
 
 def _part_boxes(model, V):
@@ -353,6 +360,10 @@ def passes_through(model, snap, V, Vn, delta, c, Rc, oc, pen, pn):
         flip = np.flatnonzero(found & (np.einsum("ij,ij->i", u, u_old) < OPPOSITE))
         if flip.size:
             y_old, _ = _lookup(seen["k"], seen["y"], keys[flip])
+            # only where the part is thick compared with the vertex's own (OPPOSITE_CHORD)
+            wide = np.linalg.norm(y[flip] - y_old, axis=1) >= OPPOSITE_CHORD * h[lab[px.vertex[keep][flip]]]
+            flip, y_old = flip[wide], y_old[wide]
+        if flip.size:
             skin = ~_on_caps(model, snap, q[flip], y[flip]) & ~_on_caps(model, snap, q[flip], y_old)
             if skin.any():
                 return True
@@ -561,26 +572,30 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
         seeds[ri] = True
         seeds[rj[pair]] = True
         free = model.shape.op.grow(seeds, s.local_rings)
-        healing = heal is not None
-        if healing:
+        if heal is not None:
             free |= heal   # the seams the rigid steps turned, healed by the same solve
             heal = None
+        before = part_volumes(model.layout, V) if s.gamma_volume > 0 else None
         V = model.shape.solve_local(V, free, s.local_proximal_weight, C, np.concatenate(wt), np.vstack(tg))
         if s.gamma_volume > 0:
             # the flesh that gave gets its part's volume back (the next round fixes what
-            # this moves); parts the solve did not touch keep their current volume (zero
-            # offset, unless blended in next to a touched seam)
+            # this moves); parts the solve did not touch get back the volume they had
+            # before it: their seam caps are made of the touched neighbour's vertices, so
+            # the solve changes them too (held at their new volume, the untouched neck of
+            # fat male -> teen female sitting grew 0.3 % a round to 2.05 %)
             tris = model.layout.triangles
             touched = np.zeros(model.layout.n_parts, dtype=bool)
             touched[model.layout.label[free]] = True
-            target = np.where(touched, model.target_volumes, part_volumes(model.layout, V))
+            target = np.where(touched, model.target_volumes, before)
             # the vertices this round constrains stay where the solve put them: the flesh a
             # contact displaces bulges elsewhere (offsetting them along their normals pushed
             # a pressed belly and thigh back into each other every round)
-            # (a round that also healed seams takes volume_steps Newton steps, as the healing
-            # did on its own: with one, seated poses ended 1-2 % off in the healed parts)
+            # volume_steps Newton steps, as _set_volumes: the first-order step misses what
+            # a part's seam cap gets from its neighbour's offsets (one step a round let
+            # that neck grow on by 0.1-0.5 % a round; with one step, a round that also
+            # healed seams left seated poses 1-2 % off in the healed parts)
             nrm = vertex_normals(V, tris, return_area=True)
-            for _ in range(s.volume_steps if healing else 1):
+            for _ in range(max(s.volume_steps, 1)):
                 V = V + volume_correction(model.layout, V, target, tris, normals=nrm,
                                           weights=model.volume_weights, fixed=seeds)
         pen = cm.penetrations(V)
