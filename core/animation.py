@@ -77,9 +77,9 @@ class AnimationContactGroup(ContactGroup):
         return [(int(f[a]), int(f[b])) for a, b in zip(starts, ends)]
 
     def pairs_at(self, frame):
-        """(m, 2) pairs at ``frame`` (empty if the group does not occur there)."""
+        """(m, 2) int64 pairs at ``frame`` (empty if the group does not occur there)."""
         pr = self.frame_pairs.get(int(frame))
-        return np.zeros((0, 2), dtype=np.int64) if pr is None else pr
+        return np.zeros((0, 2), dtype=np.int64) if pr is None else np.asarray(pr, dtype=np.int64)
 
 
 def _frames_array(name, frames, n=None):
@@ -132,6 +132,8 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     Returns a list of AnimationContactGroup (keep: pose-driven part pairs and all
     ground contacts, as for one pose). progress(frame_index, frame_count): optional,
     called after each frame; returning True raises ``Cancelled`` (nothing is returned).
+    The per-frame pairs are stored as int32 (``pairs_at`` gives int64), a frame whose
+    pairs equal the previous frame's sharing its array: they are held for the whole clip.
     """
     s = as_settings(settings)
     check_animation_options(detect_every=detect_every)
@@ -157,18 +159,18 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
             last = {}
             for g in _detect(rest, X, lay, s_parts, excl):
                 if not g.is_ground:
-                    last[(g.parts[0], g.parts[1], not g.pose_driven)] = np.asarray(g.pairs, dtype=np.int64)
+                    last[(g.parts[0], g.parts[1], not g.pose_driven)] = np.asarray(g.pairs, dtype=np.int32)
         for key, pr in last.items():
-            found.setdefault(key, {})[fr] = pr
+            _store_pairs(found.setdefault(key, {}), fr, pr)
         if s.use_ground:
             # ground contacts on every frame (cheap; the planted-foot pins need them)
             near = X[:, 2] - s.ground_height <= t
             if excl is not None:
                 near &= ~excl
             for q in np.unique(label[near]).tolist():
-                idx = np.flatnonzero(near & (label == q))
-                found.setdefault((lay.names[q], GROUND, None), {})[fr] = np.stack(
-                    [idx, np.full(len(idx), -1)], axis=1)
+                idx = np.flatnonzero(near & (label == q)).astype(np.int32)
+                _store_pairs(found.setdefault((lay.names[q], GROUND, None), {}), fr,
+                             np.stack([idx, np.full(len(idx), -1, dtype=np.int32)], axis=1))
         if progress is not None and progress(fr, nf):
             raise Cancelled(f"contact detection cancelled after {fr + 1} of {nf} frames")
     at_rest = rest[:, 2] - s.ground_height <= t
@@ -176,7 +178,7 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     for key in sorted(found, key=lambda kk: (kk[1] == GROUND, kk[0], kk[1], bool(kk[2]))):
         fp = found[key]
         frames = np.array(sorted(fp), dtype=np.int64)
-        union = np.unique(np.concatenate([fp[f] for f in frames]), axis=0)
+        union = np.unique(np.concatenate([fp[f] for f in frames]), axis=0).astype(np.int64)
         if key[1] == GROUND:
             pose_driven = not bool(np.any(at_rest[union[:, 0]]))
             keep = True
@@ -185,6 +187,12 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
         groups.append(AnimationContactGroup((key[0], key[1]), union, pose_driven, keep,
                                             frames=frames, frame_pairs=fp))
     return groups
+
+
+def _store_pairs(by_frame, frame, pairs):
+    """by_frame[frame] = pairs, sharing the previous frame's array when they are equal."""
+    prev = by_frame.get(frame - 1)
+    by_frame[frame] = prev if prev is not None and np.array_equal(prev, pairs) else pairs
 
 
 def _frame_contacts(groups, frame, n, never_attract=None):
@@ -345,8 +353,9 @@ def frame_metrics(frames, ground=0.0, pairs=None, threshold=None, pinned=None, p
             if both.any():
                 step = np.linalg.norm(V[both, :2] - F[t - 1][both, :2], axis=1)
                 m["skating_mm"], m["skating_max_mm"] = float(step.mean() * MM), float(step.max() * MM)
-        if pairs is not None and len(pairs[t]) and threshold is not None:
-            d = np.linalg.norm(V[pairs[t][:, 0]] - V[pairs[t][:, 1]], axis=1)
+        pt = pairs[t] if pairs is not None else None
+        if pt is not None and len(pt) and threshold is not None:
+            d = np.linalg.norm(V[pt[:, 0]] - V[pt[:, 1]], axis=1)
             m["contacts_kept_percent"] = float(np.mean(d <= threshold) * 100.0)
         out.append(m)
     return out
@@ -382,6 +391,16 @@ def _restore_volumes(layout, frames, target_volumes, hold=None, tolerance=0.005,
             X = X + d
         out[t] = X
     return out
+
+
+class _KeptPairs:
+    """Per frame, the kept pairs (k, 2) ``_frame_contacts`` gives, computed when asked for."""
+
+    def __init__(self, groups, n, never_attract=None):
+        self.groups, self.n, self.never_attract = groups, n, never_attract
+
+    def __getitem__(self, t):
+        return _frame_contacts(self.groups, t, self.n, self.never_attract)[0]
 
 
 class _HoldMasks:
@@ -640,7 +659,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     f = len(P)
     # the result, filled frame by frame (pages are committed as frames are written)
     R = np.empty((f, layout.n_vertices, 3))
-    energies, seconds, iters, pinned, frame_pairs = [], [], [], [], []
+    energies, seconds, iters, pinned = [], [], [], []
     prev_ground = None
     falloff = None
     partial = False
@@ -705,7 +724,6 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
         seconds.append(time.perf_counter() - t0)
         iters.append(it)
         pinned.append(pins)
-        frame_pairs.append(pairs)
         prev_ground = ground
         if progress is not None:
             try:
@@ -760,11 +778,14 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                 solved.close()
             if len(guarded):
                 # the blend bends the skin between solved and filtered places, as the hold
-                # does (a fat female's hand lost 7.4 % at a swing): volumes once more
-                R[guarded] = _restore_volumes(layout, R[guarded], part_volumes(layout, target),
-                                              None if hold is None else [hold[int(t)] for t in guarded],
-                                              copy=False)
-    met = frame_metrics(R, s.ground_height, frame_pairs, threshold, pinned)
+                # does (a fat female's hand lost 7.4 % at a swing): volumes once more, frame
+                # by frame in place (R[guarded] was a copy of every guarded frame)
+                volumes = part_volumes(layout, target)
+                for t in guarded.tolist():
+                    _restore_volumes(layout, R[t:t + 1], volumes, None if hold is None else [hold[t]],
+                                     copy=False)
+    # the frames' kept pairs again, frame by frame (a list of them grew with the clip)
+    met = frame_metrics(R, s.ground_height, _KeptPairs(contacts, layout.n_vertices, na), threshold, pinned)
     for t in range(done):
         met[t]["repulsion"] = float(energies[t]["repulsion"][-1])
     return AnimationResult(frames=R, unfiltered=unfiltered, energies=energies, seconds=np.array(seconds),

@@ -107,24 +107,39 @@ def smooth_corrections(source_frames, result_frames, strength, hold=None, hold_w
 
 def _smooth_in_place(P, R, strength, hold, hold_weights):
     """smooth_corrections on R itself: the held vertices and their falloff (w > 0; zero
-    weights change nothing) keep their unfiltered values aside, a few hundred a frame."""
+    weights change nothing) keep their unfiltered values aside -- in a temporary file, not
+    in memory (a few hundred vertices a frame, 30 MB over 1,000 frames of a walk): the
+    weights are computed again when the values are put back (the same numbers)."""
+    import tempfile
+
     if not (R.dtype == np.float64 and R.flags.c_contiguous and R.flags.writeable):
         raise errors.TransferError("in-place smoothing needs a writable C-contiguous float64 array")
-    saved = []
-    if hold is not None:
-        for t in range(len(R)):
-            h = np.asarray(hold[t], dtype=bool)
-            if not h.any():
-                continue
-            w = h.astype(np.float64) if hold_weights is None else hold_weights(h)
-            idx = np.flatnonzero(w > 0)
-            saved.append((t, idx, w[idx], R[t, idx].copy()))
-    if P is None:
-        lowpass(R, strength, out=R)
-    else:
-        R -= P
-        lowpass(R, strength, out=R)
-        R += P
-    for t, idx, w, keep in saved:
-        R[t, idx] += w[:, None] * (keep - R[t, idx])
+
+    def held(t):
+        h = np.asarray(hold[t], dtype=bool)
+        if not h.any():
+            return None
+        w = h.astype(np.float64) if hold_weights is None else hold_weights(h)
+        idx = np.flatnonzero(w > 0)
+        return idx, w[idx]
+
+    with tempfile.TemporaryFile(prefix="cst-held-") as aside:
+        frames = []
+        if hold is not None:
+            for t in range(len(R)):
+                h = held(t)
+                if h is not None:
+                    aside.write(R[t, h[0]].tobytes())
+                    frames.append(t)
+        if P is None:
+            lowpass(R, strength, out=R)
+        else:
+            R -= P
+            lowpass(R, strength, out=R)
+            R += P
+        aside.seek(0)
+        for t in frames:
+            idx, w = held(t)
+            keep = np.frombuffer(aside.read(len(idx) * 24), dtype=np.float64).reshape(-1, 3)
+            R[t, idx] += w[:, None] * (keep - R[t, idx])
     return R
