@@ -618,13 +618,18 @@ class Batch:
         if not self.args.no_metrics:
             t = time.perf_counter()
             ev = self.metrics.Evaluator(tgt_rest, polygons, parts, root, settings.ground_height, layout)
-            rows = []
+            rows, checks = [], None
             for entry, v in zip(per_frame_out, frames_out):
                 kept = [g for g in entry.get("_groups", []) if g.keep and not g.is_ground and len(g)]
                 pairs = np.concatenate([g.pairs for g in kept]) if kept else np.zeros((0, 2), np.int64)
                 labels = np.concatenate([[j] * len(g) for j, g in enumerate(kept)]) if kept else None
                 m = ev(v, contact_pairs=pairs, threshold=entry.get("threshold_m"), contact_groups=labels,
                        per_vertex=True)
+                # the per-vertex checks folded frame by frame (worst so far; the same as over all
+                # rows at once): (n,) values a frame held for the whole range grew with it
+                checks = self.metrics.worst_per_vertex(
+                    [m.pop("per_vertex")] + ([] if checks is None else
+                                             [{"inside_depth_mm": checks[0], "contact": checks[1]}]))
                 rows.append(m)
                 entry["metrics"] = {k: val for k, val in m.items()
                                     if k not in ("penetration_by_pair", "volume_error_per_part", "per_vertex")}
@@ -632,7 +637,7 @@ class Batch:
                 entry["metrics"]["unmet_contacts"] = self.metrics.unmet_contacts(
                     v, entry.get("_groups", []), entry.get("threshold_m"), settings.ground_height)
             # what the add-on's results carry: per-vertex checks over every written frame, worst pair
-            self.checks = self.metrics.worst_per_vertex([m["per_vertex"] for m in rows])
+            self.checks = checks
             self.worst_pair = self.metrics.worst_pair(rows, written)
             w = self.worst_pair
             self.log("worst pair: " + (f"{w['inner']} inside {w['outer']}, {w['depth_mm']:.1f} mm deep "
@@ -691,7 +696,8 @@ class Batch:
             e = r.energies[i]
             at = []
             for g in used:
-                pr = g.pairs_at(i) if hasattr(g, "pairs_at") else g.pairs
+                # the stored arrays themselves (int32; pairs_at would copy them to int64)
+                pr = g.frame_pairs.get(i, ()) if getattr(g, "frames", None) is not None else g.pairs
                 if len(pr):
                     at.append(_FramePairs(np.asarray(pr), bool(g.keep), bool(g.is_ground), tuple(g.parts)))
             per.append({"frame": solved[i], "seconds": float(r.seconds[i]), "iterations": int(r.iterations[i]),
@@ -774,15 +780,19 @@ class Batch:
         if a.chunk:
             fingerprint = self.chunk_fingerprint(source, posed, target, parts, root, settings, written,
                                                  solved, polygons, tgt_rest, scene, report)
+            # float32 as written, converted a block at a time when saved (frame_store.save_npz)
+            as32 = self.core.frame_store.AsType
             chunk = {"format": self.farm_chunks.FORMAT, "frames": np.asarray(written),
-                     "solved": np.asarray(solved), "vertices": frames_out.astype(np.float32),
-                     "target": target.name, "solved_vertices": solved_out.astype(np.float32),
+                     "solved": np.asarray(solved), "vertices": as32(frames_out, np.float32),
+                     "target": target.name, "solved_vertices": as32(solved_out, np.float32),
                      "fingerprint": json.dumps(fingerprint), "report": json.dumps(report)}
             if getattr(self, "checks", None) is not None:   # merged into the merge's result attributes
                 chunk["check_inside_mm"], chunk["check_contact"] = self.checks
         self.write_outputs(target, written, frames_out, report, chunk,
                            setup=self.mesh_io.setup_key('ANIMATION' if a.frames else 'POSE', source, posed,
                                                         target, None if a.frames else written[0]))
+        if isinstance(frames_out, self.core.frame_store.FrameFile):
+            frames_out.close()   # the character's driven frames (--fit)
         return EXIT_OK
 
     def prepare_fit(self, source, target, parts, root=None):
@@ -890,24 +900,36 @@ class Batch:
     def drive_character(self, target, frames_out, root, settings, report, template_polygons=None):
         """The solved templates -> the target's own vertices (f, m, 3), and the report's
         ``character`` section measured on its own mesh (part labels carried through the
-        binding): deepest vertex inside a non-adjacent part, ground depth, part volumes."""
+        binding): deepest vertex inside a non-adjacent part, ground depth, part volumes.
+        Streamed: each frame is driven and measured on its own (``StoredFit.driver``) and
+        kept as float32 in a temporary file (``core.frame_store.FrameFile``: what the shape
+        keys and the chunk store), so no (f, m, 3) array is held."""
         binding = importlib.import_module(self.pkg.__name__ + ".core.binding")
         fit, mio = self.fit, self.mesh_io
         t = time.perf_counter()
-        out, settled_mm, folds, folds_left = fit.drive(target, frames_out, mio.rest_vertices(target),
-                                                       mio.polygons(target), root, settings.ground_height,
-                                                       template_polygons=template_polygons)
-        self.timings["binding_seconds"] = time.perf_counter() - t
-        section = {"vertices": int(out.shape[1]), "far_vertices": fit.binding.far_count, "fit": self.fit_info,
-                   "settled_from_mm": settled_mm, "folded_faces": folds, "folded_faces_left": folds_left}
-        if not self.args.no_metrics:
-            ev = self.metrics.Evaluator(mio.rest_vertices(target), mio.polygons(target),
-                                        binding.parts_of(fit.binding, fit.part_names), root, settings.ground_height)
-            rows = [ev(v) for v in out]
-            section.update({
-                "max_depth_nonadjacent_mm": max(r["max_depth_nonadjacent_mm"] for r in rows),
-                "ground_depth_mm": max(r["ground_depth_mm"] for r in rows),
-                "volume_error_max_percent": max(r["volume_error_max_percent"] for r in rows)})
+        rest = mio.rest_vertices(target)
+        drive = fit.driver(target, rest, mio.polygons(target), root, settings.ground_height,
+                           template_polygons=template_polygons)
+        ev = None if self.args.no_metrics else self.metrics.Evaluator(
+            rest, mio.polygons(target), binding.parts_of(fit.binding, fit.part_names), root, settings.ground_height)
+        out = self.core.frame_store.FrameFile(len(rest), dtype=np.float32)
+        worst = {"max_depth_nonadjacent_mm": None, "ground_depth_mm": None, "volume_error_max_percent": None}
+        measured = 0.0
+        for vertices in frames_out:
+            v = drive(vertices)
+            out.append(v)
+            if ev is not None:
+                tm = time.perf_counter()
+                row = ev(v)
+                for key in worst:
+                    worst[key] = row[key] if worst[key] is None else max(worst[key], row[key])
+                measured += time.perf_counter() - tm
+        self.timings["binding_seconds"] = time.perf_counter() - t - measured
+        section = {"vertices": int(out.n_vertices), "far_vertices": fit.binding.far_count, "fit": self.fit_info,
+                   "settled_from_mm": drive.deepest_mm, "folded_faces": drive.folds,
+                   "folded_faces_left": drive.folds_left}
+        if ev is not None:
+            section.update(worst)
             self.log(f"on '{target.name}' itself: deepest {section['max_depth_nonadjacent_mm']:.1f} mm inside a "
                      f"non-adjacent part, ground {section['ground_depth_mm']:.1f} mm, volume error max "
                      f"{section['volume_error_max_percent']:.2f} %")
@@ -1021,7 +1043,7 @@ class Batch:
             tmp[report_path].write_text(json.dumps(report, indent=1, default=_json_default), encoding="utf-8")
             if chunk is not None:
                 with open(tmp[pathlib.Path(a.chunk).resolve()], "wb") as fh:
-                    np.savez_compressed(fh, **chunk)
+                    self.core.frame_store.save_npz(fh, chunk)   # np.savez_compressed, streamed
             for p in targets:
                 os.replace(tmp[p], p)
         finally:

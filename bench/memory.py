@@ -15,7 +15,9 @@ when the solve reads it, as the add-on and the batch read theirs from a ``FrameF
 with ``keep_unfiltered=False`` (as they run it); ``--input array`` skins all frames into
 one (f, n, 3) array first and keeps the unfiltered frames (the defaults). Reported: peak
 RSS (``ru_maxrss``) after loading the inputs and after the run, the size of the result
-frames (f, n, 3) float64, and seconds per frame.
+frames (f, n, 3) float64, and seconds per frame; also the RSS at the start of the run and
+the peak RSS when its last frame is solved (before the post-pass), to tell which phase
+holds the peak.
 """
 
 from __future__ import annotations
@@ -33,6 +35,19 @@ CLIP = pathlib.Path(__file__).resolve().parent.parent / "data" / "mocap" / "cmu_
 
 def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _status_mb(field: str) -> float | None:
+    """A field of /proc/self/status in MB (VmRSS: the RSS now; VmHWM: its peak), or None
+    where there is no /proc."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
 
 
 def cmu_motion(n: int):
@@ -85,13 +100,22 @@ def child(n: int, mode: str = "stream", fast: bool = False) -> dict:
         settings = core.Settings(max_iterations=1, local_contact_rounds=0, local_repair_rounds=0)
         options["resolve_depth"] = 0.0
     before = _rss_mb()
+    now = _status_mb("VmRSS")
+    solve = {}
+
+    def progress(i, count):   # the peak RSS when the last frame is solved (before the post-pass)
+        if i == count - 1:
+            solve["peak"] = _rss_mb()
+            solve["now"] = _status_mb("VmRSS")
+        return False
     t = time.perf_counter()
     cpu = time.process_time()
     res = core.transfer_animation(src.rest, frames, tgt.rest, topo.polygons, topo.parts, topo.root, settings,
-                                  **options)
+                                  progress=progress, **options)
     seconds = time.perf_counter() - t
     import os
-    return {"frames": n, "input": mode, "fast": fast, "rss_inputs_mb": before, "rss_peak_mb": _rss_mb(),
+    return {"frames": n, "input": mode, "fast": fast, "rss_inputs_mb": before, "rss_start_mb": now,
+            "rss_solved_peak_mb": solve.get("peak"), "rss_solved_mb": solve.get("now"), "rss_peak_mb": _rss_mb(),
             "result_mb": res.frames.nbytes / 2**20, "input_frames_mb": n * len(src.rest) * 24 / 2**20,
             "s_per_frame": seconds / n, "cpu_s_per_frame": (time.process_time() - cpu) / n,
             "median_solve_s_per_frame": float(np.median(res.seconds)), "load": os.getloadavg()[0]}
@@ -154,13 +178,16 @@ def main(argv) -> int:
                              capture_output=True, text=True, check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(json.dumps(rows[-1]), file=sys.stderr)
-    print("| frames | input | input frames MB | result MB | peak RSS before run MB | peak RSS MB | "
-          "s/frame (wall, CPU) | load |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| frames | input | input frames MB | result MB | peak RSS before run MB | RSS at the start MB | "
+          "peak RSS when solved MB | peak RSS MB | s/frame (wall, CPU) | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+
+    def mb(value):
+        return "?" if value is None else f"{value:.0f}"
     for r in rows:
         print(f"| {r['frames']} | {r['input']} | {r['input_frames_mb']:.0f} | {r['result_mb']:.0f} | "
-              f"{r['rss_inputs_mb']:.0f} | {r['rss_peak_mb']:.0f} | {r['s_per_frame']:.3f}, "
-              f"{r['cpu_s_per_frame']:.3f} | {r['load']:.1f} |")
+              f"{r['rss_inputs_mb']:.0f} | {mb(r.get('rss_start_mb'))} | {mb(r.get('rss_solved_peak_mb'))} | "
+              f"{r['rss_peak_mb']:.0f} | {r['s_per_frame']:.3f}, {r['cpu_s_per_frame']:.3f} | {r['load']:.1f} |")
     return 0
 
 

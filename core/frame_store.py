@@ -12,11 +12,17 @@ read as an (n, 3) float64 array (metres) by ``seq[i]`` when it is needed. Two ki
   not in memory (1,000 frames of 13,380 vertices are 306 MB as float64). The values are
   stored as float64: the solve sees exactly what it would see from an array.
 - ``LazyFrames``: frames computed on demand by a function of the frame index (tests,
-  benchmarks: a clip skinned frame by frame).
+  benchmarks: a clip skinned frame by frame; the character a fitted bake drives, frame by
+  frame as the shape keys are written, ``keep`` holding the few frames the report reads).
+
+Output: ``save_npz`` writes an ``.npz`` as ``np.savez_compressed`` does, with frames given
+as ``AsType(frames, np.float32)`` converted and written a block at a time (the batch's
+``--chunk``: no float32 copy of the clip beside the result). docs/mocap.md, "Memory model".
 """
 
 import tempfile
 import threading
+import zipfile
 
 import numpy as np
 
@@ -60,11 +66,16 @@ class FrameSequence:
 class FrameFile(FrameSequence):
     """Frames of ``n_vertices`` vertices appended to a temporary file (``directory``:
     where; default the system's temporary folder) and read back on demand. Reads are
-    thread-safe; appending is meant for one writer (the reader of the scene)."""
+    thread-safe; appending is meant for one writer (the reader of the scene).
+    ``dtype``: how the values are stored (float64, or float32 for frames that are only
+    written to float32 shape keys); frames are read back as float64 either way."""
 
-    def __init__(self, n_vertices, directory=None):
+    def __init__(self, n_vertices, directory=None, dtype=np.float64):
         self.n_vertices = int(n_vertices)
-        self._size = self.n_vertices * 3 * 8
+        self.dtype = np.dtype(dtype)
+        if self.dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
+            raise errors.InputTypeError(f"a frame file stores float64 or float32, not {self.dtype}")
+        self._size = self.n_vertices * 3 * self.dtype.itemsize
         self._file = tempfile.TemporaryFile(prefix="cst-frames-", dir=directory)
         self._count = 0
         self._lock = threading.Lock()
@@ -85,7 +96,7 @@ class FrameFile(FrameSequence):
                 f"frame {self._count} has shape {V.shape}, the frame file holds ({self.n_vertices}, 3)")
         with self._lock:
             self._file.seek(self._count * self._size)
-            self._file.write(V.tobytes())
+            self._file.write(V.astype(self.dtype, copy=False).tobytes())
             self._count += 1
 
     def _read(self, i):
@@ -96,7 +107,7 @@ class FrameFile(FrameSequence):
             data = self._file.read(self._size)
         if len(data) != self._size:
             raise errors.InputTypeError(f"frame file: frame {i} is truncated ({len(data)} of {self._size} bytes)")
-        return np.frombuffer(data, dtype=np.float64).reshape(self.n_vertices, 3).copy()
+        return np.frombuffer(data, dtype=self.dtype).reshape(self.n_vertices, 3).astype(np.float64)
 
     def close(self):
         """Delete the file: the frames are gone (reading raises), ``len`` stays."""
@@ -117,18 +128,79 @@ class FrameFile(FrameSequence):
 
 
 class LazyFrames(FrameSequence):
-    """``count`` frames computed on demand: ``function(i)`` -> (n_vertices, 3) metres."""
+    """``count`` frames computed on demand: ``function(i)`` -> (n_vertices, 3) metres.
 
-    def __init__(self, count, n_vertices, function):
+    Nothing is held: a frame read twice is computed twice, except the frames whose
+    indices are in ``keep`` (held once computed, a new copy given on each read: at most
+    ``len(keep)`` frames). ``computed``: how many times ``function`` ran."""
+
+    def __init__(self, count, n_vertices, function, keep=()):
         self._count = int(count)
         self.n_vertices = int(n_vertices)
         self._function = function
+        self._keep = {int(i) for i in keep}
+        self._kept = {}
+        self.computed = 0
 
     def __len__(self):
         return self._count
 
+    @property
+    def held(self):
+        """How many frames are held (only kept ones)."""
+        return len(self._kept)
+
     def _read(self, i):
-        return np.asarray(self._function(i), dtype=np.float64).reshape(self.n_vertices, 3)
+        if i in self._kept:
+            return self._kept[i].copy()
+        V = np.asarray(self._function(i), dtype=np.float64).reshape(self.n_vertices, 3)
+        self.computed += 1
+        if i in self._keep:
+            self._kept[i] = V.copy()
+        return V
+
+
+class AsType:
+    """(f, n, 3) frames (an array or a FrameSequence) to be written as ``dtype`` a block of
+    frames at a time (``save_npz``): ``shape``, ``dtype`` and ``blocks(frames)``."""
+
+    def __init__(self, frames, dtype):
+        self.frames = frames
+        self.dtype = np.dtype(dtype)
+        n = frames.n_vertices if isinstance(frames, FrameSequence) else np.shape(frames)[1]
+        self.shape = (len(frames), int(n), 3)
+
+    def blocks(self, count):
+        """Consecutive pieces of at most ``count`` frames, converted."""
+        for a in range(0, self.shape[0], count):
+            b = min(a + count, self.shape[0])
+            if isinstance(self.frames, FrameSequence):
+                block = np.empty((b - a,) + self.shape[1:], dtype=self.dtype)
+                for i in range(a, b):
+                    block[i - a] = self.frames[i]
+                yield block
+            else:
+                yield np.asarray(self.frames[a:b]).astype(self.dtype)
+
+
+def save_npz(file, arrays, block_bytes=16 << 20):
+    """Write ``arrays`` (name -> array or ``AsType``) to ``file`` (a path or a binary file
+    object) as ``np.savez_compressed(file, **arrays)`` does (``np.load`` reads the same
+    arrays back), an ``AsType`` block by block: at most ``block_bytes`` of converted
+    values at once (at least one frame) instead of a converted copy of all frames."""
+    from numpy.lib import format as npy
+
+    with zipfile.ZipFile(file, mode="w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+        for name, value in arrays.items():
+            with zf.open(name + ".npy", "w", force_zip64=True) as fh:
+                if not isinstance(value, AsType):
+                    npy.write_array(fh, np.asanyarray(value), allow_pickle=False)
+                    continue
+                npy.write_array_header_1_0(fh, {"descr": npy.dtype_to_descr(value.dtype),
+                                                "fortran_order": False, "shape": value.shape})
+                per_frame = max(1, value.shape[1] * 3 * value.dtype.itemsize)
+                for block in value.blocks(max(1, int(block_bytes) // per_frame)):
+                    fh.write(np.ascontiguousarray(block).tobytes())
 
 
 def checked(role, frames, n=None):

@@ -178,13 +178,29 @@ def unmet_contacts(vertices: np.ndarray, groups, threshold: float, ground: float
     return sorted(out, key=lambda e: -e["farthest_mm"])
 
 
+# (frames x vertices) values per block of the sequence metrics: their temporaries are a
+# block's (16 MB of float64 each), not the clip's (1,000 frames of 13,380 vertices are 306 MB)
+BLOCK_VALUES = 1 << 21
+
+
+def _frame_blocks(count, n):
+    """(first, stop) ranges of at most BLOCK_VALUES // n (at least 1) of ``count`` items."""
+    step = max(1, BLOCK_VALUES // max(int(n), 1))
+    return [(a, min(a + step, count)) for a in range(0, count, step)]
+
+
 def jitter(frames: np.ndarray) -> float:
-    """Mean norm of the second time difference of vertex positions, mm/frame² (0 for < 3 frames)."""
+    """Mean norm of the second time difference of vertex positions, mm/frame² (0 for < 3 frames).
+    Summed a block of frames at a time (the same value to rounding, ~1e-15 relative)."""
     frames = _frames("frames", frames)
     if len(frames) < 3:
         return 0.0
-    acc = frames[2:] - 2.0 * frames[1:-1] + frames[:-2]
-    return float(np.linalg.norm(acc, axis=2).mean() * MM)
+    f, n = frames.shape[:2]
+    total = 0.0
+    for a, b in _frame_blocks(f - 2, n):
+        acc = frames[a + 2:b + 2] - 2.0 * frames[a + 1:b + 1] + frames[a:b]
+        total += float(np.linalg.norm(acc, axis=2).sum())
+    return float(total / ((f - 2) * n) * MM)
 
 
 def foot_skating(frames: np.ndarray, ground: float = 0.0,
@@ -195,16 +211,23 @@ def foot_skating(frames: np.ndarray, ground: float = 0.0,
     most ``contact_height`` (metres); for each pair of consecutive frames in
     which it is in contact at both, its XY displacement counts. Returns the
     mean over those (vertex, frame pair) samples, or None if there are none.
+    Measured a block of frames at a time (as ``jitter``).
     """
     frames = _frames("frames", frames)
     if len(frames) < 2:
         return None
-    touching = frames[:, :, 2] - ground <= contact_height
-    both = touching[1:] & touching[:-1]
-    if not both.any():
+    total, count = 0.0, 0
+    for a, b in _frame_blocks(len(frames) - 1, frames.shape[1]):
+        touching = frames[a:b + 1, :, 2] - ground <= contact_height
+        both = touching[1:] & touching[:-1]
+        if not both.any():
+            continue
+        step = np.linalg.norm(frames[a + 1:b + 1, :, :2] - frames[a:b, :, :2], axis=2)[both]
+        total += float(step.sum())
+        count += step.size
+    if count == 0:
         return None
-    step = np.linalg.norm(frames[1:, :, :2] - frames[:-1, :, :2], axis=2)
-    return float(step[both].mean() * MM)
+    return float(total / count * MM)
 
 
 # --- Metrics that need the part structure -----------------------------------------------

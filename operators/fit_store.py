@@ -210,22 +210,47 @@ class StoredFit:
         parts and above ``ground``) -- the solver keeps apart only the template's vertices.
         Returns (vertices, deepest_mm: the deepest penetration found before settling, over
         the frames; folds: the most faces a frame had folded by the binding, before repair;
-        folds_left: the most after)."""
+        folds_left: the most after). All frames in memory: a long bake drives them one at a
+        time with ``driver`` instead."""
+        one = self.driver(character, character_rest_world, character_polygons, root, ground, template_polygons)
+        out = np.empty((len(solved_world), len(character_rest_world), 3), dtype=np.float64)
+        for i, vertices in enumerate(solved_world):
+            out[i] = one(vertices)
+        return out, one.deepest_mm, one.folds, one.folds_left
+
+    def driver(self, character, character_rest_world, character_polygons, root, ground=0.0,
+               template_polygons=None):
+        """``drive`` one frame at a time: a ``CharacterDriver`` whose call maps one solved
+        template (n, 3, world) to the character's vertices (m, 3, world), the same numbers
+        as ``drive``; it keeps the worst of the frames it drove (deepest_mm, folds,
+        folds_left)."""
         from ..core import binding, settle
         from ..core.parts import part_layout
         settler = settle.Settler(
             part_layout(character_polygons, binding.parts_of(self.binding, self.part_names), root),
             character_rest_world, character_polygons, ground=ground)
-        rest_local = self.to_local(character, np.asarray(character_rest_world, dtype=np.float64))
-        matrix = np.array(character.matrix_world, dtype=np.float64)
-        out = np.empty((len(solved_world), len(character_rest_world), 3), dtype=np.float64)
-        deepest, folds, left = 0.0, 0, 0
-        for i, vertices in enumerate(solved_world):
-            out[i], rep = settle.drive(self.binding, self.to_local(character, vertices), settler, rest_local,
-                                       character_polygons, template_polygons, matrix=matrix)
-            deepest = max(deepest, rep.deepest_mm)
-            folds, left = max(folds, rep.folds), max(left, rep.folds_left)
-        return out, deepest, folds, left
+        return CharacterDriver(self, character, settler, self.to_local(character, np.asarray(
+            character_rest_world, dtype=np.float64)), character_polygons, template_polygons)
+
+
+class CharacterDriver:
+    """One frame of ``StoredFit.drive`` per call (see there); a bake holds no driven frame."""
+
+    def __init__(self, fit, character, settler, rest_local, character_polygons, template_polygons):
+        self.fit, self.character, self.settler = fit, character, settler
+        self.rest_local, self.character_polygons, self.template_polygons = \
+            rest_local, character_polygons, template_polygons
+        self.matrix = np.array(character.matrix_world, dtype=np.float64)
+        self.deepest_mm, self.folds, self.folds_left = 0.0, 0, 0
+
+    def __call__(self, vertices):
+        from ..core import settle
+        out, rep = settle.drive(self.fit.binding, self.fit.to_local(self.character, vertices), self.settler,
+                                self.rest_local, self.character_polygons, self.template_polygons,
+                                matrix=self.matrix)
+        self.deepest_mm = max(self.deepest_mm, rep.deepest_mm)
+        self.folds, self.folds_left = max(self.folds, rep.folds), max(self.folds_left, rep.folds_left)
+        return out
 
 
 def stale_reason(obj, character, template_key, source=None) -> str | None:

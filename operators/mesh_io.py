@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
+from ..core import frame_store
 from ..core.inputs import MAX_COORDINATE
 
 #: Custom property on a result object naming the setup that produced it.
@@ -625,7 +626,8 @@ def frame_key_name(frame) -> str:
 def write_result(target, frames, vertices, setup, name=None, collection=None, scene=None):
     """Write a result object and return it.
 
-    ``vertices``: (f, n, 3) world-space metres, one row per entry of ``frames``.
+    ``vertices``: (f, n, 3) world-space metres, one row per entry of ``frames``, or a
+    ``core.frame_store.FrameSequence`` of them (read once each, in order: a streamed bake).
     The object has an identity transform; its basis shape is the target's rest
     shape in world space (mesh data copied from the target, so materials and UVs
     come along) and it holds one shape key per frame. With several frames the
@@ -645,11 +647,15 @@ def write_result(target, frames, vertices, setup, name=None, collection=None, sc
     _require_mesh(target, "Target")
     scene = scene or bpy.context.scene
     frames = [int(f) for f in frames]
-    vertices = np.asarray(vertices, dtype=np.float64)
     n = len(target.data.vertices)
-    if vertices.ndim != 3 or vertices.shape[1:] != (n, 3) or len(vertices) != len(frames):
+    if isinstance(vertices, frame_store.FrameSequence):   # streamed: one frame at a time
+        shape = (len(vertices), vertices.n_vertices, 3)
+    else:
+        vertices = np.asarray(vertices, dtype=np.float64)
+        shape = vertices.shape
+    if len(shape) != 3 or shape[1:] != (n, 3) or shape[0] != len(frames):
         raise MeshInputError(
-            f"result of shape {vertices.shape} does not fit {plural(len(frames), 'frame')} of "
+            f"result of shape {shape} does not fit {plural(len(frames), 'frame')} of "
             f"Target '{target.name}' ({n} vertices)")
     if len(frames) == 0:
         raise MeshInputError("no frames to write")

@@ -122,6 +122,11 @@ def frame_range(scene, settings):
     return list(range(start, end + 1))
 
 
+def _report_sample(count):
+    """The frame indices (of ``count``) the report measures in full."""
+    return sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int).tolist()))
+
+
 def result_name(kind, posed_source, target, frame=None):
     """A new result's name: the target, the posed source and (a pose) the frame,
     e.g. "fat_male from average_male frame 12", "fat_male from walker animation"."""
@@ -213,7 +218,8 @@ class TransferJob(StepJob):
         self.iterations = 0
         self.results = []
         self.animation = None
-        self.shown = None  # the written frames (the character's own vertices with a fit), (f, m, 3)
+        self.shown = None  # the written frames: the result, or with a fit the character's (streamed, LazyFrames)
+        self._volume_errors = None  # with a fit: per frame, the character's part volume errors (%)
         self.started = time.perf_counter()
         self.solve_started = None  # set when solving starts (the time left is measured from it)
         self.solve_seconds = 0.0
@@ -432,21 +438,35 @@ class TransferJob(StepJob):
                                             self._map_pairs(pairs), threshold)["kept_percent"]
         return own, kept
 
-    def _drive_character(self, target, solved):
-        """The character's own vertices (f, m, 3), world space, for solved templates (f, n, 3):
-        the binding evaluated and settled on the character's own surface (``StoredFit.drive``)."""
+    def _drive_character(self, target, solved, sample):
+        """The character's own vertices (f, m, 3), world space, for solved templates (f, n, 3),
+        streamed: a ``LazyFrames`` that drives a frame when the writer reads it (the binding
+        evaluated and settled on the character's own surface, ``StoredFit.driver``: the same
+        numbers as ``StoredFit.drive``), keeps the report's ``sample`` frames and measures each
+        frame's part volumes on the way (``_volume_errors``): no (f, m, 3) array is held."""
+        from ..core.volume import part_volumes
+
         inp = self.inputs
-        out, self.settled_mm, self.folds, self.folds_left = inp.fit.drive(
-            target, solved, inp.character_rest, inp.character_polygons, inp.root, self.settings.ground_height,
-            template_polygons=inp.polygons)
-        return out
+        drive = inp.fit.driver(target, inp.character_rest, inp.character_polygons, inp.root,
+                               self.settings.ground_height, template_polygons=inp.polygons)
+        layout, volumes = self.character_evaluator.layout, self.character_evaluator.target_volumes
+        self._volume_errors = {}
+
+        def frame(i):
+            out = drive(solved[i])
+            self._volume_errors[i] = np.abs((part_volumes(layout, out) - volumes) / np.abs(volumes)) * 100.0
+            self.settled_mm, self.folds, self.folds_left = drive.deepest_mm, drive.folds, drive.folds_left
+            return out
+        return core.frame_store.LazyFrames(len(solved), len(inp.character_rest), frame, keep=sample)
 
     def _write(self, scene):
         source, posed, target = self._objects()
         frames = self.frames[:len(self.solved)]
         # a bake's result is one array already (no second copy of a long clip)
         solved = self.animation.frames if self.animation is not None else np.stack(self.solved)
-        self.shown = solved if self.inputs.fit is None else self._drive_character(target, solved)
+        self._volume_errors = None
+        self.shown = solved if self.inputs.fit is None else \
+            self._drive_character(target, solved, _report_sample(len(frames)))
         setup = mesh_io.setup_key(self.kind, source, posed, target,
                                   frame=frames[0] if self.kind == 'POSE' else None)
         obj = mesh_io.write_result(target, frames, self.shown, setup, scene=scene,
@@ -480,7 +500,7 @@ class TransferJob(StepJob):
                          + ("" if inp.fit.solve_local is None else
                             f"; {inp.fit.report.get('prepose', 'pre-posed')}, solved in the Source's pose")]
         count = len(frames)
-        sample = sorted(set(np.linspace(0, count - 1, min(count, REPORT_SAMPLE_FRAMES)).round().astype(int)))
+        sample = _report_sample(count)
         rows, unmet, surface = [], {}, []
         for i in sample:
             vertices, pairs, threshold, _energies = self._frame_view(i)
@@ -508,8 +528,11 @@ class TransferJob(StepJob):
 
         volumes_on = evaluator if inp.fit is None else self.character_evaluator
         target_volumes = volumes_on.target_volumes
-        volume_errors = np.array([np.abs((part_volumes(volumes_on.layout, vertices) - target_volumes)
-                                         / np.abs(target_volumes)) for vertices in self.shown[:count]]) * 100.0
+        if self._volume_errors is not None:   # measured as the character's frames were driven
+            volume_errors = np.array([self._volume_errors[i] for i in range(count)])
+        else:
+            volume_errors = np.array([np.abs((part_volumes(volumes_on.layout, vertices) - target_volumes)
+                                             / np.abs(target_volumes)) for vertices in self.shown[:count]]) * 100.0
         worst_frame, worst_part = np.unravel_index(np.argmax(volume_errors), volume_errors.shape)
         seconds = time.perf_counter() - self.started
         where = f"frame {frames[0]}" if count == 1 else f"{count} frames ({frames[0]}-{frames[-1]})"
