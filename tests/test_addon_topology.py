@@ -402,3 +402,32 @@ def test_bake_animation_onto_the_fitted_character(fitted):
     assert np.abs(frames[1] - frames[0]).max() > 0.01  # the walk moves the character's own vertices
     lines = settings.report_lines.split("\n")
     assert any(line.startswith("Character: ") for line in lines) and any(line.startswith("Fit: ") for line in lines)
+
+
+def test_a_bake_onto_the_fitted_character_drives_its_frames_one_at_a_time(fitted):
+    """The character's frames are driven as the shape keys are written (the report's five
+    sampled frames kept, no (f, m, 3) array held), and the keys are what driving all frames
+    at once gives (``StoredFit.drive``), bit for bit."""
+    from bl_ext.user_default.contact_shape_transfer.core import frame_store
+    from bl_ext.user_default.contact_shape_transfer.operators import solver
+
+    settings = open_file(fitted[0])
+    settings.posed_source = settings.source
+    settings.iterations = 1
+    frames = list(range(1, 8))
+    job = solver.TransferJob(bpy.context, 'ANIMATION', frames)
+    job.run()
+    assert isinstance(job.shown, frame_store.LazyFrames)
+    assert job.shown.computed == len(frames) and job.shown.held == 5   # each driven once; 5 of 7 kept
+    inp = job.inputs
+    whole, deepest, folds, left = inp.fit.drive(inp.target, job.animation.frames, inp.character_rest,
+                                                inp.character_polygons, inp.root, job.settings.ground_height,
+                                                template_polygons=inp.polygons)
+    result = bpy.data.objects[job.result_name]
+    keys = result.data.shape_keys.key_blocks
+    for i, frame in enumerate(frames):
+        co = np.empty(len(result.data.vertices) * 3, dtype=np.float32)
+        keys[mesh_io.frame_key_name(frame)].data.foreach_get("co", co)
+        assert np.array_equal(co.reshape(-1, 3), whole[i].astype(np.float32)), frame
+    assert (job.settled_mm, job.folds, job.folds_left) == (deepest, folds, left)
+    assert any(line.startswith("Volume error: max ") and "every frame" in line for line in job.report)

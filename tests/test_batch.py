@@ -440,6 +440,26 @@ def test_chunk_records_its_fingerprint(chunk_files):
     assert other["topology"] == fp["topology"] and other["target_rest"] != fp["target_rest"]
 
 
+def test_a_chunk_stores_the_frames_its_result_shows(chunk_files):
+    """--chunk's frames are converted and written a block at a time (core.frame_store.save_npz):
+    they are exactly the float32 shape keys of the chunk's own result, inside its solved frames."""
+    report = json.loads((chunk_files / "b.json").read_text())
+    bpy.ops.wm.open_mainfile(filepath=str(chunk_files / "b.blend"), load_ui=False)
+    result = bpy.data.objects[report["result_object"]]
+    with np.load(chunk_files / "b.npz") as z:
+        vertices, solved_vertices = z["vertices"], z["solved_vertices"]
+        frames, solved = [int(f) for f in z["frames"]], [int(f) for f in z["solved"]]
+    n = len(result.data.vertices)
+    assert vertices.dtype == solved_vertices.dtype == np.float32
+    assert vertices.shape == (len(frames), n, 3) and solved_vertices.shape == (len(solved), n, 3)
+    for i, frame in enumerate(frames):
+        co = np.empty(n * 3, dtype=np.float32)
+        result.data.shape_keys.key_blocks[mesh_io.frame_key_name(frame)].data.foreach_get("co", co)
+        assert np.array_equal(co.reshape(-1, 3), vertices[i]), frame
+    first = solved.index(frames[0])
+    assert np.array_equal(solved_vertices[first:first + len(frames)], vertices)
+
+
 @pytest.mark.parametrize("files, target, extra, words", [
     (["a", "child"], "fat_male", [], ["differ in 'target'", "child.npz", "a.npz"]),
     (["a", "b"], "child", [], ["merge's target 'child'", "'fat_male'", "'target' differs", "a.npz, b.npz"]),

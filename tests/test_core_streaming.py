@@ -98,3 +98,71 @@ def test_the_depth_guard_reads_the_solved_frames_when_the_filter_works_in_place(
     assert np.array_equal(seen[0], full.unfiltered)     # the solved frames, not the filtered ones
     assert not np.array_equal(full.frames, full.unfiltered)
     assert np.array_equal(streamed.frames, full.frames)
+
+
+def test_a_float32_frame_file_stores_what_float32_shape_keys_would():
+    rng = np.random.default_rng(4)
+    frames = rng.normal(size=(4, 6, 3))
+    store = frame_store.FrameFile(6, dtype=np.float32)
+    for f in frames:
+        store.append(f)
+    assert store.nbytes == 4 * 6 * 3 * 4
+    back = store[1]
+    assert back.dtype == np.float64 and np.array_equal(back, frames[1].astype(np.float32))
+    assert np.array_equal(back.astype(np.float32), frames[1].astype(np.float32))   # the same key values
+    with pytest.raises(core.errors.InputTypeError, match="float64 or float32"):
+        frame_store.FrameFile(6, dtype=np.int32)
+
+
+def test_lazy_frames_hold_only_the_kept_frames_and_count_their_computations():
+    made = []
+    lazy = frame_store.LazyFrames(6, 2, lambda i: made.append(i) or np.full((2, 3), float(i)), keep=(0, 5))
+    assert [float(v[0, 0]) for v in lazy] == [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    assert lazy.computed == 6 and lazy.held == 2                  # one pass: each frame computed once
+    lazy[0][0, 0] = 7.0                                            # a kept frame is given as a copy
+    assert lazy[0][0, 0] == 0.0 and lazy[5][0, 0] == 5.0 and lazy.computed == 6   # not computed again
+    assert lazy[3][0, 0] == 3.0 and lazy.computed == 7            # not kept: computed again
+    assert made == [0, 1, 2, 3, 4, 5, 3]
+
+
+def test_the_streamed_npz_reads_back_as_savez_compressed_writes_it(tmp_path):
+    rng = np.random.default_rng(6)
+    frames = rng.normal(size=(9, 5, 3))
+    store = frame_store.FrameFile(5)
+    for f in frames:
+        store.append(f)
+    plain = {"frames": np.arange(9), "name": "fat_male", "report": '{"a": 1}', "check": np.float32([1.5, 2.0])}
+    np.savez_compressed(tmp_path / "reference.npz", **plain, vertices=frames.astype(np.float32),
+                        solved=frames[2:5].astype(np.float32))
+    # 2 frames a block (120 bytes): several blocks, the last one short
+    with open(tmp_path / "streamed.npz", "wb") as fh:
+        frame_store.save_npz(fh, {**plain, "vertices": frame_store.AsType(store, np.float32),
+                                  "solved": frame_store.AsType(frames[2:5], np.float32)}, block_bytes=130)
+    with np.load(tmp_path / "reference.npz") as ref, np.load(tmp_path / "streamed.npz") as out:
+        assert sorted(ref.files) == sorted(out.files)
+        for name in ref.files:
+            assert out[name].dtype == ref[name].dtype and out[name].shape == ref[name].shape, name
+            assert np.array_equal(out[name], ref[name]), name
+    store.close()
+
+
+def test_the_sequence_metrics_in_blocks_equal_the_whole_clip_at_once(monkeypatch):
+    rng = np.random.default_rng(8)
+    frames = np.cumsum(rng.normal(scale=1e-3, size=(23, 40, 3)), axis=0)
+    frames[:, :10, 2] = rng.uniform(0.0, 0.002, size=(23, 10))      # some vertices on the ground
+    frames[5:9, :10, 2] = 0.5                                         # ... lifted for a while
+
+    def whole(F):
+        acc = F[2:] - 2.0 * F[1:-1] + F[:-2]
+        touching = F[:, :, 2] <= core.metrics.GROUND_CONTACT_HEIGHT
+        both = touching[1:] & touching[:-1]
+        step = np.linalg.norm(F[1:, :, :2] - F[:-1, :, :2], axis=2)
+        return np.linalg.norm(acc, axis=2).mean() * 1000.0, step[both].mean() * 1000.0
+
+    jitter, skating = whole(frames)
+    for block in (1 << 21, 40 * 3, 41, 1):    # one block, 3 frames, 1 frame (at least one) a block
+        monkeypatch.setattr(core.metrics, "BLOCK_VALUES", block)
+        assert core.metrics.jitter(frames) == pytest.approx(jitter, rel=1e-13, abs=0)
+        assert core.metrics.foot_skating(frames) == pytest.approx(skating, rel=1e-13, abs=0)
+    frames[:, :, 2] = 1.0
+    assert core.metrics.foot_skating(frames) is None
