@@ -486,8 +486,15 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
     held = {}   # vertex -> target position of the latest push-out
     apart = {}  # vertex -> (other part's vertex, target difference) of a crossing's push-out
     rounds = s.local_contact_rounds
-    for rnd in range(rounds + s.local_repair_rounds):
+    # a crossing of two skins that both give (a heavy seated belly on the thighs) settles
+    # over more repair rounds than one hand on a belly, and not monotonically (each round's
+    # push-outs move the neighbours into new overlaps): while no state so far is within
+    # local_max_depth, up to local_repair_rounds more (fat male -> fat female sitting: best
+    # of the first 4 repair rounds 2.1 mm deep, 0.9 mm in the 6th)
+    for rnd in range(rounds + 2 * s.local_repair_rounds):
         repair = rnd >= rounds
+        if rnd >= rounds + s.local_repair_rounds and best[0][0] >= 2:
+            break
         if _worst_depth(model, V, pen, s) <= s.separation_depth and (repair or kept(V) >= 1.0):
             break   # nothing deep inside, and (attraction rounds) every pair within t
         rows_i, rows_j, tg, wt = [], [], [], []

@@ -150,3 +150,14 @@ def test_fat_to_teen_hand_on_cheek_keeps_the_hand_on_the_face(topo):
     assert_bounds(m)
     assert m["contacts_kept_percent"] >= 95.0, (m, copy)
     assert m["contacts_kept_percent"] > copy["contacts_kept_percent"], (m, copy)
+
+
+def test_heavy_seated_belly_on_the_thighs_ends_within_the_bound(topo):
+    """The fat female's belly rests on her thighs when the fat male sits: two skins that
+    both give settle over more repair rounds than a hand on a belly, and not monotonically
+    (the best of the first four was 2.1 mm deep, belly in thigh; the local contact step
+    goes on while no state is within local_max_depth, up to as many rounds again)."""
+    res, m, copy = transfer(topo, "fat_male", "fat_female", "sitting")
+    assert copy["max_depth_nonadjacent_mm"] > 2.0, copy
+    assert_bounds(m)
+    assert m["contacts_kept_percent"] >= 95.0, m
