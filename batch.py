@@ -672,9 +672,11 @@ class Batch:
             t = time.perf_counter()
             ev = self.metrics.Evaluator(tgt_rest, polygons, parts, root, settings.ground_height, layout)
             rows, checks = [], None
+            self.kept_pairs = []   # (pairs, threshold) per written frame: --fit measures them on the target
             for entry, v in zip(per_frame_out, frames_out):
                 kept = [g for g in entry.get("_groups", []) if g.keep and not g.is_ground and len(g)]
                 pairs = np.concatenate([g.pairs for g in kept]) if kept else np.zeros((0, 2), np.int64)
+                self.kept_pairs.append((pairs.astype(np.int32), entry.get("threshold_m")))
                 labels = np.concatenate([[j] * len(g) for j, g in enumerate(kept)]) if kept else None
                 m = ev(v, contact_pairs=pairs, threshold=entry.get("threshold_m"), contact_groups=labels,
                        per_vertex=True)
@@ -975,10 +977,16 @@ class Batch:
                            template_polygons=template_polygons)
         ev = None if self.args.no_metrics else self.metrics.Evaluator(
             rest, mio.polygons(target), binding.parts_of(fit.binding, fit.part_names), root, settings.ground_height)
+        # the kept pairs at the points of her surface where the template's vertices sit
+        # (the mapped measure, issue #13's; docs/topology.md "Contacts on the character")
+        points = None if ev is None else binding.surface_points(fit.template_world(target), rest,
+                                                                mio.polygons(target))
+        kept_pairs = getattr(self, "kept_pairs", None) or [None] * len(frames_out)
         out = self.core.frame_store.FrameFile(len(rest), dtype=np.float32)
         worst = {"max_depth_nonadjacent_mm": None, "ground_depth_mm": None, "volume_error_max_percent": None}
+        kept = []
         measured = 0.0
-        for vertices in frames_out:
+        for vertices, pt in zip(frames_out, kept_pairs):
             v = drive(vertices)
             out.append(v)
             if ev is not None:
@@ -986,6 +994,8 @@ class Batch:
                 row = ev(v)
                 for key in worst:
                     worst[key] = row[key] if worst[key] is None else max(worst[key], row[key])
+                if pt is not None and len(pt[0]):
+                    kept.append(self.metrics.mapped_contacts(points, v, pt[0], pt[1])["kept_percent"])
                 measured += time.perf_counter() - tm
         self.timings["binding_seconds"] = time.perf_counter() - t - measured
         section = {"vertices": int(out.n_vertices), "far_vertices": fit.binding.far_count, "fit": self.fit_info,
@@ -993,9 +1003,11 @@ class Batch:
                    "folded_faces_left": drive.folds_left}
         if ev is not None:
             section.update(worst)
+            section["contacts_kept_mapped_percent"] = min(kept) if kept else None
             self.log(f"on '{target.name}' itself: deepest {section['max_depth_nonadjacent_mm']:.1f} mm inside a "
                      f"non-adjacent part, ground {section['ground_depth_mm']:.1f} mm, volume error max "
-                     f"{section['volume_error_max_percent']:.2f} %")
+                     f"{section['volume_error_max_percent']:.2f} %, contacts kept "
+                     + (f"{section['contacts_kept_mapped_percent']:.1f} % (mapped)" if kept else "(none)"))
         report["character"] = section
         return out
 

@@ -29,6 +29,10 @@ Definitions (kept in line with ``shared/notes/peers-and-metrics.md``):
   is within the threshold of the closed surface of j's part or j of i's (in
   contact with the part, anywhere), and the per-group minimum of those
   distances.
+- Mapped contacts (a character of another topology, driven through a template fit): the
+  template's vertex pairs read at the points of the character's surface where the template's
+  vertices sit (``binding.surface_points``), followed onto the driven character; kept within
+  the threshold as above (issue #13's measure; docs/topology.md "Contacts on the character").
 - Volume error: per part, signed volume of the closed part vs the target's
   rest, in percent of the target's.
 - Shape error: mean distance between the local-frame Laplacian offsets of the
@@ -303,6 +307,29 @@ def penetration(layout, vertices: np.ndarray, ground: float = 0.0,
         "worst_pair": max(depth_by_pair, key=depth_by_pair.get) if depth_by_pair else None,
         "vertex_depth_m": depth,
     }
+
+
+def mapped_contacts(points, vertices: np.ndarray, pairs, threshold: float) -> dict:
+    """Contacts kept on a character driven through a template fit (the mapped measure).
+
+    ``points``: ``binding.SurfacePoints`` of the template's n vertices on the character's rest
+    surface; ``vertices`` (m, 3) the driven character; ``pairs`` (k, 2) template vertex ids
+    (a pair with a negative id, the ground, is left out); ``threshold`` metres. Returns
+    ``kept_percent`` (None without pairs) and ``pairs``, as ``contacts``."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    pairs = pairs[(pairs >= 0).all(axis=1)]
+    n = len(points.triangles)
+    if len(pairs) and pairs.max() >= n:
+        raise MetricError(f"contact pair index {int(pairs.max())} out of range for {n} template vertices")
+    V = _points("vertices", vertices)
+    if n and points.triangles.max() >= len(V):
+        raise MetricError(f"the surface points index {int(points.triangles.max()) + 1} character vertices, "
+                          f"got {len(V)}")
+    used = np.unique(pairs)
+    at = np.zeros((n, 3))
+    at[used] = np.einsum("kc,kcj->kj", points.weights[used], V[points.triangles[used]])
+    out = contacts(at, pairs, threshold)
+    return {"kept_percent": out["kept_percent"], "pairs": out["pairs"]}
 
 
 def volume_error(layout, vertices: np.ndarray, target_rest: np.ndarray,

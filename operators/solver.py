@@ -156,6 +156,19 @@ def _duration(seconds):
     return f"{seconds // 3600} h {seconds % 3600 // 60:02d} min"
 
 
+def _contacts_line(kept_values, pair_count, on_character=(), character=None):
+    """The report's contacts line: the share of the kept pairs within the threshold (the worst
+    sampled frame). A fitted ``character``: first the share on its own surface
+    (``on_character``: the mapped measure, issue #13's), then the template's as solved."""
+    if not kept_values:
+        return "Contacts kept: no kept contacts between parts"
+    pairs = plural(pair_count, 'pair')
+    if character is None or not on_character:
+        return f"Contacts kept: {min(kept_values):.0f} % of {pairs}"
+    return (f"Contacts kept: {min(on_character):.1f} % of {pairs} on '{character}' itself (each pair at the "
+            f"points of its surface where the template's vertices sit); {min(kept_values):.0f} % on the template")
+
+
 class TransferJob(StepJob):
     """One transfer (one frame: kind 'POSE'; several: kind 'ANIMATION') as a ``jobs.StepJob``:
     reading one frame per step (main thread), then solving all frames (directly, or in a
@@ -202,7 +215,7 @@ class TransferJob(StepJob):
                                               self.settings, self.object_names,
                                               target_axes=inp.target_axes).lines
         self.names = (inp.source.name, inp.posed_source.name, inp.target.name)
-        self._near = self.character_evaluator = None
+        self._points = self.character_evaluator = None
         self.settled_mm = 0.0
         self.folds = self.folds_left = 0
         if inp.fit is not None:
@@ -228,10 +241,9 @@ class TransferJob(StepJob):
 
     def _measure_on_character(self, inp):
         """A fitted character: the report's metrics on its own mesh, with the part labels carried
-        through the binding, and each template vertex's nearest character vertex (contacts).
+        through the binding, and the point of its rest surface where each template vertex sits
+        (contacts: the mapped measure, docs/topology.md "Contacts on the character").
         Checked here, before anything changed."""
-        from scipy.spatial import cKDTree
-
         from ..core import binding
 
         fit = inp.fit
@@ -245,7 +257,8 @@ class TransferJob(StepJob):
                 f"measured ({error})") from None
         # the template as bound, in the character's own pose (target_rest is the solver's: a
         # pre-posed fit in the template's pose)
-        self._near = cKDTree(inp.character_rest).query(fit.template_world(inp.target))[1]
+        self._points = binding.surface_points(fit.template_world(inp.target), inp.character_rest,
+                                              inp.character_polygons)
 
     # --- progress -------------------------------------------------------------------------
     @property
@@ -387,15 +400,6 @@ class TransferJob(StepJob):
         self.solved = list(result.frames)
         self.frames_solved = len(self.solved)
 
-    def _map_pairs(self, pairs):
-        """Template vertex pairs -> the character's (nearest character vertex of each template
-        vertex; -1, the ground, stays): contacts measured on the character's own mesh."""
-        near = self._near
-        if near is None or pairs is None:
-            return pairs
-        pairs = np.asarray(pairs, dtype=np.int64)
-        return np.where(pairs >= 0, near[np.maximum(pairs, 0)], -1)
-
     def _frame_view(self, index):
         """(vertices, kept body contact pairs or None, threshold, energies) of one solved frame
         (with a template fit: the template's)."""
@@ -424,8 +428,10 @@ class TransferJob(StepJob):
         """A template's metrics row -> the row shown for the fitted character: penetration,
         ground and volumes measured on its own mesh (``character_evaluator``), the contacts
         kept as solved on the template, each character vertex showing the contact state of
-        the template vertex it is bound to most; and the share of the pairs (mapped to the
-        nearest character vertices) in contact with the character's own part surfaces."""
+        the template vertex it is bound to most; and the share of the pairs kept on the
+        character's own surface (``metrics.mapped_contacts``: each template vertex at the
+        point of the character's surface where it sits, followed onto the result -- issue
+        #13's measure), or None without pairs."""
         fit = self.inputs.fit
         own = self.character_evaluator(self.shown[index], per_vertex=True)
         carried = fit.binding.triangles[np.arange(fit.binding.n_vertices), np.argmax(fit.binding.weights, axis=1)]
@@ -434,8 +440,7 @@ class TransferJob(StepJob):
             own[key] = row[key]
         kept = None
         if pairs is not None and len(pairs):
-            kept = metrics.surface_contacts(self.character_evaluator.layout, self.shown[index],
-                                            self._map_pairs(pairs), threshold)["kept_percent"]
+            kept = metrics.mapped_contacts(self._points, self.shown[index], pairs, threshold)["kept_percent"]
         return own, kept
 
     def _drive_character(self, target, solved, sample):
@@ -542,9 +547,7 @@ class TransferJob(StepJob):
             f"Penetration: {worst_pen['penetration_percent']:.2f} % of vertices, "
             f"deepest {worst_pen['max_depth_nonadjacent_mm']:.1f} mm (non-adjacent parts), "
             f"ground {worst_pen['ground_depth_mm']:.1f} mm",
-            ("Contacts kept: " + (f"{min(kept_values):.0f} % of {plural(pair_count, 'pair')}" if kept_values
-                                  else "no kept contacts between parts")
-             + (f" (on the template); on the character's surface {min(surface):.0f} %" if surface else "")),
+            _contacts_line(kept_values, pair_count, surface, inp.target.name if inp.fit is not None else None),
             (f"Volume error: max {worst_volume['volume_error_max_percent']:.2f} % "
              f"({worst_volume['volume_worst_part']})" if count == 1 else
              f"Volume error: max {volume_errors.max():.2f} % ({volumes_on.layout.names[worst_part]}, "

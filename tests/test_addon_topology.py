@@ -235,7 +235,12 @@ def test_transfer_onto_the_fitted_character_keeps_its_mesh_and_meets_the_bounds(
     print("\n".join(lines))
     assert any(line.startswith(f"Character: {len(own['co']) // 3} vertices of 'remeshed_character'")
                and "far vert" in line for line in lines)
-    assert any(line.startswith("Contacts kept: ") and "on the character's surface" in line for line in lines)
+    contacts_line = [line for line in lines if line.startswith("Contacts kept: ")]
+    # issue #13's measure first (mapped: the pairs at the points of her surface where the
+    # template's vertices sit), then the template's own share, each named
+    assert len(contacts_line) == 1 and " on 'remeshed_character' itself (each pair at the points of its surface " \
+        "where the template's vertices sit); " in contacts_line[0] and contacts_line[0].endswith(" on the template")
+    reported = float(contacts_line[0][len("Contacts kept: "):].split(" % of ")[0])
     assert any(line.startswith("Fit: fit within") or line.startswith("Fit: fit off") for line in lines)
     # no face left folded by the binding (issue #13): the faces it folded, if any, were untangled
     settled = [line for line in lines if line.startswith("Settled on the character's own surface")]
@@ -263,6 +268,12 @@ def test_transfer_onto_the_fitted_character_keeps_its_mesh_and_meets_the_bounds(
     kept = metrics.surface_contacts(layout, shown, near[pairs], threshold)["kept_percent"]
     print(f"surface contacts kept on the character: {kept:.1f} % of {len(pairs)} pairs")
     assert len(pairs) > 50 and kept >= 95.0
+    # the mapped measure (issue #13's): what the report states
+    points = bn.surface_points(template, mesh_io.rest_vertices(character), mesh_io.polygons(character))
+    moved = points.evaluate(shown)
+    mapped = float(np.mean(np.linalg.norm(moved[pairs[:, 0]] - moved[pairs[:, 1]], axis=1) <= threshold) * 100.0)
+    print(f"mapped contacts kept on the character: {mapped:.1f} % (reported {reported:.1f} %)")
+    assert mapped >= 95.0 and reported == pytest.approx(mapped, abs=0.051)
     # the result's check colours are the character's
     assert result.data.color_attributes.get(mesh_io.CHECK_COLOURS) is not None
 
