@@ -64,6 +64,7 @@ class SettleReport:
     folds: int = 0
     folds_left: int = 0
     rounds_detail: list = field(default_factory=list)
+    volume_parts: list = field(default_factory=list)
 
 
 def _adjacency(n, polygons):
@@ -106,8 +107,11 @@ class Settler:
 
     def __init__(self, layout, rest, polygons, margin: float = 2e-4, tolerance: float = 2e-4,
                  rings: int = 3, fold_rings: int = 1, rounds: int = 3, ground: float | None = 0.0,
-                 joint_radius_factor: float = 1.5):
+                 joint_radius_factor: float = 1.5, volume_tolerance: float = 0.005):
+        from .volume import part_volumes
         self.layout = layout
+        self.volume_tolerance = float(volume_tolerance)
+        self.rest_volumes = part_volumes(layout, np.asarray(rest, dtype=np.float64))
         self.margin, self.tolerance = float(margin), float(tolerance)
         self.rings, self.fold_rings, self.rounds = int(rings), int(fold_rings), int(rounds)
         self.ground = ground
@@ -119,6 +123,9 @@ class Settler:
         self._poly = np.repeat(np.arange(len(sizes), dtype=np.int64), sizes)
         self._edges = unique_edges(polygons)
         self._flip_checks = {}      # binding id -> FlipCheck (built on first ``drive``)
+        self._polygons = polygons
+        self._blend = None          # (m, p) part blend weights (``keep_volumes``, on first use)
+        self._template_layouts = {}  # binding id -> (binding, template PartLayout, its bound volumes)
 
     def unfold(self, vertices, flipped, rings=None):
         """Relax the vertices of the flipped faces ((f,) bool over the character's
@@ -235,6 +242,41 @@ class Settler:
         V[free] = X0[:nfree] + h * y.reshape(-1, 3)
         return V, int(len(free))
 
+    def keep_volumes(self, vertices, targets, parts, held=None, steps: int = 2):
+        """The vertices (m, 3) with each of ``parts`` ((p,) bool) brought to its ``targets``
+        volume ((p,) m^3) by a smooth offset along the normals: ``volume.volume_correction``
+        with the parts' blend weights (``warm_start.blend_weights``: no ridge at a seam), only
+        the chosen parts' columns (the other parts' vertices move only within the blend's
+        few rings of a chosen part's seam), ``held`` ((m,) bool) vertices not moving (the
+        pushed ones: a contact holds them, the flesh it displaced bulges elsewhere on the
+        part). ``steps`` first-order steps. Returns (vertices, (m,) bool moved)."""
+        from .volume import part_volumes
+        from .warm_start import blend_weights
+
+        V = np.array(vertices, dtype=np.float64)
+        parts = np.flatnonzero(np.asarray(parts, dtype=bool))
+        moved = np.zeros(len(V), dtype=bool)
+        if not len(parts):
+            return V, moved
+        if self._blend is None:
+            self._blend = blend_weights(self.layout, self._polygons)
+        W = self._blend[:, parts]
+        touched = W.sum(1) > 1e-9
+        free = touched if held is None else touched & ~np.asarray(held, dtype=bool)
+        from .mesh import vertex_normals
+        for _ in range(int(steps)):
+            normals, area = vertex_normals(V, self.layout.triangles, return_area=True)
+            area = area * free
+            dV = np.asarray(targets, dtype=np.float64)[parts] - part_volumes(self.layout, V)[parts]
+            # M[P, Q] = sum over P's vertices of area * W[:, Q]
+            M = np.stack([np.bincount(self.layout.label, weights=area * W[:, k], minlength=self.layout.n_parts)
+                          for k in range(len(parts))], axis=1)[parts]
+            s = np.linalg.lstsq(M, dV, rcond=1e-9)[0]
+            off = (W @ s) * free
+            V = V + normals * off[:, None]
+            moved |= off != 0.0
+        return V, moved
+
     def pushes(self, V, candidates=None):
         """(m, 3) push per vertex (zero for most) and the deepest penetration (m)."""
         push = np.zeros_like(V)
@@ -258,18 +300,41 @@ class Settler:
             depth[below] = np.maximum(depth[below], dz - self.margin)
         return push, depth
 
-    def __call__(self, vertices, flipped=None):
+    def __call__(self, vertices, flipped=None, volumes=None):
         """Settle one frame (m, 3). flipped: optional (f,) bool, the character's faces
-        flipped by the binding (``binding.flip_mask``). Returns (vertices, SettleReport)."""
+        flipped by the binding (``binding.flip_mask``). volumes: optional (p,) part volumes
+        (m^3) the frame should have: after the pushes, each part further than
+        ``volume_tolerance`` from its target is brought back to it (``keep_volumes``, the
+        pushed vertices held), then the vertices that moved are tested once more.
+        Returns (vertices, SettleReport)."""
         t0 = time.perf_counter()
         rep = SettleReport()
         V0 = np.asarray(vertices, dtype=np.float64)
         V = V0.copy()
         if flipped is not None:
             V, rep.unfolded = self.unfold(V, flipped)
-        candidates = None
+        pushed = self._push_rounds(V, rep, self.rounds)
+        V = pushed[0]
+        if volumes is not None:
+            from .volume import part_volumes
+            target = np.asarray(volumes, dtype=np.float64)
+            off = np.abs(part_volumes(self.layout, V) - target) > self.volume_tolerance * np.abs(target)
+            rep.volume_parts = [self.layout.names[q] for q in np.flatnonzero(off)]
+            if off.any():
+                V, moved = self.keep_volumes(V, target, off, held=pushed[1])
+                again = SettleReport()
+                V, more = self._push_rounds(V, again, 1, candidates=_grow(self.A, moved, 1))
+                pushed = (V, pushed[1] | more)
+        rep.pushed = int(pushed[1].sum())
+        rep.moved = int(np.any(V != V0, axis=1).sum())
+        rep.seconds = time.perf_counter() - t0
+        return V, rep
+
+    def _push_rounds(self, V, rep, rounds, candidates=None):
+        """Up to ``rounds`` rounds of pushes (see the module docstring); (vertices, (m,) bool
+        pushed). ``rep`` gets the rounds' details."""
         pushed = np.zeros(len(V), dtype=bool)
-        for k in range(self.rounds):
+        for k in range(rounds):
             push, depth = self.pushes(V, candidates)
             hit = np.flatnonzero(depth > 0)
             rep.rounds_detail.append({"pushed": int(len(hit)), "deepest_mm": float(depth.max() * 1000.0)})
@@ -288,14 +353,34 @@ class Settler:
             D[free] = _harmonic(self.A, push[hit], hit, free)
             V = V + D
             candidates = _grow(self.A, region, 1)
-        rep.pushed = int(pushed.sum())
-        rep.moved = int(np.any(V != V0, axis=1).sum())
-        rep.seconds = time.perf_counter() - t0
-        return V, rep
+        return V, pushed
+
+
+def volume_targets(settler: Settler, binding, template_posed, template_polygons=None):
+    """(p,) the part volumes (m^3, the settler's space) the character should have with the
+    template posed as ``template_posed``: its rest volumes, each scaled by the change of the
+    template's same part from the template the binding was made on (the solver keeps its
+    Target's part volumes, within 0.4 % measured: the character's parts follow what the solve
+    did, not what the binding's sampling of it does). Without ``template_polygons``: the
+    rest volumes."""
+    if template_polygons is None:
+        return settler.rest_volumes.copy()
+    from .parts import part_layout
+    from .volume import part_volumes
+    cached = settler._template_layouts.get(id(binding))
+    if cached is None or cached[0] is not binding:
+        lay = settler.layout
+        carried = [int(binding.labels[m[0]]) for m in lay.members]       # the binding's part id of each
+        parts = {lay.names[q]: np.flatnonzero(binding.template_labels == k) for q, k in enumerate(carried)}
+        tl = part_layout(template_polygons, parts, lay.names[lay.root])
+        cached = settler._template_layouts[id(binding)] = (binding, tl, part_volumes(tl, binding.template_rest))
+    _, tl, bound = cached
+    return settler.rest_volumes * part_volumes(tl, np.asarray(template_posed, dtype=np.float64)) / bound
 
 
 def drive(binding, template_posed, settler: Settler | None, character_rest, character_polygons,
-          template_polygons=None, unfold_passes: int = 3, method: str = "untangle", matrix=None):
+          template_polygons=None, unfold_passes: int = 3, method: str = "untangle", matrix=None,
+          keep_volumes: bool = True):
     """The character's vertices (m, 3) for a solved template (n, 3): the binding
     evaluated, then (with a ``settler``) the folds the binding introduced repaired
     (``fold_repair``: ``Settler.untangle``, or the harmonic fill with ``method`` "relax"),
@@ -324,7 +409,8 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
     pose = check.pose(template_posed)
     folds = int(introduced_flips(check, out, template_posed, pose).sum())
     out, relaxed, left = fold_repair(out, template_posed, settler, check, unfold_passes, method, pose=pose)
-    pushed, rep = settler(to_settler(out))
+    volumes = volume_targets(settler, binding, template_posed, template_polygons) if keep_volumes else None
+    pushed, rep = settler(to_settler(out), volumes=volumes)
     if rep.moved:                      # the pushes can fold a face again: repair it once more
         back = to_binding(pushed) if matrix is not None else pushed
         again, more, left = fold_repair(back, template_posed, settler, check, unfold_passes, method, pose=pose)
@@ -332,6 +418,15 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
         if more:
             pushed = to_settler(again) if matrix is not None else again
             relaxed += more
+            # the repair can move a pushed vertex back inside the part it was pushed out of
+            # (hand.R 2.4 mm inside the hips, the T-pose fat female's hand on her belly): the
+            # vertices it moved are tested, and pushed, once more
+            moved = np.linalg.norm(again - back, axis=1) > 0.0
+            pushed, last = settler._push_rounds(pushed, SettleReport(), settler.rounds,
+                                                candidates=_grow(settler.A, moved, 1))
+            if last.any():
+                out = to_binding(pushed) if matrix is not None else pushed
+                left = introduced_flips(check, out, template_posed, pose)
     rep.folds = folds
     rep.folds_left = int(left.sum())
     rep.unfolded = relaxed

@@ -97,8 +97,10 @@ def test_fit_template_pre_poses_a_t_pose_target_from_its_armature(rig_style):
     joints Mixamo has not); with an MPFB rig also every other bone of the same name (144
     of MakeHuman's 152: the five toe bones of a foot are one joint);
     pre-posed, within the surface bound (1.5 mm). Without an armature the pre-pose comes from
-    her shape. With the MPFB rig and without a rig, Transfer Pose onto the fit then meets
-    issue #13's bounds on her own mesh."""
+    her shape. Transfer Pose onto the fit then meets issue #13's bounds on her own mesh (with
+    the Mixamo rig too: its hand.R lost 5-11 % of its volume before the settle step kept part
+    volumes), and the report states the mapped kept share; without a rig the kept share is an
+    expected failure (94.1 %, bound 95 %)."""
     settings = build_scene(rig_style)
     summary, d, err_mm = fit_and_measure(settings)
     if rig_style:
@@ -117,19 +119,20 @@ def test_fit_template_pre_poses_a_t_pose_target_from_its_armature(rig_style):
         assert d["character_to_template_mm"] <= 1.5 and d["template_to_character_mm"] <= 1.5
         assert err_mm <= 25.0        # core, measured 19.9 mm (the rigs' 15.7-17.7; docs/topology.md)
     assert summary["surface_mm"] == pytest.approx(d["mean_mm"], rel=1e-3)
-    if rig_style in ("mpfb", None):
-        # Transfer Pose onto the T-pose fit: solved in the template's pose, her own mesh driven
-        judged = transfer_and_judge(settings)
-        if rig_style is None and (judged["kept"] < 95.0 or judged["volume_percent"] > 3.0):
-            # Known limit (session 7, docs/topology.md "Not done yet"): with the pre-pose from
-            # her shape (18 mm correspondence) and the damped rigid steps, the settled mesh keeps
-            # 93.7 % of 270 mapped pairs and hand.R's volume is 3.2 % off (97.4 % / 2.77 %
-            # before the damped trust region). The other bounds still hold and are checked.
-            assert judged["depth_mm"] <= 2.0 and judged["ground_mm"] <= 2.0 and judged["pairs"] > 50
-            pytest.xfail(f"T-pose Target without an armature: kept {judged['kept']:.1f} % of "
-                         f"{judged['pairs']} pairs (bound 95 %), volume {judged['volume_percent']:.2f} % "
-                         f"(bound 3 %) on her own mesh")
-        assert_bounds(judged)
+    # Transfer Pose onto the T-pose fit: solved in the template's pose, her own mesh driven
+    # and judged (issue #13's bounds) whichever way the pre-pose came
+    judged = transfer_and_judge(settings)
+    if rig_style is None and judged["kept"] < 95.0:
+        # Known limit (docs/topology.md "Why a T-pose fit lost hand volume and pairs"): the fit
+        # from her shape registers her fingers one finger off, and the hand's contact points
+        # end 4-9 mm off the template's: 94.1 % of 270 mapped pairs measured (93.7 % before
+        # session 8). Every other bound holds, the part volumes too since the settle step keeps
+        # them (hand.R 3.20 % before, 0.59 % now).
+        assert judged["depth_mm"] <= 2.0 and judged["ground_mm"] <= 2.0 and judged["pairs"] > 50
+        assert judged["volume_percent"] <= 3.0
+        pytest.xfail(f"T-pose Target without an armature: kept {judged['kept']:.1f} % of {judged['pairs']} "
+                     "mapped pairs (bound 95 %) on her own mesh")
+    assert_bounds(judged)
     if rig_style == "mixamo":
         changed_rig_needs_a_new_fit(settings)
 
@@ -169,7 +172,13 @@ def transfer_and_judge(settings):
     shown = np.empty(len(result.data.vertices) * 3, dtype=np.float32)
     key.data.foreach_get("co", shown)
     shown = mesh_io._to_world(shown.reshape(-1, 3).astype(np.float64), result.matrix_world)
-    return judge_on_character(settings, shown, fit_store.find_fit_object(bpy.context.scene, settings.target))
+    judged = judge_on_character(settings, shown, fit_store.find_fit_object(bpy.context.scene, settings.target))
+    # the report states the target's measure (mapped, on her own mesh), then the template's
+    contacts = [line for line in lines if line.startswith("Contacts kept: ")]
+    assert len(contacts) == 1 and f" on '{settings.target.name}' itself (each pair at the points of its " \
+        "surface where the template's vertices sit); " in contacts[0]
+    assert float(contacts[0][len("Contacts kept: "):].split(" % of ")[0]) == pytest.approx(judged["kept"], abs=0.051)
+    return judged
 
 
 def test_a_rig_with_few_known_bones_is_not_used_for_the_pre_pose():

@@ -1,0 +1,81 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The settle step's part volumes (``core.settle``, docs/topology.md "Settling the
+character's own surface", step 3): a part the binding (or the pushes) left off its volume is
+brought back by a smooth offset along its normals, the pushed vertices held."""
+
+import importlib
+
+import numpy as np
+
+from conftest import PACKAGE
+
+bd = importlib.import_module(PACKAGE + ".core.body_data")
+bn = importlib.import_module(PACKAGE + ".core.binding")
+mesh = importlib.import_module(PACKAGE + ".core.mesh")
+parts_mod = importlib.import_module(PACKAGE + ".core.parts")
+settle = importlib.import_module(PACKAGE + ".core.settle")
+volume = importlib.import_module(PACKAGE + ".core.volume")
+
+
+def _shrunk_hand(topo, rest, depth=1.5e-3):
+    """A rest (n, 3) of the shared topology with hand.R moved inward by ``depth`` metres
+    along its normals."""
+    V = np.array(rest, dtype=np.float64)
+    hand = topo.labels() == topo.part_names.index("hand.R")
+    normals = mesh.vertex_normals(V, mesh.triangulate(topo.polygons))
+    V[hand] -= depth * normals[hand]
+    return V, hand
+
+
+def test_a_part_off_its_volume_is_brought_back_and_the_rest_stays():
+    topo, body = bd.load_topology(), bd.load_body("average_male")
+    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    s = settle.Settler(layout, body.rest, topo.polygons)
+    V, hand = _shrunk_hand(topo, body.rest)
+    rest = volume.part_volumes(layout, body.rest)
+    q = layout.names.index("hand.R")
+    before = (volume.part_volumes(layout, V) - rest) / rest * 100.0
+    assert before[q] < -5.0                                         # the case is a real one
+    out, rep = s(V, volumes=rest)
+    after = (volume.part_volumes(layout, out) - rest) / rest * 100.0
+    print(f"hand.R {before[q]:.2f} % -> {after[q]:.2f} %", rep.volume_parts, rep.moved)
+    assert rep.volume_parts == ["hand.R"]
+    assert abs(after[q]) < 0.5
+    # the other parts keep theirs (the forearm's closure shares the hand's seam)
+    assert np.abs(np.delete(after, q)).max() < 0.2
+    moved = np.linalg.norm(out - V, axis=1) > 0.0
+    # the hand and the blend's few rings of the forearm move, nothing else
+    A = settle._adjacency(len(V), topo.polygons)
+    assert moved[hand].mean() > 0.9 and not (moved & ~settle._grow(A, hand, 8)).any()
+    # smooth: no vertex moves much more than the shrink was
+    assert np.linalg.norm(out - V, axis=1).max() < 3 * 1.5e-3
+    # without targets (or within the tolerance) the settle step leaves the volumes alone
+    same, rep = s(V)
+    assert np.array_equal(same, V) and rep.volume_parts == []
+    same, rep = s(body.rest, volumes=rest)
+    assert np.array_equal(same, body.rest) and rep.volume_parts == []
+
+
+def test_volume_targets_follow_the_templates_parts():
+    """``volume_targets``: the character's rest volumes scaled by the template's part volume
+    change: the template at its bound shape gives the rest volumes, a template whose hand
+    shrank gives a smaller target for the character's hand alone."""
+    topo = bd.load_topology()
+    ch = bd.load_remeshed("fat_female_decimate")
+    template = bd.load_body("fat_female").rest          # her own hm08 mesh: a perfect fit
+    b = bn.bind(ch.vertices, template, topo.polygons, topo.labels(), character_polygons=ch.polygons)
+    layout = parts_mod.part_layout(ch.polygons, bn.parts_of(b, list(topo.part_names)), topo.root)
+    s = settle.Settler(layout, ch.vertices, ch.polygons)
+    same = settle.volume_targets(s, b, template, topo.polygons)
+    assert np.allclose(same, s.rest_volumes, rtol=1e-9)
+    shrunk, _ = _shrunk_hand(topo, template)
+    t_layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    ratio = volume.part_volumes(t_layout, shrunk) / volume.part_volumes(t_layout, template)
+    target = settle.volume_targets(s, b, shrunk, topo.polygons) / s.rest_volumes
+    q, k = layout.names.index("hand.R"), t_layout.names.index("hand.R")
+    assert ratio[k] < 0.95
+    # each of her parts scaled by the template's same part (the forearm's closure shares the
+    # hand's seam: it changes a little too)
+    assert np.allclose(target, [ratio[t_layout.names.index(name)] for name in layout.names], rtol=1e-9)
+    assert np.abs(np.delete(target, q) - 1.0).max() < 0.01
+    assert np.allclose(settle.volume_targets(s, b, shrunk), s.rest_volumes)
