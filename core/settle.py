@@ -427,6 +427,8 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
             if last.any():
                 out = to_binding(pushed) if matrix is not None else pushed
                 left = introduced_flips(check, out, template_posed, pose)
+                # (a face this push folds is reported as left: repairing it again moved the
+                # hand vertex back inside, 2.3 mm, on the core run of that case)
     rep.folds = folds
     rep.folds_left = int(left.sum())
     rep.unfolded = relaxed
