@@ -30,8 +30,16 @@ after ``binding.evaluate``:
    making a spike (which would fold faces). Repeated for at most ``rounds`` rounds
    (later rounds test only the moved vertices).
 
-Nothing else moves: the vertices outside these small regions keep exactly the
-binding's positions. Units: metres.
+3. **Part volumes** (``drive(..., keep_volumes=True)``): each part of the character should
+   change its volume as the template's same part did in the solve (``volume_targets``); a
+   part further than ``volume_tolerance`` from it after the pushes is brought back by a
+   smooth offset along its normals (``Settler.keep_volumes``, the pushed vertices held),
+   and what moved is tested once more. Where the binding's sampling of the template is
+   wrong (fingers bound across two template fingers) the solve's motion changed the
+   character's hand by up to 10.8 % while the template kept its own within 0.4 %.
+
+Without a part off its volume nothing else moves: the vertices outside these small regions
+keep exactly the binding's positions. Units: metres.
 """
 
 from __future__ import annotations
