@@ -202,8 +202,13 @@ def test_transfer_onto_the_characters_own_mesh(topo, source, subdiv_fit, subdiv_
     # docs/topology.md); the settle step untangles every one of them
     assert rep.folds > 0 and rep.folds_left == 0
     assert flips["introduced"] == 0 and flips["introduced_max_area_mm2"] == 0.0
-    # the settle step moves a small share of the character (the creases), never the rest
-    assert rep.moved < 0.05 * len(ch.vertices)
+    # the settle step moves a small share of the character (the creases), never the rest --
+    # but a part it brought back to its volume (step 3: a fraction of a mm along its normals)
+    A = settle._adjacency(len(ch.vertices), ch.polygons)
+    kept = np.isin(layout.label, [layout.names.index(name) for name in rep.volume_parts])
+    moved = np.linalg.norm(out - raw, axis=1) > 1e-9
+    assert (moved & ~settle._grow(A, kept, 8)).sum() < 0.05 * len(ch.vertices)
+    assert vol["max_abs_percent"] <= 1.0 or not rep.volume_parts
 
 
 def test_settle_drive_in_the_characters_local_space(topo, source, subdiv_fit, subdiv_binding):
