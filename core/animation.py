@@ -135,7 +135,12 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     The per-frame pairs are stored as int32 (``pairs_at`` gives int64), a frame whose
     pairs equal the previous frame's sharing its array: they are held for the whole clip.
     """
-    s = as_settings(settings)
+    s = copy.copy(as_settings(settings))
+    # an animation's frames stop their local repair rounds where the rigid push-outs stop:
+    # the temporal filter moves the last tenths of a millimetre anyway, and the rounds cost
+    # time a frame (the CMU walk's frames changed by up to 50 mm through the warm starts,
+    # their worst depth did not)
+    s.touch_depth = max(s.touch_depth, s.separation_depth)
     check_animation_options(detect_every=detect_every)
     inputs.callback("progress", progress)
     rest = inputs.points("source rest", source_rest)
@@ -614,7 +619,12 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     target_axes: optional (3, 3) rotation of the Target's object (as ``transfer_pose``).
     """
     t_start = time.perf_counter()
-    s = as_settings(settings)
+    s = copy.copy(as_settings(settings))
+    # an animation's frames stop their local repair rounds where the rigid push-outs stop:
+    # the temporal filter moves the last tenths of a millimetre anyway, and the rounds cost
+    # time a frame (the CMU walk's frames changed by up to 50 mm through the warm starts,
+    # their worst depth did not)
+    s.touch_depth = max(s.touch_depth, s.separation_depth)
     check_animation_options(
         filter_strength=filter_strength, warm_iterations=warm_iterations, warm_start=warm_start,
         pin_weight=pin_weight, pin_tolerance=pin_tolerance, clearance=clearance,

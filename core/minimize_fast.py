@@ -495,8 +495,11 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
         repair = rnd >= rounds
         if rnd >= rounds + s.local_repair_rounds and best[0][0] >= 2:
             break
-        if _worst_depth(model, V, pen, s) <= s.separation_depth and (repair or kept(V) >= 1.0):
-            break   # nothing deep inside, and (attraction rounds) every pair within t
+        # a contact touches: the rigid push-outs leave up to separation_depth for the flesh
+        # to give, these rounds push out what is left deeper than touch_depth (a hand
+        # resting on a belly ended 0.2-1.0 mm inside it on 51 of 320 bench cases)
+        if _worst_depth(model, V, pen, s) <= s.touch_depth and (repair or kept(V) >= 1.0):
+            break   # nothing inside, and (attraction rounds) every pair within t
         rows_i, rows_j, tg, wt = [], [], [], []
         if len(model.pairs) and model.weights["attraction"] > 0:
             d = model.pair_distances(V)

@@ -77,6 +77,7 @@ class Settings:
     local_contact_rounds: int = 6         # fast: final non-rigid contact rounds (0: off)
     local_repair_rounds: int = 4          # fast: then rounds that only push out (while deeper than separation_depth)
     local_max_depth: float = 0.0015       # fast: ... prefer their states no deeper than this inside (m)
+    touch_depth: float = 0.0001           # fast: ... repair rounds go on while anything is deeper inside than this (m; animations: separation_depth)
     local_contact_weight: float = 10.0    # fast: weight of their soft position constraints (per m^2)
     local_rings: int = 8                  # fast: ... free vertices: constrained ones and this many rings around
     seam_rings: int = 4                   # fast: after the final rigid steps, heal the seams they turned over this many rings (0: off)
@@ -159,6 +160,7 @@ CHECKS = (
         ("local_contact_rounds", "int", (0, MAX_COUNT, False, False)),
         ("local_repair_rounds", "int", (0, MAX_COUNT, False, False)),
         ("local_max_depth", "float", (0.0, 1.0, False, False)),
+        ("touch_depth", "float", (0.0, 1.0, False, False)),
         ("local_contact_weight", "float", (0.0, MAX_WEIGHT, False, False)),
         ("local_rings", "int", (0, 1000, False, False)),
         ("seam_rings", "int", (0, 1000, False, False)),
