@@ -99,8 +99,8 @@ def test_fit_template_pre_poses_a_t_pose_target_from_its_armature(rig_style):
     pre-posed, within the surface bound (1.5 mm). Without an armature the pre-pose comes from
     her shape. Transfer Pose onto the fit then meets issue #13's bounds on her own mesh (with
     the Mixamo rig too: its hand.R lost 5-11 % of its volume before the settle step kept part
-    volumes), and the report states the mapped kept share; without a rig the kept share is an
-    expected failure (94.1 %, bound 95 %)."""
+    volumes), and the report states the mapped kept share (without a rig it was 94.1 %, an
+    expected failure, before session 9)."""
     settings = build_scene(rig_style)
     summary, d, err_mm = fit_and_measure(settings)
     if rig_style:
@@ -122,16 +122,9 @@ def test_fit_template_pre_poses_a_t_pose_target_from_its_armature(rig_style):
     # Transfer Pose onto the T-pose fit: solved in the template's pose, her own mesh driven
     # and judged (issue #13's bounds) whichever way the pre-pose came
     judged = transfer_and_judge(settings)
-    if rig_style is None and judged["kept"] < 95.0:
-        # Known limit (docs/topology.md "Why a T-pose fit lost hand volume and pairs"): the fit
-        # from her shape registers her fingers one finger off, and the hand's contact points
-        # end 4-9 mm off the template's: 94.1 % of 270 mapped pairs measured (93.7 % before
-        # session 8). Every other bound holds, the part volumes too since the settle step keeps
-        # them (hand.R 3.20 % before, 0.59 % now).
-        assert judged["depth_mm"] <= 2.0 and judged["ground_mm"] <= 2.0 and judged["pairs"] > 50
-        assert judged["volume_percent"] <= 3.0
-        pytest.xfail(f"T-pose Target without an armature: kept {judged['kept']:.1f} % of {judged['pairs']} "
-                     "mapped pairs (bound 95 %) on her own mesh")
+    # (session 9: every pre-pose meets them, the rig-less one too: 97.8 % of 270 mapped pairs,
+    # 0.37 % volume on 5.0.1, with the local step pushing out to touch_depth; the margins are
+    # small, the fingers are registered one finger off: docs/topology.md)
     assert_bounds(judged)
     if rig_style == "mixamo":
         changed_rig_needs_a_new_fit(settings)
