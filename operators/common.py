@@ -304,6 +304,21 @@ def free_to_run(cls, context, settings, need_object_mode=True):
     return True
 
 
+class SceneObjectModePoll:
+    """Mix-in: enabled in Object Mode once the add-on's scene settings exist (the
+    operators that add new objects to the scene)."""
+
+    @classmethod
+    def poll(cls, context):
+        if settings_of(context) is None:
+            cls.poll_message_set("The add-on's scene settings are missing")
+            return False
+        if context.mode != 'OBJECT':
+            cls.poll_message_set("Switch to Object Mode first")
+            return False
+        return True
+
+
 class ObjectsPoll:
     """Mix-in: enabled once Source, Posed Source and Target are picked."""
 

@@ -27,7 +27,7 @@ from mathutils import Matrix
 from ..core import body_data
 from ..core.mocap import MotionError
 from . import mesh_io
-from .common import settings_of
+from .common import SceneObjectModePoll, settings_of
 from .segmentation import fill_part_list
 
 CMU_CLIP = body_data._PKG / "data" / "mocap" / "cmu_12_01_walk.bvh"
@@ -212,7 +212,7 @@ def add_demo_characters(context, frames=None, first_frame=1, motion='WALK'):
     return source, targets, (start, end)
 
 
-class CST_OT_add_demo_characters(bpy.types.Operator):
+class CST_OT_add_demo_characters(SceneObjectModePoll, bpy.types.Operator):
     """Add the shipped demo bodies: a rigged walking source and two targets, segmented and picked"""
 
     bl_idname = "shape_transfer.add_demo_characters"
@@ -228,16 +228,6 @@ class CST_OT_add_demo_characters(bpy.types.Operator):
                ('CMU', "CMU Motion Capture", "MPFB2's cmu_mb rig playing the shipped CMU walk "
                                              "(subject 12, trial 1), loaded with Load Motion")],
         description="The source's rig and motion")
-
-    @classmethod
-    def poll(cls, context):
-        if settings_of(context) is None:
-            cls.poll_message_set("The add-on's scene settings are missing")
-            return False
-        if context.mode != 'OBJECT':
-            cls.poll_message_set("Switch to Object Mode first")
-            return False
-        return True
 
     def execute(self, context):
         try:

@@ -42,7 +42,7 @@ import bpy
 import numpy as np
 
 from . import fit_store, mesh_io
-from .common import Inputs, part_labels, plural, settings_of
+from .common import Inputs, SceneObjectModePoll, part_labels, plural, settings_of
 from .fit import FitJob, rig_landmarks_of, shape_landmarks
 from .jobs import FitStepJob
 
@@ -579,22 +579,12 @@ def add_template_body(context):
     return obj
 
 
-class CST_OT_add_template_body(bpy.types.Operator):
+class CST_OT_add_template_body(SceneObjectModePoll, bpy.types.Operator):
     """Add the shipped average body (rigged, the parts as vertex groups) and pick it as the Template: for a Source and a Target that both have topologies of their own"""
 
     bl_idname = "shape_transfer.add_template_body"
     bl_label = "Add Template Body"
     bl_options = {'REGISTER', 'UNDO'}
-
-    @classmethod
-    def poll(cls, context):
-        if settings_of(context) is None:
-            cls.poll_message_set("The add-on's scene settings are missing")
-            return False
-        if context.mode != 'OBJECT':
-            cls.poll_message_set("Switch to Object Mode first")
-            return False
-        return True
 
     def execute(self, context):
         from ..core import body_data
