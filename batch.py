@@ -672,11 +672,13 @@ class Batch:
             t = time.perf_counter()
             ev = self.metrics.Evaluator(tgt_rest, polygons, parts, root, settings.ground_height, layout)
             rows, checks = [], None
-            self.kept_pairs = []   # (pairs, threshold) per written frame: --fit measures them on the target
+            # (pairs, threshold) per written frame, held only when --fit measures them on the target
+            self.kept_pairs = []
             for entry, v in zip(per_frame_out, frames_out):
                 kept = [g for g in entry.get("_groups", []) if g.keep and not g.is_ground and len(g)]
                 pairs = np.concatenate([g.pairs for g in kept]) if kept else np.zeros((0, 2), np.int64)
-                self.kept_pairs.append((pairs.astype(np.int32), entry.get("threshold_m")))
+                if self.fit is not None:
+                    self.kept_pairs.append((pairs.astype(np.int32), entry.get("threshold_m")))
                 labels = np.concatenate([[j] * len(g) for j, g in enumerate(kept)]) if kept else None
                 m = ev(v, contact_pairs=pairs, threshold=entry.get("threshold_m"), contact_groups=labels,
                        per_vertex=True)
