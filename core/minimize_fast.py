@@ -102,6 +102,47 @@ def _worst_depth(model, V, pen, s):
     return max(d, model.ground - float(V[:, 2].min())) if s.use_ground else d
 
 
+def _outside_planes(x, planes, sweeps: int = 50):
+    """The point nearest x on the outer side of every plane (point y, unit normal n: the
+    half-space n . (p - y) >= 0), by Dykstra's alternating projections (exact for an
+    intersection of half-spaces, a few sweeps for two or three)."""
+    x = np.asarray(x, dtype=np.float64).copy()
+    z = [np.zeros(3) for _ in planes]
+    for _ in range(sweeps):
+        moved = 0.0
+        for i, (y, n) in enumerate(planes):
+            w = x + z[i]
+            g = float(n @ (w - y))
+            p = w - min(g, 0.0) * n
+            z[i] = w - p
+            moved = max(moved, float(np.abs(p - x).max()))
+            x = p
+        if moved < 1e-9:
+            break
+    return x
+
+
+def _out_of_union(model, V, v, q, r, margin, trees):
+    """Vertex v's push-out target through the skin of parts q and r together (their own
+    triangles, no seam caps): (its nearest point there plus ``margin`` (metres) outward,
+    the outward unit direction). trees: cache of the skin trees of V by (q, r)."""
+    from .inside import bvh_class
+
+    key = (min(q, r), max(q, r))
+    if key not in trees:
+        lay = model.layout
+        tris = lay.triangles[(lay.tri_part == q) | (lay.tri_part == r)]
+        used, local = np.unique(tris, return_inverse=True)
+        trees[key] = bvh_class().FromPolygons(V[used].tolist(), local.reshape(-1, 3).tolist(),
+                                              all_triangles=True)
+    loc, _, _, _ = trees[key].find_nearest(V[v].tolist())
+    near = np.array(loc, dtype=np.float64)
+    d = near - V[v]
+    ln = float(np.linalg.norm(d))
+    n = d / ln if ln > 0 else np.zeros(3)
+    return near + margin * n, n
+
+
 def _set_volumes(model, X, s):
     """X after ``volume_steps`` Newton steps of the per-part volume correction (normals
     of X reused), blended across seams where the model has part weights."""
@@ -459,10 +500,18 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
     def kept(V):
         return float(np.mean(model.pair_distances(V) <= model.threshold)) if len(model.pairs) else 1.0
 
+    # a single pose's goal is a contact that touches (touch_depth, below what the rigid
+    # steps leave): a state that reaches it outranks a deeper one keeping one more pair
+    # (fat male -> thin tall male hand on belly: 0.11 mm with 242 of 242 pairs chosen
+    # over 0.0 mm with 241). Animations keep touch_depth = separation_depth, and their
+    # ranking as it was (changes there travel through the warm starts, docs/solver.md)
+    touch = s.touch_depth if s.touch_depth < s.separation_depth else -1.0
+
     def rank(V, pen):
-        # no deeper than local_max_depth, else within the 2 mm bound, else the shallowest
+        # touching, else no deeper than local_max_depth, else within the 2 mm bound,
+        # else the shallowest
         wd = _worst_depth(model, V, pen, s)
-        tier = 2 if wd <= s.local_max_depth else 1 if wd <= 0.002 else 0
+        tier = 3 if wd <= touch else 2 if wd <= s.local_max_depth else 1 if wd <= 0.002 else 0
         return (tier, kept(V) if tier else 0.0, -wd)
 
     def heal_alone(V):
@@ -484,6 +533,13 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
     # a child's belly 10 cm out to meet them)
     reach = model.threshold + s.local_reach
     held = {}   # vertex -> target position of the latest push-out
+    planes = {}  # vertex -> {part: (anchor vertex or -1, target, outward normal)} of its push-outs
+    through_cap = {}   # vertex -> the two neighbouring parts it went back and forth between
+    lay = model.layout
+    neighbour = np.zeros((lay.n_parts,) * 2, dtype=bool)
+    nb = lay.loop_neighbor >= 0
+    neighbour[lay.loop_part[nb], lay.loop_neighbor[nb]] = True
+    neighbour |= neighbour.T
     apart = {}  # vertex -> (other part's vertex, target difference) of a crossing's push-out
     rounds = s.local_contact_rounds
     # a crossing of two skins that both give (a heavy seated belly on the thighs) settles
@@ -537,17 +593,48 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
             both = np.zeros((model.layout.n_parts,) * 2, dtype=bool)
             both[lab[pen.vertex], pen.part] = True
             mutual = both[pen.part[k], lab[v]] & repair
+            anchor = np.full(len(v), -1, dtype=np.int64)
             for q in np.unique(pen.part[k][mutual]).tolist():
                 sel = np.flatnonzero(mutual & (pen.part[k] == q))
                 mem = model.layout.members[q]
                 _, near = cKDTree(V[mem]).query(pen.nearest[k[sel]])
-                j = mem[near]
-                for vv, jj, yy in zip(v[sel].tolist(), j.tolist(), y[sel]):
+                anchor[sel] = mem[near]
+            # a vertex in a crease of two other parts, pushed out of one, can land in the
+            # other: each push-out is kept as a half-space (its target's tangent plane,
+            # moving with the anchor vertex of a crossing) and the target is the nearest
+            # point outside all of them
+            nrm = u / np.where(ln > 0, ln, 1.0)
+            union_trees = {}   # this round's skin trees of two neighbouring parts
+            for vv, qq, jj, yy, nn in zip(v.tolist(), pen.part[k].tolist(), anchor.tolist(), y, nrm):
+                sides = planes.setdefault(vv, {})
+                # pushed out of a part through its seam cap, a vertex lands in the neighbour
+                # across it and is pushed back through the same cap, round after round (a
+                # fingertip at the chest and neck seam, hand on shoulder: 0.2-0.7 mm inside
+                # at every round's end): it is inside the two parts' union, whose way out
+                # is through their skin, not the cap between them
+                across = [o for o, (_, _, m) in sides.items() if o != qq and m @ nn < -0.5]
+                pair = through_cap.get(vv)
+                if pair is None and any(neighbour[qq, o] for o in across):
+                    pair = through_cap[vv] = (qq, next(o for o in across if neighbour[qq, o]))
+                if pair is not None and qq in pair:
+                    yy, nn = _out_of_union(model, V, vv, *pair, s.repulsion_margin, union_trees)
+                    jj = -1
+                    for o in pair:
+                        sides.pop(o, None)
+                # a vertex squeezed between two skins facing each other has no point
+                # outside both: the latest push-out wins, as before
+                for other in across:
+                    sides.pop(other, None)
+                sides[qq] = (jj, yy - V[jj] if jj >= 0 else yy, nn)
+                if len(sides) > 1:
+                    yy = _outside_planes(V[vv], [(V[a] + off if a >= 0 else off, m)
+                                                 for a, off, m in sides.values()])
+                if jj >= 0:
                     held.pop(vv, None)
                     apart[vv] = (jj, yy - V[jj])
-            for vv, yy in zip(v[~mutual].tolist(), y[~mutual]):
-                apart.pop(vv, None)
-                held[vv] = yy
+                else:
+                    apart.pop(vv, None)
+                    held[vv] = yy
         if apart:
             av = np.fromiter(apart.keys(), dtype=np.int64, count=len(apart))
             rows_i.append(av)

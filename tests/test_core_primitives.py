@@ -175,3 +175,21 @@ def test_rigid_jacobian_and_motion_metric_match_finite_differences():
     d = rng.normal(size=J.shape[1]) * 1e-6
     moved = rigid.apply(lay, v, d[:-3].reshape(-1, 3), d[-3:], c)
     assert np.isclose(np.sum((moved - v) ** 2), d @ H @ d, rtol=1e-4)
+
+
+def test_a_push_out_target_is_outside_every_half_space_it_was_pushed_from():
+    """The local contact step's target for a vertex pushed out of two parts in turn: the
+    nearest point outside both tangent planes (a crease), not the last push alone."""
+    from bl_ext.user_default.contact_shape_transfer.core.minimize_fast import _outside_planes
+    x = np.array([0.2, 0.3, 0.0])
+    a = (np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]))    # x >= 1
+    b = (np.array([0.0, 1.0, 0.0]), np.array([0.0, 1.0, 0.0]))    # y >= 1
+    np.testing.assert_allclose(_outside_planes(x, [a, b]), [1.0, 1.0, 0.0], atol=1e-9)
+    # one plane alone: its projection; a point already outside both: itself
+    np.testing.assert_allclose(_outside_planes(x, [a]), [1.0, 0.3, 0.0], atol=1e-12)
+    np.testing.assert_allclose(_outside_planes([2.0, 3.0, 0.5], [a, b]), [2.0, 3.0, 0.5], atol=1e-12)
+    # planes at 60 degrees: the corner is on both planes
+    c = (np.zeros(3), np.array([np.cos(np.pi / 3), np.sin(np.pi / 3), 0.0]))
+    p = _outside_planes([-1.0, -1.0, 0.0], [a, c])
+    assert p[0] >= 1.0 - 1e-9 and c[1] @ (p - c[0]) >= -1e-9
+    np.testing.assert_allclose(p[:2], [1.0, -np.cos(np.pi / 3) / np.sin(np.pi / 3)], atol=1e-7)

@@ -161,3 +161,16 @@ def test_heavy_seated_belly_on_the_thighs_ends_within_the_bound(topo):
     assert copy["max_depth_nonadjacent_mm"] > 2.0, copy
     assert_bounds(m)
     assert m["contacts_kept_percent"] >= 95.0, m
+
+
+def test_fingertip_at_the_chest_and_neck_seam_ends_outside(topo):
+    """A fingertip resting where the chest meets the neck was pushed out of the chest
+    through its seam cap into the neck and back, round after round (0.44 mm inside at
+    the end, the skeletal copy's hand 0.0 mm): its way out is through the two parts'
+    skin. It now ends touching (within touch_depth), keeping its pairs."""
+    res, m, copy = transfer(topo, "fat_male", "muscular_male", "hand_on_shoulder")
+    assert_bounds(m)
+    assert m["max_depth_nonadjacent_mm"] <= 1000.0 * core.Settings().touch_depth, m
+    assert m["max_depth_nonadjacent_mm"] <= copy["max_depth_nonadjacent_mm"] + 1e-6, (m, copy)
+    assert m["contacts_kept_percent"] >= 95.0, m
+    assert m["contacts_kept_percent"] > copy["contacts_kept_percent"], (m, copy)
