@@ -70,13 +70,19 @@ class Binding:
         return int(self.far.sum())
 
 
+def _bound_normals(normals, tris, weights):
+    """(m, 3) unit interpolated template normals at the bound points (``_frames``' nrm)."""
+    nrm = (weights[:, 0:1] * normals[tris[:, 0]] + weights[:, 1:2] * normals[tris[:, 1]]
+           + weights[:, 2:3] * normals[tris[:, 2]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    return nrm
+
+
 def _frames(vertices, normals, tris, weights):
     """(m, 3) nearest points and (m, 3, 3) local frames (rows t, s, nrm)."""
     a, b, c = vertices[tris[:, 0]], vertices[tris[:, 1]], vertices[tris[:, 2]]
     q = weights[:, 0:1] * a + weights[:, 1:2] * b + weights[:, 2:3] * c
-    nrm = (weights[:, 0:1] * normals[tris[:, 0]] + weights[:, 1:2] * normals[tris[:, 1]]
-           + weights[:, 2:3] * normals[tris[:, 2]])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    nrm = _bound_normals(normals, tris, weights)
     e = b - a
     tan = e - np.einsum("ij,ij->i", e, nrm)[:, None] * nrm
     tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
@@ -278,18 +284,56 @@ class FlipCheck:
     def _sum(self, values, poly, count):
         return np.stack([np.bincount(poly, weights=values[:, k], minlength=count) for k in range(3)], axis=1)
 
-    def newell(self, P):
-        """(f, 3) Newell vectors of the character's polygons (twice the area times the normal)."""
+    def _groups(self):
+        """The character's polygons grouped by corner count: [(polygon ids, (g, k) corner
+        slots)], built on first use (the per-polygon sums below, without a bincount)."""
+        groups = getattr(self, "_by_size", None)
+        if groups is None:
+            groups = self._by_size = [(f, self.starts[f][:, None] + np.arange(k))
+                                      for k in np.unique(self.sizes) for f in [np.flatnonzero(self.sizes == k)]]
+        return groups
+
+    def _polygon_sums(self, per_vertex=None, per_corner=None, P=None):
+        """(f, 3) per polygon: the sum of ``per_vertex`` (n, 3) values at its corners, or of
+        ``per_corner`` (c, 3), or (``P`` (n, 3) positions) of its Newell terms P_i x P_i+1.
+        Each polygon's terms are added one after the other in corner order, as the
+        bincount of ``_sum`` adds them: the same sums bit for bit, 3-4x faster."""
+        out = np.empty((len(self.sizes), 3))
+        for f, slots in self._groups():
+            k = slots.shape[1]
+            if P is not None:
+                X = P[self.corners[slots]]
+                terms = [cross(X[:, j], X[:, (j + 1) % k]) for j in range(k)]
+            else:
+                X = per_corner[slots] if per_vertex is None else per_vertex[self.corners[slots]]
+                terms = [X[:, j] for j in range(k)]
+            s = terms[0]
+            for t in terms[1:]:
+                s = s + t
+            out[f] = s
+        return out
+
+    def newell(self, P, faces=None):
+        """(f, 3) Newell vectors of the character's polygons (twice the area times the normal);
+        ``faces``: only those polygons' ((k,) ids, in that order), the same values as the
+        whole mesh's."""
         P = np.asarray(P, dtype=np.float64)
-        return self._sum(cross(P[self.corners], P[self.next]), self.poly, len(self.sizes))
+        if faces is None:
+            return self._polygon_sums(P=P)
+        faces = np.asarray(faces, dtype=np.int64)
+        sizes = self.sizes[faces]
+        first = np.cumsum(sizes) - sizes
+        k = self.starts[faces].repeat(sizes) + np.arange(int(sizes.sum())) - first.repeat(sizes)
+        local = np.repeat(np.arange(len(faces)), sizes)
+        return self._sum(cross(P[self.corners[k]], P[self.next[k]]), local, len(faces))
 
     def reference(self, template_posed):
         """(f, 3) each character polygon's reference normal on a (deformed) template: the sum
         of the interpolated template normals at its corners' bound points (not unit)."""
         V = np.asarray(template_posed, dtype=np.float64)
         b = self.binding
-        _, F = _frames(V, vertex_normals(V, b.template_triangles), b.triangles, b.weights)
-        return self._sum(F[:, 2][self.corners], self.poly, len(self.sizes))
+        return self._polygon_sums(per_vertex=_bound_normals(vertex_normals(V, b.template_triangles),
+                                                            b.triangles, b.weights))
 
     def _side(self, P, V):
         return np.einsum("ij,ij->i", self.newell(P), self.reference(V))
@@ -327,6 +371,29 @@ class FlipCheck:
         ref, carried, t_flip = self.pose(template_posed) if pose is None else pose
         flipped = self.rest_side & (np.einsum("ij,ij->i", self.newell(character_posed), ref) <= 0)
         return flipped, carried, t_flip
+
+    def faces_of(self, vertex_mask):
+        """(k,) ids of the polygons with a corner in ``vertex_mask`` ((n,) bool), ascending."""
+        inc = getattr(self, "_vertex_faces", None)
+        if inc is None:       # (n, f) vertex-polygon incidence, built on first use
+            inc = self._vertex_faces = sp.csr_matrix(
+                (np.ones(len(self.corners), dtype=bool), (self.corners, self.poly)),
+                shape=(len(self.rest), len(self.sizes)))
+        rows = np.flatnonzero(vertex_mask)
+        return np.unique(inc[rows].indices) if len(rows) else np.zeros(0, dtype=np.int64)
+
+    def update(self, character_posed, previous, flipped, pose):
+        """``self(character_posed, ...)[0]`` for a character that differs from ``previous``
+        ((n, 3), whose flipped mask is ``flipped``) in a few vertices: only the polygons
+        around the vertices that changed are measured again (the same answer: a polygon's
+        Newell vector depends on its corners only). ``pose``: ``self.pose(...)``."""
+        P = np.asarray(character_posed, dtype=np.float64)
+        faces = self.faces_of(np.any(P != previous, axis=1))
+        out = np.array(flipped, dtype=bool)
+        if len(faces):
+            out[faces] = self.rest_side[faces] & (
+                np.einsum("ij,ij->i", self.newell(P, faces), pose[0][faces]) <= 0)
+        return out
 
 
 def flip_mask(character_polygons, character_rest, character_posed, binding: Binding,

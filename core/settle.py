@@ -212,6 +212,7 @@ class Settler:
         nf, nfree = len(faces), len(free)
         w = stiffness / (h * h)
         rk = ref[kf]
+        scatter = np.concatenate([kv, e[:, 0], e[:, 1]])
 
         def positions(y):                                # y: displacements of the free vertices / h
             P = X0.copy()
@@ -224,11 +225,10 @@ class Settler:
         def energy(y):
             P = positions(y)
             g = np.maximum(floor - ratio(P), 0.0)
-            grad = np.zeros_like(P)
-            np.add.at(grad, kv, (-2.0 * g / a)[kf, None] * cross(rk, P[kp] - P[kn]))
             d = P[e[:, 0]] - P[e[:, 1]] - d0
-            np.add.at(grad, e[:, 0], 2.0 * w * d)
-            np.add.at(grad, e[:, 1], -2.0 * w * d)
+            # one bincount over the three scatters in their order: np.add.at's sums, bit for bit
+            terms = np.concatenate([(-2.0 * g / a)[kf, None] * cross(rk, P[kp] - P[kn]), 2.0 * w * d, -2.0 * w * d])
+            grad = np.stack([np.bincount(scatter, weights=terms[:, j], minlength=len(P)) for j in range(3)], axis=1)
             total = float((g * g).sum() + w * (d * d).sum() + anchor * (y * y).sum())
             return total, h * grad[:nfree].ravel() + 2.0 * anchor * y
 
@@ -415,13 +415,22 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
     t0 = time.perf_counter()
     raw = out
     pose = check.pose(template_posed)
-    folds = int(introduced_flips(check, out, template_posed, pose).sum())
-    out, relaxed, left = fold_repair(out, template_posed, settler, check, unfold_passes, method, pose=pose)
+    bad = introduced_flips(check, out, template_posed, pose)
+    folds = int(bad.sum())
+    # (each later flip check measures again only the faces around the vertices that moved)
+    out, relaxed, left = fold_repair(out, template_posed, settler, check, unfold_passes, method, pose=pose, bad=bad)
     volumes = volume_targets(settler, binding, template_posed, template_polygons) if keep_volumes else None
-    pushed, rep = settler(to_settler(out), volumes=volumes)
+    start = to_settler(out)
+    pushed, rep = settler(start, volumes=volumes)
     if rep.moved:                      # the pushes can fold a face again: repair it once more
-        back = to_binding(pushed) if matrix is not None else pushed
-        again, more, left = fold_repair(back, template_posed, settler, check, unfold_passes, method, pose=pose)
+        if matrix is None:
+            back = pushed
+        else:                          # the vertices the settler left exactly as they were
+            back = out.copy()
+            changed = np.any(pushed != start, axis=1)
+            back[changed] = to_binding(pushed[changed])
+        again, more, left = fold_repair(back, template_posed, settler, check, unfold_passes, method, pose=pose,
+                                        bad=check.update(back, out, left, pose) & ~pose[1])
         out = again
         if more:
             pushed = to_settler(again) if matrix is not None else again
@@ -430,11 +439,17 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
             # (hand.R 2.4 mm inside the hips, the T-pose fat female's hand on her belly): the
             # vertices it moved are tested, and pushed, once more
             moved = np.linalg.norm(again - back, axis=1) > 0.0
+            before = pushed
             pushed, last = settler._push_rounds(pushed, SettleReport(), settler.rounds,
                                                 candidates=_grow(settler.A, moved, 1))
             if last.any():
-                out = to_binding(pushed) if matrix is not None else pushed
-                left = introduced_flips(check, out, template_posed, pose)
+                if matrix is None:
+                    out = pushed
+                else:
+                    changed = np.any(pushed != before, axis=1)
+                    out = again.copy()
+                    out[changed] = to_binding(pushed[changed])
+                left = check.update(out, again, left, pose) & ~pose[1]
                 # (a face this push folds is reported as left: repairing it again moved the
                 # hand vertex back inside, 2.3 mm, on the core run of that case)
     rep.folds = folds
@@ -454,14 +469,15 @@ def introduced_flips(check, vertices, template_posed, pose=None):
 
 
 def fold_repair(vertices, template_posed, settler, check, passes: int = 3, method: str = "untangle",
-                fixed=None, pose=None):
+                fixed=None, pose=None, bad=None):
     """The introduced flipped faces repaired (``Settler.untangle`` or, with method
     "relax", ``Settler.unfold``): up to ``passes`` passes, each one ring wider, while flips
-    remain; a pass is kept only if it lowers their count. Returns (vertices, moved, the
-    introduced flips left (f,) bool)."""
+    remain; a pass is kept only if it lowers their count. ``bad``: the introduced flips of
+    ``vertices`` if already known. Returns (vertices, moved, the introduced flips left (f,)
+    bool)."""
     pose = check.pose(template_posed) if pose is None else pose
     out = vertices
-    bad = introduced_flips(check, out, template_posed, pose)
+    bad = introduced_flips(check, out, template_posed, pose) if bad is None else bad
     relaxed = 0
     for k in range(passes):
         if not bad.any():
@@ -470,7 +486,7 @@ def fold_repair(vertices, template_posed, settler, check, passes: int = 3, metho
             trial, count = settler.unfold(out, bad, rings=settler.fold_rings + k)
         else:
             trial, count = settler.untangle(out, bad, check, template_posed, rings=1 + k, fixed=fixed, pose=pose)
-        trial_bad = introduced_flips(check, trial, template_posed, pose)
+        trial_bad = check.update(trial, out, bad, pose) & ~pose[1]   # only its region moved
         if trial_bad.sum() >= bad.sum():
             continue
         out, bad = trial, trial_bad
