@@ -91,6 +91,40 @@ def _grow(A, mask, rings):
     return m
 
 
+def _vertex_normals_at(V, triangles, at):
+    """``mesh.vertex_normals(V, triangles, return_area=True)`` at the vertices ``at`` only
+    ((k,) ascending ids): each from the face normals of its own triangles, summed in the
+    same order (the same values bit for bit)."""
+    from .mesh import _face_normals, _incidence
+    n = len(V)
+    inc = _incidence(np.asarray(triangles, dtype=np.int64), n)
+    rows = inc.blocks[np.concatenate([at, at + n, at + 2 * n])]
+    faces = np.unique(rows.indices)
+    fn = np.zeros((inc.blocks.shape[1], 3))
+    fn[faces] = _face_normals(V, inc.corners[:, faces])
+    w = np.zeros(len(fn))
+    w[faces] = 0.5 * np.sqrt(np.einsum("ij,ij->i", fn[faces], fn[faces]))
+    k = len(at)
+    acc, a = rows @ fn, rows @ w
+    acc = (acc[:k] + acc[k:2 * k]) + acc[2 * k:]
+    x, y, z = acc[:, 0], acc[:, 1], acc[:, 2]
+    ln = np.sqrt((x * x + y * y) + z * z)[:, None]
+    return acc / np.where(ln > 0, ln, 1.0), ((a[:k] + a[k:2 * k]) + a[2 * k:]) / 3.0
+
+
+def _some_part_volumes(layout, V, parts):
+    """(p,) ``volume.part_volumes`` of the ``parts`` (ids) alone (the others zero): only
+    their triangles are summed, in the same order (the same values bit for bit)."""
+    from .volume import _terms
+    _, aug, tris, part = _terms(layout, V)
+    keep = np.zeros(layout.n_parts, dtype=bool)
+    keep[parts] = True
+    sel = keep[part]
+    T = np.take(aug, tris[sel], axis=0)
+    vol = np.einsum("ij,ij->i", T[:, 0], cross(T[:, 1], T[:, 2])) / 6.0
+    return np.bincount(part[sel], weights=vol, minlength=layout.n_parts)
+
+
 def _harmonic(A, fixed_values, fixed, free):
     """Values (k, 3) on the ``free`` vertices (indices) minimising the sum over edges of
     squared differences, the ``fixed`` vertices (indices) holding ``fixed_values`` and
@@ -271,18 +305,22 @@ class Settler:
         W = self._blend[:, parts]
         touched = W.sum(1) > 1e-9
         free = touched if held is None else touched & ~np.asarray(held, dtype=bool)
-        from .mesh import vertex_normals
-        for _ in range(int(steps)):
-            normals, area = vertex_normals(V, self.layout.triangles, return_area=True)
-            area = area * free
-            dV = np.asarray(targets, dtype=np.float64)[parts] - part_volumes(self.layout, V)[parts]
+        # only the free vertices move: normals, areas and offsets are computed there alone
+        # and the volumes of the chosen parts alone (the same sums as the whole mesh's, bit
+        # for bit: every other vertex's area and offset is zero)
+        at = np.flatnonzero(free)
+        Wf, label = W[at], self.layout.label[at]
+        for k in range(int(steps)):
+            normals, area = _vertex_normals_at(V, self.layout.triangles, at)
+            now = part_volumes(self.layout, V) if k == 0 else _some_part_volumes(self.layout, V, parts)
+            dV = np.asarray(targets, dtype=np.float64)[parts] - now[parts]
             # M[P, Q] = sum over P's vertices of area * W[:, Q]
-            M = np.stack([np.bincount(self.layout.label, weights=area * W[:, k], minlength=self.layout.n_parts)
+            M = np.stack([np.bincount(label, weights=area * Wf[:, k], minlength=self.layout.n_parts)
                           for k in range(len(parts))], axis=1)[parts]
             s = np.linalg.lstsq(M, dV, rcond=1e-9)[0]
-            off = (W @ s) * free
-            V = V + normals * off[:, None]
-            moved |= off != 0.0
+            off = Wf @ s
+            V[at] = V[at] + normals * off[:, None]
+            moved[at] |= off != 0.0
         return V, moved
 
     def pushes(self, V, candidates=None):
