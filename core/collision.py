@@ -265,21 +265,26 @@ class CollisionModel:
         # every vertex against every other part's axis-aligned box, at once (p, n)
         # (comparisons written out per axis, into one buffer, over contiguous coordinate
         # rows: np.all over a length-3 axis is slow)
-        mask = ~self.ignore
+        # (with candidates, only their columns: a few of the vertices, in the same order)
+        sub = None if candidates is None else np.flatnonzero(np.asarray(candidates, dtype=bool))
+        mask = ~self.ignore if sub is None else ~self.ignore[:, sub]
         tmp = np.empty_like(mask)
-        cols = np.ascontiguousarray(V.T)
+        cols = np.ascontiguousarray(V.T if sub is None else V[sub].T)
         for k in range(3):
             x = cols[k][None, :]
             mask &= np.greater_equal(x, box[:, 0, k, None], out=tmp)
             mask &= np.less_equal(x, box[:, 1, k, None], out=tmp)
-        mask[label, np.arange(len(V))] = False
-        if candidates is not None:
-            mask &= np.asarray(candidates, dtype=bool)[None, :]
+        if sub is None:
+            mask[label, np.arange(len(V))] = False
+        else:
+            mask[label[sub], np.arange(len(sub))] = False
         if parts is not None:
             only = np.zeros(p, dtype=bool)
             only[list(parts)] = True
             mask &= only[:, None]
         qi, vi = np.nonzero(mask)   # sorted by part
+        if sub is not None:
+            vi = sub[vi]
         # then against the oriented boxes
         # (np.take for the points: the same values as fancy indexing, about twice as fast;
         # the axes indexed as before, see ``snapshot``)

@@ -327,6 +327,8 @@ class Settler:
         """(m, 3) push per vertex (zero for most) and the deepest penetration (m)."""
         push = np.zeros_like(V)
         depth = np.zeros(len(V))
+        if candidates is not None and not np.any(candidates):
+            return push, depth
         pen = self.model.penetrations(V, candidates=candidates)
         if len(pen.vertex):
             deep = pen.depth > self.tolerance
