@@ -71,9 +71,12 @@ class Binding:
 
 
 def _bound_normals(normals, tris, weights):
-    """(m, 3) unit interpolated template normals at the bound points (``_frames``' nrm)."""
-    nrm = (weights[:, 0:1] * normals[tris[:, 0]] + weights[:, 1:2] * normals[tris[:, 1]]
-           + weights[:, 2:3] * normals[tris[:, 2]])
+    """(m, 3) unit interpolated template normals at the bound points (``_frames``' nrm);
+    tris, weights: (m, 3) arrays or lists of their three columns (contiguous: faster)."""
+    if isinstance(tris, np.ndarray):
+        tris, weights = [tris[:, j] for j in range(3)], [weights[:, j:j + 1] for j in range(3)]
+    nrm = (weights[0] * normals[tris[0]] + weights[1] * normals[tris[1]]
+           + weights[2] * normals[tris[2]])
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     return nrm
 
@@ -249,6 +252,36 @@ def parts_of(binding: Binding, part_names):
     return {name: np.flatnonzero(binding.labels == k) for k, name in enumerate(part_names)}
 
 
+def _size_groups(corners, starts, sizes):
+    """Polygons grouped by corner count: [(polygon ids, [k contiguous (g,) arrays of their
+    corner vertices, in corner order])]."""
+    out = []
+    for k in np.unique(sizes):
+        f = np.flatnonzero(sizes == k)
+        slots = corners[starts[f][:, None] + np.arange(k)]
+        out.append((f, [np.ascontiguousarray(slots[:, j]) for j in range(k)]))
+    return out
+
+
+def _group_sums(groups, count, per_vertex=None, P=None):
+    """(count, 3) per polygon: the sum of ``per_vertex`` (n, 3) values at its corners or (``P``
+    (n, 3) positions) of its Newell terms P_i x P_i+1. Each polygon's terms are added one
+    after the other in corner order, as a bincount over its corners adds them (``FlipCheck._sum``):
+    the same sums bit for bit, several times faster."""
+    out = np.empty((count, 3))
+    for f, cols in groups:
+        if P is not None:
+            X = [P[c] for c in cols]
+            terms = [cross(X[j], X[(j + 1) % len(X)]) for j in range(len(X))]
+        else:
+            terms = [per_vertex[c] for c in cols]
+        s = terms[0]
+        for t in terms[1:]:
+            s = s + t
+        out[f] = s
+    return out
+
+
 class FlipCheck:
     """Flipped faces of one character bound to a template, with everything that does not
     depend on the pose computed once (the polygon arrays, the rest orientations).
@@ -285,33 +318,17 @@ class FlipCheck:
         return np.stack([np.bincount(poly, weights=values[:, k], minlength=count) for k in range(3)], axis=1)
 
     def _groups(self):
-        """The character's polygons grouped by corner count: [(polygon ids, (g, k) corner
-        slots)], built on first use (the per-polygon sums below, without a bincount)."""
+        """The character's polygons grouped by corner count: [(polygon ids, k contiguous
+        (g,) arrays of their corner vertices)], built on first use (for the sums below)."""
         groups = getattr(self, "_by_size", None)
         if groups is None:
-            groups = self._by_size = [(f, self.starts[f][:, None] + np.arange(k))
-                                      for k in np.unique(self.sizes) for f in [np.flatnonzero(self.sizes == k)]]
+            groups = self._by_size = _size_groups(self.corners, self.starts, self.sizes)
         return groups
 
-    def _polygon_sums(self, per_vertex=None, per_corner=None, P=None):
-        """(f, 3) per polygon: the sum of ``per_vertex`` (n, 3) values at its corners, or of
-        ``per_corner`` (c, 3), or (``P`` (n, 3) positions) of its Newell terms P_i x P_i+1.
-        Each polygon's terms are added one after the other in corner order, as the
-        bincount of ``_sum`` adds them: the same sums bit for bit, 3-4x faster."""
-        out = np.empty((len(self.sizes), 3))
-        for f, slots in self._groups():
-            k = slots.shape[1]
-            if P is not None:
-                X = P[self.corners[slots]]
-                terms = [cross(X[:, j], X[:, (j + 1) % k]) for j in range(k)]
-            else:
-                X = per_corner[slots] if per_vertex is None else per_vertex[self.corners[slots]]
-                terms = [X[:, j] for j in range(k)]
-            s = terms[0]
-            for t in terms[1:]:
-                s = s + t
-            out[f] = s
-        return out
+    def _polygon_sums(self, per_vertex=None, P=None):
+        """(f, 3) per polygon: the sum of ``per_vertex`` (n, 3) values at its corners or (``P``
+        (n, 3) positions) of its Newell terms P_i x P_i+1 (``_group_sums``)."""
+        return _group_sums(self._groups(), len(self.sizes), per_vertex, P)
 
     def newell(self, P, faces=None):
         """(f, 3) Newell vectors of the character's polygons (twice the area times the normal);
@@ -332,17 +349,23 @@ class FlipCheck:
         of the interpolated template normals at its corners' bound points (not unit)."""
         V = np.asarray(template_posed, dtype=np.float64)
         b = self.binding
-        return self._polygon_sums(per_vertex=_bound_normals(vertex_normals(V, b.template_triangles),
-                                                            b.triangles, b.weights))
+        cols = getattr(self, "_bound_cols", None)
+        if cols is None:
+            cols = self._bound_cols = ([np.ascontiguousarray(b.triangles[:, j]) for j in range(3)],
+                                       [np.ascontiguousarray(b.weights[:, j:j + 1]) for j in range(3)])
+        return self._polygon_sums(per_vertex=_bound_normals(vertex_normals(V, b.template_triangles), *cols))
 
     def _side(self, P, V):
         return np.einsum("ij,ij->i", self.newell(P), self.reference(V))
 
     def _template_side(self, V):
         V = np.asarray(V, dtype=np.float64)
-        vn = vertex_normals(V, self.binding.template_triangles)[self.tc]
-        tn = self._sum(vn, self.tpoly, len(self.tsizes))
-        fn = self._sum(cross(V[self.tc], V[self.tnext]), self.tpoly, len(self.tsizes))
+        groups = getattr(self, "_tgroups", None)
+        if groups is None:
+            tstarts = np.concatenate([[0], np.cumsum(self.tsizes)[:-1]]).astype(np.int64)
+            groups = self._tgroups = _size_groups(self.tc, tstarts, self.tsizes)
+        tn = _group_sums(groups, len(self.tsizes), per_vertex=vertex_normals(V, self.binding.template_triangles))
+        fn = _group_sums(groups, len(self.tsizes), P=V)
         return np.einsum("ij,ij->i", fn, tn)
 
     def areas(self, P):
@@ -361,8 +384,9 @@ class FlipCheck:
         fold = np.zeros(len(self.binding.template_rest), dtype=bool)
         fold[self.tc[t_flip[self.tpoly]]] = True
         bad_vertex = fold[self.binding.triangles].any(axis=1)
-        carried = np.bincount(self.poly, weights=bad_vertex[self.corners].astype(float),
-                              minlength=len(self.sizes)) > 0
+        carried = np.zeros(len(self.sizes), dtype=bool)
+        for f, cols in self._groups():
+            carried[f] = np.logical_or.reduce([bad_vertex[c] for c in cols])
         return self.reference(template_posed), carried, t_flip
 
     def __call__(self, character_posed, template_posed, pose=None):
