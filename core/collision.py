@@ -153,18 +153,44 @@ class CollisionModel:
         rad = np.sqrt(np.maximum.reduceat(np.einsum("ij,ij->i", d, d), self._seam_starts))
         return C, rad
 
-    def snapshot(self, vertices):
+    def snapshot(self, vertices, previous=None):
         """Closed part surfaces of this configuration; their trees are built on first use.
 
         Holds each part's surface vertices, its axis-aligned box and its oriented box
         (principal axes of its surface vertices). Pass it to ``penetrations`` with
         per-part rigid transforms (relative to this configuration) to test moved parts
-        without rebuilding their trees.
+        without rebuilding their trees. ``previous``: a snapshot whose boxes serve the parts
+        that have not moved since (the moved ones' are computed alone, which may round
+        differently by ~1e-16 m: only for the boxes, a conservative filter before the exact
+        inside test).
         """
         V = np.asarray(vertices, dtype=np.float64)
         aug, _, _ = closing_triangles(self.layout, V)
         SV = np.take(aug, self._surf_index, axis=0)
-        starts, sizes, part = self._surf_starts, self._surf_sizes, self._surf_part
+        sv = np.split(SV, self._surf_starts[1:])
+        if previous is not None:
+            # only the parts whose surface moved get new boxes (the others' are the same)
+            moved = np.logical_or.reduceat(np.any(SV != previous["SV"], axis=1), self._surf_starts)
+            if not moved.all():
+                c, axes, lo, hi, corners = (x.copy() for x in previous["obb"])
+                aabb = previous["aabb"].copy()
+                q = np.flatnonzero(moved)
+                if len(q):
+                    sizes = self._surf_sizes[q]
+                    idx = np.concatenate([np.arange(self._surf_starts[k], self._surf_starts[k] + self._surf_sizes[k])
+                                          for k in q])
+                    box = self._boxes(SV[idx], np.concatenate([[0], np.cumsum(sizes)[:-1]]), sizes)
+                    for arr, new in zip((c, axes, lo, hi, corners, aabb), box):
+                        arr[q] = new
+                return {"V": V.copy(), "SV": SV, "sv": sv, "trees": {}, "obb": (c, axes, lo, hi, corners),
+                        "aabb": aabb}
+        c, axes, lo, hi, corners, aabb = self._boxes(SV, self._surf_starts, self._surf_sizes)
+        return {"V": V.copy(), "SV": SV, "sv": sv, "trees": {}, "obb": (c, axes, lo, hi, corners), "aabb": aabb}
+
+    def _boxes(self, SV, starts, sizes):
+        """Each part's centroid, principal axes (rows), oriented box (lo, hi, its 8 corners)
+        and axis-aligned box, from its surface vertices (concatenated: ``starts``, ``sizes``)."""
+        part = np.repeat(np.arange(len(sizes)), sizes)
         c = np.add.reduceat(SV, starts, axis=0) / sizes[:, None]
         d = SV - np.take(c, part, axis=0)
         scatter = np.add.reduceat(np.einsum("ti,tj->tij", d, d), starts, axis=0)
@@ -180,8 +206,7 @@ class CollisionModel:
         corners_loc = np.where(pick[None], hi[:, None, :], lo[:, None, :])       # (p, 8, 3)
         corners = np.einsum("pkj,pji->pki", corners_loc, axes) + c[:, None, :]
         aabb = np.stack([np.minimum.reduceat(SV, starts, axis=0), np.maximum.reduceat(SV, starts, axis=0)], axis=1)
-        return {"V": V.copy(), "sv": np.split(SV, starts[1:]), "trees": {},
-                "obb": (c, axes, lo, hi, corners), "aabb": aabb}
+        return c, axes, lo, hi, corners, aabb
 
     def last_snapshot(self, vertices):
         """The snapshot of the last fresh ``penetrations`` call, or of the one before it,
@@ -244,8 +269,10 @@ class CollisionModel:
             if kept is not None and "pen" in kept:
                 return kept["pen"]   # the same configuration as one of the last two fresh calls
         if snap is None:
-            snap = self.snapshot(V)
             prev = self._last
+            # a query of a few candidates (settle's later rounds): the parts that did not move
+            # since the last snapshot keep their boxes
+            snap = self.snapshot(V, previous=None if candidates is None else prev)
             if prev is not None:
                 prev.pop("last", None)   # keep one snapshot back, not a chain
             snap["last"], self._last = prev, snap
