@@ -79,3 +79,53 @@ def test_volume_targets_follow_the_templates_parts():
     assert np.allclose(target, [ratio[t_layout.names.index(name)] for name in layout.names], rtol=1e-9)
     assert np.abs(np.delete(target, q) - 1.0).max() < 0.01
     assert np.allclose(settle.volume_targets(s, b, shrunk), s.rest_volumes)
+
+
+def test_the_speed_ups_find_what_a_full_query_finds():
+    """The settle step's shortcuts (issue #13: a later round queries only the moved vertices,
+    keeps the boxes of the parts that did not move; flip checks measure only the faces around
+    moved vertices; the volume step computes at its free vertices only) give the answers of
+    the full computations, and a vertex deep inside a part nothing else touched (far from any
+    contact) is still found in a later round and pushed out."""
+    topo, body = bd.load_topology(), bd.load_body("average_male")
+    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    s = settle.Settler(layout, body.rest, topo.polygons)
+    model = s.model
+    V0 = np.array(body.rest, dtype=np.float64)
+    belly, hand = layout.names.index("belly"), layout.names.index("hand.L")
+    inside = np.flatnonzero(layout.label == belly)
+    centre = V0[inside].mean(axis=0)
+    v = int(np.flatnonzero(layout.label == hand)[0])
+    V1 = V0.copy()
+    V1[v] = centre                                   # one hand vertex deep in the belly, nothing else moved
+    model.penetrations(V0)                           # the snapshot the next query keeps boxes from
+    cand = np.zeros(len(V0), dtype=bool)
+    cand[v] = True
+    fast = model.penetrations(V1, candidates=cand)
+    full = model.fresh()
+    full.ignore = model.ignore
+    ref = full.penetrations(V1)
+    sel = ref.vertex == v
+    assert v in fast.vertex and belly in fast.part[fast.vertex == v]
+    assert np.array_equal(fast.part, ref.part[sel]) and np.array_equal(fast.depth, ref.depth[sel])
+    assert ref.depth[sel].max() > 0.02
+    # a later push round (candidates) pushes it out: settle's rounds after the first
+    pushed, was = s._push_rounds(V1, settle.SettleReport(), s.rounds, candidates=cand)
+    assert was[v] and not (full.penetrations(pushed).depth > 2 * s.tolerance).any()
+    # the flip check's update equals a full check
+    check = bn.FlipCheck(bn.bind(V0, V0, topo.polygons, topo.labels()), topo.polygons, V0)
+    pose = check.pose(V0)
+    rng = np.random.default_rng(1)
+    V2 = V0.copy()
+    few = rng.random(len(V0)) < 0.02
+    V2[few] += rng.normal(0.0, 5e-3, (few.sum(), 3))
+    flipped = check(V0, V0, pose)[0]
+    assert np.array_equal(check.update(V2, V0, flipped, pose), check(V2, V0, pose)[0])
+    assert check(V2, V0, pose)[0].any()              # the perturbation flips faces: a real case
+    # the volume step's partial normals and volumes equal the whole mesh's
+    at = np.flatnonzero(few)
+    normals, area = mesh.vertex_normals(V2, layout.triangles, return_area=True)
+    n_at, a_at = settle._vertex_normals_at(V2, layout.triangles, at)
+    assert np.array_equal(n_at, normals[at]) and np.array_equal(a_at, area[at])
+    some = settle._some_part_volumes(layout, V2, [belly, hand])
+    assert np.array_equal(some[[belly, hand]], volume.part_volumes(layout, V2)[[belly, hand]])
