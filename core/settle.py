@@ -220,16 +220,13 @@ class Settler:
         free = np.flatnonzero(mask)
         if not len(free):
             return V, 0
-        touch = np.bincount(poly, weights=mask[corners].astype(np.float64), minlength=len(check.sizes)) > 0
-        faces = np.flatnonzero(touch & check.rest_side)
-        fsel = np.zeros(len(check.sizes), dtype=bool)
-        fsel[faces] = True
-        k = np.flatnonzero(fsel[poly])                       # corners of the faces in the energy
+        faces = check.faces_of(mask)                         # (ascending; the region's few)
+        faces = faces[check.rest_side[faces]]
+        sizes = check.sizes[faces]                           # their corners, in order
+        kf = np.repeat(np.arange(len(faces)), sizes)
+        k = check.starts[faces].repeat(sizes) + np.arange(int(sizes.sum())) - (np.cumsum(sizes) - sizes).repeat(sizes)
         ref = (check.reference(template_posed) if pose is None else pose[0])[faces]
         ref /= np.maximum(np.linalg.norm(ref, axis=1, keepdims=True), 1e-15)
-        slot = np.full(len(check.sizes), -1, dtype=np.int64)
-        slot[faces] = np.arange(len(faces))
-        kf = slot[poly[k]]
         kv, kn, kp = corners[k], nxt[k], prv[k]
         a = np.maximum(check.rest_area2[faces], 1e-14)
         e = self._edges
