@@ -307,9 +307,10 @@ class Settler:
         # for bit: every other vertex's area and offset is zero)
         at = np.flatnonzero(free)
         Wf, label = W[at], self.layout.label[at]
-        for k in range(int(steps)):
+        for step in range(int(steps)):
             normals, area = _vertex_normals_at(V, self.layout.triangles, at)
-            now = part_volumes(self.layout, V) if k == 0 else _some_part_volumes(self.layout, V, parts)
+            # (the first step's volumes are those ``__call__`` just computed: kept by part_volumes)
+            now = part_volumes(self.layout, V) if step == 0 else _some_part_volumes(self.layout, V, parts)
             dV = np.asarray(targets, dtype=np.float64)[parts] - now[parts]
             # M[P, Q] = sum over P's vertices of area * W[:, Q]
             M = np.stack([np.bincount(label, weights=area * Wf[:, k], minlength=self.layout.n_parts)
