@@ -70,13 +70,22 @@ class Binding:
         return int(self.far.sum())
 
 
+def _bound_normals(normals, tris, weights):
+    """(m, 3) unit interpolated template normals at the bound points (``_frames``' nrm);
+    tris, weights: (m, 3) arrays or lists of their three columns (contiguous: faster)."""
+    if isinstance(tris, np.ndarray):
+        tris, weights = [tris[:, j] for j in range(3)], [weights[:, j:j + 1] for j in range(3)]
+    nrm = (weights[0] * normals[tris[0]] + weights[1] * normals[tris[1]]
+           + weights[2] * normals[tris[2]])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    return nrm
+
+
 def _frames(vertices, normals, tris, weights):
     """(m, 3) nearest points and (m, 3, 3) local frames (rows t, s, nrm)."""
     a, b, c = vertices[tris[:, 0]], vertices[tris[:, 1]], vertices[tris[:, 2]]
     q = weights[:, 0:1] * a + weights[:, 1:2] * b + weights[:, 2:3] * c
-    nrm = (weights[:, 0:1] * normals[tris[:, 0]] + weights[:, 1:2] * normals[tris[:, 1]]
-           + weights[:, 2:3] * normals[tris[:, 2]])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    nrm = _bound_normals(normals, tris, weights)
     e = b - a
     tan = e - np.einsum("ij,ij->i", e, nrm)[:, None] * nrm
     tan /= np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
@@ -243,6 +252,36 @@ def parts_of(binding: Binding, part_names):
     return {name: np.flatnonzero(binding.labels == k) for k, name in enumerate(part_names)}
 
 
+def _size_groups(corners, starts, sizes):
+    """Polygons grouped by corner count: [(polygon ids, [k contiguous (g,) arrays of their
+    corner vertices, in corner order])]."""
+    out = []
+    for k in np.unique(sizes):
+        f = np.flatnonzero(sizes == k)
+        slots = corners[starts[f][:, None] + np.arange(k)]
+        out.append((f, [np.ascontiguousarray(slots[:, j]) for j in range(k)]))
+    return out
+
+
+def _group_sums(groups, count, per_vertex=None, P=None):
+    """(count, 3) per polygon: the sum of ``per_vertex`` (n, 3) values at its corners or (``P``
+    (n, 3) positions) of its Newell terms P_i x P_i+1. Each polygon's terms are added one
+    after the other in corner order, as a bincount over its corners adds them (``FlipCheck._sum``):
+    the same sums bit for bit, several times faster."""
+    out = np.empty((count, 3))
+    for f, cols in groups:
+        if P is not None:
+            X = [P[c] for c in cols]
+            terms = [cross(X[j], X[(j + 1) % len(X)]) for j in range(len(X))]
+        else:
+            terms = [per_vertex[c] for c in cols]
+        s = terms[0]
+        for t in terms[1:]:
+            s = s + t
+        out[f] = s
+    return out
+
+
 class FlipCheck:
     """Flipped faces of one character bound to a template, with everything that does not
     depend on the pose computed once (the polygon arrays, the rest orientations).
@@ -278,27 +317,55 @@ class FlipCheck:
     def _sum(self, values, poly, count):
         return np.stack([np.bincount(poly, weights=values[:, k], minlength=count) for k in range(3)], axis=1)
 
-    def newell(self, P):
-        """(f, 3) Newell vectors of the character's polygons (twice the area times the normal)."""
+    def _groups(self):
+        """The character's polygons grouped by corner count: [(polygon ids, k contiguous
+        (g,) arrays of their corner vertices)], built on first use (for the sums below)."""
+        groups = getattr(self, "_by_size", None)
+        if groups is None:
+            groups = self._by_size = _size_groups(self.corners, self.starts, self.sizes)
+        return groups
+
+    def _polygon_sums(self, per_vertex=None, P=None):
+        """(f, 3) per polygon: the sum of ``per_vertex`` (n, 3) values at its corners or (``P``
+        (n, 3) positions) of its Newell terms P_i x P_i+1 (``_group_sums``)."""
+        return _group_sums(self._groups(), len(self.sizes), per_vertex, P)
+
+    def newell(self, P, faces=None):
+        """(f, 3) Newell vectors of the character's polygons (twice the area times the normal);
+        ``faces``: only those polygons' ((k,) ids, in that order), the same values as the
+        whole mesh's."""
         P = np.asarray(P, dtype=np.float64)
-        return self._sum(cross(P[self.corners], P[self.next]), self.poly, len(self.sizes))
+        if faces is None:
+            return self._polygon_sums(P=P)
+        faces = np.asarray(faces, dtype=np.int64)
+        sizes = self.sizes[faces]
+        first = np.cumsum(sizes) - sizes
+        k = self.starts[faces].repeat(sizes) + np.arange(int(sizes.sum())) - first.repeat(sizes)
+        local = np.repeat(np.arange(len(faces)), sizes)
+        return self._sum(cross(P[self.corners[k]], P[self.next[k]]), local, len(faces))
 
     def reference(self, template_posed):
         """(f, 3) each character polygon's reference normal on a (deformed) template: the sum
         of the interpolated template normals at its corners' bound points (not unit)."""
         V = np.asarray(template_posed, dtype=np.float64)
         b = self.binding
-        _, F = _frames(V, vertex_normals(V, b.template_triangles), b.triangles, b.weights)
-        return self._sum(F[:, 2][self.corners], self.poly, len(self.sizes))
+        cols = getattr(self, "_bound_cols", None)
+        if cols is None:
+            cols = self._bound_cols = ([np.ascontiguousarray(b.triangles[:, j]) for j in range(3)],
+                                       [np.ascontiguousarray(b.weights[:, j:j + 1]) for j in range(3)])
+        return self._polygon_sums(per_vertex=_bound_normals(vertex_normals(V, b.template_triangles), *cols))
 
     def _side(self, P, V):
         return np.einsum("ij,ij->i", self.newell(P), self.reference(V))
 
     def _template_side(self, V):
         V = np.asarray(V, dtype=np.float64)
-        vn = vertex_normals(V, self.binding.template_triangles)[self.tc]
-        tn = self._sum(vn, self.tpoly, len(self.tsizes))
-        fn = self._sum(cross(V[self.tc], V[self.tnext]), self.tpoly, len(self.tsizes))
+        groups = getattr(self, "_tgroups", None)
+        if groups is None:
+            tstarts = np.concatenate([[0], np.cumsum(self.tsizes)[:-1]]).astype(np.int64)
+            groups = self._tgroups = _size_groups(self.tc, tstarts, self.tsizes)
+        tn = _group_sums(groups, len(self.tsizes), per_vertex=vertex_normals(V, self.binding.template_triangles))
+        fn = _group_sums(groups, len(self.tsizes), P=V)
         return np.einsum("ij,ij->i", fn, tn)
 
     def areas(self, P):
@@ -317,8 +384,9 @@ class FlipCheck:
         fold = np.zeros(len(self.binding.template_rest), dtype=bool)
         fold[self.tc[t_flip[self.tpoly]]] = True
         bad_vertex = fold[self.binding.triangles].any(axis=1)
-        carried = np.bincount(self.poly, weights=bad_vertex[self.corners].astype(float),
-                              minlength=len(self.sizes)) > 0
+        carried = np.zeros(len(self.sizes), dtype=bool)
+        for f, cols in self._groups():
+            carried[f] = np.logical_or.reduce([bad_vertex[c] for c in cols])
         return self.reference(template_posed), carried, t_flip
 
     def __call__(self, character_posed, template_posed, pose=None):
@@ -327,6 +395,29 @@ class FlipCheck:
         ref, carried, t_flip = self.pose(template_posed) if pose is None else pose
         flipped = self.rest_side & (np.einsum("ij,ij->i", self.newell(character_posed), ref) <= 0)
         return flipped, carried, t_flip
+
+    def faces_of(self, vertex_mask):
+        """(k,) ids of the polygons with a corner in ``vertex_mask`` ((n,) bool), ascending."""
+        inc = getattr(self, "_vertex_faces", None)
+        if inc is None:       # (n, f) vertex-polygon incidence, built on first use
+            inc = self._vertex_faces = sp.csr_matrix(
+                (np.ones(len(self.corners), dtype=bool), (self.corners, self.poly)),
+                shape=(len(self.rest), len(self.sizes)))
+        rows = np.flatnonzero(vertex_mask)
+        return np.unique(inc[rows].indices) if len(rows) else np.zeros(0, dtype=np.int64)
+
+    def update(self, character_posed, previous, flipped, pose):
+        """``self(character_posed, ...)[0]`` for a character that differs from ``previous``
+        ((n, 3), whose flipped mask is ``flipped``) in a few vertices: only the polygons
+        around the vertices that changed are measured again (the same answer: a polygon's
+        Newell vector depends on its corners only). ``pose``: ``self.pose(...)``."""
+        P = np.asarray(character_posed, dtype=np.float64)
+        faces = self.faces_of(np.any(P != previous, axis=1))
+        out = np.array(flipped, dtype=bool)
+        if len(faces):
+            out[faces] = self.rest_side[faces] & (
+                np.einsum("ij,ij->i", self.newell(P, faces), pose[0][faces]) <= 0)
+        return out
 
 
 def flip_mask(character_polygons, character_rest, character_posed, binding: Binding,

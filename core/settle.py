@@ -91,6 +91,40 @@ def _grow(A, mask, rings):
     return m
 
 
+def _vertex_normals_at(V, triangles, at):
+    """``mesh.vertex_normals(V, triangles, return_area=True)`` at the vertices ``at`` only
+    ((k,) ascending ids): each from the face normals of its own triangles, summed in the
+    same order (the same values bit for bit)."""
+    from .mesh import _face_normals, _incidence
+    n = len(V)
+    inc = _incidence(np.asarray(triangles, dtype=np.int64), n)
+    rows = inc.blocks[np.concatenate([at, at + n, at + 2 * n])]
+    faces = np.unique(rows.indices)
+    fn = np.zeros((inc.blocks.shape[1], 3))
+    fn[faces] = _face_normals(V, inc.corners[:, faces])
+    w = np.zeros(len(fn))
+    w[faces] = 0.5 * np.sqrt(np.einsum("ij,ij->i", fn[faces], fn[faces]))
+    k = len(at)
+    acc, a = rows @ fn, rows @ w
+    acc = (acc[:k] + acc[k:2 * k]) + acc[2 * k:]
+    x, y, z = acc[:, 0], acc[:, 1], acc[:, 2]
+    ln = np.sqrt((x * x + y * y) + z * z)[:, None]
+    return acc / np.where(ln > 0, ln, 1.0), ((a[:k] + a[k:2 * k]) + a[2 * k:]) / 3.0
+
+
+def _some_part_volumes(layout, V, parts):
+    """(p,) ``volume.part_volumes`` of the ``parts`` (ids) alone (the others zero): only
+    their triangles are summed, in the same order (the same values bit for bit)."""
+    from .volume import _terms
+    _, aug, tris, part = _terms(layout, V)
+    keep = np.zeros(layout.n_parts, dtype=bool)
+    keep[parts] = True
+    sel = keep[part]
+    T = np.take(aug, tris[sel], axis=0)
+    vol = np.einsum("ij,ij->i", T[:, 0], cross(T[:, 1], T[:, 2])) / 6.0
+    return np.bincount(part[sel], weights=vol, minlength=layout.n_parts)
+
+
 def _harmonic(A, fixed_values, fixed, free):
     """Values (k, 3) on the ``free`` vertices (indices) minimising the sum over edges of
     squared differences, the ``fixed`` vertices (indices) holding ``fixed_values`` and
@@ -186,16 +220,13 @@ class Settler:
         free = np.flatnonzero(mask)
         if not len(free):
             return V, 0
-        touch = np.bincount(poly, weights=mask[corners].astype(np.float64), minlength=len(check.sizes)) > 0
-        faces = np.flatnonzero(touch & check.rest_side)
-        fsel = np.zeros(len(check.sizes), dtype=bool)
-        fsel[faces] = True
-        k = np.flatnonzero(fsel[poly])                       # corners of the faces in the energy
+        faces = check.faces_of(mask)                         # (ascending; the region's few)
+        faces = faces[check.rest_side[faces]]
+        sizes = check.sizes[faces]                           # their corners, in order
+        kf = np.repeat(np.arange(len(faces)), sizes)
+        k = check.starts[faces].repeat(sizes) + np.arange(int(sizes.sum())) - (np.cumsum(sizes) - sizes).repeat(sizes)
         ref = (check.reference(template_posed) if pose is None else pose[0])[faces]
         ref /= np.maximum(np.linalg.norm(ref, axis=1, keepdims=True), 1e-15)
-        slot = np.full(len(check.sizes), -1, dtype=np.int64)
-        slot[faces] = np.arange(len(faces))
-        kf = slot[poly[k]]
         kv, kn, kp = corners[k], nxt[k], prv[k]
         a = np.maximum(check.rest_area2[faces], 1e-14)
         e = self._edges
@@ -212,6 +243,7 @@ class Settler:
         nf, nfree = len(faces), len(free)
         w = stiffness / (h * h)
         rk = ref[kf]
+        scatter = np.concatenate([kv, e[:, 0], e[:, 1]])
 
         def positions(y):                                # y: displacements of the free vertices / h
             P = X0.copy()
@@ -224,11 +256,10 @@ class Settler:
         def energy(y):
             P = positions(y)
             g = np.maximum(floor - ratio(P), 0.0)
-            grad = np.zeros_like(P)
-            np.add.at(grad, kv, (-2.0 * g / a)[kf, None] * cross(rk, P[kp] - P[kn]))
             d = P[e[:, 0]] - P[e[:, 1]] - d0
-            np.add.at(grad, e[:, 0], 2.0 * w * d)
-            np.add.at(grad, e[:, 1], -2.0 * w * d)
+            # one bincount over the three scatters in their order: np.add.at's sums, bit for bit
+            terms = np.concatenate([(-2.0 * g / a)[kf, None] * cross(rk, P[kp] - P[kn]), 2.0 * w * d, -2.0 * w * d])
+            grad = np.stack([np.bincount(scatter, weights=terms[:, j], minlength=len(P)) for j in range(3)], axis=1)
             total = float((g * g).sum() + w * (d * d).sum() + anchor * (y * y).sum())
             return total, h * grad[:nfree].ravel() + 2.0 * anchor * y
 
@@ -271,24 +302,31 @@ class Settler:
         W = self._blend[:, parts]
         touched = W.sum(1) > 1e-9
         free = touched if held is None else touched & ~np.asarray(held, dtype=bool)
-        from .mesh import vertex_normals
-        for _ in range(int(steps)):
-            normals, area = vertex_normals(V, self.layout.triangles, return_area=True)
-            area = area * free
-            dV = np.asarray(targets, dtype=np.float64)[parts] - part_volumes(self.layout, V)[parts]
+        # only the free vertices move: normals, areas and offsets are computed there alone
+        # and the volumes of the chosen parts alone (the same sums as the whole mesh's, bit
+        # for bit: every other vertex's area and offset is zero)
+        at = np.flatnonzero(free)
+        Wf, label = W[at], self.layout.label[at]
+        for step in range(int(steps)):
+            normals, area = _vertex_normals_at(V, self.layout.triangles, at)
+            # (the first step's volumes are those ``__call__`` just computed: kept by part_volumes)
+            now = part_volumes(self.layout, V) if step == 0 else _some_part_volumes(self.layout, V, parts)
+            dV = np.asarray(targets, dtype=np.float64)[parts] - now[parts]
             # M[P, Q] = sum over P's vertices of area * W[:, Q]
-            M = np.stack([np.bincount(self.layout.label, weights=area * W[:, k], minlength=self.layout.n_parts)
+            M = np.stack([np.bincount(label, weights=area * Wf[:, k], minlength=self.layout.n_parts)
                           for k in range(len(parts))], axis=1)[parts]
             s = np.linalg.lstsq(M, dV, rcond=1e-9)[0]
-            off = (W @ s) * free
-            V = V + normals * off[:, None]
-            moved |= off != 0.0
+            off = Wf @ s
+            V[at] = V[at] + normals * off[:, None]
+            moved[at] |= off != 0.0
         return V, moved
 
     def pushes(self, V, candidates=None):
         """(m, 3) push per vertex (zero for most) and the deepest penetration (m)."""
         push = np.zeros_like(V)
         depth = np.zeros(len(V))
+        if candidates is not None and not np.any(candidates):
+            return push, depth
         pen = self.model.penetrations(V, candidates=candidates)
         if len(pen.vertex):
             deep = pen.depth > self.tolerance
@@ -415,13 +453,22 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
     t0 = time.perf_counter()
     raw = out
     pose = check.pose(template_posed)
-    folds = int(introduced_flips(check, out, template_posed, pose).sum())
-    out, relaxed, left = fold_repair(out, template_posed, settler, check, unfold_passes, method, pose=pose)
+    bad = introduced_flips(check, out, template_posed, pose)
+    folds = int(bad.sum())
+    # (each later flip check measures again only the faces around the vertices that moved)
+    out, relaxed, left = fold_repair(out, template_posed, settler, check, unfold_passes, method, pose=pose, bad=bad)
     volumes = volume_targets(settler, binding, template_posed, template_polygons) if keep_volumes else None
-    pushed, rep = settler(to_settler(out), volumes=volumes)
+    start = to_settler(out)
+    pushed, rep = settler(start, volumes=volumes)
     if rep.moved:                      # the pushes can fold a face again: repair it once more
-        back = to_binding(pushed) if matrix is not None else pushed
-        again, more, left = fold_repair(back, template_posed, settler, check, unfold_passes, method, pose=pose)
+        if matrix is None:
+            back = pushed
+        else:                          # the vertices the settler left exactly as they were
+            back = out.copy()
+            changed = np.any(pushed != start, axis=1)
+            back[changed] = to_binding(pushed[changed])
+        again, more, left = fold_repair(back, template_posed, settler, check, unfold_passes, method, pose=pose,
+                                        bad=check.update(back, out, left, pose) & ~pose[1])
         out = again
         if more:
             pushed = to_settler(again) if matrix is not None else again
@@ -430,11 +477,17 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
             # (hand.R 2.4 mm inside the hips, the T-pose fat female's hand on her belly): the
             # vertices it moved are tested, and pushed, once more
             moved = np.linalg.norm(again - back, axis=1) > 0.0
+            before = pushed
             pushed, last = settler._push_rounds(pushed, SettleReport(), settler.rounds,
                                                 candidates=_grow(settler.A, moved, 1))
             if last.any():
-                out = to_binding(pushed) if matrix is not None else pushed
-                left = introduced_flips(check, out, template_posed, pose)
+                if matrix is None:
+                    out = pushed
+                else:
+                    changed = np.any(pushed != before, axis=1)
+                    out = again.copy()
+                    out[changed] = to_binding(pushed[changed])
+                left = check.update(out, again, left, pose) & ~pose[1]
                 # (a face this push folds is reported as left: repairing it again moved the
                 # hand vertex back inside, 2.3 mm, on the core run of that case)
     rep.folds = folds
@@ -454,14 +507,15 @@ def introduced_flips(check, vertices, template_posed, pose=None):
 
 
 def fold_repair(vertices, template_posed, settler, check, passes: int = 3, method: str = "untangle",
-                fixed=None, pose=None):
+                fixed=None, pose=None, bad=None):
     """The introduced flipped faces repaired (``Settler.untangle`` or, with method
     "relax", ``Settler.unfold``): up to ``passes`` passes, each one ring wider, while flips
-    remain; a pass is kept only if it lowers their count. Returns (vertices, moved, the
-    introduced flips left (f,) bool)."""
+    remain; a pass is kept only if it lowers their count. ``bad``: the introduced flips of
+    ``vertices`` if already known. Returns (vertices, moved, the introduced flips left (f,)
+    bool)."""
     pose = check.pose(template_posed) if pose is None else pose
     out = vertices
-    bad = introduced_flips(check, out, template_posed, pose)
+    bad = introduced_flips(check, out, template_posed, pose) if bad is None else bad
     relaxed = 0
     for k in range(passes):
         if not bad.any():
@@ -470,7 +524,7 @@ def fold_repair(vertices, template_posed, settler, check, passes: int = 3, metho
             trial, count = settler.unfold(out, bad, rings=settler.fold_rings + k)
         else:
             trial, count = settler.untangle(out, bad, check, template_posed, rings=1 + k, fixed=fixed, pose=pose)
-        trial_bad = introduced_flips(check, trial, template_posed, pose)
+        trial_bad = check.update(trial, out, bad, pose) & ~pose[1]   # only its region moved
         if trial_bad.sum() >= bad.sum():
             continue
         out, bad = trial, trial_bad
