@@ -234,6 +234,14 @@ class PinnedEnergyModel(EnergyModel):
     ground terms (a 3-D pin holding a vertex that the rigid parts cannot place
     exactly keeps it below the floor)."""
 
+    #: The final rigid push-outs of a frame stop at this depth (m), not at the settings'
+    #: separation_depth: the frame's local contact rounds push out everything deeper than
+    #: touch_depth (= separation_depth here) in the solves they run anyway for the contact
+    #: pairs. A push-out moves a part by about the mean depth of its penetrating vertices,
+    #: so it halves the deepest one, at two inside queries a step: onto the fat female the
+    #: last 1-2 mm took one push-out in three (docs/mocap.md, "Session 10").
+    push_depth = minimize_fast.DEPTH_BOUND
+
     def __init__(self, *args, pin_weight=1.0, pin_tolerance=0.0005, clearance_weight=1.0, **kw):
         super().__init__(*args, **kw)
         self.pin_weight = float(pin_weight)

@@ -245,6 +245,11 @@ def _damped_step(H, M, g, lam, max_angle):
     return (d * min(1.0, max_angle / big) if big > 0 else d), hi
 
 
+#: The deepest a vertex may be inside another part or below the ground in a result (m):
+#: the issues' bound. The local contact step prefers its states within it; an animation
+#: frame's push-outs stop there (``minimize``, ``push_depth``).
+DEPTH_BOUND = 0.002
+
 #: Most intermediate configurations a rigid trial is tested at (``passes_through``); a
 #: trial that would need more is rejected as too long for its clearance.
 MAX_PATH_SAMPLES = 8
@@ -462,7 +467,7 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
     def rank(V, pen):
         # no deeper than local_max_depth, else within the 2 mm bound, else the shallowest
         wd = _worst_depth(model, V, pen, s)
-        tier = 2 if wd <= s.local_max_depth else 1 if wd <= 0.002 else 0
+        tier = 2 if wd <= s.local_max_depth else 1 if wd <= DEPTH_BOUND else 0
         return (tier, kept(V) if tier else 0.0, -wd)
 
     def heal_alone(V):
@@ -710,14 +715,17 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         # (the start's are exact already: a warm frame's start wins on a third of the
         # frames, and asking again cost a fresh query there)
         pen = model.collision.penetrations(V)
+    # the push-outs stop at separation_depth, or deeper where the model says its local
+    # contact rounds take the rest (an animation frame: ``PinnedEnergyModel.push_depth``)
+    push_depth = max(s.separation_depth, getattr(model, "push_depth", 0.0))
     if s.separation_steps:
         # attraction and repulsion balance with a hand a few mm inside a rounder belly;
         # no penetration wins: rigid push-out steps with the attraction off (one step
         # per call: each starts from fresh part surfaces)
         def inside(V, pen):
-            # deeper than separation_depth inside a part or below the ground
-            below = s.use_ground and V[:, 2].min() < model.ground - s.separation_depth
-            return deep_inside(V, pen) or below
+            # deeper than push_depth inside a part or below the ground
+            below = s.use_ground and V[:, 2].min() < model.ground - push_depth
+            return bool(len(pen.depth) and pen.depth.max() > push_depth) or below
 
         keep = (worst(V, pen), V, pen)
         for _ in range(s.separation_steps):
@@ -738,7 +746,7 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         V = _set_volumes(model, V, s)
         pen = model.collision.penetrations(V)
         changed = True
-        if s.separation_steps and worst(V, pen) > s.separation_depth:
+        if s.separation_steps and worst(V, pen) > push_depth:
             deep = deep_inside(V, pen)
             V2, pen2 = contact_solve(model, V, s, 1, exact=True, attract=not deep,
                                      ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
