@@ -715,16 +715,18 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         # (the start's are exact already: a warm frame's start wins on a third of the
         # frames, and asking again cost a fresh query there)
         pen = model.collision.penetrations(V)
-    # the push-outs stop at separation_depth, or deeper where the model says its local
-    # contact rounds take the rest (an animation frame: ``PinnedEnergyModel.push_depth``)
+    # the push-outs stop at separation_depth inside a part, or deeper where the model says
+    # its local contact rounds take the rest (an animation frame: ``PinnedEnergyModel.
+    # push_depth``); below the ground always at separation_depth (the body is lifted
+    # rigidly, its pinned soles are not reshaped by the local rounds)
     push_depth = max(s.separation_depth, getattr(model, "push_depth", 0.0))
     if s.separation_steps:
         # attraction and repulsion balance with a hand a few mm inside a rounder belly;
         # no penetration wins: rigid push-out steps with the attraction off (one step
         # per call: each starts from fresh part surfaces)
         def inside(V, pen):
-            # deeper than push_depth inside a part or below the ground
-            below = s.use_ground and V[:, 2].min() < model.ground - push_depth
+            # deeper than push_depth inside a part or separation_depth below the ground
+            below = s.use_ground and V[:, 2].min() < model.ground - s.separation_depth
             return bool(len(pen.depth) and pen.depth.max() > push_depth) or below
 
         keep = (worst(V, pen), V, pen)
@@ -746,7 +748,8 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         V = _set_volumes(model, V, s)
         pen = model.collision.penetrations(V)
         changed = True
-        if s.separation_steps and worst(V, pen) > push_depth:
+        below = s.use_ground and V[:, 2].min() < model.ground - s.separation_depth
+        if s.separation_steps and (below or (len(pen.depth) and pen.depth.max() > push_depth)):
             deep = deep_inside(V, pen)
             V2, pen2 = contact_solve(model, V, s, 1, exact=True, attract=not deep,
                                      ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
