@@ -239,7 +239,7 @@ class PinnedEnergyModel(EnergyModel):
     #: touch_depth (= separation_depth here) in the solves they run anyway for the contact
     #: pairs. A push-out moves a part by about the mean depth of its penetrating vertices,
     #: so it halves the deepest one, at two inside queries a step: onto the fat female the
-    #: last 1-2 mm took one push-out in three (docs/mocap.md, "Session 10").
+    #: last 1-2 mm took 0.9 of her 2.3 push-outs a frame (docs/mocap.md, "Session 10").
     push_depth = minimize_fast.DEPTH_BOUND
 
     def __init__(self, *args, pin_weight=1.0, pin_tolerance=0.0005, clearance_weight=1.0, **kw):
