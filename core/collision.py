@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inside import bvh_class, inside_vote_tree
+from .inside import bvh_class, gc_paused, inside_vote_tree
 from .mesh import closest_points_on_triangles
 from .parts import closing_triangles, seam_vertices
 
@@ -108,6 +108,7 @@ class CollisionModel:
         self._seam_sizes = sizes
         self.ignore = np.zeros((layout.n_parts, n), dtype=bool)
         self._last = None   # the last fresh snapshot: its trees serve parts that did not move
+        self._built = {}    # part -> (surface vertices, tree): the last tree built of each part
         self.ray_rotation = None   # the ray directions' turn (``set_ray_frame``)
 
     def fresh(self):
@@ -116,6 +117,7 @@ class CollisionModel:
         other = copy.copy(self)
         other.ignore = np.zeros_like(self.ignore)
         other._last = None
+        other._built = {}
         return other
 
     def set_ray_frame(self, vertices):
@@ -222,12 +224,20 @@ class CollisionModel:
     def _tree(self, snap, q):
         tree = snap["trees"].get(q)
         if tree is None:
+            sv = snap["sv"][q]
             last = snap.get("last")
-            if last is not None and q in last["trees"] and np.array_equal(last["sv"][q], snap["sv"][q]):
+            built = self._built.get(q)
+            if last is not None and q in last["trees"] and np.array_equal(last["sv"][q], sv):
                 tree = last["trees"][q]   # local steps move a few parts: the others keep their trees
+            elif built is not None and np.array_equal(built[0], sv):
+                # the part's surface is exactly the one its last tree was built from (settle's
+                # rounds of one frame move a few parts; a part not queried by the round between
+                # has no tree in that snapshot): the same input, the same tree
+                tree = built[1]
             else:
                 # the triangle lists are kept as lists (faster to pass than arrays)
-                tree = bvh_class().FromPolygons(snap["sv"][q].tolist(), self._surf[q][1], all_triangles=True)
+                tree = bvh_class().FromPolygons(sv.tolist(), self._surf[q][1], all_triangles=True)
+                self._built[q] = (sv, tree)
             snap["trees"][q] = tree
         return tree
 
@@ -328,37 +338,40 @@ class CollisionModel:
         qi, vi = qi[ok], vi[ok]
         bounds = np.searchsorted(qi, np.arange(p + 1))
         out_v, out_p, out_n, out_d = [], [], [], []
-        for q in np.flatnonzero(np.diff(bounds)):
-            cand = vi[bounds[q]:bounds[q + 1]]
-            if transforms is None:
-                R, o = None, None
-            else:
-                R, o = transforms[0][q], transforms[1][q]
-            lo, hi = box[q]
-            tree = self._tree(snap, q)
-            extent = float(np.linalg.norm(hi - lo))
-            P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
-            inside = inside_vote_tree(tree, P, extent, self.ray_rotation if R is None
-                                      else (None if self.ray_rotation is None else R.T @ self.ray_rotation),
-                                      symmetric=self.ray_rotation is not None)
-            ins = cand[inside]
-            if ins.size == 0:
-                continue
-            face = np.empty(len(ins), dtype=np.int64)
-            fn = tree.find_nearest
-            for k, pt in enumerate(P[inside].tolist()):
-                # a bounded search prunes the tree (penetrations are mostly shallow)
-                loc, _, f, _ = fn(pt, NEAR_SEARCH)
-                if loc is None:
-                    loc, _, f, _ = fn(pt)
-                face[k] = f
-            near, dist = self._nearest64(snap["sv"][q], q, P[inside], face)
-            if R is not None:
-                near = near @ R.T + o
-            out_v.append(ins)
-            out_p.append(np.full(len(ins), q))
-            out_n.append(near)
-            out_d.append(dist)
+        # (the tree builds' vertex lists and the casts' returned tuples are many small objects:
+        # no garbage collection in between, ``inside.gc_paused``)
+        with gc_paused():
+            for q in np.flatnonzero(np.diff(bounds)):
+                cand = vi[bounds[q]:bounds[q + 1]]
+                if transforms is None:
+                    R, o = None, None
+                else:
+                    R, o = transforms[0][q], transforms[1][q]
+                lo, hi = box[q]
+                tree = self._tree(snap, q)
+                extent = float(np.linalg.norm(hi - lo))
+                P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
+                inside = inside_vote_tree(tree, P, extent, self.ray_rotation if R is None
+                                          else (None if self.ray_rotation is None else R.T @ self.ray_rotation),
+                                          symmetric=self.ray_rotation is not None)
+                ins = cand[inside]
+                if ins.size == 0:
+                    continue
+                face = np.empty(len(ins), dtype=np.int64)
+                fn = tree.find_nearest
+                for k, pt in enumerate(P[inside].tolist()):
+                    # a bounded search prunes the tree (penetrations are mostly shallow)
+                    loc, _, f, _ = fn(pt, NEAR_SEARCH)
+                    if loc is None:
+                        loc, _, f, _ = fn(pt)
+                    face[k] = f
+                near, dist = self._nearest64(snap["sv"][q], q, P[inside], face)
+                if R is not None:
+                    near = near @ R.T + o
+                out_v.append(ins)
+                out_p.append(np.full(len(ins), q))
+                out_n.append(near)
+                out_d.append(dist)
         if not out_v:
             result = Penetrations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
         else:

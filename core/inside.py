@@ -5,6 +5,9 @@ mathutils is importable only once Blender's ``bpy`` module has been imported by
 the caller (the add-on, the tests, the benchmark); this package never imports bpy.
 """
 
+import contextlib
+import gc
+
 import numpy as np
 
 from . import errors
@@ -27,6 +30,23 @@ def bvh_class():
             "mathutils.bvhtree is unavailable: import bpy (Blender's Python module) before "
             "calling the solver") from exc
     return BVHTree
+
+
+@contextlib.contextmanager
+def gc_paused():
+    """Python's cyclic garbage collector off for the block (back on after, if it was on).
+
+    A tree's vertex lists and each ray cast's returned tuple and Vectors are many small
+    container objects: every 700 of them start a collection, and the older generations'
+    collections traverse every object the process holds (Blender's, the add-on's). Results
+    are unchanged: only when garbage is collected differs (the collector catches up after)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def build_tree(surf_vertices, surf_tris):
