@@ -129,3 +129,95 @@ def test_the_speed_ups_find_what_a_full_query_finds():
     assert np.array_equal(n_at, normals[at]) and np.array_equal(a_at, area[at])
     some = settle._some_part_volumes(layout, V2, [belly, hand])
     assert np.array_equal(some[[belly, hand]], volume.part_volumes(layout, V2)[[belly, hand]])
+
+
+def test_a_kept_tree_serves_only_the_surface_it_was_built_from():
+    """A part's last tree is reused by a later query of the same frame whenever the part's
+    surface is exactly the one it was built from, even with a query between that did not need
+    it (issue #13: settle's rounds after the pushes and the volume step); a part that moved
+    gets a new tree, so a vertex its old surface held but its new one does not is no longer
+    reported. The garbage collector is back on after every query."""
+    import gc
+
+    collision = importlib.import_module(PACKAGE + ".core.collision")
+    topo, body = bd.load_topology(), bd.load_body("average_male")
+    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    model = settle.Settler(layout, body.rest, topo.polygons).model
+    V0 = np.array(body.rest, dtype=np.float64)
+    belly, hand = layout.names.index("belly"), layout.names.index("hand.L")
+    v = int(np.flatnonzero(layout.label == hand)[0])
+    foot = int(np.flatnonzero(layout.label == layout.names.index("foot.R"))[0])
+    V1 = V0.copy()
+    V1[v] = V0[layout.label == belly].mean(axis=0)   # one hand vertex deep in the belly
+    built = []
+    real = collision.bvh_class
+
+    class Counting:
+        @staticmethod
+        def FromPolygons(*args, **kwargs):
+            built.append(1)
+            return real().FromPolygons(*args, **kwargs)
+
+    def fresh_answer(V, only):
+        full = model.fresh()
+        full.ignore = model.ignore
+        ref = full.penetrations(V)
+        return ref.part[ref.vertex == only], ref.depth[ref.vertex == only]
+
+    collision.bvh_class = lambda: Counting
+    try:
+        assert belly in model.penetrations(V1).part   # the belly's tree is built here
+        one = np.zeros(len(V0), dtype=bool)
+        V2 = V1.copy()
+        V2[foot, 2] += 1e-3                          # a query between that needs no belly tree
+        one[foot] = True
+        model.penetrations(V2, candidates=one)
+        V3 = V2.copy()
+        V3[v] += 1e-3                                # the hand vertex moves, the belly does not
+        one[:] = False
+        one[v] = True
+        before = len(built)
+        fast = model.penetrations(V3, candidates=one)
+        assert len(built) == before                  # the belly's kept tree served
+        part, depth = fresh_answer(V3, v)
+        assert belly in fast.part and np.array_equal(fast.part, part) and np.array_equal(fast.depth, depth)
+        # the belly moves away from the hand vertex: a new tree, and the vertex is out of it
+        V4 = V3.copy()
+        V4[layout.label == belly] += (0.0, 0.5, 0.0)
+        before = len(built)
+        moved = model.penetrations(V4, candidates=one)
+        assert len(built) > before
+        part, depth = fresh_answer(V4, v)
+        assert belly not in moved.part and np.array_equal(moved.part, part) and np.array_equal(moved.depth, depth)
+    finally:
+        collision.bvh_class = real
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        model.penetrations(V1)
+        assert not gc.isenabled()                    # left as the caller had it
+    finally:
+        gc.enable()
+
+
+def test_snapshot_boxes_equal_the_outer_product_formulation():
+    """The oriented boxes (issue #13: six column reduceats and per-vertex axis entries) are
+    bit for bit those of the (t, 3, 3) outer products and the batched einsum over the
+    gathered axes (the solver's rigid step derives its ray step from them)."""
+    topo, body = bd.load_topology(), bd.load_body("average_male")
+    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    model = settle.Settler(layout, body.rest, topo.polygons).model
+    rng = np.random.default_rng(3)
+    V = np.array(body.rest, dtype=np.float64) * 1.3 + rng.normal(0.0, 2e-3, body.rest.shape) + (0.4, -1.1, 0.2)
+    snap = model.snapshot(V)
+    SV, starts, sizes = snap["SV"], model._surf_starts, model._surf_sizes
+    part = np.repeat(np.arange(len(sizes)), sizes)
+    c = np.add.reduceat(SV, starts, axis=0) / sizes[:, None]
+    d = SV - np.take(c, part, axis=0)
+    scatter = np.add.reduceat(np.einsum("ti,tj->tij", d, d), starts, axis=0)
+    axes = np.linalg.eigh(scatter)[1].transpose(0, 2, 1)
+    loc = np.einsum("tij,tj->ti", axes[part], d)
+    c2, axes2, lo, hi, _ = snap["obb"]
+    assert np.array_equal(c2, c) and np.array_equal(axes2, axes)
+    assert np.array_equal(lo, np.minimum.reduceat(loc, starts, axis=0))
+    assert np.array_equal(hi, np.maximum.reduceat(loc, starts, axis=0))
