@@ -267,18 +267,26 @@ def _group_sums(groups, count, per_vertex=None, P=None):
     """(count, 3) per polygon: the sum of ``per_vertex`` (n, 3) values at its corners or (``P``
     (n, 3) positions) of its Newell terms P_i x P_i+1. Each polygon's terms are added one
     after the other in corner order, as a bincount over its corners adds them (``FlipCheck._sum``):
-    the same sums bit for bit, several times faster."""
+    the same sums bit for bit, several times faster. (Computed on contiguous coordinate
+    columns, each product and difference of ``mesh.cross`` in its order: strided (k, 3)
+    columns made the Newell sums 3x slower at 53k polygons.)"""
     out = np.empty((count, 3))
+    src = np.asarray(P if P is not None else per_vertex, dtype=np.float64)
+    xyz = [np.ascontiguousarray(src[:, k]) for k in range(3)]
     for f, cols in groups:
+        X = [[np.take(xyz[k], c) for k in range(3)] for c in cols]
         if P is not None:
-            X = [P[c] for c in cols]
-            terms = [cross(X[j], X[(j + 1) % len(X)]) for j in range(len(X))]
+            terms = []
+            for j in range(len(X)):
+                (a0, a1, a2), (b0, b1, b2) = X[j], X[(j + 1) % len(X)]
+                terms.append((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
         else:
-            terms = [per_vertex[c] for c in cols]
+            terms = X
         s = terms[0]
         for t in terms[1:]:
-            s = s + t
-        out[f] = s
+            s = [s[k] + t[k] for k in range(3)]
+        for k in range(3):
+            out[f, k] = s[k]
     return out
 
 
