@@ -24,6 +24,21 @@ from .parts import closing_triangles, seam_vertices
 NEAR_SEARCH = 0.02
 
 
+def _slab_directions(k=32):
+    """(k, 3) unit directions spread over a half sphere (a Fibonacci spiral): with both
+    sides of each, 2k planes bounding a part's surface vertices (``CollisionModel.slabs``)."""
+    i = np.arange(k) + 0.5
+    polar, turn = np.arccos(1.0 - i / k), np.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.stack([np.cos(turn) * np.sin(polar), np.sin(turn) * np.sin(polar), np.cos(polar)], axis=1)
+
+
+SLAB_DIRECTIONS = _slab_directions()
+# how far outside a part's slabs a point must be to be dropped, relative to the coordinates'
+# size (+1 m): far above float64's rounding of the projections (1e-16) and the float32
+# rounding of the tree's vertices and rays (6e-8), so a dropped point is truly outside
+SLAB_MARGIN = 1e-6
+
+
 @dataclass
 class Penetrations:
     """Vertices inside parts other than their own.
@@ -110,6 +125,9 @@ class CollisionModel:
         self._last = None   # the last fresh snapshot: its trees serve parts that did not move
         self._built = {}    # part -> (surface vertices, tree): the last tree built of each part
         self.ray_rotation = None   # the ray directions' turn (``set_ray_frame``)
+        #: drop the candidates outside a part's 64 slabs before its tree is built and cast
+        #: (False: the boxes alone, as before; kept for the tests' comparisons)
+        self.slabs = True
 
     def fresh(self):
         """A copy sharing the topology's surfaces and seams, with nothing ignored."""
@@ -252,6 +270,22 @@ class CollisionModel:
             snap["trees"][q] = tree
         return tree
 
+    def _in_slabs(self, snap, q, P):
+        """(k,) bool: the points P (k, 3, the snapshot's frame) within part q's slabs: for
+        each of ``SLAB_DIRECTIONS`` the range of its surface vertices' projections (the
+        centroids of its seam fans included: every closing triangle's corners), widened by
+        ``SLAB_MARGIN`` times (1 m + the largest coordinate). Computed once per snapshot and part."""
+        slabs = snap.setdefault("slabs", {})
+        got = slabs.get(q)
+        if got is None:
+            sv = snap["sv"][q]
+            proj = sv @ SLAB_DIRECTIONS.T
+            margin = SLAB_MARGIN * (1.0 + float(np.abs(sv).max()))
+            got = slabs[q] = (proj.min(axis=0) - margin, proj.max(axis=0) + margin)
+        lo, hi = got
+        proj = P @ SLAB_DIRECTIONS.T
+        return ((proj >= lo) & (proj <= hi)).all(axis=1)
+
     def _nearest64(self, sv, q, points, face):
         """Nearest points (k, 3) and distances (k,) on part q's surface (vertices sv) in
         float64, around the faces a float32 ``find_nearest`` returned.
@@ -359,9 +393,19 @@ class CollisionModel:
                 else:
                     R, o = transforms[0][q], transforms[1][q]
                 lo, hi = box[q]
-                tree = self._tree(snap, q)
                 extent = float(np.linalg.norm(hi - lo))
                 P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
+                if self.slabs:
+                    # a point outside a plane that has every vertex of the part's closed surface
+                    # on its other side is outside the convex hull of that surface, so not inside
+                    # it: provably conservative, like the boxes, but 2-4x tighter (at 53k vertices
+                    # 23-75 % of the boxes' candidates are dropped, most of the ray casts)
+                    keep = self._in_slabs(snap, q, P)
+                    if not keep.all():
+                        cand, P = cand[keep], P[keep]
+                    if not len(cand):
+                        continue                     # no tree built for this part
+                tree = self._tree(snap, q)
                 inside = inside_vote_tree(tree, P, extent, self.ray_rotation if R is None
                                           else (None if self.ray_rotation is None else R.T @ self.ray_rotation),
                                           symmetric=self.ray_rotation is not None)
