@@ -221,3 +221,47 @@ def test_snapshot_boxes_equal_the_outer_product_formulation():
     assert np.array_equal(c2, c) and np.array_equal(axes2, axes)
     assert np.array_equal(lo, np.minimum.reduceat(loc, starts, axis=0))
     assert np.array_equal(hi, np.maximum.reduceat(loc, starts, axis=0))
+
+
+def test_the_slab_filter_drops_only_points_outside_the_part():
+    """The planes around a part's closed surface (issue #13: candidates outside them are not
+    cast) keep every point the ray-parity test finds inside, drop most of the box's other
+    points, and a posed query gives the same answer with them as without."""
+    collision = importlib.import_module(PACKAGE + ".core.collision")
+    inside = importlib.import_module(PACKAGE + ".core.inside")
+    topo, body = bd.load_topology(), bd.load_body("average_male")
+    layout = parts_mod.part_layout(topo.polygons, topo.parts, topo.root)
+    model = settle.Settler(layout, body.rest, topo.polygons).model
+    posed = bd.skin(topo, body, bd.load_pose(body.name, "sitting"))
+    snap = model.snapshot(posed)
+    rng = np.random.default_rng(5)
+    for name in ("belly", "thigh.L", "hand.R", "head"):
+        q = layout.names.index(name)
+        lo, hi = snap["aabb"][q]
+        P = lo + rng.random((4000, 3)) * (hi - lo)
+        tree = model._tree(snap, q)
+        ins = inside.inside_vote_tree(tree, P, float(np.linalg.norm(hi - lo)), model.ray_rotation, symmetric=True)
+        keep = model._in_slabs(snap, q, P)
+        assert ins.any() and keep[ins].all()             # nothing inside is dropped
+        assert (~keep[~ins]).mean() > 0.2                # and it does drop points of the box
+        assert model._in_slabs(snap, q, snap["sv"][q]).all()
+    plain = model.fresh()
+    plain.ignore, plain.slabs = model.ignore, False
+    tested = {True: 0, False: 0}
+    real = collision.inside_vote_tree
+
+    def counting(tree, P, *args, **kwargs):
+        tested[current[0]] += len(P)
+        return real(tree, P, *args, **kwargs)
+
+    current = [True]
+    collision.inside_vote_tree = counting
+    try:
+        a = model.penetrations(posed)
+        current[0] = False
+        b = plain.penetrations(posed)
+    finally:
+        collision.inside_vote_tree = real
+    assert len(a.vertex) > 0 and tested[True] < 0.8 * tested[False]
+    for x, y in ((a.vertex, b.vertex), (a.part, b.part), (a.nearest, b.nearest), (a.depth, b.depth)):
+        assert np.array_equal(x, y)
