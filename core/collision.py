@@ -124,6 +124,7 @@ class CollisionModel:
         self.ignore = np.zeros((layout.n_parts, n), dtype=bool)
         self._last = None   # the last fresh snapshot: its trees serve parts that did not move
         self._built = {}    # part -> (surface vertices, tree): the last tree built of each part
+        self._slabs_of = {}  # part -> (surface vertices, slabs): the last slabs computed of each
         self.ray_rotation = None   # the ray directions' turn (``set_ray_frame``)
         #: drop the candidates outside a part's 64 slabs before its tree is built and cast
         #: (False: the boxes alone, as before; kept for the tests' comparisons)
@@ -136,6 +137,7 @@ class CollisionModel:
         other.ignore = np.zeros_like(self.ignore)
         other._last = None
         other._built = {}
+        other._slabs_of = {}
         return other
 
     def set_ray_frame(self, vertices):
@@ -279,9 +281,15 @@ class CollisionModel:
         got = slabs.get(q)
         if got is None:
             sv = snap["sv"][q]
-            proj = sv @ SLAB_DIRECTIONS.T
-            margin = SLAB_MARGIN * (1.0 + float(np.abs(sv).max()))
-            got = slabs[q] = (proj.min(axis=0) - margin, proj.max(axis=0) + margin)
+            kept = self._slabs_of.get(q)
+            if kept is not None and np.array_equal(kept[0], sv):
+                got = kept[1]                       # the same surface as the last ones computed
+            else:
+                proj = sv @ SLAB_DIRECTIONS.T
+                margin = SLAB_MARGIN * (1.0 + float(np.abs(sv).max()))
+                got = (proj.min(axis=0) - margin, proj.max(axis=0) + margin)
+                self._slabs_of[q] = (sv, got)
+            slabs[q] = got
         lo, hi = got
         proj = P @ SLAB_DIRECTIONS.T
         return ((proj >= lo) & (proj <= hi)).all(axis=1)
