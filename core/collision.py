@@ -15,13 +15,28 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .inside import bvh_class, inside_vote_tree
+from .inside import bvh_class, gc_paused, inside_vote_tree
 from .mesh import closest_points_on_triangles
 from .parts import closing_triangles, seam_vertices
 
 
 # first search radius for the nearest surface point of a penetrating vertex (m)
 NEAR_SEARCH = 0.02
+
+
+def _slab_directions(k=32):
+    """(k, 3) unit directions spread over a half sphere (a Fibonacci spiral): with both
+    sides of each, 2k planes bounding a part's surface vertices (``CollisionModel.slabs``)."""
+    i = np.arange(k) + 0.5
+    polar, turn = np.arccos(1.0 - i / k), np.pi * (1.0 + 5.0 ** 0.5) * i
+    return np.stack([np.cos(turn) * np.sin(polar), np.sin(turn) * np.sin(polar), np.cos(polar)], axis=1)
+
+
+SLAB_DIRECTIONS = _slab_directions()
+# how far outside a part's slabs a point must be to be dropped, relative to the coordinates'
+# size (+1 m): far above float64's rounding of the projections (1e-16) and the float32
+# rounding of the tree's vertices and rays (6e-8), so a dropped point is truly outside
+SLAB_MARGIN = 1e-6
 
 
 @dataclass
@@ -108,7 +123,12 @@ class CollisionModel:
         self._seam_sizes = sizes
         self.ignore = np.zeros((layout.n_parts, n), dtype=bool)
         self._last = None   # the last fresh snapshot: its trees serve parts that did not move
+        self._built = {}    # part -> (surface vertices, tree): the last tree built of each part
+        self._slabs_of = {}  # part -> (surface vertices, slabs): the last slabs computed of each
         self.ray_rotation = None   # the ray directions' turn (``set_ray_frame``)
+        #: drop the candidates outside a part's 64 slabs before its tree is built and cast
+        #: (False: the boxes alone, as before; kept for the tests' comparisons)
+        self.slabs = True
 
     def fresh(self):
         """A copy sharing the topology's surfaces and seams, with nothing ignored."""
@@ -116,6 +136,8 @@ class CollisionModel:
         other = copy.copy(self)
         other.ignore = np.zeros_like(self.ignore)
         other._last = None
+        other._built = {}
+        other._slabs_of = {}
         return other
 
     def set_ray_frame(self, vertices):
@@ -193,15 +215,26 @@ class CollisionModel:
         part = np.repeat(np.arange(len(sizes)), sizes)
         c = np.add.reduceat(SV, starts, axis=0) / sizes[:, None]
         d = SV - np.take(c, part, axis=0)
-        scatter = np.add.reduceat(np.einsum("ti,tj->tij", d, d), starts, axis=0)
+        D = np.ascontiguousarray(d.T)
+        # each part's 3x3 scatter: its six distinct sums of products, each one contiguous
+        # column's reduceat (the same pairwise sums along each part's run as a reduceat of
+        # the (t, 3, 3) outer products, bit for bit, at a tenth of the cost; x_i x_j = x_j x_i)
+        scatter = np.empty((len(sizes), 3, 3))
+        for i in range(3):
+            for j in range(i, 3):
+                scatter[:, i, j] = scatter[:, j, i] = np.add.reduceat(D[i] * D[j], starts)
         # principal axes (rows): eigenvectors of each part's 3x3 scatter
         axes = np.linalg.eigh(scatter)[1].transpose(0, 2, 1)
-        # (one batched einsum over axes[part] as indexed, which keeps the axes' transposed
-        # layout: einsum fuses multiply-adds by layout, so a per-part einsum, a matmul or a
-        # contiguous np.take of the axes rounds differently and moves the boxes by 1e-16 m)
-        loc = np.einsum("tij,tj->ti", axes[part], d)
-        lo = np.minimum.reduceat(loc, starts, axis=0)
-        hi = np.maximum.reduceat(loc, starts, axis=0)
+        # the coordinates along them: (a_i0 x + a_i1 y) + a_i2 z with each vertex's part's
+        # axis entries, the order of the batched einsum over the gathered (t, 3, 3) axes this
+        # replaces (the same bits, measured on every part of the bench's cases)
+        lo = np.empty((len(sizes), 3))
+        hi = np.empty((len(sizes), 3))
+        for i in range(3):
+            a0, a1, a2 = (np.take(np.ascontiguousarray(axes[:, i, j]), part) for j in range(3))
+            loc = (a0 * D[0] + a1 * D[1]) + a2 * D[2]
+            lo[:, i] = np.minimum.reduceat(loc, starts)
+            hi[:, i] = np.maximum.reduceat(loc, starts)
         pick = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=bool)
         corners_loc = np.where(pick[None], hi[:, None, :], lo[:, None, :])       # (p, 8, 3)
         corners = np.einsum("pkj,pji->pki", corners_loc, axes) + c[:, None, :]
@@ -222,14 +255,44 @@ class CollisionModel:
     def _tree(self, snap, q):
         tree = snap["trees"].get(q)
         if tree is None:
+            sv = snap["sv"][q]
             last = snap.get("last")
-            if last is not None and q in last["trees"] and np.array_equal(last["sv"][q], snap["sv"][q]):
+            built = self._built.get(q)
+            if last is not None and q in last["trees"] and np.array_equal(last["sv"][q], sv):
                 tree = last["trees"][q]   # local steps move a few parts: the others keep their trees
+            elif built is not None and np.array_equal(built[0], sv):
+                # the part's surface is exactly the one its last tree was built from (settle's
+                # rounds of one frame move a few parts; a part not queried by the round between
+                # has no tree in that snapshot): the same input, the same tree
+                tree = built[1]
             else:
                 # the triangle lists are kept as lists (faster to pass than arrays)
-                tree = bvh_class().FromPolygons(snap["sv"][q].tolist(), self._surf[q][1], all_triangles=True)
+                tree = bvh_class().FromPolygons(sv.tolist(), self._surf[q][1], all_triangles=True)
+                self._built[q] = (sv, tree)
             snap["trees"][q] = tree
         return tree
+
+    def _in_slabs(self, snap, q, P):
+        """(k,) bool: the points P (k, 3, the snapshot's frame) within part q's slabs: for
+        each of ``SLAB_DIRECTIONS`` the range of its surface vertices' projections (the
+        centroids of its seam fans included: every closing triangle's corners), widened by
+        ``SLAB_MARGIN`` times (1 m + the largest coordinate). Computed once per snapshot and part."""
+        slabs = snap.setdefault("slabs", {})
+        got = slabs.get(q)
+        if got is None:
+            sv = snap["sv"][q]
+            kept = self._slabs_of.get(q)
+            if kept is not None and np.array_equal(kept[0], sv):
+                got = kept[1]                       # the same surface as the last ones computed
+            else:
+                proj = sv @ SLAB_DIRECTIONS.T
+                margin = SLAB_MARGIN * (1.0 + float(np.abs(sv).max()))
+                got = (proj.min(axis=0) - margin, proj.max(axis=0) + margin)
+                self._slabs_of[q] = (sv, got)
+            slabs[q] = got
+        lo, hi = got
+        proj = P @ SLAB_DIRECTIONS.T
+        return ((proj >= lo) & (proj <= hi)).all(axis=1)
 
     def _nearest64(self, sv, q, points, face):
         """Nearest points (k, 3) and distances (k,) on part q's surface (vertices sv) in
@@ -328,37 +391,50 @@ class CollisionModel:
         qi, vi = qi[ok], vi[ok]
         bounds = np.searchsorted(qi, np.arange(p + 1))
         out_v, out_p, out_n, out_d = [], [], [], []
-        for q in np.flatnonzero(np.diff(bounds)):
-            cand = vi[bounds[q]:bounds[q + 1]]
-            if transforms is None:
-                R, o = None, None
-            else:
-                R, o = transforms[0][q], transforms[1][q]
-            lo, hi = box[q]
-            tree = self._tree(snap, q)
-            extent = float(np.linalg.norm(hi - lo))
-            P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
-            inside = inside_vote_tree(tree, P, extent, self.ray_rotation if R is None
-                                      else (None if self.ray_rotation is None else R.T @ self.ray_rotation),
-                                      symmetric=self.ray_rotation is not None)
-            ins = cand[inside]
-            if ins.size == 0:
-                continue
-            face = np.empty(len(ins), dtype=np.int64)
-            fn = tree.find_nearest
-            for k, pt in enumerate(P[inside].tolist()):
-                # a bounded search prunes the tree (penetrations are mostly shallow)
-                loc, _, f, _ = fn(pt, NEAR_SEARCH)
-                if loc is None:
-                    loc, _, f, _ = fn(pt)
-                face[k] = f
-            near, dist = self._nearest64(snap["sv"][q], q, P[inside], face)
-            if R is not None:
-                near = near @ R.T + o
-            out_v.append(ins)
-            out_p.append(np.full(len(ins), q))
-            out_n.append(near)
-            out_d.append(dist)
+        # (the tree builds' vertex lists and the casts' returned tuples are many small objects:
+        # no garbage collection in between, ``inside.gc_paused``)
+        with gc_paused():
+            for q in np.flatnonzero(np.diff(bounds)):
+                cand = vi[bounds[q]:bounds[q + 1]]
+                if transforms is None:
+                    R, o = None, None
+                else:
+                    R, o = transforms[0][q], transforms[1][q]
+                lo, hi = box[q]
+                extent = float(np.linalg.norm(hi - lo))
+                P = V[cand] if R is None else (V[cand] - o) @ R  # into the snapshot's frame
+                if self.slabs:
+                    # a point outside a plane that has every vertex of the part's closed surface
+                    # on its other side is outside the convex hull of that surface, so not inside
+                    # it: provably conservative, like the boxes, but 2-4x tighter (at 53k vertices
+                    # 23-75 % of the boxes' candidates are dropped, most of the ray casts)
+                    keep = self._in_slabs(snap, q, P)
+                    if not keep.all():
+                        cand, P = cand[keep], P[keep]
+                    if not len(cand):
+                        continue                     # no tree built for this part
+                tree = self._tree(snap, q)
+                inside = inside_vote_tree(tree, P, extent, self.ray_rotation if R is None
+                                          else (None if self.ray_rotation is None else R.T @ self.ray_rotation),
+                                          symmetric=self.ray_rotation is not None)
+                ins = cand[inside]
+                if ins.size == 0:
+                    continue
+                face = np.empty(len(ins), dtype=np.int64)
+                fn = tree.find_nearest
+                for k, pt in enumerate(P[inside].tolist()):
+                    # a bounded search prunes the tree (penetrations are mostly shallow)
+                    loc, _, f, _ = fn(pt, NEAR_SEARCH)
+                    if loc is None:
+                        loc, _, f, _ = fn(pt)
+                    face[k] = f
+                near, dist = self._nearest64(snap["sv"][q], q, P[inside], face)
+                if R is not None:
+                    near = near @ R.T + o
+                out_v.append(ins)
+                out_p.append(np.full(len(ins), q))
+                out_n.append(near)
+                out_d.append(dist)
         if not out_v:
             result = Penetrations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
         else:
