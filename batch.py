@@ -207,6 +207,9 @@ def build_parser(core) -> argparse.ArgumentParser:
             else:
                 g.add_argument(opt, dest=f"anim_{name}", type=kind, default=None,
                                metavar=kind.__name__.upper(), help=f"default {default}")
+    g.add_argument("--target-rig", action=argparse.BooleanOptionalAction, default=True,
+                   help="turn the limbs about the joints of the target's armature when it has one "
+                        "(default; --no-target-rig: about the parts' seams, rigging-free)")
     g.add_argument("--per-frame", action="store_true",
                    help="solve every frame on its own with transfer_pose (no warm start, no filter)")
     g = ap.add_argument_group("output")
@@ -611,10 +614,14 @@ class Batch:
                                                   target_axes=self.target_axes).lines
             # every solved frame, as the add-on: a rig scaled, torn or sunk at any frame (~2 ms a frame)
             core.placement.check_posed_frames(src_rest, frames_v, polygons, names, solved, settings.ground_height)
+            common = importlib.import_module(self.pkg.__name__ + ".operators.common")
+            self.target_pivots, self.pivot_line = common.target_pivots(target, tgt_rest, layout, self.args.target_rig,
+                                                                       fit is not None)
         except (core.TransferError, mio.MeshInputError) as exc:
             raise BatchError(str(exc))
         for line in self.placement:
             self.log(line)
+        self.log(self.pivot_line[0].upper() + self.pivot_line[1:])
         n = len(solved)
         per_frame = []
         contacts_used = {}
@@ -655,7 +662,8 @@ class Batch:
                     entry["frames"].append(solved[i])
                     entry["max_pairs"] = max(entry["max_pairs"], len(gr))
                 r = core.transfer_pose(src_rest, frames_v[i], tgt_rest, polygons, parts, root,
-                                       settings, contacts=groups, target_axes=self.target_axes)
+                                       settings, contacts=groups, target_axes=self.target_axes,
+                                       target_pivots=getattr(self, "target_pivots", None))
                 out[i] = r.vertices
                 per_frame.append({"frame": solved[i], "seconds": time.perf_counter() - tf,
                                   "iterations": int(r.iterations), "threshold_m": float(r.threshold),
@@ -740,7 +748,8 @@ class Batch:
             r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
                                         settings=settings, contacts=groups, progress=step,
                                         root_origin=root_origin, keep_unfiltered=False,
-                                        target_axes=self.target_axes, **kwargs)
+                                        target_axes=self.target_axes, target_pivots=getattr(self, "target_pivots", None),
+                                        **kwargs)
         except core.TransferError as exc:
             raise BatchError(str(exc))
         self.animation_options = kwargs
@@ -1041,6 +1050,7 @@ class Batch:
             + [{"shape_driven": "keep" if self.args.keep_shape_driven else "drop"}],
             "contacts": contacts,
             "placement": list(getattr(self, "placement", [])),
+            "rig": getattr(self, "pivot_line", None),
             "summary": {
                 "frames": len(written),
                 "seconds_total": time.perf_counter() - self.t0,

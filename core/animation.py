@@ -533,15 +533,16 @@ def _deepest(model, V, energies, depth):
     return d
 
 
-def _cold_start(layout, source_rest, posed, target_rest, settings, weights=None, stride=None):
+def _cold_start(layout, source_rest, posed, target_rest, settings, weights=None, stride=None, pivots=None):
     """What transfer_pose starts one pose from: the target's rest posed part by part
     (the fast minimizer's default) or the posed source. stride: (3,) horizontal
-    offset added to the parts start (see ``_stride_offsets``)."""
+    offset added to the parts start (see ``_stride_offsets``). pivots: (p, 3) or None, the
+    Target's rig joints in the solve frame (``posed_by_parts``)."""
     start = settings.start_from() if hasattr(settings, "start_from") else "source"
     if start == "source":
         X = posed
     else:
-        X = posed_by_parts(layout, source_rest, posed, target_rest, settings.ground_height, weights)
+        X = posed_by_parts(layout, source_rest, posed, target_rest, settings.ground_height, weights, pivots)
     return X if stride is None else X + stride
 
 
@@ -588,7 +589,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                        clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
                        never_attract=None, filter_hold=True, filter_target="result",
                        scale_root_motion=True, root_origin=None, keep_unfiltered=True,
-                       target_axes=None):
+                       target_axes=None, target_pivots=None):
     """Give every frame of the posed source the target's shape (see the module docstring).
 
     source_rest, target_rest (n, 3); source_frames (f, n, 3); metres, Z up.
@@ -625,6 +626,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     (``AnimationResult.unfiltered`` is None; the same frames): a long bake holds one
     result, not two.
     target_axes: optional (3, 3) rotation of the Target's object (as ``transfer_pose``).
+    target_pivots: optional {part name: (3,) metres}, the Target's rig joints (as
+    ``transfer_pose``): every frame's cold start turns those parts about them.
     """
     t_start = time.perf_counter()
     s = copy.copy(as_settings(settings))
@@ -656,6 +659,12 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     src_rest = rest_arr
     placed = target_alignment(src_rest, np.asarray(target_rest, dtype=np.float64), axes=target_axes)
     target = placed.target   # the frames' transfer_pose then finds it aligned
+    pivots = inputs.pivots(target_pivots, layout.names)
+    if pivots is not None:
+        pivots = placed.apply(pivots)
+        pivots_aligned = {layout.names[q]: pivots[q] for q in range(layout.n_parts) if np.isfinite(pivots[q, 0])}
+    else:
+        pivots_aligned = None
     na = inputs.mask("never_attract", never_attract, layout.n_vertices)
     if contacts is None:
         contacts = detect_animation_contacts(src_rest, P, polygons, parts, root, s, detect_every, na, layout)
@@ -692,7 +701,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             # shifted by the scaled root travel (the solve is translation-invariant
             # along the ground)
             res = transfer_pose(src_rest, P_t + stride[t], target, polygons, parts, root, s,
-                                contacts=_pose_groups(contacts, t), never_attract=na)
+                                contacts=_pose_groups(contacts, t), never_attract=na,
+                                target_pivots=pivots_aligned)
             V, it = res.vertices, res.iterations
             hist = dict(res.energies)
             hist["ground_pin"] = np.zeros_like(hist["total"])
@@ -712,7 +722,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             pv = np.intersect1d(prev_ground, ground)
             # where the planted vertex would be if it moved exactly as the source's does
             model.set_pins(pv, R[t - 1][pv] + (P_t[pv] - P_prev[pv]))
-            base_now = _cold_start(layout, src_rest, P_t, target, s, starter.weights, stride[t])
+            base_now = _cold_start(layout, src_rest, P_t, target, s, starter.weights, stride[t], pivots)
             V0 = starter(base_prev, R[t - 1], base_now, relax)
             if len(pv) and pin_weight > 0:
                 if falloff is None:
@@ -734,7 +744,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             hist = {k: np.array([h[k] for h in history]) for k in ANIMATION_TERMS + ("total",)}
             pins = model.pin_vertices.copy()
         base_prev = base_now if t > 0 and warm_start else _cold_start(layout, src_rest, P_t, target, s,
-                                                                      starter.weights, stride[t])
+                                                                      starter.weights, stride[t], pivots)
         P_prev = P_t
         R[t] = V
         done = t + 1

@@ -21,7 +21,8 @@ from .parts import joints
 from .warm_start import blended_motion, part_alignments
 
 
-def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height=None, weights=None):
+def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height=None, weights=None,
+                   pivots=None):
     """The target's rest shape posed part by part with the source's part rotations (n, 3).
 
     The root part's centroid goes to the posed source's root centroid; each child
@@ -33,7 +34,10 @@ def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height
     per-vertex blend of the part motions (``warm_start.blend_weights``), so seams
     start closed instead of torn. If ground_height is given, the result is
     shifted vertically so that its lowest vertex is as high above the ground as
-    the posed source's lowest vertex.
+    the posed source's lowest vertex. pivots: optional (p, 3) metres, the Target's rig
+    joints in ``target_rest``'s frame (NaN rows: none; ``core.pivots``): a part with one
+    turns about it, carried by its parent, and takes no offset from the source's joint
+    (the offset stood in for where the joint is; the rig says where).
     """
     sr = np.asarray(source_rest, dtype=np.float64)
     sp = np.asarray(source_posed, dtype=np.float64)
@@ -51,6 +55,9 @@ def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height
             o[q] = sp[layout.members[r]].mean(axis=0) - R[q] @ Jt[q]
         else:
             par = layout.parent[q]
+            if pivots is not None and np.isfinite(pivots[q, 0]):
+                o[q] = A[par] @ pivots[q] + o[par] - R[q] @ pivots[q]
+                continue
             jq = A[par] @ Jt[q] + o[par]     # the joint, carried by the parent
             # where the source's child puts its joint, relative to its parent's image
             gap = (R[par] @ Js[q] + b[par]) - (R[q] @ Js[q] + b[q])

@@ -85,6 +85,11 @@ class Placement:
     def changed(self):
         return bool(self.lines)
 
+    def apply(self, points):
+        """Points (k, 3) of the Target's frame (its rig's joints) put where its rest went."""
+        P = np.asarray(points, dtype=np.float64)
+        return (P - self.center) @ self.rotation.T + self.center
+
 
 def _label(names, role, default):
     return (names or {}).get(role) or default

@@ -68,7 +68,8 @@ class TransferResult:
 
 
 def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
-                  contacts=None, never_attract=None, on_iteration=None, progress=None, target_axes=None):
+                  contacts=None, never_attract=None, on_iteration=None, progress=None, target_axes=None,
+                  target_pivots=None):
     """Give the posed source the target's shape, keeping its kept contacts, without
     interpenetration.
 
@@ -88,6 +89,9 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     ``errors.Cancelled`` (no result). settings: a Settings, a dict of its fields, or
     None (the defaults). Raises the typed errors of ``validate`` (and InputTypeError,
     SettingsError for wrong types and settings) before any work.
+    target_pivots: optional {part name: (3,) metres}, the Target's rig joints in
+    ``target_rest``'s coordinates (``core.pivots.rig_pivots``): those parts start turned about
+    them instead of their seams (docs/solver.md, "The Target's rig as the limbs' pivots").
     """
     t0 = time.perf_counter()
     s = as_settings(settings)
@@ -104,6 +108,7 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     if contacts is not None:
         contacts = inputs.contacts(contacts, layout.n_vertices, layout.names)
     never_attract = inputs.mask("never_attract", never_attract, layout.n_vertices)
+    pivots = inputs.pivots(target_pivots, layout.names)
     if cached is None:
         _TOPOLOGY_CACHE.clear()
         cached = _TOPOLOGY_CACHE[key] = {
@@ -123,7 +128,8 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
                         volume_weights=cached["blend"])
     run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
     start = posed if s.start_from() == "source" else posed_by_parts(
-        layout, src_rest, posed, target, s.ground_height, weights=cached["blend"])
+        layout, src_rest, posed, target, s.ground_height, weights=cached["blend"],
+        pivots=None if pivots is None else placed.apply(pivots))
     V, history, iterations = run(model, start, s, on_iteration, progress)
     energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}
     unmet = unmet_contacts(V, _without(contacts, never_attract), threshold, s.ground_height)

@@ -223,6 +223,39 @@ def gather_inputs(settings, need_parts=True, for_fit=False) -> Inputs:
     return inputs
 
 
+def target_pivots(target, target_rest, layout, use=True, fitted=False):
+    """({part: (3,) world metres} or None, a report line): the joints of the Target's armature
+    as the limbs' pivots (``core.pivots``; docs/solver.md "The Target's rig as the limbs'
+    pivots"). None, and the line says why, when ``use`` is off (Target's Rig Joints), the
+    Target has no armature, its armature weights none of its vertices, or the solve runs on
+    a template fit (``fitted``: the rig is the character's, the parts the template's).
+    target_rest: (n, 3) its rest vertices as the solver reads them. Reads only."""
+    from ..core.pivots import rig_pivots
+
+    if not use:
+        return None, "limbs turn about their parts' seams (the Target's rig joints are turned off)"
+    rig = mesh_io.armature_of(target)
+    if rig is None or rig.type != 'ARMATURE':
+        return None, f"Target '{target.name}' has no armature: limbs turn about their parts' seams"
+    if fitted or len(target.data.vertices) != len(target_rest):
+        return None, (f"Target '{target.name}' is solved through its template fit: its armature "
+                      f"'{rig.name}' is not used, limbs turn about their parts' seams")
+    names, parents, heads = mesh_io.rig_rest(rig)
+    weights = mesh_io.bone_weights(target, names)
+    if not weights.any():
+        return None, (f"armature '{rig.name}' weights none of Target '{target.name}''s vertices (no vertex group "
+                      f"named after its {plural(len(names), 'bone')}): limbs turn about their parts' seams")
+    found = rig_pivots(layout, target_rest, heads, parents, weights, names)
+    shown = "; ".join(found.refused[:2]) + (f"; {len(found.refused) - 2} more" if len(found.refused) > 2 else "")
+    if not found.count:
+        return None, (f"none of the joints of Target '{target.name}''s armature '{rig.name}' lies near its parts' "
+                      f"seams ({shown}): limbs turn about their parts' seams (is the armature where the mesh is?)")
+    line = (f"limbs turn about {found.count} joints of Target '{target.name}''s armature '{rig.name}'"
+            + (f"; {plural(len(found.refused), 'part')} about "
+               f"{'its seam' if len(found.refused) == 1 else 'their seams'} ({shown})" if found.refused else ""))
+    return found.by_name(layout.names), line
+
+
 def check_source_placement(inputs):
     """A Source-side object (the Source, the Posed Source, their rigs) turned off Z by its
     own static transform is refused (``mesh_io.check_standing_objects``)."""

@@ -28,12 +28,7 @@ FIT_LIMIT_MM = 1.5
 
 def _rig(armature):
     """(names, (b,) parent indices, (b, 3) rest heads in world metres) of an armature object."""
-    bones = list(armature.data.bones)
-    index = {b.name: i for i, b in enumerate(bones)}
-    heads = np.array([tuple(b.head_local) for b in bones], dtype=np.float64).reshape(-1, 3)
-    M = np.array(armature.matrix_world, dtype=np.float64)
-    return ([b.name for b in bones], np.array([index[b.parent.name] if b.parent else -1 for b in bones]),
-            heads @ M[:3, :3].T + M[:3, 3])
+    return mesh_io.rig_rest(armature)
 
 
 def rig_landmarks_of(source, target, template_rest):

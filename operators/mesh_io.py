@@ -381,6 +381,28 @@ def armature_of(obj):
     return None
 
 
+def rig_rest(armature):
+    """(bone names, (b,) parent indices, -1 = root, (b, 3) rest heads in world metres) of an
+    armature object."""
+    bones = list(armature.data.bones)
+    index = {b.name: i for i, b in enumerate(bones)}
+    heads = np.array([tuple(b.head_local) for b in bones], dtype=np.float64).reshape(-1, 3)
+    M = np.array(armature.matrix_world, dtype=np.float64)
+    return ([b.name for b in bones], np.array([index[b.parent.name] if b.parent else -1 for b in bones],
+                                                dtype=np.int64), heads @ M[:3, :3].T + M[:3, 3])
+
+
+def bone_weights(obj, bone_names):
+    """(n, b) float32 skin weights of ``obj`` for each named bone (a zero column for a bone
+    without a vertex group)."""
+    groups = [name for name in bone_names if obj.vertex_groups.get(name) is not None]
+    out = np.zeros((len(obj.data.vertices), len(bone_names)), dtype=np.float32)
+    if groups:
+        _, W = vertex_group_weights(obj, groups)
+        out[:, [list(bone_names).index(g) for g in groups]] = W
+    return out
+
+
 def object_rotation(obj) -> np.ndarray:
     """The object's world rotation (3, 3), without its scale."""
     return np.array(obj.matrix_world.to_quaternion().to_matrix(), dtype=np.float64)

@@ -19,7 +19,7 @@ import numpy as np
 from .. import core
 from ..core import metrics
 from . import mesh_io
-from .common import check_source_placement, gather_inputs, plural
+from .common import check_source_placement, gather_inputs, plural, target_pivots
 from .jobs import StepJob
 
 #: At most this many frames of a bake are evaluated for the report (metrics cost ~0.1 s a frame).
@@ -208,8 +208,10 @@ class TransferJob(StepJob):
                              "target": (f"Target '{inp.target.name}'" if inp.fit is None
                                         else f"the template fit of Target '{inp.target.name}'")}
         check_source_placement(inp)   # a rig or object turned off Z: refused, not solved tilted
-        core.validate(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons, inp.parts,
-                      inp.root, self.settings, names=self.object_names, target_axes=inp.target_axes)
+        layout = core.validate(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons, inp.parts,
+                               inp.root, self.settings, names=self.object_names, target_axes=inp.target_axes)
+        self.target_pivots, self.pivot_line = target_pivots(inp.target, inp.target_rest, layout,
+                                                             settings.use_target_rig, inp.fit is not None)
         # the Source must stand; how core.transfer_pose will turn the Target, for the report
         self.placement = core.placement.place(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons,
                                               self.settings, self.object_names,
@@ -352,7 +354,8 @@ class TransferJob(StepJob):
             try:
                 result = core.transfer_pose(inp.source_rest, posed, inp.target_rest, inp.polygons,
                                             inp.parts, inp.root, self.settings, contacts=groups,
-                                            progress=progress, target_axes=inp.target_axes)
+                                            progress=progress, target_axes=inp.target_axes,
+                                            target_pivots=self.target_pivots)
             except core.errors.Cancelled:
                 break  # Esc within the pose: this frame is dropped, nothing half-written
             self.iteration = self.iterations = 0
@@ -392,7 +395,8 @@ class TransferJob(StepJob):
                                              warm_iterations=self.warm_iterations,
                                              scale_root_motion=self.scale_root_motion,
                                              keep_unfiltered=False,   # filtered in place: one copy
-                                             target_axes=inp.target_axes)
+                                             target_axes=inp.target_axes,
+                                             target_pivots=self.target_pivots)
         finally:
             frames.close()   # the temporary file goes; its frame count stays (progress)
         self.solve_seconds = time.perf_counter() - t0
@@ -572,6 +576,7 @@ class TransferJob(StepJob):
 
         lines += report_lines(inp)
         lines += [f"Placement: {line}" for line in self.placement]
+        lines.append("Rig: " + self.pivot_line[0].upper() + self.pivot_line[1:])
         if self.cancelled:
             lines.insert(1, f"Cancelled: kept {count} of {len(self.frames)} frames")
         self.report = lines

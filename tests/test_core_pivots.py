@@ -1,0 +1,97 @@
+# SPDX-License-Identifier: GPL-3.0-or-later
+"""The Target's rig joints as the limbs' pivots (core.pivots; docs/solver.md)."""
+
+import numpy as np
+import pytest
+
+from bl_ext.user_default.contact_shape_transfer import core
+from bl_ext.user_default.contact_shape_transfer.core import body_data as bd
+from bl_ext.user_default.contact_shape_transfer.core import errors, metrics
+from bl_ext.user_default.contact_shape_transfer.core.initial import posed_by_parts
+from bl_ext.user_default.contact_shape_transfer.core.parts import joints
+from bl_ext.user_default.contact_shape_transfer.core.pivots import rig_pivots
+from bl_ext.user_default.contact_shape_transfer.core.warm_start import part_alignments
+
+
+@pytest.fixture(scope="module")
+def topo():
+    return bd.load_topology()
+
+
+@pytest.fixture(scope="module")
+def layout(topo):
+    return core.part_layout(topo.polygons, topo.parts, topo.root)
+
+
+def _pivots(topo, layout, body, heads=None):
+    return rig_pivots(layout, body.rest, body.bone_heads if heads is None else heads, topo.bone_parents,
+                      topo.weights, topo.bone_names)
+
+
+def test_each_limb_gets_the_head_of_the_bone_it_turns_about(topo, layout):
+    body = bd.load_body("short_stocky_male")
+    pv = _pivots(topo, layout, body)
+    bone = {layout.names[q]: topo.bone_names[pv.bones[q]] for q in range(layout.n_parts) if pv.bones[q] >= 0}
+    assert pv.count == layout.n_parts - 1 and not pv.refused
+    # the arm turns about upperarm01 (the preset's joint), not shoulder01 (the bone entering
+    # the part: it holds most of the deltoid), the thigh not about its twist bone upperleg02
+    assert bone["upperarm.L"] == "upperarm01.L" and bone["thigh.R"] == "upperleg01.R"
+    assert bone["shin.L"] == "lowerleg01.L" and bone["hand.R"] == "wrist.R"
+    # his rig's knee is far above the knee's seam: the reason the rig is read at all
+    q = layout.names.index("shin.L")
+    assert np.linalg.norm(pv.points[q] - joints(layout, body.rest)[q]) > 0.06
+
+
+def test_a_rig_away_from_its_mesh_gives_no_pivot_and_says_why(topo, layout):
+    body = bd.load_body("average_male")
+    pv = _pivots(topo, layout, body, heads=body.bone_heads + np.array([0.0, 1.0, 0.0]))
+    assert pv.count == 0
+    assert len(pv.refused) == layout.n_parts - 1
+    assert any("thigh.L" in line and "seam radii" in line for line in pv.refused)
+
+
+def test_a_part_with_a_pivot_turns_about_it_carried_by_its_parent(topo, layout):
+    src, tgt = bd.load_body("average_male"), bd.load_body("short_stocky_male")
+    posed = bd.skin(topo, src, bd.load_pose("average_male", "knee_raise"))
+    posed = posed[0] if posed.ndim == 3 else posed
+    P = _pivots(topo, layout, tgt).points
+    X = posed_by_parts(layout, src.rest, posed, tgt.rest, pivots=P)   # unblended: rigid parts
+    R, b = part_alignments(layout, tgt.rest, X)
+    for name in ("shin.L", "thigh.R", "forearm.R", "foot.L"):
+        q = layout.names.index(name)
+        par = layout.parent[q]
+        # the pivot moves with the part as with its parent: the joint holds
+        assert np.linalg.norm((R[q] @ P[q] + b[q]) - (R[par] @ P[q] + b[par])) < 1e-9
+    # without pivots the knee's seam is where the chain hangs: the knee joint moves
+    X0 = posed_by_parts(layout, src.rest, posed, tgt.rest)
+    R0, b0 = part_alignments(layout, tgt.rest, X0)
+    q = layout.names.index("shin.L")
+    par = layout.parent[q]
+    assert np.linalg.norm((R0[q] @ P[q] + b0[q]) - (R0[par] @ P[q] + b0[par])) > 0.01
+
+
+def test_the_targets_rig_puts_the_short_stocky_knee_raise_within_the_pve_bound(topo, layout):
+    src, tgt = bd.load_body("average_male"), bd.load_body("short_stocky_male")
+    posed = bd.skin(topo, src, bd.load_pose("average_male", "knee_raise"))
+    posed = posed[0] if posed.ndim == 3 else posed
+    gt = bd.ground_truth(topo, "average_male", "short_stocky_male", "knee_raise")
+    gt = gt[0] if gt.ndim == 3 else gt
+    pve = {}
+    for label, pivots in (("seams", None), ("rig", _pivots(topo, layout, tgt).by_name(layout.names))):
+        res = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root,
+                                 target_pivots=pivots)
+        m = metrics.evaluate(res.vertices, tgt.rest, topo.polygons, topo.parts, topo.root, ground_truth=gt)
+        assert m["max_depth_nonadjacent_mm"] <= 2.0 and m["volume_error_max_percent"] <= 2.0, (label, m)
+        pve[label] = m["pve_mm"]
+    assert pve["seams"] > 10.0      # the rigging-free start: his rig bends the knee 4 rings higher
+    assert pve["rig"] <= 10.0, pve
+
+
+def test_pivots_are_checked_before_any_work(topo):
+    src = bd.load_body("average_male")
+    with pytest.raises(errors.InputTypeError, match="not one of the 17 parts"):
+        core.transfer_pose(src.rest, src.rest, src.rest, topo.polygons, topo.parts, topo.root,
+                           target_pivots={"knee": (0.0, 0.0, 0.5)})
+    with pytest.raises(errors.TransferError):
+        core.transfer_pose(src.rest, src.rest, src.rest, topo.polygons, topo.parts, topo.root,
+                           target_pivots={"shin.L": (0.0, float("nan"), 0.5)})
