@@ -32,6 +32,7 @@ import platform
 import sys
 import time
 import traceback
+import types
 
 import bpy
 import numpy as np
@@ -207,9 +208,9 @@ def build_parser(core) -> argparse.ArgumentParser:
             else:
                 g.add_argument(opt, dest=f"anim_{name}", type=kind, default=None,
                                metavar=kind.__name__.upper(), help=f"default {default}")
-    g.add_argument("--target-rig", action=argparse.BooleanOptionalAction, default=True,
-                   help="turn the limbs about the joints of the target's armature when it has one "
-                        "(default; --no-target-rig: about the parts' seams, rigging-free)")
+    g.add_argument("--rigs", action=argparse.BooleanOptionalAction, default=True,
+                   help="turn the limbs about the joints of the source's and the target's armatures when "
+                        "both have one (default; --no-rigs: about the parts' seams, rigging-free)")
     g.add_argument("--per-frame", action="store_true",
                    help="solve every frame on its own with transfer_pose (no warm start, no filter)")
     g = ap.add_argument_group("output")
@@ -615,8 +616,9 @@ class Batch:
             # every solved frame, as the add-on: a rig scaled, torn or sunk at any frame (~2 ms a frame)
             core.placement.check_posed_frames(src_rest, frames_v, polygons, names, solved, settings.ground_height)
             common = importlib.import_module(self.pkg.__name__ + ".operators.common")
-            self.target_pivots, self.pivot_line = common.target_pivots(target, tgt_rest, layout, self.args.target_rig,
-                                                                       fit is not None)
+            who = types.SimpleNamespace(source=source, source_rest=src_rest, source_fit=sfit, target=target,
+                                        target_rest=tgt_rest, fit=fit)
+            self.source_pivots, self.target_pivots, self.pivot_line = common.rig_pivots(who, layout, self.args.rigs)
         except (core.TransferError, mio.MeshInputError) as exc:
             raise BatchError(str(exc))
         for line in self.placement:
@@ -663,6 +665,7 @@ class Batch:
                     entry["max_pairs"] = max(entry["max_pairs"], len(gr))
                 r = core.transfer_pose(src_rest, frames_v[i], tgt_rest, polygons, parts, root,
                                        settings, contacts=groups, target_axes=self.target_axes,
+                                       source_pivots=getattr(self, "source_pivots", None),
                                        target_pivots=getattr(self, "target_pivots", None))
                 out[i] = r.vertices
                 per_frame.append({"frame": solved[i], "seconds": time.perf_counter() - tf,
@@ -748,7 +751,8 @@ class Batch:
             r = core.transfer_animation(src_rest, frames_v, tgt_rest, polygons, parts, root,
                                         settings=settings, contacts=groups, progress=step,
                                         root_origin=root_origin, keep_unfiltered=False,
-                                        target_axes=self.target_axes, target_pivots=getattr(self, "target_pivots", None),
+                                        target_axes=self.target_axes, source_pivots=getattr(self, "source_pivots", None),
+                                        target_pivots=getattr(self, "target_pivots", None),
                                         **kwargs)
         except core.TransferError as exc:
             raise BatchError(str(exc))

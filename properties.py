@@ -184,11 +184,11 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         description=("Bake: scale the source's travel over the ground by the ratio of hip heights "
                      "(target / source), so a smaller character takes shorter steps with its feet "
                      "planted; off: follow the source's path exactly"))
-    use_target_rig: bpy.props.BoolProperty(
-        name="Target's Rig Joints", default=True,
-        description=("Turn the limbs about the joints of the Target's armature when it has one that "
-                     "weights its mesh, so they bend where its rig bends them; off: about the seams "
-                     "between the parts (rigging-free)"))
+    use_rigs: bpy.props.BoolProperty(
+        name="Rigs' Joints", default=True,
+        description=("When the Source and the Target both have an armature that weights their mesh, "
+                     "turn the limbs about their joints, so they bend where the Target's rig bends "
+                     "them; off: about the seams between the parts (rigging-free)"))
     use_scene_range: bpy.props.BoolProperty(
         name="Scene Range", default=True,
         description="Bake the scene's frame range; off: use the frame range below")

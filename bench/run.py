@@ -182,15 +182,15 @@ def _timed(fn, repeat: bool):
     return out, statistics.median(times)
 
 
-#: the cst methods turn the limbs about the Target's rig joints (``core.pivots``), as the
-#: add-on does when the Target has an armature; ``--target-rig without`` measures rig-free
-USE_TARGET_RIG = True
+#: the cst methods turn the limbs about the rigs' joints (``core.pivots``), as the add-on
+#: does when the Source and the Target have armatures; ``--rigs without`` measures rig-free
+USE_RIGS = True
 
 
-def target_pivots(topo, target):
+def rig_pivots_of(topo, body):
     """{part: pivot} from the fixture body's own rig (its bone heads and the topology's
-    skin weights), or None with ``--target-rig without``."""
-    if not USE_TARGET_RIG:
+    skin weights), or None with ``--rigs without``."""
+    if not USE_RIGS:
         return None
     from contact_shape_transfer.core.pivots import rig_pivots
     lay = core.part_layout(topo.polygons, topo.parts, topo.root)
@@ -218,7 +218,7 @@ class TargetRig:
             except SurfaceDeformRefused as exc:
                 notes[f"sd-{source.name}-{target.name}"] = f"Surface Deform refused: {exc}"
         self.anchor = topo.parts[topo.root]
-        self.pivots = target_pivots(topo, target)
+        self.pivots = {"source_pivots": rig_pivots_of(topo, source), "target_pivots": rig_pivots_of(topo, target)}
         self.memory = {}  # method -> (peak MB, how) of a first call measured here
 
     def close(self):
@@ -247,11 +247,11 @@ class TargetRig:
                 MEMORY_DONE.add(method)
                 self.memory[method] = peak_memory_mb(lambda: core.transfer_pose(
                     rest, source_posed, self.target.rest, self.topo.polygons, self.topo.parts,
-                    self.topo.root, settings=settings, contacts=contacts, target_pivots=self.pivots))
+                    self.topo.root, settings=settings, contacts=contacts, **self.pivots))
             result, seconds = _timed(
                 lambda: core.transfer_pose(rest, source_posed, self.target.rest, self.topo.polygons,
                                            self.topo.parts, self.topo.root, settings=settings,
-                                           contacts=contacts, target_pivots=self.pivots), repeat)
+                                           contacts=contacts, **self.pivots), repeat)
             energies = {k: float(np.asarray(v)[-1]) for k, v in result.energies.items() if len(v)}
             self.last_extra = {"iterations": int(result.iterations), "final_energy": energies.get("total"),
                                "final_energies": energies,
@@ -326,7 +326,7 @@ def _animate(rig, method, posed, settings_cache):
     t0 = time.perf_counter()
     result = core.transfer_animation(rig.source.rest, posed, rig.target.rest, rig.topo.polygons,
                                    rig.topo.parts, rig.topo.root, settings=settings,
-                                   target_pivots=rig.pivots)
+                                   **rig.pivots)
     seconds = (time.perf_counter() - t0) / len(posed)
     extras = []
     for f in range(len(result.frames)):
@@ -581,7 +581,8 @@ def run_mocap(fps=MOCAP_FPS, frame_limit=None, targets=MOCAP_TARGETS):
         rows.append({"target": name, "method": "skeletal-copy",
                      **_mocap_row(evaluator, skeletal, source_jitter, per_frame)})
         res = core.transfer_animation(source.rest, posed, target.rest, topo.polygons, topo.parts, topo.root,
-                                      target_pivots=target_pivots(topo, target))
+                                      source_pivots=rig_pivots_of(topo, source),
+                                      target_pivots=rig_pivots_of(topo, target))
         rows.append({"target": name, "method": "cst-fast",
                      **_mocap_row(evaluator, res.frames, source_jitter, float(np.median(res.seconds)))})
         log(f"  mocap > {name}: {len(posed)} frames, cst {np.median(res.seconds):.3f} s/frame (median)")
@@ -662,9 +663,10 @@ def parse_args(argv):
                     help=f"cycle frames for cst-paper (default 0 quick, {PAPER_FRAMES} full)")
     ap.add_argument("--half", choices=("all", "tuning", "checking"), default="all",
                     help="tuning: bodies and poses the settings were chosen on; checking: the rest")
-    ap.add_argument("--target-rig", choices=("with", "without"), default="with",
-                    help="cst turns the limbs about the target's rig joints (default, as the add-on "
-                         "does for a Target with an armature) or about its seams (rigging-free)")
+    ap.add_argument("--rigs", choices=("with", "without"), default="with",
+                    help="cst turns the limbs about the source's and the target's rig joints (default, "
+                         "as the add-on does when both have an armature) or about the parts' seams "
+                         "(rigging-free)")
     ap.add_argument("--output", help="JSON path (default bench/results/<timestamp>.json and latest.json)")
     ap.add_argument("--list", action="store_true",
                     help="print the cases per half and the skipped ones (why), run nothing")
@@ -681,8 +683,8 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    global USE_TARGET_RIG
-    USE_TARGET_RIG = args.target_rig == "with"
+    global USE_RIGS
+    USE_RIGS = args.rigs == "with"
     notes: dict = {}
     methods = list(BASE_METHODS)
     methods += list(CST_METHODS)
@@ -816,7 +818,7 @@ def main(argv=None) -> int:
     report = {
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "mode": "quick" if args.quick else "full", "cycle_frames": frames, "methods": methods,
-        "target_rig": args.target_rig,
+        "rigs": args.rigs,
         "paper": {"cases": args.paper, "cycle_frames": args.paper_frames,
                   "subset": [list(p) for p in PAPER_CASES] if args.paper == "subset" else None},
         "machine": machine_info(), "load_average_at_start": load_start, "total_seconds": total, "notes": list(notes.values()),

@@ -43,7 +43,7 @@ from .mesh import frame_anchors
 from .metrics import GROUND_CONTACT_HEIGHT, MM, sequence_metrics
 from .settings import MAX_COUNT, MAX_WEIGHT, _check_field, as_settings
 from .temporal_filter import smooth_corrections
-from .transfer import transfer_pose
+from .transfer import _pivots, transfer_pose
 from .initial import posed_by_parts
 from .placement import target_alignment
 from .validate import validate
@@ -536,8 +536,8 @@ def _deepest(model, V, energies, depth):
 def _cold_start(layout, source_rest, posed, target_rest, settings, weights=None, stride=None, pivots=None):
     """What transfer_pose starts one pose from: the target's rest posed part by part
     (the fast minimizer's default) or the posed source. stride: (3,) horizontal
-    offset added to the parts start (see ``_stride_offsets``). pivots: (p, 3) or None, the
-    Target's rig joints in the solve frame (``posed_by_parts``)."""
+    offset added to the parts start (see ``_stride_offsets``). pivots: the (source, target)
+    rig joints in the solve frame, or None (``posed_by_parts``)."""
     start = settings.start_from() if hasattr(settings, "start_from") else "source"
     if start == "source":
         X = posed
@@ -589,7 +589,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
                        clearance_weight=1.0, resolve_depth=0.001, relax=0.1, detect_every=1,
                        never_attract=None, filter_hold=True, filter_target="result",
                        scale_root_motion=True, root_origin=None, keep_unfiltered=True,
-                       target_axes=None, target_pivots=None):
+                       target_axes=None, source_pivots=None, target_pivots=None):
     """Give every frame of the posed source the target's shape (see the module docstring).
 
     source_rest, target_rest (n, 3); source_frames (f, n, 3); metres, Z up.
@@ -626,8 +626,8 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     (``AnimationResult.unfiltered`` is None; the same frames): a long bake holds one
     result, not two.
     target_axes: optional (3, 3) rotation of the Target's object (as ``transfer_pose``).
-    target_pivots: optional {part name: (3,) metres}, the Target's rig joints (as
-    ``transfer_pose``): every frame's cold start turns those parts about them.
+    source_pivots, target_pivots: optional {part name: (3,) metres}, the rigs' joints (as
+    ``transfer_pose``): every frame's cold start turns the parts both give about them.
     """
     t_start = time.perf_counter()
     s = copy.copy(as_settings(settings))
@@ -659,12 +659,14 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     src_rest = rest_arr
     placed = target_alignment(src_rest, np.asarray(target_rest, dtype=np.float64), axes=target_axes)
     target = placed.target   # the frames' transfer_pose then finds it aligned
-    pivots = inputs.pivots(target_pivots, layout.names)
+    pivots = _pivots(source_pivots, target_pivots, layout.names)
     if pivots is not None:
-        pivots = placed.apply(pivots)
-        pivots_aligned = {layout.names[q]: pivots[q] for q in range(layout.n_parts) if np.isfinite(pivots[q, 0])}
+        pivots = (pivots[0], placed.apply(pivots[1]))
+        have = np.isfinite(pivots[1][:, 0])
+        pivots_aligned = ({layout.names[q]: pivots[0][q] for q in np.flatnonzero(have)},
+                          {layout.names[q]: pivots[1][q] for q in np.flatnonzero(have)})
     else:
-        pivots_aligned = None
+        pivots_aligned = (None, None)
     na = inputs.mask("never_attract", never_attract, layout.n_vertices)
     if contacts is None:
         contacts = detect_animation_contacts(src_rest, P, polygons, parts, root, s, detect_every, na, layout)
@@ -702,7 +704,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
             # along the ground)
             res = transfer_pose(src_rest, P_t + stride[t], target, polygons, parts, root, s,
                                 contacts=_pose_groups(contacts, t), never_attract=na,
-                                target_pivots=pivots_aligned)
+                                source_pivots=pivots_aligned[0], target_pivots=pivots_aligned[1])
             V, it = res.vertices, res.iterations
             hist = dict(res.energies)
             hist["ground_pin"] = np.zeros_like(hist["total"])

@@ -34,10 +34,12 @@ def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height
     per-vertex blend of the part motions (``warm_start.blend_weights``), so seams
     start closed instead of torn. If ground_height is given, the result is
     shifted vertically so that its lowest vertex is as high above the ground as
-    the posed source's lowest vertex. pivots: optional (p, 3) metres, the Target's rig
-    joints in ``target_rest``'s frame (NaN rows: none; ``core.pivots``): a part with one
-    turns about it, carried by its parent, and takes no offset from the source's joint
-    (the offset stood in for where the joint is; the rig says where).
+    the posed source's lowest vertex. pivots: optional pair of (p, 3) arrays in metres, the
+    Source's and the Target's rig joints (in ``source_rest``'s and ``target_rest``'s frames;
+    NaN rows: none; ``core.pivots``): a part both rigs give a joint turns about the Target's,
+    carried by its parent, offset as the source's child is at the Source's joint (what the
+    parts' rigid fits disagree by there: a clavicle's lift of the shoulder, not a misplaced
+    knee).
     """
     sr = np.asarray(source_rest, dtype=np.float64)
     sp = np.asarray(source_posed, dtype=np.float64)
@@ -55,13 +57,13 @@ def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height
             o[q] = sp[layout.members[r]].mean(axis=0) - R[q] @ Jt[q]
         else:
             par = layout.parent[q]
-            if pivots is not None and np.isfinite(pivots[q, 0]):
-                o[q] = A[par] @ pivots[q] + o[par] - R[q] @ pivots[q]
-                continue
-            jq = A[par] @ Jt[q] + o[par]     # the joint, carried by the parent
+            js, jt = Js[q], Jt[q]
+            if pivots is not None and np.isfinite(pivots[0][q, 0]) and np.isfinite(pivots[1][q, 0]):
+                js, jt = pivots[0][q], pivots[1][q]
+            jq = A[par] @ jt + o[par]     # the joint, carried by the parent
             # where the source's child puts its joint, relative to its parent's image
-            gap = (R[par] @ Js[q] + b[par]) - (R[q] @ Js[q] + b[q])
-            o[q] = jq - R[q] @ Jt[q] - scale * gap
+            gap = (R[par] @ js + b[par]) - (R[q] @ js + b[q])
+            o[q] = jq - R[q] @ jt - scale * gap
     if weights is None:
         lab = layout.label
         X = np.einsum("nij,nj->ni", A[lab], tr) + o[lab]

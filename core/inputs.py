@@ -185,25 +185,25 @@ def mask(role, a, n):
     return m
 
 
-def pivots(a, part_names):
+def pivots(a, part_names, role="target_pivots"):
     """{part name: (3,) point} (None stays None) -> (p, 3) float64, NaN rows for parts without
     one, in ``part_names``' order; the root's pivot is ignored (it has no parent)."""
     if a is None:
         return None
     if not isinstance(a, Mapping):
-        raise errors.InputTypeError(f"target_pivots: expected a mapping part name -> (x, y, z) in metres, "
+        raise errors.InputTypeError(f"{role}: expected a mapping part name -> (x, y, z) in metres, "
                                     f"got {kind_of(a)}")
     names = list(part_names)
     out = np.full((len(names), 3), np.nan)
     for name, point in a.items():
         if name not in names:
-            raise errors.InputTypeError(f"target_pivots: {name!r} is not one of the {len(names)} parts: "
+            raise errors.InputTypeError(f"{role}: {name!r} is not one of the {len(names)} parts: "
                                         f"{', '.join(names)}")
-        role = f"target_pivots[{name!r}]"
-        v = numeric_array(role, point, "coordinates")
+        where = f"{role}[{name!r}]"
+        v = numeric_array(where, point, "coordinates")
         if v.size != 3:
-            raise errors.InputTypeError(f"{role}: expected one point (x, y, z) in metres, got shape {v.shape}")
-        out[names.index(name)] = points(role, v.reshape(1, 3), 1)[0]
+            raise errors.InputTypeError(f"{where}: expected one point (x, y, z) in metres, got shape {v.shape}")
+        out[names.index(name)] = points(where, v.reshape(1, 3), 1)[0]
     return out
 
 

@@ -69,7 +69,7 @@ class TransferResult:
 
 def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root, settings=None,
                   contacts=None, never_attract=None, on_iteration=None, progress=None, target_axes=None,
-                  target_pivots=None):
+                  source_pivots=None, target_pivots=None):
     """Give the posed source the target's shape, keeping its kept contacts, without
     interpenetration.
 
@@ -89,9 +89,10 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     ``errors.Cancelled`` (no result). settings: a Settings, a dict of its fields, or
     None (the defaults). Raises the typed errors of ``validate`` (and InputTypeError,
     SettingsError for wrong types and settings) before any work.
-    target_pivots: optional {part name: (3,) metres}, the Target's rig joints in
-    ``target_rest``'s coordinates (``core.pivots.rig_pivots``): those parts start turned about
-    them instead of their seams (docs/solver.md, "The Target's rig as the limbs' pivots").
+    source_pivots, target_pivots: optional {part name: (3,) metres}, the Source's and the
+    Target's rig joints in ``source_rest``'s and ``target_rest``'s coordinates
+    (``core.pivots.rig_pivots``): a part both give a joint starts turned about the Target's
+    instead of its seam (docs/solver.md, "The rigs' joints as the limbs' pivots").
     """
     t0 = time.perf_counter()
     s = as_settings(settings)
@@ -108,7 +109,7 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     if contacts is not None:
         contacts = inputs.contacts(contacts, layout.n_vertices, layout.names)
     never_attract = inputs.mask("never_attract", never_attract, layout.n_vertices)
-    pivots = inputs.pivots(target_pivots, layout.names)
+    pivots = _pivots(source_pivots, target_pivots, layout.names)
     if cached is None:
         _TOPOLOGY_CACHE.clear()
         cached = _TOPOLOGY_CACHE[key] = {
@@ -129,7 +130,7 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
     run = minimize_paper.minimize if s.minimizer == "paper" else minimize_fast.minimize
     start = posed if s.start_from() == "source" else posed_by_parts(
         layout, src_rest, posed, target, s.ground_height, weights=cached["blend"],
-        pivots=None if pivots is None else placed.apply(pivots))
+        pivots=None if pivots is None else (pivots[0], placed.apply(pivots[1])))
     V, history, iterations = run(model, start, s, on_iteration, progress)
     energies = {k: np.array([h[k] for h in history]) for k in TERMS + ("total",)}
     unmet = unmet_contacts(V, _without(contacts, never_attract), threshold, s.ground_height)
@@ -137,6 +138,13 @@ def transfer_pose(source_rest, source_posed, target_rest, polygons, parts, root,
                           iterations=iterations, contacts=list(contacts), threshold=threshold,
                           minimizer=s.minimizer, placement=list(placed.lines),
                           unmet_contacts=unmet)
+
+
+def _pivots(source_pivots, target_pivots, names):
+    """(source (p, 3), target (p, 3)) with NaN rows, or None unless both are given."""
+    s = inputs.pivots(source_pivots, names, "source_pivots")
+    t = inputs.pivots(target_pivots, names, "target_pivots")
+    return None if s is None or t is None else (s, t)
 
 
 def _without(groups, never_attract):

@@ -223,37 +223,58 @@ def gather_inputs(settings, need_parts=True, for_fit=False) -> Inputs:
     return inputs
 
 
-def target_pivots(target, target_rest, layout, use=True, fitted=False):
-    """({part: (3,) world metres} or None, a report line): the joints of the Target's armature
-    as the limbs' pivots (``core.pivots``; docs/solver.md "The Target's rig as the limbs'
-    pivots"). None, and the line says why, when ``use`` is off (Target's Rig Joints), the
-    Target has no armature, its armature weights none of its vertices, or the solve runs on
-    a template fit (``fitted``: the rig is the character's, the parts the template's).
-    target_rest: (n, 3) its rest vertices as the solver reads them. Reads only."""
+def _rig_joints(role, obj, rest, layout, fitted):
+    """(core.pivots.RigPivots, "") of ``obj``'s armature, or (None, why not)."""
     from ..core.pivots import rig_pivots
 
-    if not use:
-        return None, "limbs turn about their parts' seams (the Target's rig joints are turned off)"
-    rig = mesh_io.armature_of(target)
+    rig = mesh_io.armature_of(obj)
+    who = f"{role} '{obj.name}'"
     if rig is None or rig.type != 'ARMATURE':
-        return None, f"Target '{target.name}' has no armature: limbs turn about their parts' seams"
-    if fitted or len(target.data.vertices) != len(target_rest):
-        return None, (f"Target '{target.name}' is solved through its template fit: its armature "
-                      f"'{rig.name}' is not used, limbs turn about their parts' seams")
+        return None, f"{who} has no armature"
+    if fitted or len(obj.data.vertices) != len(rest):
+        return None, f"{who} is solved through its template fit (its armature '{rig.name}' is not used)"
     names, parents, heads = mesh_io.rig_rest(rig)
-    weights = mesh_io.bone_weights(target, names)
+    weights = mesh_io.bone_weights(obj, names)
     if not weights.any():
-        return None, (f"armature '{rig.name}' weights none of Target '{target.name}''s vertices (no vertex group "
-                      f"named after its {plural(len(names), 'bone')}): limbs turn about their parts' seams")
-    found = rig_pivots(layout, target_rest, heads, parents, weights, names)
-    shown = "; ".join(found.refused[:2]) + (f"; {len(found.refused) - 2} more" if len(found.refused) > 2 else "")
+        return None, (f"armature '{rig.name}' weights none of {who}'s vertices (no vertex group named after "
+                      f"its {plural(len(names), 'bone')})")
+    found = rig_pivots(layout, rest, heads, parents, weights, names)
     if not found.count:
-        return None, (f"none of the joints of Target '{target.name}''s armature '{rig.name}' lies near its parts' "
-                      f"seams ({shown}): limbs turn about their parts' seams (is the armature where the mesh is?)")
-    line = (f"limbs turn about {found.count} joints of Target '{target.name}''s armature '{rig.name}'"
-            + (f"; {plural(len(found.refused), 'part')} about "
-               f"{'its seam' if len(found.refused) == 1 else 'their seams'} ({shown})" if found.refused else ""))
-    return found.by_name(layout.names), line
+        shown = "; ".join(found.refused[:2]) + (f"; {len(found.refused) - 2} more" if len(found.refused) > 2 else "")
+        return None, (f"none of the joints of {who}'s armature '{rig.name}' lies near its parts' seams ({shown}; "
+                      "is the armature where the mesh is?)")
+    found.rig_name = rig.name
+    return found, ""
+
+
+def rig_pivots(inputs, layout, use=True):
+    """(source {part: (3,)}, target {part: (3,)}, report line), world metres: the joints of the
+    Source's and the Target's armatures as the limbs' pivots (``core.pivots``; docs/solver.md
+    "The rigs' joints as the limbs' pivots"). (None, None, why) when ``use`` is off (the rigs'
+    joints setting, batch --no-rigs), either has no armature or none that weights its mesh,
+    or either is solved through a template fit. Reads only."""
+    if not use:
+        return None, None, "limbs turn about their parts' seams (the rigs' joints are turned off)"
+    found = []
+    for role, obj, rest, fitted in (("Source", inputs.source, inputs.source_rest, inputs.source_fit is not None),
+                                    ("Target", inputs.target, inputs.target_rest, inputs.fit is not None)):
+        joints, why = _rig_joints(role, obj, rest, layout, fitted)
+        if joints is None:
+            return None, None, f"{why}: limbs turn about their parts' seams"
+        found.append(joints)
+    both = np.isfinite(found[0].points[:, 0]) & np.isfinite(found[1].points[:, 0])
+    if not both.any():
+        return None, None, "no part has a joint in both armatures: limbs turn about their parts' seams"
+    names = [n for n, ok in zip(layout.names, both) if ok]
+    without = [n for n, ok, parent in zip(layout.names, both, layout.parent) if not ok and parent >= 0]
+    line = (f"limbs turn about {len(names)} joints of armatures '{found[0].rig_name}' (Source '{inputs.source.name}') "
+            f"and '{found[1].rig_name}' (Target '{inputs.target.name}')")
+    if without:
+        why = [r for f in found for r in f.refused if r.split(":", 1)[0] in without][:2]
+        line += (f"; {', '.join(without)} about {'its seam' if len(without) == 1 else 'their seams'}"
+                 + (f" ({'; '.join(why)})" if why else ""))
+    return ({n: found[0].points[layout.names.index(n)] for n in names},
+            {n: found[1].points[layout.names.index(n)] for n in names}, line)
 
 
 def check_source_placement(inputs):

@@ -19,7 +19,7 @@ import numpy as np
 from .. import core
 from ..core import metrics
 from . import mesh_io
-from .common import check_source_placement, gather_inputs, plural, target_pivots
+from .common import check_source_placement, gather_inputs, plural, rig_pivots
 from .jobs import StepJob
 
 #: At most this many frames of a bake are evaluated for the report (metrics cost ~0.1 s a frame).
@@ -210,8 +210,7 @@ class TransferJob(StepJob):
         check_source_placement(inp)   # a rig or object turned off Z: refused, not solved tilted
         layout = core.validate(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons, inp.parts,
                                inp.root, self.settings, names=self.object_names, target_axes=inp.target_axes)
-        self.target_pivots, self.pivot_line = target_pivots(inp.target, inp.target_rest, layout,
-                                                             settings.use_target_rig, inp.fit is not None)
+        self.source_pivots, self.target_pivots, self.pivot_line = rig_pivots(inp, layout, settings.use_rigs)
         # the Source must stand; how core.transfer_pose will turn the Target, for the report
         self.placement = core.placement.place(inp.source_rest, inp.source_rest, inp.target_rest, inp.polygons,
                                               self.settings, self.object_names,
@@ -355,6 +354,7 @@ class TransferJob(StepJob):
                 result = core.transfer_pose(inp.source_rest, posed, inp.target_rest, inp.polygons,
                                             inp.parts, inp.root, self.settings, contacts=groups,
                                             progress=progress, target_axes=inp.target_axes,
+                                            source_pivots=self.source_pivots,
                                             target_pivots=self.target_pivots)
             except core.errors.Cancelled:
                 break  # Esc within the pose: this frame is dropped, nothing half-written
@@ -396,7 +396,8 @@ class TransferJob(StepJob):
                                              scale_root_motion=self.scale_root_motion,
                                              keep_unfiltered=False,   # filtered in place: one copy
                                              target_axes=inp.target_axes,
-                                             target_pivots=self.target_pivots)
+                                             source_pivots=self.source_pivots,
+                                            target_pivots=self.target_pivots)
         finally:
             frames.close()   # the temporary file goes; its frame count stays (progress)
         self.solve_seconds = time.perf_counter() - t0

@@ -215,7 +215,7 @@ class CST_PT_settings(_Sidebar, bpy.types.Panel):
         column = layout.column(align=True)
         column.prop(settings, "filter_strength")
         column.prop(settings, "scale_root_motion")
-        column.prop(settings, "use_target_rig")
+        column.prop(settings, "use_rigs")
         column.prop(settings, "use_scene_range")
         sub = column.column(align=True)
         sub.enabled = not settings.use_scene_range

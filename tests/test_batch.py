@@ -519,8 +519,8 @@ def test_a_range_logs_each_frame_with_the_time_left(demo_blend, tmp_path):
     assert report["mode"] == "animation" and report["frames"]["written"] == [1, 3]
 
 
-def test_a_target_with_an_armature_pivots_on_its_joints_unless_told_not_to(demo_blend, tmp_path):
-    from test_addon_target_rig import _rig_the_target
+def test_rigged_source_and_target_pivot_on_their_joints_unless_told_not_to(demo_blend, tmp_path):
+    from test_addon_rigs import _rig_the_target
 
     bpy.ops.wm.open_mainfile(filepath=str(demo_blend), load_ui=False)
     settings = bpy.context.scene.shape_transfer
@@ -529,11 +529,12 @@ def test_a_target_with_an_armature_pivots_on_its_joints_unless_told_not_to(demo_
     scene = tmp_path / "rigged.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(scene))
     lines = {}
-    for flag in ("--target-rig", "--no-target-rig"):
+    for flag in ("--rigs", "--no-rigs"):
         out = tmp_path / f"{flag[2:]}.blend"
         run = batch([scene, "--source", "average_male", "--target", "fat_male", "--frame", 4, *FAST,
                      flag, "--output", out], tmp_path)
         assert run.returncode == 0, run.stderr[-3000:]
         lines[flag] = json.loads(out.with_suffix(".json").read_text())["rig"]
-    assert lines["--target-rig"] == f"limbs turn about 16 joints of Target 'fat_male''s armature '{rig.name}'"
-    assert lines["--no-target-rig"] == "limbs turn about their parts' seams (the Target's rig joints are turned off)"
+    assert lines["--rigs"] == ("limbs turn about 16 joints of armatures 'average_male_rig' (Source 'average_male') "
+                               f"and '{rig.name}' (Target 'fat_male')")
+    assert lines["--no-rigs"] == "limbs turn about their parts' seams (the rigs' joints are turned off)"

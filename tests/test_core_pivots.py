@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The Target's rig joints as the limbs' pivots (core.pivots; docs/solver.md)."""
+"""The rigs' joints as the limbs' pivots (core.pivots; docs/solver.md)."""
 
 import numpy as np
 import pytest
@@ -10,7 +10,6 @@ from bl_ext.user_default.contact_shape_transfer.core import errors, metrics
 from bl_ext.user_default.contact_shape_transfer.core.initial import posed_by_parts
 from bl_ext.user_default.contact_shape_transfer.core.parts import joints
 from bl_ext.user_default.contact_shape_transfer.core.pivots import rig_pivots
-from bl_ext.user_default.contact_shape_transfer.core.warm_start import part_alignments
 
 
 @pytest.fixture(scope="module")
@@ -50,48 +49,46 @@ def test_a_rig_away_from_its_mesh_gives_no_pivot_and_says_why(topo, layout):
     assert any("thigh.L" in line and "seam radii" in line for line in pv.refused)
 
 
-def test_a_part_with_a_pivot_turns_about_it_carried_by_its_parent(topo, layout):
+def _knee_raise(topo):
     src, tgt = bd.load_body("average_male"), bd.load_body("short_stocky_male")
     posed = bd.skin(topo, src, bd.load_pose("average_male", "knee_raise"))
-    posed = posed[0] if posed.ndim == 3 else posed
-    P = _pivots(topo, layout, tgt).points
-    X = posed_by_parts(layout, src.rest, posed, tgt.rest, pivots=P)   # unblended: rigid parts
-    R, b = part_alignments(layout, tgt.rest, X)
-    for name in ("shin.L", "thigh.R", "forearm.R", "foot.L"):
-        q = layout.names.index(name)
-        par = layout.parent[q]
-        # the pivot moves with the part as with its parent: the joint holds
-        assert np.linalg.norm((R[q] @ P[q] + b[q]) - (R[par] @ P[q] + b[par])) < 1e-9
-    # without pivots the knee's seam is where the chain hangs: the knee joint moves
-    X0 = posed_by_parts(layout, src.rest, posed, tgt.rest)
-    R0, b0 = part_alignments(layout, tgt.rest, X0)
-    q = layout.names.index("shin.L")
-    par = layout.parent[q]
-    assert np.linalg.norm((R0[q] @ P[q] + b0[q]) - (R0[par] @ P[q] + b0[par])) > 0.01
-
-
-def test_the_targets_rig_puts_the_short_stocky_knee_raise_within_the_pve_bound(topo, layout):
-    src, tgt = bd.load_body("average_male"), bd.load_body("short_stocky_male")
-    posed = bd.skin(topo, src, bd.load_pose("average_male", "knee_raise"))
-    posed = posed[0] if posed.ndim == 3 else posed
     gt = bd.ground_truth(topo, "average_male", "short_stocky_male", "knee_raise")
-    gt = gt[0] if gt.ndim == 3 else gt
+    return src, tgt, (posed[0] if posed.ndim == 3 else posed), (gt[0] if gt.ndim == 3 else gt)
+
+
+def test_with_both_rigs_the_start_bends_where_the_targets_rig_does(topo, layout):
+    # the ground truth of a contact-free pose is the Target posed by its own rig with the
+    # Source's joint angles: a start about both rigs' joints lands within a few mm of it,
+    # about the seams it bends his knee 4 edge rings too low
+    src, tgt, posed, gt = _knee_raise(topo)
+    both = (_pivots(topo, layout, src).points, _pivots(topo, layout, tgt).points)
+    seams = metrics.pve(posed_by_parts(layout, src.rest, posed, tgt.rest, 0.0), gt)
+    rigs = metrics.pve(posed_by_parts(layout, src.rest, posed, tgt.rest, 0.0, pivots=both), gt)
+    assert seams > 10.0 and rigs < 3.0, (seams, rigs)
+    # a part only one rig gives a joint keeps the seam rule (a joint without its partner on
+    # the other body would be offset by a gap measured somewhere else)
+    one = (np.full_like(both[0], np.nan), both[1])
+    assert np.array_equal(posed_by_parts(layout, src.rest, posed, tgt.rest, 0.0, pivots=one),
+                          posed_by_parts(layout, src.rest, posed, tgt.rest, 0.0))
+
+
+def test_the_rigs_put_the_short_stocky_knee_raise_within_the_pve_bound(topo, layout):
+    src, tgt, posed, gt = _knee_raise(topo)
     pve = {}
-    for label, pivots in (("seams", None), ("rig", _pivots(topo, layout, tgt).by_name(layout.names))):
-        res = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root,
-                                 target_pivots=pivots)
+    for label, kw in (("seams", {}), ("rigs", {"source_pivots": _pivots(topo, layout, src).by_name(layout.names),
+                                              "target_pivots": _pivots(topo, layout, tgt).by_name(layout.names)})):
+        res = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root, **kw)
         m = metrics.evaluate(res.vertices, tgt.rest, topo.polygons, topo.parts, topo.root, ground_truth=gt)
         assert m["max_depth_nonadjacent_mm"] <= 2.0 and m["volume_error_max_percent"] <= 2.0, (label, m)
         pve[label] = m["pve_mm"]
-    assert pve["seams"] > 10.0      # the rigging-free start: his rig bends the knee 4 rings higher
-    assert pve["rig"] <= 10.0, pve
+    assert pve["seams"] > 10.0 and pve["rigs"] <= 5.0, pve
 
 
 def test_pivots_are_checked_before_any_work(topo):
     src = bd.load_body("average_male")
-    with pytest.raises(errors.InputTypeError, match="not one of the 17 parts"):
+    with pytest.raises(errors.InputTypeError, match="source_pivots: 'knee' is not one of the 17 parts"):
         core.transfer_pose(src.rest, src.rest, src.rest, topo.polygons, topo.parts, topo.root,
-                           target_pivots={"knee": (0.0, 0.0, 0.5)})
+                           source_pivots={"knee": (0.0, 0.0, 0.5)}, target_pivots={})
     with pytest.raises(errors.TransferError):
         core.transfer_pose(src.rest, src.rest, src.rest, topo.polygons, topo.parts, topo.root,
                            target_pivots={"shin.L": (0.0, float("nan"), 0.5)})

@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""Transfer Pose onto a Target with an armature: its joints are the limbs' pivots
-(core.pivots, operators/common.target_pivots), said in the report; off by the setting."""
+"""Transfer Pose with a rigged Source and a rigged Target: their joints are the limbs' pivots
+(core.pivots, operators/common.rig_pivots), said in the report; off by the setting."""
 
 import bpy
 import numpy as np
@@ -31,7 +31,7 @@ def _transfer(settings):
     return mesh_io.posed_vertices(obj), settings.report_lines.split("\n")
 
 
-def test_the_targets_armature_turns_the_limbs_and_the_report_says_so(demo_blend):
+def test_the_rigs_turn_the_limbs_and_the_report_says_so(demo_blend):
     settings = open_demo(demo_blend)
     bpy.context.scene.frame_set(12)
     _, lines = _transfer(settings)
@@ -39,11 +39,12 @@ def test_the_targets_armature_turns_the_limbs_and_the_report_says_so(demo_blend)
     rest = mesh_io.rest_vertices(settings.target)
     rig = _rig_the_target(settings)
     shown, lines = _transfer(settings)
-    assert f"Rig: Limbs turn about 16 joints of Target 'fat_male''s armature '{rig.name}'" in lines, lines
+    assert ("Rig: Limbs turn about 16 joints of armatures 'average_male_rig' (Source 'average_male') and "
+            f"'{rig.name}' (Target 'fat_male')") in lines, lines
     assert np.array_equal(mesh_io.rest_vertices(settings.target), rest)    # the Target is read only
-    settings.use_target_rig = False
+    settings.use_rigs = False
     off, lines = _transfer(settings)
-    assert "Rig: Limbs turn about their parts' seams (the Target's rig joints are turned off)" in lines
+    assert "Rig: Limbs turn about their parts' seams (the rigs' joints are turned off)" in lines
     # the joints moved the limbs: the walk's frame differs by more than the solver's noise
     assert np.linalg.norm(shown - off, axis=1).max() > 0.002
 
@@ -61,3 +62,4 @@ def test_an_armature_that_weights_nothing_or_stands_elsewhere_is_not_used(demo_b
     line = next(line for line in lines if line.startswith("Rig: "))
     assert line.startswith(f"Rig: None of the joints of Target 'fat_male''s armature '{rig.name}' lies near")
     assert "mm from its seam with" in line and "14 more" in line and "is the armature where the mesh is?" in line
+    assert line.endswith(": limbs turn about their parts' seams")
