@@ -194,7 +194,7 @@ def rig_pivots_of(topo, body):
         return None
     from contact_shape_transfer.core.pivots import rig_pivots
     lay = core.part_layout(topo.polygons, topo.parts, topo.root)
-    pv = rig_pivots(lay, target.rest, target.bone_heads, topo.bone_parents, topo.weights, topo.bone_names)
+    pv = rig_pivots(lay, body.rest, body.bone_heads, topo.bone_parents, topo.weights, topo.bone_names)
     return pv.by_name(lay.names)
 
 
