@@ -1,12 +1,13 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The limbs' pivots from the Target's own rig, when it has one (issue #15; docs/solver.md).
+"""The limbs' pivots from a body's own rig, when it has one (issue #15; docs/solver.md).
 
-The method is rigging-free: without a rig, each part's start turns about the centroid of its
+The method is rigging-free: without rigs, each part's start turns about the centroid of its
 seam with its parent, offset as the source's joint is (``core.initial``). But where a rig
 bends a limb is not always where its mesh narrows: MakeHuman's height, age and weight targets
 move the rig's knee up to 80 mm along the leg against the knee's seam (docs/solver.md,
 "Contact-free PVE and the target's rig"), and an animator's Target bends where its rig says.
-So when the Target has an armature, each part whose rig joint is found turns about that joint.
+So when the Source and the Target both have an armature, each part whose joint both rigs give
+turns about the Target's (``core.initial.posed_by_parts``); this module finds a rig's joints.
 
 A part's joint is found from the rig's skin weights, with the bone-name presets only as a
 hint, so any rig works (MPFB2, Mixamo, Rigify, a studio's own): each bone belongs to the part
@@ -17,7 +18,7 @@ preset joint (MPFB2's shoulder01 holds most of the deltoid and enters the upper 
 turns about upperarm01's head, the preset's LeftArm; twist bones, upperleg02 or Rigify's .001
 segments, are neither). The part's pivot is the candidate's head nearest the centroid of the
 part's seam with its parent, if it lies within ``MAX_SEAM_RADII`` seam radii of it (a rig far
-from its mesh gives no pivot, and the part keeps the rigging-free start). Metres, the Target's
+from its mesh gives no pivot, and the part keeps the rigging-free start). Metres, the body's
 rest coordinates.
 """
 
@@ -58,27 +59,27 @@ class RigPivots:
 def bone_parts(layout, bone_parents, weights):
     """(b,) the part each bone belongs to: the part holding most of its weight; a bone
     without weight takes its parent's part (-1 when no ancestor has weight).
-    weights: (n, b) dense or scipy sparse, the Target's skin weights per vertex."""
+    weights: (n, b) dense or scipy sparse, the body's skin weights per vertex."""
     parents = np.asarray(bone_parents, dtype=np.int64)
     b = len(parents)
     mass = np.zeros((b, layout.n_parts))
     W = weights.tocsc() if hasattr(weights, "tocsc") else np.asarray(weights, dtype=np.float64)
     for q, idx in enumerate(layout.members):
         mass[:, q] = np.asarray(W[np.asarray(idx, dtype=np.int64)].sum(axis=0)).ravel()
-    part = np.where(mass.max(axis=1) > 0, mass.argmax(axis=1), -1)
-
-    def resolve(i, seen=()):
-        if part[i] >= 0 or parents[i] < 0 or i in seen:
-            return part[i]
-        return resolve(parents[i], seen + (i,))
-
-    return np.array([resolve(i) for i in range(b)], dtype=np.int64)
+    own = np.where(mass.max(axis=1) > 0, mass.argmax(axis=1), -1)
+    out = own.copy()
+    for i in range(b):
+        j, steps = i, 0
+        while own[j] < 0 and parents[j] >= 0 and steps < b:    # up to an ancestor with weight
+            j, steps = parents[j], steps + 1
+        out[i] = own[j]
+    return out
 
 
 def rig_pivots(layout, rest, bone_heads, bone_parents, weights, bone_names=None):
     """The pivots of ``layout``'s parts from a rig (a RigPivots).
 
-    rest: (n, 3) the Target's rest vertices; bone_heads: (b, 3) the rig's rest bone heads in
+    rest: (n, 3) the body's rest vertices; bone_heads: (b, 3) the rig's rest bone heads in
     the same coordinates (metres); bone_parents: (b,) parent index, -1 = root; weights:
     (n, b) skin weights (dense or scipy sparse; a vertex's row need not sum to 1);
     bone_names: optional, for the report lines."""
