@@ -21,7 +21,8 @@ from .parts import joints
 from .warm_start import blended_motion, part_alignments
 
 
-def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height=None, weights=None):
+def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height=None, weights=None,
+                   pivots=None):
     """The target's rest shape posed part by part with the source's part rotations (n, 3).
 
     The root part's centroid goes to the posed source's root centroid; each child
@@ -33,7 +34,12 @@ def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height
     per-vertex blend of the part motions (``warm_start.blend_weights``), so seams
     start closed instead of torn. If ground_height is given, the result is
     shifted vertically so that its lowest vertex is as high above the ground as
-    the posed source's lowest vertex.
+    the posed source's lowest vertex. pivots: optional pair of (p, 3) arrays in metres, the
+    Source's and the Target's rig joints (in ``source_rest``'s and ``target_rest``'s frames;
+    NaN rows: none; ``core.pivots``): a part both rigs give a joint turns about the Target's,
+    carried by its parent, offset as the source's child is at the Source's joint (what the
+    parts' rigid fits disagree by there: a clavicle's lift of the shoulder, not a misplaced
+    knee).
     """
     sr = np.asarray(source_rest, dtype=np.float64)
     sp = np.asarray(source_posed, dtype=np.float64)
@@ -51,10 +57,13 @@ def posed_by_parts(layout, source_rest, source_posed, target_rest, ground_height
             o[q] = sp[layout.members[r]].mean(axis=0) - R[q] @ Jt[q]
         else:
             par = layout.parent[q]
-            jq = A[par] @ Jt[q] + o[par]     # the joint, carried by the parent
+            js, jt = Js[q], Jt[q]
+            if pivots is not None and np.isfinite(pivots[0][q, 0]) and np.isfinite(pivots[1][q, 0]):
+                js, jt = pivots[0][q], pivots[1][q]
+            jq = A[par] @ jt + o[par]     # the joint, carried by the parent
             # where the source's child puts its joint, relative to its parent's image
-            gap = (R[par] @ Js[q] + b[par]) - (R[q] @ Js[q] + b[q])
-            o[q] = jq - R[q] @ Jt[q] - scale * gap
+            gap = (R[par] @ js + b[par]) - (R[q] @ js + b[q])
+            o[q] = jq - R[q] @ jt - scale * gap
     if weights is None:
         lab = layout.label
         X = np.einsum("nij,nj->ni", A[lab], tr) + o[lab]
