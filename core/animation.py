@@ -241,6 +241,9 @@ class PinnedEnergyModel(EnergyModel):
     #: so it halves the deepest one, at two inside queries a step: onto the fat female the
     #: last 1-2 mm took 0.9 of her 2.3 push-outs a frame (docs/mocap.md, "Session 10").
     push_depth = minimize_fast.DEPTH_BOUND
+    #: The push-outs' steps use the one-sided model of their push rows
+    #: (``minimize_fast._push_step``).
+    one_sided_push = True
 
     def __init__(self, *args, pin_weight=1.0, pin_tolerance=0.0005, clearance_weight=1.0, **kw):
         super().__init__(*args, **kw)

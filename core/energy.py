@@ -121,6 +121,14 @@ class EnergyModel:
         e["total"] = float(sum(self.weights[k] * e[k] for k in TERMS))
         return e
 
+    def push_rows(self, V, pen):
+        """How many of ``contact_residuals``' first rows push vertices out (of parts, then
+        of the ground): one-sided rows, zero once a vertex is outside."""
+        k = len(pen.vertex) if self.weights["repulsion"] > 0 else 0
+        if self.weights["ground_repulsion"] > 0:
+            k += int(np.count_nonzero(V[:, 2] < self.ground))
+        return k
+
     def contact_residuals(self, V, pen, attraction_margin=0.0, repulsion_margin=0.0,
                           repulsion_scale=1.0, no_attract=None, ground_scale=None, jacobian=True):
         """Weighted contact residuals r (k,) and their Jacobian J (k, 3p + 3) w.r.t.

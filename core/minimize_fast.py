@@ -155,7 +155,7 @@ def _set_volumes(model, X, s):
 
 
 def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=None, pen=None,
-                  creases=False):
+                  creases=False, one_sided=False):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -167,6 +167,7 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
     pen: the exact penetrations of V if the caller has them (their surfaces are reused).
     creases: also act on flexion-crease overlaps (``rigid_penetrations``); the returned
     penetrations are always all of them.
+    one_sided: the step's linear model drops the push rows it brings outside (``_push_step``).
     """
     from .rigid import motion_hessian, part_transforms
 
@@ -191,6 +192,10 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         f0 = float(r @ r)
         H = J.T @ J
         g = J.T @ r
+        hinge = None
+        if one_sided:
+            hinge = np.zeros(len(r), dtype=bool)
+            hinge[:model.push_rows(V, act)] = True
         M = s.motion_weight * motion_hessian(model.layout, V, c)
         # no rotation-translation coupling in the damping: otherwise a large rotation
         # of the whole body undone by a translation looks like a small motion
@@ -207,7 +212,10 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
                 lam *= 10.0
                 continue
             # trust region by damping: at most max_step_angle per part per step
-            delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
+            if hinge is None:
+                delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
+            else:
+                delta, lam_eff = _push_step(J, r, hinge, H, g, M, lam, s.max_step_angle)
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
@@ -231,6 +239,26 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
     if moved and exact:
         pen = cm.penetrations(V)
     return V, pen
+
+
+def _push_step(J, r, hinge, H, g, M, lam, max_angle, rounds=20):
+    """``_damped_step`` on the push rows' one-sided model: a push row (``hinge``) counts
+    only while its linearised residual r + J d stays positive, as its energy does (a vertex
+    pushed past the surface has none). The plain model also pulls the rows it pushes out
+    back to zero, so a part moves by about the mean depth of its penetrating vertices and
+    the deepest is left half way (5.7 -> 2.0 -> 1.3 -> 0.7 mm, a push-out each, onto the fat
+    female); this one is the minimiser of the convex piecewise-quadratic model the energy
+    has, found by re-solving on the rows the last step leaves positive until they repeat."""
+    d, l = _damped_step(H, M, g, lam, max_angle)
+    active = np.ones(len(r), dtype=bool)
+    for _ in range(rounds):
+        now = ~hinge | (r + J @ d > 0.0)
+        if np.array_equal(now, active):
+            break
+        active = now
+        Ja, ra = J[active], r[active]
+        d, l = _damped_step(Ja.T @ Ja, M, Ja.T @ ra, lam, max_angle)
+    return d, l
 
 
 def _damped_step(H, M, g, lam, max_angle):
@@ -807,6 +835,7 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
     # push_depth``); below the ground always at separation_depth (the body is lifted
     # rigidly, its pinned soles are not reshaped by the local rounds)
     push_depth = max(s.separation_depth, getattr(model, "push_depth", 0.0))
+    one_sided = bool(getattr(model, "one_sided_push", False))
     if s.separation_steps:
         # attraction and repulsion balance with a hand a few mm inside a rounder belly;
         # no penetration wins: rigid push-out steps with the attraction off (one step
@@ -822,7 +851,8 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
                 break
             deep = deep_inside(V, pen)
             V, pen = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
+                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True,
+                                   one_sided=one_sided)
             changed = True
             if worst(V, pen) < keep[0]:
                 keep = (worst(V, pen), V, pen)
@@ -839,7 +869,8 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         if s.separation_steps and (below or (len(pen.depth) and pen.depth.max() > push_depth)):
             deep = deep_inside(V, pen)
             V2, pen2 = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                     ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
+                                     ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True,
+                                     one_sided=one_sided)
             if worst(V2, pen2) < worst(V, pen):
                 V, pen = V2, pen2
     if s.seam_rings:
