@@ -203,6 +203,9 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         M[:-3, -3:] = 0.0
         accepted = False
         lab = model.layout.label
+        # the trials of this step differ in their damping only: one decomposition for all
+        Li = _metric_inverse(M)
+        damped = _damped_steps(H, M, g, Li) if hinge is None else None
         refused = None   # the damping of a step refused by its energy
         for _try in range(5):
             if refused is not None and lam <= refused:
@@ -213,9 +216,9 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
                 continue
             # trust region by damping: at most max_step_angle per part per step
             if hinge is None:
-                delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
+                delta, lam_eff = damped(lam, s.max_step_angle)
             else:
-                delta, lam_eff = _push_step(J, r, hinge, H, g, M, lam, s.max_step_angle)
+                delta, lam_eff = _push_step(J, r, hinge, H, g, M, lam, s.max_step_angle, Li)
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
@@ -241,7 +244,7 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
     return V, pen
 
 
-def _push_step(J, r, hinge, H, g, M, lam, max_angle, rounds=20):
+def _push_step(J, r, hinge, H, g, M, lam, max_angle, Li, rounds=20):
     """``_damped_step`` on the push rows' one-sided model: a push row (``hinge``) counts
     only while its linearised residual r + J d stays positive, as its energy does (a vertex
     pushed past the surface has none). The plain model also pulls the rows it pushes out
@@ -249,7 +252,7 @@ def _push_step(J, r, hinge, H, g, M, lam, max_angle, rounds=20):
     the deepest is left half way (5.7 -> 2.0 -> 1.3 -> 0.7 mm, a push-out each, onto the fat
     female); this one is the minimiser of the convex piecewise-quadratic model the energy
     has, found by re-solving on the rows the last step leaves positive until they repeat."""
-    d, l = _damped_step(H, M, g, lam, max_angle)
+    d, l = _damped_steps(H, M, g, Li)(lam, max_angle)
     active = np.ones(len(r), dtype=bool)
     for _ in range(rounds):
         now = ~hinge | (r + J @ d > 0.0)
@@ -257,8 +260,16 @@ def _push_step(J, r, hinge, H, g, M, lam, max_angle, rounds=20):
             break
         active = now
         Ja, ra = J[active], r[active]
-        d, l = _damped_step(Ja.T @ Ja, M, Ja.T @ ra, lam, max_angle)
+        d, l = _damped_steps(Ja.T @ Ja, M, Ja.T @ ra, Li)(lam, max_angle)
     return d, l
+
+
+def _metric_inverse(M):
+    """The inverse of M's Cholesky factor, or None if M is not positive definite."""
+    try:
+        return np.linalg.inv(np.linalg.cholesky(M))
+    except np.linalg.LinAlgError:
+        return None
 
 
 def _damped_step(H, M, g, lam, max_angle):
@@ -272,18 +283,22 @@ def _damped_step(H, M, g, lam, max_angle):
     the damping shortens those directions first, and the step moves continuously with its
     inputs. l is found by bisection in log l on the eigen-decomposition of H in M's metric
     (H + l M = L (A + l I) L^T), so each trial l costs a matrix-vector product."""
+    return _damped_steps(H, M, g)(lam, max_angle)
+
+
+def _damped_steps(H, M, g, Li=False):
+    """``_damped_step`` for H, M, g as a function of (lam, max_angle): the decomposition is
+    made once, for all the trials of one Gauss-Newton step (they differ in lam only).
+    Li: ``_metric_inverse(M)`` if the caller has it."""
     n = len(g)
     Hr = H + 1e-12 * np.eye(n)
-    try:
-        Lc = np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        Lc = None
-    if Lc is None:
+    if Li is False:
+        Li = _metric_inverse(M)
+    if Li is None:
         def step(l):
             d = -np.linalg.solve(Hr + l * M, g)
             return d, float(np.linalg.norm(d[:-3].reshape(-1, 3), axis=1).max())
     else:
-        Li = np.linalg.inv(Lc)
         A = Li @ Hr @ Li.T
         w, Q = np.linalg.eigh(0.5 * (A + A.T))
         B = Li.T @ Q                       # step(l) = -B diag(1 / (w + l)) B^T g
@@ -293,25 +308,28 @@ def _damped_step(H, M, g, lam, max_angle):
             d = -B @ (cg / (w + l))
             return d, float(np.linalg.norm(d[:-3].reshape(-1, 3), axis=1).max())
 
-    d, big = step(lam)
-    if big <= max_angle:
-        return d, lam
-    lo, hi = lam, lam
-    for _ in range(60):
-        hi *= 4.0
-        d, big = step(hi)
+    def solve(lam, max_angle):
+        d, big = step(lam)
         if big <= max_angle:
-            break
-    else:
-        return d * (max_angle / big), hi
-    for _ in range(45):
-        mid = np.sqrt(lo * hi)
-        if step(mid)[1] > max_angle:
-            lo = mid
+            return d, lam
+        lo, hi = lam, lam
+        for _ in range(60):
+            hi *= 4.0
+            d, big = step(hi)
+            if big <= max_angle:
+                break
         else:
-            hi = mid
-    d, big = step(hi)
-    return (d * min(1.0, max_angle / big) if big > 0 else d), hi
+            return d * (max_angle / big), hi
+        for _ in range(45):
+            mid = np.sqrt(lo * hi)
+            if step(mid)[1] > max_angle:
+                lo = mid
+            else:
+                hi = mid
+        d, big = step(hi)
+        return (d * min(1.0, max_angle / big) if big > 0 else d), hi
+
+    return solve
 
 
 #: The deepest a vertex may be inside another part or below the ground in a result (m):
