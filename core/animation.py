@@ -237,12 +237,15 @@ class PinnedEnergyModel(EnergyModel):
     #: The final rigid push-outs of a frame stop at this depth (m), not at the settings'
     #: separation_depth: the frame's local contact rounds push out everything deeper than
     #: touch_depth (= separation_depth here) in the solves they run anyway for the contact
-    #: pairs. A push-out moves a part by about the mean depth of its penetrating vertices,
-    #: so it halves the deepest one, at two inside queries a step: onto the fat female the
-    #: last 1-2 mm took 0.9 of her 2.3 push-outs a frame (docs/mocap.md, "Session 10").
+    #: pairs. (Set when a push-out moved a part by about the mean depth of its penetrating
+    #: vertices: the last 1-2 mm took 0.9 of the fat female's 2.3 push-outs a frame;
+    #: docs/mocap.md, "Session 10".)
     push_depth = minimize_fast.DEPTH_BOUND
-    #: The push-outs' steps use the one-sided model of their push rows
-    #: (``minimize_fast._push_step``).
+    #: The push-outs' steps drop the push rows their linear model brings outside
+    #: (``minimize_fast._push_step``), so one step reaches the deepest vertex instead of
+    #: halving it: 1.66 -> 0.76 push-outs a warm frame onto the fat female (docs/mocap.md,
+    #: "Session 11"). Single poses keep the plain step: their continuity and contact-pose
+    #: cases were not measured with it.
     one_sided_push = True
 
     def __init__(self, *args, pin_weight=1.0, pin_tolerance=0.0005, clearance_weight=1.0, **kw):

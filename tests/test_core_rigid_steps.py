@@ -37,6 +37,31 @@ def test_the_damped_step_is_the_least_damped_one_within_the_trust_region(seed):
     assert lam3 == lam and np.allclose(d3, -np.linalg.solve(H + lam * M + 1e-12 * np.eye(n), g * 1e-6))
 
 
+def test_a_one_sided_push_step_reaches_the_deepest_row():
+    # one part pushed straight up out of a surface: rows r_i - t_z (depths 1..8 mm), the
+    # plain step lifts it by their mean, the one-sided one until none is left inside
+    depth = np.linspace(0.001, 0.008, 8)
+    n = 3 + 3
+    J = np.zeros((len(depth), n))
+    J[:, -1] = -1.0
+    M = 1e-6 * np.eye(n)
+    H, g = J.T @ J, J.T @ depth
+    plain, _ = minimize_fast._damped_step(H, M, g, 1.0, 0.25)
+    assert plain[-1] == pytest.approx(depth.mean(), rel=1e-4)
+    Li = minimize_fast._metric_inverse(M)
+    d, lam = minimize_fast._push_step(J, depth, np.ones(len(depth), dtype=bool), H, g, M, 1.0, 0.25, Li)
+    assert lam == 1.0 and d[-1] == pytest.approx(depth.max(), rel=1e-4)
+    # rows that are not push rows stay equations: with a pin row at t_z = 0 the step is the
+    # minimiser of sum over the rows still inside (d_i - t)^2 + t^2 (6, 7, 8 mm -> 5.25 mm)
+    Jp = np.vstack([J, -J[:1]])
+    rp = np.r_[depth, 0.0]
+    hinge = np.r_[np.ones(len(depth), dtype=bool), False]
+    d, _ = minimize_fast._push_step(Jp, rp, hinge, Jp.T @ Jp, Jp.T @ rp, M, 1.0, 0.25, Li)
+    inside = depth > d[-1]
+    assert d[-1] == pytest.approx(depth[inside].sum() / (inside.sum() + 1), rel=1e-4)
+    assert d[-1] == pytest.approx(0.00525, rel=1e-3)
+
+
 @pytest.fixture(scope="module")
 def u_tube():
     # arms p0 and p2 parallel along x, axes 0.15 m apart, 6 cm thick (as in test_core_unmet)
