@@ -155,7 +155,7 @@ def _set_volumes(model, X, s):
 
 
 def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=None, pen=None,
-                  creases=False):
+                  creases=False, one_sided=False):
     """Damped Gauss-Newton on the rigid parameters; returns (V, penetrations of V).
 
     The damping is the vertex motion itself (motion_weight * sum |dv|^2, see
@@ -167,6 +167,7 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
     pen: the exact penetrations of V if the caller has them (their surfaces are reused).
     creases: also act on flexion-crease overlaps (``rigid_penetrations``); the returned
     penetrations are always all of them.
+    one_sided: the step's linear model drops the push rows it brings outside (``_push_step``).
     """
     from .rigid import motion_hessian, part_transforms
 
@@ -191,6 +192,10 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         f0 = float(r @ r)
         H = J.T @ J
         g = J.T @ r
+        hinge = None
+        if one_sided:
+            hinge = np.zeros(len(r), dtype=bool)
+            hinge[:model.push_rows(V, act)] = True
         M = s.motion_weight * motion_hessian(model.layout, V, c)
         # no rotation-translation coupling in the damping: otherwise a large rotation
         # of the whole body undone by a translation looks like a small motion
@@ -198,6 +203,9 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
         M[:-3, -3:] = 0.0
         accepted = False
         lab = model.layout.label
+        # the trials of this step differ in their damping only: one decomposition for all
+        Li = _metric_inverse(M)
+        damped = _damped_steps(H, M, g, Li) if hinge is None else None
         refused = None   # the damping of a step refused by its energy
         for _try in range(5):
             if refused is not None and lam <= refused:
@@ -207,7 +215,10 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
                 lam *= 10.0
                 continue
             # trust region by damping: at most max_step_angle per part per step
-            delta, lam_eff = _damped_step(H, M, g, lam, s.max_step_angle)
+            if hinge is None:
+                delta, lam_eff = damped(lam, s.max_step_angle)
+            else:
+                delta, lam_eff = _push_step(J, r, hinge, H, g, M, lam, s.max_step_angle, Li)
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
@@ -233,6 +244,34 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
     return V, pen
 
 
+def _push_step(J, r, hinge, H, g, M, lam, max_angle, Li, rounds=20):
+    """``_damped_step`` on the push rows' one-sided model: a push row (``hinge``) counts
+    only while its linearised residual r + J d stays positive, as its energy does (a vertex
+    pushed past the surface has none). The plain model also pulls the rows it pushes out
+    back to zero, so a part moves by about the mean depth of its penetrating vertices and
+    the deepest is left half way (5.7 -> 2.0 -> 1.3 -> 0.7 mm, a push-out each, onto the fat
+    female); this one is the minimiser of the convex piecewise-quadratic model the energy
+    has, found by re-solving on the rows the last step leaves positive until they repeat."""
+    d, l = _damped_steps(H, M, g, Li)(lam, max_angle)
+    active = np.ones(len(r), dtype=bool)
+    for _ in range(rounds):
+        now = ~hinge | (r + J @ d > 0.0)
+        if np.array_equal(now, active):
+            break
+        active = now
+        Ja, ra = J[active], r[active]
+        d, l = _damped_steps(Ja.T @ Ja, M, Ja.T @ ra, Li)(lam, max_angle)
+    return d, l
+
+
+def _metric_inverse(M):
+    """The inverse of M's Cholesky factor, or None if M is not positive definite."""
+    try:
+        return np.linalg.inv(np.linalg.cholesky(M))
+    except np.linalg.LinAlgError:
+        return None
+
+
 def _damped_step(H, M, g, lam, max_angle):
     """The damped Gauss-Newton step -(H + l M)^-1 g with the smallest l >= lam whose step
     turns no part by more than ``max_angle`` (radians); returns (step, l).
@@ -244,18 +283,22 @@ def _damped_step(H, M, g, lam, max_angle):
     the damping shortens those directions first, and the step moves continuously with its
     inputs. l is found by bisection in log l on the eigen-decomposition of H in M's metric
     (H + l M = L (A + l I) L^T), so each trial l costs a matrix-vector product."""
+    return _damped_steps(H, M, g)(lam, max_angle)
+
+
+def _damped_steps(H, M, g, Li=False):
+    """``_damped_step`` for H, M, g as a function of (lam, max_angle): the decomposition is
+    made once, for all the trials of one Gauss-Newton step (they differ in lam only).
+    Li: ``_metric_inverse(M)`` if the caller has it."""
     n = len(g)
     Hr = H + 1e-12 * np.eye(n)
-    try:
-        Lc = np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        Lc = None
-    if Lc is None:
+    if Li is False:
+        Li = _metric_inverse(M)
+    if Li is None:
         def step(l):
             d = -np.linalg.solve(Hr + l * M, g)
             return d, float(np.linalg.norm(d[:-3].reshape(-1, 3), axis=1).max())
     else:
-        Li = np.linalg.inv(Lc)
         A = Li @ Hr @ Li.T
         w, Q = np.linalg.eigh(0.5 * (A + A.T))
         B = Li.T @ Q                       # step(l) = -B diag(1 / (w + l)) B^T g
@@ -265,25 +308,28 @@ def _damped_step(H, M, g, lam, max_angle):
             d = -B @ (cg / (w + l))
             return d, float(np.linalg.norm(d[:-3].reshape(-1, 3), axis=1).max())
 
-    d, big = step(lam)
-    if big <= max_angle:
-        return d, lam
-    lo, hi = lam, lam
-    for _ in range(60):
-        hi *= 4.0
-        d, big = step(hi)
+    def solve(lam, max_angle):
+        d, big = step(lam)
         if big <= max_angle:
-            break
-    else:
-        return d * (max_angle / big), hi
-    for _ in range(45):
-        mid = np.sqrt(lo * hi)
-        if step(mid)[1] > max_angle:
-            lo = mid
+            return d, lam
+        lo, hi = lam, lam
+        for _ in range(60):
+            hi *= 4.0
+            d, big = step(hi)
+            if big <= max_angle:
+                break
         else:
-            hi = mid
-    d, big = step(hi)
-    return (d * min(1.0, max_angle / big) if big > 0 else d), hi
+            return d * (max_angle / big), hi
+        for _ in range(45):
+            mid = np.sqrt(lo * hi)
+            if step(mid)[1] > max_angle:
+                lo = mid
+            else:
+                hi = mid
+        d, big = step(hi)
+        return (d * min(1.0, max_angle / big) if big > 0 else d), hi
+
+    return solve
 
 
 #: The deepest a vertex may be inside another part or below the ground in a result (m):
@@ -807,6 +853,7 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
     # push_depth``); below the ground always at separation_depth (the body is lifted
     # rigidly, its pinned soles are not reshaped by the local rounds)
     push_depth = max(s.separation_depth, getattr(model, "push_depth", 0.0))
+    one_sided = bool(getattr(model, "one_sided_push", False))
     if s.separation_steps:
         # attraction and repulsion balance with a hand a few mm inside a rounder belly;
         # no penetration wins: rigid push-out steps with the attraction off (one step
@@ -822,7 +869,8 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
                 break
             deep = deep_inside(V, pen)
             V, pen = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
+                                   ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True,
+                                   one_sided=one_sided)
             changed = True
             if worst(V, pen) < keep[0]:
                 keep = (worst(V, pen), V, pen)
@@ -839,7 +887,8 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         if s.separation_steps and (below or (len(pen.depth) and pen.depth.max() > push_depth)):
             deep = deep_inside(V, pen)
             V2, pen2 = contact_solve(model, V, s, 1, exact=True, attract=not deep,
-                                     ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True)
+                                     ground_boost=_ground_scale(s, push_out=True), pen=pen, creases=True,
+                                     one_sided=one_sided)
             if worst(V2, pen2) < worst(V, pen):
                 V, pen = V2, pen2
     if s.seam_rings:
