@@ -208,7 +208,7 @@ def build_parser(core) -> argparse.ArgumentParser:
             else:
                 g.add_argument(opt, dest=f"anim_{name}", type=kind, default=None,
                                metavar=kind.__name__.upper(), help=f"default {default}")
-    g.add_argument("--rigs", action=argparse.BooleanOptionalAction, default=True,
+    g.add_argument("--rigs", action=argparse.BooleanOptionalAction, default=None,
                    help="turn the limbs about the joints of the source's and the target's armatures when "
                         "both have one (default; --no-rigs: about the parts' seams, rigging-free)")
     g.add_argument("--per-frame", action="store_true",
@@ -618,7 +618,8 @@ class Batch:
             common = importlib.import_module(self.pkg.__name__ + ".operators.common")
             who = types.SimpleNamespace(source=source, source_rest=src_rest, source_fit=sfit, target=target,
                                         target_rest=tgt_rest, fit=fit)
-            self.source_pivots, self.target_pivots, self.pivot_line = common.rig_pivots(who, layout, self.args.rigs)
+            self.source_pivots, self.target_pivots, self.pivot_line = common.rig_pivots(
+                who, layout, self.args.rigs is not False)
         except (core.TransferError, mio.MeshInputError) as exc:
             raise BatchError(str(exc))
         for line in self.placement:
