@@ -668,7 +668,7 @@ def transfer_animation(source_rest, source_frames, target_rest, polygons, parts,
     pivots = _pivots(source_pivots, target_pivots, layout.names)
     if pivots is not None:
         pivots = (pivots[0], placed.apply(pivots[1]))
-        have = np.isfinite(pivots[1][:, 0])
+        have = np.isfinite(pivots[0][:, 0]) & np.isfinite(pivots[1][:, 0])   # NaN rows are no input
         pivots_aligned = ({layout.names[q]: pivots[0][q] for q in np.flatnonzero(have)},
                           {layout.names[q]: pivots[1][q] for q in np.flatnonzero(have)})
     else:

@@ -92,3 +92,13 @@ def test_pivots_are_checked_before_any_work(topo):
     with pytest.raises(errors.TransferError):
         core.transfer_pose(src.rest, src.rest, src.rest, topo.polygons, topo.parts, topo.root,
                            target_pivots={"shin.L": (0.0, float("nan"), 0.5)})
+
+
+def test_an_animation_with_a_joint_only_one_rig_has_keeps_that_part_on_its_seam(topo, layout):
+    src, tgt = bd.load_body("average_male"), bd.load_body("child")
+    walk = bd.skin(topo, src, bd.load_pose("average_male", "walk"))[:2]
+    source = _pivots(topo, layout, src).by_name(layout.names)
+    del source["shin.L"]            # the Target's rig has a knee, the Source's none
+    res = core.transfer_animation(src.rest, walk, tgt.rest, topo.polygons, topo.parts, topo.root,
+                                  source_pivots=source, target_pivots=_pivots(topo, layout, tgt).by_name(layout.names))
+    assert len(res.frames) == 2 and np.isfinite(np.asarray(res.frames)).all()
