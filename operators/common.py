@@ -224,7 +224,7 @@ def gather_inputs(settings, need_parts=True, for_fit=False) -> Inputs:
 
 
 def _rig_joints(role, obj, rest, layout, fitted):
-    """(core.pivots.RigPivots, "") of ``obj``'s armature, or (None, why not)."""
+    """(core.pivots.RigPivots, the armature's name) of ``obj``'s armature, or (None, why not)."""
     from ..core.pivots import rig_pivots
 
     rig = mesh_io.armature_of(obj)
@@ -243,8 +243,7 @@ def _rig_joints(role, obj, rest, layout, fitted):
         shown = "; ".join(found.refused[:2]) + (f"; {len(found.refused) - 2} more" if len(found.refused) > 2 else "")
         return None, (f"none of the joints of {who}'s armature '{rig.name}' lies near its parts' seams ({shown}; "
                       "is the armature where the mesh is?)")
-    found.rig_name = rig.name
-    return found, ""
+    return found, rig.name
 
 
 def rig_pivots(inputs, layout, use=True):
@@ -255,20 +254,21 @@ def rig_pivots(inputs, layout, use=True):
     or either is solved through a template fit. Reads only."""
     if not use:
         return None, None, "limbs turn about their parts' seams (the rigs' joints are turned off)"
-    found = []
+    found, rigs = [], []
     for role, obj, rest, fitted in (("Source", inputs.source, inputs.source_rest, inputs.source_fit is not None),
                                     ("Target", inputs.target, inputs.target_rest, inputs.fit is not None)):
-        joints, why = _rig_joints(role, obj, rest, layout, fitted)
+        joints, said = _rig_joints(role, obj, rest, layout, fitted)
         if joints is None:
-            return None, None, f"{why}: limbs turn about their parts' seams"
+            return None, None, f"{said}: limbs turn about their parts' seams"
         found.append(joints)
+        rigs.append(said)
     both = np.isfinite(found[0].points[:, 0]) & np.isfinite(found[1].points[:, 0])
     if not both.any():
         return None, None, "no part has a joint in both armatures: limbs turn about their parts' seams"
     names = [n for n, ok in zip(layout.names, both) if ok]
     without = [n for n, ok, parent in zip(layout.names, both, layout.parent) if not ok and parent >= 0]
-    line = (f"limbs turn about {len(names)} joints of armatures '{found[0].rig_name}' (Source '{inputs.source.name}') "
-            f"and '{found[1].rig_name}' (Target '{inputs.target.name}')")
+    line = (f"limbs turn about {len(names)} joints of armatures '{rigs[0]}' (Source '{inputs.source.name}') "
+            f"and '{rigs[1]}' (Target '{inputs.target.name}')")
     if without:
         why = [r for f in found for r in f.refused if r.split(":", 1)[0] in without][:2]
         line += (f"; {', '.join(without)} about {'its seam' if len(without) == 1 else 'their seams'}"

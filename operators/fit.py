@@ -26,11 +26,6 @@ from .transfer import TransferDriver
 FIT_LIMIT_MM = 1.5
 
 
-def _rig(armature):
-    """(names, (b,) parent indices, (b, 3) rest heads in world metres) of an armature object."""
-    return mesh_io.rig_rest(armature)
-
-
 def rig_landmarks_of(source, target, template_rest):
     """The pre-pose's landmarks from the Source's and the Target's armatures
     (``core.rig_landmarks``): (RigLandmarks or None, a line for the report saying which
@@ -50,9 +45,9 @@ def rig_landmarks_of(source, target, template_rest):
     elif source_rig is None:
         return None, f"the Source '{source.name}' has no armature: fitted without pre-pose"
     names, weights = mesh_io.vertex_group_weights(source)
-    s_names, s_parents, s_heads = _rig(source_rig)
+    s_names, s_parents, s_heads = mesh_io.rig_rest(source_rig)
     if character_rig is not None and character_rig.type == 'ARMATURE':
-        c_names, _, c_heads = _rig(character_rig)
+        c_names, _, c_heads = mesh_io.rig_rest(character_rig)
         marks, why = rig_landmarks.rig_landmarks(s_names, s_parents, s_heads, c_names, c_heads, names, weights,
                                                  template_rest)
         if marks is not None:
