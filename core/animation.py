@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import errors, frame_store, inputs, minimize_fast, minimize_paper, rigid, transfer
-from .contacts import GROUND, ContactGroup, _detect, body_height, never_attract_mask
+from .contacts import GROUND, ContactGroup, _close_pairs, _detect, body_height, never_attract_mask
 from .energy import TERMS, EnergyModel
 from .mesh import frame_anchors
 from .metrics import GROUND_CONTACT_HEIGHT, MM, sequence_metrics
@@ -157,12 +157,13 @@ def detect_animation_contacts(source_rest, source_frames, polygons, parts, root,
     s_parts = copy.copy(s)
     s_parts.use_ground = False   # ground contacts are taken on every frame below
     last = {}
+    rest_pairs = _close_pairs(lay, rest, t, excl)   # the same on every frame
     for fr in range(nf):
         X = F[fr]
         if fr in detected:
             # one pose's contacts, exactly as detect_contacts defines them
             last = {}
-            for g in _detect(rest, X, lay, s_parts, excl):
+            for g in _detect(rest, X, lay, s_parts, excl, rest_pairs):
                 if not g.is_ground:
                     last[(g.parts[0], g.parts[1], not g.pose_driven)] = np.asarray(g.pairs, dtype=np.int32)
         for key, pr in last.items():

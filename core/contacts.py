@@ -139,12 +139,15 @@ def detect_contacts(source_rest, source_posed, polygons, parts, root, settings=N
     return _detect(rest, posed, lay, s, excl)
 
 
-def _detect(rest, posed, lay, s, excl=None):
+def _detect(rest, posed, lay, s, excl=None, rest_pairs=None):
     """detect_contacts on checked inputs: (n, 3) float64 arrays, the layout, checked
-    Settings and the never-attract mask (or None)."""
+    Settings and the never-attract mask (or None). rest_pairs: ``_close_pairs`` of the
+    rest at the threshold with that mask, when the caller has them (an animation's
+    frames share one rest: half of its detection time was the rest's pairs again)."""
     t = s.threshold(body_height(rest))
     posed_pairs = _close_pairs(lay, posed, t, excl)
-    rest_pairs = _close_pairs(lay, rest, t, excl)
+    if rest_pairs is None:
+        rest_pairs = _close_pairs(lay, rest, t, excl)
     label = lay.label
     # (vertex, other part) already in contact at rest -> shape-driven
     rest_key = set((rest_pairs[:, 0] * lay.n_parts + label[rest_pairs[:, 1]]).tolist())
