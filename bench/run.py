@@ -185,6 +185,13 @@ def _timed(fn, repeat: bool):
 #: the cst methods turn the limbs about the rigs' joints (``core.pivots``), as the add-on
 #: does when the Source and the Target have armatures; ``--rigs without`` measures rig-free
 USE_RIGS = True
+#: ``--set name=value,...``: Settings fields the cst methods run with (experiments; the JSON
+#: records them); empty: the defaults, what the add-on runs
+SETTINGS_OVERRIDES: dict = {}
+
+
+def cst_settings(method):
+    return core.Settings(minimizer=method.split("-", 1)[1], **SETTINGS_OVERRIDES)
 
 
 def rig_pivots_of(topo, body):
@@ -240,8 +247,7 @@ class TargetRig:
                 return None, None
             return _timed(lambda: self.sd.transfer(source_posed), repeat)
         if method in CST_METHODS:
-            settings = settings_cache.setdefault(
-                method, core.Settings(minimizer=method.split("-", 1)[1]))
+            settings = settings_cache.setdefault(method, cst_settings(method))
             if method not in MEMORY_DONE:
                 # the first call of the run (cold caches), measured apart from the timing
                 MEMORY_DONE.add(method)
@@ -322,7 +328,7 @@ def _aggregate(per_frame: list, frames_out: np.ndarray | None, seconds: list) ->
 def _animate(rig, method, posed, settings_cache):
     """cst on a whole sequence with ``core.transfer_animation`` (warm starts, temporal terms):
     (frames (f, n, 3), seconds per frame, per-frame extras)."""
-    settings = settings_cache.setdefault(method, core.Settings(minimizer=method.split("-", 1)[1]))
+    settings = settings_cache.setdefault(method, cst_settings(method))
     t0 = time.perf_counter()
     result = core.transfer_animation(rig.source.rest, posed, rig.target.rest, rig.topo.polygons,
                                    rig.topo.parts, rig.topo.root, settings=settings,
@@ -667,6 +673,9 @@ def parse_args(argv):
                     help="cst turns the limbs about the source's and the target's rig joints (default, "
                          "as the add-on does when both have an armature) or about the parts' seams "
                          "(rigging-free)")
+    ap.add_argument("--set", default="", metavar="NAME=VALUE,...",
+                    help="Settings fields for the cst methods (experiments: e.g. tolerance=0.01); "
+                         "recorded in the JSON")
     ap.add_argument("--output", help="JSON path (default bench/results/<timestamp>.json and latest.json)")
     ap.add_argument("--list", action="store_true",
                     help="print the cases per half and the skipped ones (why), run nothing")
@@ -685,6 +694,10 @@ def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     global USE_RIGS
     USE_RIGS = args.rigs == "with"
+    for item in filter(None, args.set.split(",")):
+        name, _, value = item.partition("=")
+        SETTINGS_OVERRIDES[name.strip()] = json.loads(value)
+    core.Settings(**SETTINGS_OVERRIDES)   # an unknown name or a bad value stops here
     notes: dict = {}
     methods = list(BASE_METHODS)
     methods += list(CST_METHODS)
@@ -819,6 +832,7 @@ def main(argv=None) -> int:
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "mode": "quick" if args.quick else "full", "cycle_frames": frames, "methods": methods,
         "rigs": args.rigs,
+        "settings": dict(SETTINGS_OVERRIDES),
         "paper": {"cases": args.paper, "cycle_frames": args.paper_frames,
                   "subset": [list(p) for p in PAPER_CASES] if args.paper == "subset" else None},
         "machine": machine_info(), "load_average_at_start": load_start, "total_seconds": total, "notes": list(notes.values()),
