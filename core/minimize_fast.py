@@ -20,6 +20,8 @@ not monotone when attraction and repulsion pull the same limb in opposite
 directions, and a warm animation frame can start better than one iteration ends).
 """
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .errors import Cancelled
@@ -784,6 +786,50 @@ def seam_region(model, V_before, V, s, min_angle=np.radians(2.0)):
     return model.shape.op.grow(seeds, s.seam_rings)
 
 
+#: The outer iterations stop early, after at least this many, once an iterate meets the
+#: contact terms or an iteration stopped improving them (``_contact_state``): the local
+#: contact rounds after the loop take what is left, and the rest of the budget only traded
+#: shape energy against contacts it did not change (docs/solver.md, "Outer iterations that
+#: stop when the contacts stop changing").
+MIN_ITERATIONS = 2
+#: met: at least this share of the kept pairs (and of the kept ground vertices) within the
+#: threshold, and nothing deeper than DEPTH_BOUND inside another part or below the ground
+KEPT_SHARE = 0.95
+
+
+@dataclass
+class ContactState:
+    """How an iterate meets the contact terms: kept pairs and kept ground vertices within the
+    threshold (of how many), and its worst depth inside another part or below the ground (m)."""
+
+    pairs_within: int
+    pairs: int
+    ground_within: int
+    ground: int
+    depth: float
+
+    def met(self):
+        return (self.pairs_within >= KEPT_SHARE * self.pairs and self.ground_within >= KEPT_SHARE * self.ground
+                and self.depth <= DEPTH_BOUND)
+
+    def improved_on(self, before):
+        """More pairs within the threshold (by 1 % of them, at least one), or the worst
+        depth 10 % shallower (the warm frames' rule for more iterations)."""
+        within, before_within = self.pairs_within + self.ground_within, before.pairs_within + before.ground_within
+        return (within - before_within >= max(1.0, 0.01 * (self.pairs + self.ground))
+                or self.depth <= 0.9 * before.depth)
+
+
+def _contact_state(model, V, pen, s):
+    d = model.pair_distances(V)
+    g = V[model.ground_vertices, 2] - model.ground
+    depth = float(pen.depth.max()) if len(pen.depth) else 0.0
+    if s.use_ground:
+        depth = max(depth, model.ground - float(V[:, 2].min()))
+    return ContactState(int(np.count_nonzero(d <= model.threshold)), len(d),
+                        int(np.count_nonzero(g <= model.threshold)), len(g), depth)
+
+
 def minimize(model, V0, settings, on_iteration=None, progress=None):
     """Returns (V, history of energies, iterations run). progress(k, n): optional, called
     before outer iteration k of at most n; returning True raises ``errors.Cancelled``."""
@@ -828,10 +874,20 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         V, pen = contact_solve(model, X, s, s.contact_steps, exact=last)
         e = model.energies(V, pen)
         exact = last
+        done = False
+        state = _contact_state(model, V, pen, s) if not last else None
         if not last and abs(history[-1]["total"] - e["total"]) <= s.tolerance * max(history[-1]["total"], 1e-300):
             pen = model.collision.penetrations(V)   # about to stop: record exact energies
             e = model.energies(V, pen)
             exact = True
+        elif not last and it >= MIN_ITERATIONS and (state.met() or not state.improved_on(before)):
+            # judged on the moved surfaces of the rigid steps' snapshot: stop if fresh ones agree
+            pen = model.collision.penetrations(V)
+            e = model.energies(V, pen)
+            exact = True
+            state = _contact_state(model, V, pen, s)
+            done = state.met() or not state.improved_on(before)
+        before = state
         history.append(e)
         if on_iteration is not None:
             on_iteration(it, V, e)
@@ -839,7 +895,7 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
             best = (V, e, pen, X)
             best_exact = exact
         prev = history[-2]["total"]
-        if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300):
+        if abs(prev - e["total"]) <= s.tolerance * max(prev, 1e-300) or done:
             break
     V, e, pen, X_loop = best   # X_loop: that iteration's state before its rigid steps
     changed = history[-1] is not e
