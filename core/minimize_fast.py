@@ -143,6 +143,39 @@ def _out_of_union(model, V, v, q, r, margin, trees):
     return near + margin * n, n
 
 
+def _apart_along_normals(model, V, crossing, apart, margin):
+    """Two crossing vertices that are each other's anchor (v inside j's part with j the
+    nearest vertex there, and j inside v's part with v the nearest vertex there) share one
+    row of ``apart`` instead of two: their difference d = V[v] - V[j] moved along
+    n = (N_j - N_v) / |N_j - N_v| (N: the vertex normals, outward) to d . n = margin, its
+    tangential part kept. crossing: {vertex: anchor} of this round's crossing push-outs.
+
+    Their two rows constrain the same difference. At the top of a crease, where two skins
+    cross in a thin sliver, each vertex's nearest way out of the other part is along the
+    sliver, the same way for both (upwards out of the seated thighs' crease: both 0.26 mm
+    inside, 4.1 mm behind each other's tangent plane): the two rows then ask for opposite
+    changes of d, the solve meets them half way, which is where d was, and the two stayed
+    crossed (deeper each round by the volume steps). Pushed to those nearest points as
+    absolute targets both moved the same way and the crossing moved with them. Only their
+    skins' normals say which way they are apart."""
+    done = set()
+    normals = None
+    for v, j in crossing.items():
+        if v in done or crossing.get(j) != v:
+            continue
+        done.update((v, j))
+        if normals is None:
+            normals = vertex_normals(V, model.layout.triangles)
+        n = normals[j] - normals[v]
+        ln = float(np.linalg.norm(n))
+        if ln <= 0.0:
+            continue
+        n = n / ln
+        d = V[v] - V[j]
+        apart.pop(j, None)
+        apart[v] = (j, d + max(0.0, margin - float(d @ n)) * n)
+
+
 def _set_volumes(model, X, s):
     """X after ``volume_steps`` Newton steps of the per-part volume correction (normals
     of X reused), blended across seams where the model has part weights."""
@@ -598,9 +631,13 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
     # push-outs move the neighbours into new overlaps): while no state so far is within
     # local_max_depth, up to local_repair_rounds more (fat male -> fat female sitting: best
     # of the first 4 repair rounds 2.1 mm deep, 0.9 mm in the 6th)
+    # A single pose goes on while no state touches (within touch_depth): a crossing at the
+    # top of a crease settles over the extra rounds too (docs/solver.md, "Crossing vertices
+    # that are each other's anchor"); animations keep local_max_depth (their rounds as before)
+    enough = 3 if touch >= 0 else 2
     for rnd in range(rounds + 2 * s.local_repair_rounds):
         repair = rnd >= rounds
-        if rnd >= rounds + s.local_repair_rounds and best[0][0] >= 2:
+        if rnd >= rounds + s.local_repair_rounds and best[0][0] >= enough:
             break
         # a contact touches: the rigid push-outs leave up to separation_depth for the flesh
         # to give, these rounds push out what is left deeper than touch_depth (a hand
@@ -656,6 +693,7 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
             # point outside all of them
             nrm = u / np.where(ln > 0, ln, 1.0)
             union_trees = {}   # this round's skin trees of two neighbouring parts
+            crossing = {}      # this round's crossing push-outs: vertex -> anchor vertex
             for vv, qq, jj, yy, nn in zip(v.tolist(), pen.part[k].tolist(), anchor.tolist(), y, nrm):
                 sides = planes.setdefault(vv, {})
                 # pushed out of a part through its seam cap, a vertex lands in the neighbour
@@ -683,9 +721,12 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
                 if jj >= 0:
                     held.pop(vv, None)
                     apart[vv] = (jj, yy - V[jj])
+                    crossing[vv] = jj
                 else:
                     apart.pop(vv, None)
                     held[vv] = yy
+            if touch >= 0 and crossing:
+                _apart_along_normals(model, V, crossing, apart, s.repulsion_margin)
         if apart:
             av = np.fromiter(apart.keys(), dtype=np.int64, count=len(apart))
             rows_i.append(av)
