@@ -27,14 +27,23 @@ def _have(body, pose):
     return pose in bd.list_poses(body)
 
 
-def transfer(topo, src, tgt, pose, drop_part_contacts=False, keep_part_contacts=False):
+def _rig_pivots(topo, body):
+    from bl_ext.user_default.contact_shape_transfer.core.pivots import rig_pivots
+    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
+    return rig_pivots(lay, body.rest, body.bone_heads, topo.bone_parents, topo.weights,
+                      topo.bone_names).by_name(lay.names)
+
+
+def transfer(topo, src, tgt, pose, drop_part_contacts=False, keep_part_contacts=False, rigs=False):
     S, T = bd.load_body(src), bd.load_body(tgt)
+    pivots = dict(source_pivots=_rig_pivots(topo, S), target_pivots=_rig_pivots(topo, T)) if rigs else {}
     posed = _frame0(bd.skin(topo, S, bd.load_pose(src, pose)))
     groups = core.detect_contacts(S.rest, posed, topo.polygons, topo.parts, topo.root)
     for g in groups:
         if not g.is_ground and (drop_part_contacts or keep_part_contacts):
             g.keep = keep_part_contacts
-    res = core.transfer_pose(S.rest, posed, T.rest, topo.polygons, topo.parts, topo.root, contacts=groups)
+    res = core.transfer_pose(S.rest, posed, T.rest, topo.polygons, topo.parts, topo.root, contacts=groups,
+                             **pivots)
     kept = [g.pairs for g in groups if g.keep and not g.is_ground]
     pairs = np.concatenate(kept) if kept else None
     gt = _frame0(bd.ground_truth(topo, src, tgt, pose))
@@ -174,3 +183,17 @@ def test_fingertip_at_the_chest_and_neck_seam_ends_outside(topo):
     assert m["max_depth_nonadjacent_mm"] <= copy["max_depth_nonadjacent_mm"] + 1e-6, (m, copy)
     assert m["contacts_kept_percent"] >= 95.0, m
     assert m["contacts_kept_percent"] > copy["contacts_kept_percent"], (m, copy)
+
+
+@pytest.mark.skipif(not _have("average_male", "seated_hands_on_knees"), reason="seated_hands_on_knees fixture not generated yet")
+def test_thighs_crossing_at_the_top_of_the_crease_end_touching(topo):
+    """With the rigs' joints, the average male's seated pose presses the old thin female's
+    inner thighs together: at the top of the crease two vertices cross, each the other's
+    anchor, 0.26 mm inside and 4 mm behind each other's tangent plane. Their two rows asked
+    for opposite changes of one difference and the rounds left them crossed (0.26 mm, the
+    skeletal copy 0.0 mm); one row apart along their skins' normals ends them touching."""
+    res, m, copy = transfer(topo, "average_male", "old_thin_female", "seated_hands_on_knees", rigs=True)
+    assert_bounds(m)
+    assert m["max_depth_nonadjacent_mm"] <= 1000.0 * core.Settings().touch_depth, m
+    assert m["max_depth_nonadjacent_mm"] <= copy["max_depth_nonadjacent_mm"] + 1e-6, (m, copy)
+    assert m["contacts_kept_percent"] >= 95.0, m
