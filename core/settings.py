@@ -75,7 +75,7 @@ class Settings:
     local_steps: int = 3                  # fast: paper-style shape steps after each solve
     local_step: float = 0.5               # fast: their step length (the paper's epsilon)
     local_contact_rounds: int = 6         # fast: final non-rigid contact rounds (0: off)
-    local_repair_rounds: int = 4          # fast: then rounds that only push out (while deeper than separation_depth)
+    local_repair_rounds: int = 4          # fast: then rounds that only push out (while deeper than touch_depth; as many more while no state is shallow enough)
     local_max_depth: float = 0.0015       # fast: ... prefer their states no deeper than this inside (m)
     touch_depth: float = 0.0001           # fast: ... repair rounds go on while anything is deeper inside than this (m; animations: separation_depth)
     local_contact_weight: float = 10.0    # fast: weight of their soft position constraints (per m^2)
