@@ -148,7 +148,9 @@ def _apart_along_normals(model, V, crossing, apart, margin):
     nearest vertex there, and j inside v's part with v the nearest vertex there) share one
     row of ``apart`` instead of two: their difference d = V[v] - V[j] moved along
     n = (N_j - N_v) / |N_j - N_v| (N: the vertex normals, outward) to d . n = margin, its
-    tangential part kept. crossing: {vertex: anchor} of this round's crossing push-outs.
+    tangential part kept, when their push-outs point the same way (pushed opposite ways,
+    their two rows agree and are kept). crossing: {vertex: (anchor, push-out (3,))} of
+    this round's crossing push-outs.
 
     Their two rows constrain the same difference. At the top of a crease, where two skins
     cross in a thin sliver, each vertex's nearest way out of the other part is along the
@@ -160,10 +162,13 @@ def _apart_along_normals(model, V, crossing, apart, margin):
     skins' normals say which way they are apart."""
     done = set()
     normals = None
-    for v, j in crossing.items():
-        if v in done or crossing.get(j) != v:
+    for v, (j, push) in crossing.items():
+        back = crossing.get(j)
+        if v in done or back is None or back[0] != v:
             continue
         done.update((v, j))
+        if float(push @ back[1]) <= 0.0:
+            continue   # pushed opposite ways: the two rows agree (session 8's crossings)
         if normals is None:
             normals = vertex_normals(V, model.layout.triangles)
         n = normals[j] - normals[v]
@@ -721,7 +726,7 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
                 if jj >= 0:
                     held.pop(vv, None)
                     apart[vv] = (jj, yy - V[jj])
-                    crossing[vv] = jj
+                    crossing[vv] = (jj, yy - V[vv])
                 else:
                     apart.pop(vv, None)
                     held[vv] = yy
