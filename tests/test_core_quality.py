@@ -186,13 +186,15 @@ def test_fingertip_at_the_chest_and_neck_seam_ends_outside(topo):
 
 
 @pytest.mark.skipif(not _have("average_male", "seated_hands_on_knees"), reason="seated_hands_on_knees fixture not generated yet")
-def test_thighs_crossing_at_the_top_of_the_crease_end_touching(topo):
+@pytest.mark.parametrize("source", ["average_male", "fat_male"])
+def test_thighs_crossing_at_the_top_of_the_crease_end_touching(topo, source):
     """With the rigs' joints, the average male's seated pose presses the old thin female's
     inner thighs together: at the top of the crease two vertices cross, each the other's
     anchor, 0.26 mm inside and 4 mm behind each other's tangent plane. Their two rows asked
     for opposite changes of one difference and the rounds left them crossed (0.26 mm, the
-    skeletal copy 0.0 mm); one row apart along their skins' normals ends them touching."""
-    res, m, copy = transfer(topo, "average_male", "old_thin_female", "seated_hands_on_knees", rigs=True)
+    skeletal copy 0.0 mm; from the fat male 0.71 mm); one row apart along their skins' normals
+    ends them touching."""
+    res, m, copy = transfer(topo, source, "old_thin_female", "seated_hands_on_knees", rigs=True)
     assert_bounds(m)
     assert m["max_depth_nonadjacent_mm"] <= 1000.0 * core.Settings().touch_depth, m
     assert m["max_depth_nonadjacent_mm"] <= copy["max_depth_nonadjacent_mm"] + 1e-6, (m, copy)
