@@ -860,7 +860,9 @@ class ContactState:
 
     def improved_on(self, before):
         """More pairs within the threshold (by 1 % of them, at least one), or the worst
-        depth 10 % shallower (the warm frames' rule for more iterations)."""
+        depth 10 % shallower (the warm frames' rule for more iterations). Two iterates with
+        nothing inside count as improved (0 <= 0.9 x 0): the loop then goes on while its
+        pairs are short of ``met``, as it did before the rule (measured so: session 12)."""
         within, before_within = self.pairs_within + self.ground_within, before.pairs_within + before.ground_within
         return (within - before_within >= max(1.0, 0.01 * (self.pairs + self.ground))
                 or self.depth <= 0.9 * before.depth)
