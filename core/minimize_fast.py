@@ -836,7 +836,8 @@ def seam_region(model, V_before, V, s, min_angle=np.radians(2.0)):
 #: contact terms or an iteration stopped improving them (``_contact_state``): the local
 #: contact rounds after the loop take what is left, and the rest of the budget only traded
 #: shape energy against contacts it did not change (docs/solver.md, "Outer iterations that
-#: stop when the contacts stop changing").
+#: stop when the contacts stop changing"). ``tolerance`` = 0 turns every early stop off, this
+#: one too: the whole ``max_iterations`` budget runs.
 MIN_ITERATIONS = 2
 #: met: at least this share of the kept pairs (and of the kept ground vertices) within the
 #: threshold, and nothing deeper than DEPTH_BOUND inside another part or below the ground
@@ -928,7 +929,7 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
             pen = model.collision.penetrations(V)   # about to stop: record exact energies
             e = model.energies(V, pen)
             exact = True
-        elif not last and it >= MIN_ITERATIONS and (state.met() or not state.improved_on(before)):
+        elif not last and s.tolerance > 0 and it >= MIN_ITERATIONS and (state.met() or not state.improved_on(before)):
             # judged on the moved surfaces of the rigid steps' snapshot: stop if fresh ones agree
             pen = model.collision.penetrations(V)
             e = model.energies(V, pen)

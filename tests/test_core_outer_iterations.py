@@ -16,12 +16,13 @@ def _arms_down():
     return topo, src, tgt, posed
 
 
-def test_a_pose_whose_contacts_are_met_stops_early_and_ends_where_the_full_budget_does(monkeypatch):
+def test_a_pose_whose_contacts_are_met_stops_early_and_ends_where_the_full_budget_does():
     topo, src, tgt, posed = _arms_down()
     early = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root)
     assert early.iterations == minimize_fast.MIN_ITERATIONS
-    monkeypatch.setattr(minimize_fast, "MIN_ITERATIONS", 10 ** 6)   # the rule off: every iteration runs
-    full = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root)
+    # tolerance 0 turns every early stop off: the whole budget runs
+    full = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root,
+                              settings=core.Settings(tolerance=0.0))
     assert full.iterations == core.Settings().iterations() > early.iterations
     ev = metrics.Evaluator(tgt.rest, topo.polygons, topo.parts, topo.root)
     a, b = ev(early.vertices), ev(full.vertices)
