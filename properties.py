@@ -175,7 +175,9 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
         description="Paper minimizer: how far each iteration moves the vertices along the shape and volume directions")
     tolerance: bpy.props.FloatProperty(
         name="Tolerance", default=1e-4, min=0.0, soft_max=0.1, precision=6,
-        description="Stop when the total energy changes by less than this fraction between iterations")
+        description=("Stop when the total energy changes by less than this fraction between iterations; "
+                     "the fast minimizer also stops once the contacts are met or stop improving "
+                     "(0: every iteration runs)"))
     filter_strength: bpy.props.FloatProperty(
         name="Smoothing", default=0.5, min=0.0, max=1.0, subtype='FACTOR',
         description="Strength of the zero-phase low-pass filter run over a baked animation (0: off)")
