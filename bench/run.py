@@ -197,12 +197,7 @@ def cst_settings(method):
 def rig_pivots_of(topo, body):
     """{part: pivot} from the fixture body's own rig (its bone heads and the topology's
     skin weights), or None with ``--rigs without``."""
-    if not USE_RIGS:
-        return None
-    from contact_shape_transfer.core.pivots import rig_pivots
-    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
-    pv = rig_pivots(lay, body.rest, body.bone_heads, topo.bone_parents, topo.weights, topo.bone_names)
-    return pv.by_name(lay.names)
+    return body_data.rig_joints(topo, body) if USE_RIGS else None
 
 
 class TargetRig:

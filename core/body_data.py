@@ -274,6 +274,18 @@ def ground_root_translation(topology: Topology, body: Body, rotations,
     return T
 
 
+def rig_joints(topology: Topology, body: Body) -> dict:
+    """{part name: (3,) metres}: the joints of the body's own rig as the limbs' pivots
+    (``core.pivots.rig_pivots`` on its bone heads and the topology's skin weights), as the
+    add-on finds them when the body has its armature."""
+    from .parts import part_layout
+    from .pivots import rig_pivots
+
+    layout = part_layout(topology.polygons, topology.parts, topology.root)
+    return rig_pivots(layout, body.rest, body.bone_heads, topology.bone_parents, topology.weights,
+                      topology.bone_names).by_name(layout.names)
+
+
 def skin(topology: Topology, body: Body, pose: Pose, frames=None) -> np.ndarray:
     """Posed vertices: (n, 3) for a one-frame pose, else (f, n, 3) (metres)."""
     rot, tr = pose.rotations, pose.root_translation

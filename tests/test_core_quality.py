@@ -27,16 +27,9 @@ def _have(body, pose):
     return pose in bd.list_poses(body)
 
 
-def _rig_pivots(topo, body):
-    from bl_ext.user_default.contact_shape_transfer.core.pivots import rig_pivots
-    lay = core.part_layout(topo.polygons, topo.parts, topo.root)
-    return rig_pivots(lay, body.rest, body.bone_heads, topo.bone_parents, topo.weights,
-                      topo.bone_names).by_name(lay.names)
-
-
 def transfer(topo, src, tgt, pose, drop_part_contacts=False, keep_part_contacts=False, rigs=False):
     S, T = bd.load_body(src), bd.load_body(tgt)
-    pivots = dict(source_pivots=_rig_pivots(topo, S), target_pivots=_rig_pivots(topo, T)) if rigs else {}
+    pivots = dict(source_pivots=bd.rig_joints(topo, S), target_pivots=bd.rig_joints(topo, T)) if rigs else {}
     posed = _frame0(bd.skin(topo, S, bd.load_pose(src, pose)))
     groups = core.detect_contacts(S.rest, posed, topo.polygons, topo.parts, topo.root)
     for g in groups:
