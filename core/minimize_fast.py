@@ -641,7 +641,7 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
     # A single pose goes on while no state touches (within touch_depth): a crossing at the
     # top of a crease settles over the extra rounds too (docs/solver.md, "Crossing vertices
     # that are each other's anchor"); animations keep local_max_depth (their rounds as before)
-    enough = 3 if touch >= 0 else 2
+    enough = 3 if touch >= 0 else 2   # the rank tier a state needs (``rank``: 3 touches, 2 local_max_depth)
     for rnd in range(rounds + 2 * s.local_repair_rounds):
         repair = rnd >= rounds
         if rnd >= rounds + s.local_repair_rounds and best[0][0] >= enough:
@@ -700,7 +700,7 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
             # point outside all of them
             nrm = u / np.where(ln > 0, ln, 1.0)
             union_trees = {}   # this round's skin trees of two neighbouring parts
-            crossing = {}      # this round's crossing push-outs: vertex -> anchor vertex
+            crossing = {}      # this round's crossing push-outs: vertex -> (anchor, push-out (3,))
             for vv, qq, jj, yy, nn in zip(v.tolist(), pen.part[k].tolist(), anchor.tolist(), y, nrm):
                 sides = planes.setdefault(vv, {})
                 # pushed out of a part through its seam cap, a vertex lands in the neighbour
@@ -833,7 +833,7 @@ def seam_region(model, V_before, V, s, min_angle=np.radians(2.0)):
 
 
 #: The outer iterations stop early, after at least this many, once an iterate meets the
-#: contact terms or an iteration stopped improving them (``_contact_state``): the local
+#: contact terms or an iteration stopped improving them (``ContactState``): the local
 #: contact rounds after the loop take what is left, and the rest of the budget only traded
 #: shape energy against contacts it did not change (docs/solver.md, "Outer iterations that
 #: stop when the contacts stop changing"). ``tolerance`` = 0 turns every early stop off, this
@@ -858,6 +858,10 @@ class ContactState:
     def met(self):
         return (self.pairs_within >= KEPT_SHARE * self.pairs and self.ground_within >= KEPT_SHARE * self.ground
                 and self.depth <= DEPTH_BOUND)
+
+    def ends_the_loop(self, before):
+        """Met, or no better than the iterate ``before`` it."""
+        return self.met() or not self.improved_on(before)
 
     def improved_on(self, before):
         """More pairs within the threshold (by 1 % of them, at least one), or the worst
@@ -929,13 +933,13 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
             pen = model.collision.penetrations(V)   # about to stop: record exact energies
             e = model.energies(V, pen)
             exact = True
-        elif not last and s.tolerance > 0 and it >= MIN_ITERATIONS and (state.met() or not state.improved_on(before)):
+        elif not last and s.tolerance > 0 and it >= MIN_ITERATIONS and state.ends_the_loop(before):
             # judged on the moved surfaces of the rigid steps' snapshot: stop if fresh ones agree
             pen = model.collision.penetrations(V)
             e = model.energies(V, pen)
             exact = True
             state = _contact_state(model, V, pen, s)
-            done = state.met() or not state.improved_on(before)
+            done = state.ends_the_loop(before)
         before = state
         history.append(e)
         if on_iteration is not None:
