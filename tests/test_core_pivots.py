@@ -75,8 +75,8 @@ def test_with_both_rigs_the_start_bends_where_the_targets_rig_does(topo, layout)
 def test_the_rigs_put_the_short_stocky_knee_raise_within_the_pve_bound(topo, layout):
     src, tgt, posed, gt = _knee_raise(topo)
     pve = {}
-    for label, kw in (("seams", {}), ("rigs", {"source_pivots": _pivots(topo, layout, src).by_name(layout.names),
-                                              "target_pivots": _pivots(topo, layout, tgt).by_name(layout.names)})):
+    for label, kw in (("seams", {}), ("rigs", {"source_pivots": bd.rig_joints(topo, src),
+                                              "target_pivots": bd.rig_joints(topo, tgt)})):
         res = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root, **kw)
         m = metrics.evaluate(res.vertices, tgt.rest, topo.polygons, topo.parts, topo.root, ground_truth=gt)
         assert m["max_depth_nonadjacent_mm"] <= 2.0 and m["volume_error_max_percent"] <= 2.0, (label, m)
@@ -97,8 +97,13 @@ def test_pivots_are_checked_before_any_work(topo):
 def test_an_animation_with_a_joint_only_one_rig_has_keeps_that_part_on_its_seam(topo, layout):
     src, tgt = bd.load_body("average_male"), bd.load_body("child")
     walk = bd.skin(topo, src, bd.load_pose("average_male", "walk"))[:2]
-    source = _pivots(topo, layout, src).by_name(layout.names)
+    source, target = bd.rig_joints(topo, src), bd.rig_joints(topo, tgt)
     del source["shin.L"]            # the Target's rig has a knee, the Source's none
     res = core.transfer_animation(src.rest, walk, tgt.rest, topo.polygons, topo.parts, topo.root,
-                                  source_pivots=source, target_pivots=_pivots(topo, layout, tgt).by_name(layout.names))
+                                  source_pivots=source, target_pivots=target)
     assert len(res.frames) == 2 and np.isfinite(np.asarray(res.frames)).all()
+    # the knee the Source's rig lacks is not used: the same frames as with neither rig's knee
+    del target["shin.L"]
+    neither = core.transfer_animation(src.rest, walk, tgt.rest, topo.polygons, topo.parts, topo.root,
+                                      source_pivots=source, target_pivots=target)
+    assert np.array_equal(np.asarray(res.frames), np.asarray(neither.frames))
