@@ -798,7 +798,44 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
         r = rank(V, pen)
         if r > best[0]:
             best = (r, V, pen)
+    if touch >= 0 and best[0][0] < 3:
+        best = _polish(model, best, rank, s)
     return best[1], best[2]
+
+
+#: vertex-only push-outs after the local contact rounds (``_polish``)
+POLISH_ROUNDS = 3
+
+
+def _polish(model, best, rank, s):
+    """What the rounds' smooth solves leave inside (a few vertices, a fraction of a mm),
+    pushed out vertex by vertex: each just outside the surface it is deepest inside.
+
+    The rounds move a vertex with its rings; where two skins interlock (fingers of clasped
+    hands) each round's solve pushes one side out and the other back in, and the vertices
+    trade places round after round (average male -> average female hands clasped: 0.21 mm
+    after 14 rounds, 3 vertices). Moving only the vertex ends that: it is a sub-millimetre
+    bump on a surface already in contact. Single poses only (animation frames keep their
+    rounds, docs/solver.md); a state is kept only if it ranks higher.
+    (rank, V, penetrations) in and out.
+    """
+    cm = model.collision
+    _, V, pen = best
+    for _ in range(POLISH_ROUNDS):
+        if not len(pen.vertex) or _worst_depth(model, V, pen, s) <= s.touch_depth:
+            break
+        o = np.argsort(-pen.depth, kind="stable")
+        v, first = np.unique(pen.vertex[o], return_index=True)
+        k = o[first]
+        u = pen.nearest[k] - V[v]
+        ln = np.linalg.norm(u, axis=1, keepdims=True)
+        V = V.copy()
+        V[v] = pen.nearest[k] + s.repulsion_margin * u / np.where(ln > 0, ln, 1.0)
+        pen = cm.penetrations(V)
+        r = rank(V, pen)
+        if r > best[0]:
+            best = (r, V, pen)
+    return best
 
 
 def heal_seams(model, V_before, V, s, min_angle=np.radians(2.0)):

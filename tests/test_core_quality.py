@@ -192,3 +192,16 @@ def test_thighs_crossing_at_the_top_of_the_crease_end_touching(topo, source):
     assert m["max_depth_nonadjacent_mm"] <= 1000.0 * core.Settings().touch_depth, m
     assert m["max_depth_nonadjacent_mm"] <= copy["max_depth_nonadjacent_mm"] + 1e-6, (m, copy)
     assert m["contacts_kept_percent"] >= 95.0, m
+
+
+@pytest.mark.skipif(not _have("average_male", "hands_clasped"), reason="hands_clasped fixture not generated yet")
+def test_interlocked_fingers_end_touching(topo):
+    """Clasped onto the average female, the fingers of the two hands interlock: the local
+    contact rounds push one finger out and its neighbour back in, round after round, and
+    ended with three vertices 0.11-0.21 mm inside the other hand (the skeletal copy 0.0 mm).
+    What the rounds leave is pushed out vertex by vertex (``minimize_fast._polish``)."""
+    res, m, copy = transfer(topo, "average_male", "average_female", "hands_clasped", rigs=True)
+    assert_bounds(m)
+    assert m["max_depth_nonadjacent_mm"] <= 1000.0 * core.Settings().touch_depth, m
+    assert m["max_depth_nonadjacent_mm"] <= copy["max_depth_nonadjacent_mm"] + 1e-6, (m, copy)
+    assert m["contacts_kept_percent"] >= 95.0, m
