@@ -104,6 +104,11 @@ class CollisionModel:
             self._surf.append((used, remap[t].tolist()))
         self._surf_tris = [np.asarray(t, dtype=np.int64).reshape(-1, 3) for _, t in self._surf]
         self._surf_ring = [_face_rings(t) for t in self._surf_tris]
+        # the same triangles and rings over all parts at once (triangles index the
+        # snapshot's concatenated surface vertices ``SV``, rings the concatenated triangles):
+        # one nearest-point pass per query instead of one per part (``_nearest64``)
+        tri_counts = np.array([len(t) for t in self._surf_tris], dtype=np.int64)
+        self._tri_starts = np.concatenate([[0], np.cumsum(tri_counts)[:-1]]).astype(np.int64)
         # all parts' surface vertices in one array (indices into the augmented vertices),
         # so a snapshot's boxes are a few reductions rather than a loop over parts
         self._surf_index = np.concatenate([used for used, _ in self._surf])
@@ -111,6 +116,13 @@ class CollisionModel:
         self._surf_sizes = sizes
         self._surf_starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         self._surf_part = np.repeat(np.arange(layout.n_parts), sizes)
+        self._all_tris = np.concatenate([t + self._surf_starts[q] for q, t in enumerate(self._surf_tris)])
+        ptrs, idxs, off = [np.zeros(1, dtype=np.int64)], [], 0
+        for q, (indptr, indices) in enumerate(self._surf_ring):
+            ptrs.append(indptr[1:] + off)
+            idxs.append(indices + self._tri_starts[q])
+            off += len(indices)
+        self._all_ring = (np.concatenate(ptrs), np.concatenate(idxs) if idxs else np.zeros(0, np.int64))
         # the seams as flat arrays: joints and radii of all of them in two reductions
         seams = seam_vertices(layout)
         self._seam_of = np.full((layout.n_parts, layout.n_parts), -1, dtype=np.int64)
@@ -294,9 +306,12 @@ class CollisionModel:
         proj = P @ SLAB_DIRECTIONS.T
         return ((proj >= lo) & (proj <= hi)).all(axis=1)
 
-    def _nearest64(self, sv, q, points, face):
-        """Nearest points (k, 3) and distances (k,) on part q's surface (vertices sv) in
-        float64, around the faces a float32 ``find_nearest`` returned.
+    def _nearest64(self, SV, points, face):
+        """Nearest points (k, 3) and distances (k,) on the parts' surfaces (``SV``: a
+        snapshot's concatenated surface vertices) in float64, around the faces a float32
+        ``find_nearest`` returned (indices into the concatenated triangles ``_all_tris``;
+        each point's part is that of its face). Row by row the same operations as one part
+        at a time: all of a query's penetrating points in one pass.
 
         The tree is float32 (~1e-7 m on a body 1-2 m from the origin), so the face it
         returns is one of those within ~1e-7 m of the nearest, a different one for every
@@ -304,7 +319,7 @@ class CollisionModel:
         nearest points differ by up to 0.05 mm (measured). Every face sharing a vertex with
         the returned one is measured again exactly and the nearest kept, so depths and push
         directions follow the vertices continuously (issue 12)."""
-        tris, (indptr, indices) = self._surf_tris[q], self._surf_ring[q]
+        tris, (indptr, indices) = self._all_tris, self._all_ring
         k = len(face)
         counts = indptr[face + 1] - indptr[face]
         row = np.repeat(np.arange(k), counts)
@@ -312,7 +327,7 @@ class CollisionModel:
         cand = indices[np.repeat(indptr[face], counts) + np.arange(int(counts.sum())) - np.repeat(first, counts)]
         pts = np.take(points, row, axis=0)
         t = np.take(tris, cand, axis=0)
-        near = closest_points_on_triangles(pts, *(np.take(sv, t[:, j], axis=0) for j in range(3)))
+        near = closest_points_on_triangles(pts, *(np.take(SV, t[:, j], axis=0) for j in range(3)))
         d = np.linalg.norm(pts - near, axis=1)
         # the nearest candidate of each point (rows are grouped by point)
         order = np.lexsort((d, row))
@@ -428,18 +443,23 @@ class CollisionModel:
                     if loc is None:
                         loc, _, f, _ = fn(pt)
                     face[k] = f
-                near, dist = self._nearest64(snap["sv"][q], q, P[inside], face)
-                if R is not None:
-                    near = near @ R.T + o
                 out_v.append(ins)
-                out_p.append(np.full(len(ins), q))
-                out_n.append(near)
-                out_d.append(dist)
+                out_p.append(q)
+                out_n.append(P[inside])
+                out_d.append(face + self._tri_starts[q])
         if not out_v:
             result = Penetrations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
         else:
-            result = Penetrations(np.concatenate(out_v), np.concatenate(out_p), np.concatenate(out_n),
-                                  np.concatenate(out_d))
+            # the exact nearest points of every part's penetrating points at once (in the
+            # snapshot's frame), then moved back with their parts
+            near, dist = self._nearest64(snap["SV"], np.concatenate(out_n), np.concatenate(out_d))
+            sizes = [len(x) for x in out_v]
+            part = np.repeat(np.array(out_p, dtype=np.int64), sizes)
+            if transforms is not None:
+                at = np.concatenate([[0], np.cumsum(sizes)])
+                for j, q in enumerate(out_p):
+                    near[at[j]:at[j + 1]] = near[at[j]:at[j + 1]] @ transforms[0][q].T + transforms[1][q]
+            result = Penetrations(np.concatenate(out_v), part, near, dist)
         if transforms is None and full and snap is self._last:
             snap["pen"] = result   # a fresh snapshot's full answer (asked again for the same V)
         return result
