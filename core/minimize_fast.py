@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .collision import Penetrations
 from .errors import Cancelled
 from .mesh import vertex_normals
 from .volume import part_volumes, volume_correction
@@ -48,6 +49,21 @@ def _contact_value(model, V, pen, s, no_attract=None, ground_boost=None):
     r, _, _ = model.contact_residuals(V, pen, s.attraction_margin, s.repulsion_margin,
                                       1.0, no_attract, ground_boost, jacobian=False)
     return float(r @ r)
+
+
+NO_PENETRATIONS = Penetrations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
+
+
+def _refused_without_penetrations(model, Vn, s, no_attract, ground_boost, damping, f0):
+    """True if a rigid trial at Vn is refused by its energy (``contact_solve``: value +
+    damping >= f0) whatever its penetrations: the rows that do not come from them (pairs,
+    ground, pins, clearance) are a lower bound of its value, since the penetrations' rows
+    only add squares. Then its inside query is not needed (onto the fat female 0.9 of a warm
+    frame's 1.0 trials refused by their energy, the CMU walk's first 30 frames). The factor
+    keeps the bound below the full sum under the sums' rounding (~1e-12 relative here), so
+    the decision is the one the full value makes, bit for bit."""
+    rest = _contact_value(model, Vn, NO_PENETRATIONS, s, no_attract, ground_boost)
+    return rest * (1.0 - 1e-9) + damping >= f0
 
 
 def rigid_penetrations(model, V, pen):
@@ -262,10 +278,16 @@ def contact_solve(model, V, s, steps, exact=True, attract=True, ground_boost=Non
             R, o = part_transforms(model.layout, delta[:3 * p].reshape(p, 3), delta[3 * p:], c)
             Rn, on = R @ Rc, np.einsum("pij,pj->pi", R, oc) + o
             Vn = np.einsum("nij,nj->ni", R[lab], V) + o[lab]
+            damping = lam_eff * float(delta @ M @ delta)
+            if _refused_without_penetrations(model, Vn, s, no_attract, ground_boost, damping, f0):
+                # refused below whatever its penetrations: no inside query for it
+                refused = lam_eff
+                lam *= 10.0
+                continue
             pn = cm.penetrations(Vn, snap=snap, transforms=(Rn, on))
             f1 = _contact_value(model, Vn, pn if creases else rigid_penetrations(model, Vn, pn), s,
                                 no_attract, ground_boost)
-            if f1 + lam_eff * float(delta @ M @ delta) >= f0:
+            if f1 + damping >= f0:
                 refused = lam_eff
                 lam *= 10.0
                 continue

@@ -116,3 +116,36 @@ def test_a_step_that_stops_short_of_the_middle_is_not(u_tube, angle):
         assert len(inside) and 0.005 < pn.depth[pn.part == 0].max() < 0.03
     assert not refused
 
+
+
+def test_a_trial_refused_by_its_other_rows_is_refused_without_its_inside_query(monkeypatch):
+    """A rigid trial whose rows other than the penetrations' (pairs, ground, pins) already
+    refuse it is refused without an inside query (issue #16, docs/mocap.md "Session 13"):
+    the same frames bit for bit as with every trial queried, and fewer trial queries. Two
+    warm walk frames onto the fat female, unfiltered."""
+    from bl_ext.user_default.contact_shape_transfer.core import animation, body_data, collision
+
+    topo = body_data.load_topology()
+    src, tgt = body_data.load_body("average_male"), body_data.load_body("fat_female")
+    P = body_data.skin(topo, src, body_data.load_pose("average_male", "walk"))[:3]
+    real = collision.CollisionModel.penetrations
+    trials = [0]
+
+    def counting(self, V, *args, **kwargs):
+        if kwargs.get("transforms") is not None:
+            trials[0] += 1
+        return real(self, V, *args, **kwargs)
+
+    monkeypatch.setattr(collision.CollisionModel, "penetrations", counting)
+
+    def bake():
+        trials[0] = 0
+        res = animation.transfer_animation(src.rest, P, tgt.rest, topo.polygons, topo.parts, topo.root,
+                                           filter_strength=0.0)
+        return np.asarray(res.frames), trials[0]
+
+    fast, n_fast = bake()
+    monkeypatch.setattr(minimize_fast, "_refused_without_penetrations", lambda *args: False)
+    every, n_every = bake()
+    assert np.array_equal(fast, every)
+    assert n_fast < n_every, (n_fast, n_every)
