@@ -58,8 +58,8 @@ def _refused_without_penetrations(model, Vn, s, no_attract, ground_boost, dampin
     """True if a rigid trial at Vn is refused by its energy (``contact_solve``: value +
     damping >= f0) whatever its penetrations: the rows that do not come from them (pairs,
     ground, pins, clearance) are a lower bound of its value, since the penetrations' rows
-    only add squares. Then its inside query is not needed (onto the fat female 0.9 of a warm
-    frame's 1.0 trials refused by their energy, the CMU walk's first 30 frames). The factor
+    only add squares. Then its inside query is not needed (onto the fat female 0.87 of a warm
+    frame's 0.90 trials refused by their energy, the CMU walk's first 30 frames). The factor
     keeps the bound below the full sum under the sums' rounding (~1e-12 relative here), so
     the decision is the one the full value makes, bit for bit."""
     rest = _contact_value(model, Vn, NO_PENETRATIONS, s, no_attract, ground_boost)
