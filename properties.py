@@ -176,7 +176,7 @@ class CST_SceneSettings(bpy.types.PropertyGroup):
     tolerance: bpy.props.FloatProperty(
         name="Tolerance", default=1e-4, min=0.0, soft_max=0.1, precision=6,
         description=("Stop when the total energy changes by less than this fraction between iterations; "
-                     "the fast minimizer also stops once the contacts are met or stop improving "
+                     "the fast minimizer also stops once the contacts are met "
                      "(0: every iteration runs)"))
     filter_strength: bpy.props.FloatProperty(
         name="Smoothing", default=0.5, min=0.0, max=1.0, subtype='FACTOR',

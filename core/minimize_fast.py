@@ -870,11 +870,13 @@ def seam_region(model, V_before, V, s, min_angle=np.radians(2.0)):
 
 
 #: The outer iterations stop early, after at least this many, once an iterate meets the
-#: contact terms or an iteration stopped improving them (``ContactState``): the local
-#: contact rounds after the loop take what is left, and the rest of the budget only traded
-#: shape energy against contacts it did not change (docs/solver.md, "Outer iterations that
-#: stop when the contacts stop changing"). ``tolerance`` = 0 turns every early stop off, this
-#: one too: the whole ``max_iterations`` budget runs.
+#: contact terms (``ContactState.met``): the local contact rounds after the loop take what
+#: is left, and the rest of the budget only traded shape energy against contacts already
+#: met. An iterate short of them goes on even when the last iteration did not bring more
+#: pairs within the threshold: the rounds after the loop start from where it ends, and the
+#: full budget kept contacts that an early stop lost (docs/solver.md, "Outer iterations that
+#: stop when the contacts are met"). ``tolerance`` = 0 turns every early stop off, this one
+#: too: the whole ``max_iterations`` budget runs.
 MIN_ITERATIONS = 2
 #: met: at least this share of the kept pairs (and of the kept ground vertices) within the
 #: threshold, and nothing deeper than DEPTH_BOUND inside another part or below the ground
@@ -895,19 +897,6 @@ class ContactState:
     def met(self):
         return (self.pairs_within >= KEPT_SHARE * self.pairs and self.ground_within >= KEPT_SHARE * self.ground
                 and self.depth <= DEPTH_BOUND)
-
-    def ends_the_loop(self, before):
-        """Met, or no better than the iterate ``before`` it."""
-        return self.met() or not self.improved_on(before)
-
-    def improved_on(self, before):
-        """More pairs within the threshold (by 1 % of them, at least one), or the worst
-        depth 10 % shallower (the warm frames' rule for more iterations). Two iterates with
-        nothing inside count as improved (0 <= 0.9 x 0): the loop then goes on while its
-        pairs are short of ``met``, as it did before the rule (measured so: session 12)."""
-        within, before_within = self.pairs_within + self.ground_within, before.pairs_within + before.ground_within
-        return (within - before_within >= max(1.0, 0.01 * (self.pairs + self.ground))
-                or self.depth <= 0.9 * before.depth)
 
 
 def _contact_state(model, V, pen, s):
@@ -965,19 +954,16 @@ def minimize(model, V0, settings, on_iteration=None, progress=None):
         e = model.energies(V, pen)
         exact = last
         done = False
-        state = _contact_state(model, V, pen, s) if not last else None
         if not last and abs(history[-1]["total"] - e["total"]) <= s.tolerance * max(history[-1]["total"], 1e-300):
             pen = model.collision.penetrations(V)   # about to stop: record exact energies
             e = model.energies(V, pen)
             exact = True
-        elif not last and s.tolerance > 0 and it >= MIN_ITERATIONS and state.ends_the_loop(before):
+        elif not last and s.tolerance > 0 and it >= MIN_ITERATIONS and _contact_state(model, V, pen, s).met():
             # judged on the moved surfaces of the rigid steps' snapshot: stop if fresh ones agree
             pen = model.collision.penetrations(V)
             e = model.energies(V, pen)
             exact = True
-            state = _contact_state(model, V, pen, s)
-            done = state.ends_the_loop(before)
-        before = state
+            done = _contact_state(model, V, pen, s).met()
         history.append(e)
         if on_iteration is not None:
             on_iteration(it, V, e)

@@ -59,7 +59,7 @@ class Settings:
     joint_radius_factor: float = 1.5      # seam neighbours overlap within this many seam radii of their joint
     # the run
     max_iterations: int = None            # None: 500 for "paper", 5 for "fast"
-    tolerance: float = 1e-4               # stop when |E_k - E_k-1| <= tolerance * E_k-1 (fast: also when the contacts stop changing; 0: never stop early)
+    tolerance: float = 1e-4               # stop when |E_k - E_k-1| <= tolerance * E_k-1 (fast: also once the contacts are met; 0: never stop early)
     # the fast minimizer's knobs (not the paper's; each default's reason: docs/solver.md,
     # "Settings"); the paper minimizer ignores them
     proximal_weight: float = 0.05         # weight of the previous positions in the shape solve

@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: GPL-3.0-or-later
-"""The fast minimizer's outer iterations stop once an iterate meets the contact terms or an
-iteration stopped improving them."""
+"""The fast minimizer's outer iterations stop once an iterate meets the contact terms, and
+only then."""
 
 import numpy as np
 
@@ -57,13 +57,34 @@ def test_contacts_are_not_met_while_a_kept_pair_is_apart_or_a_vertex_deep():
     assert not minimize_fast._contact_state(model, low, model.collision.penetrations(low), s).met()
 
 
-def test_an_iteration_improves_the_contacts_by_more_pairs_within_or_a_shallower_worst_vertex():
+def test_contacts_are_met_with_95_percent_of_the_pairs_within_and_nothing_2_mm_deep():
     State = minimize_fast.ContactState
-    before = State(100, 270, 50, 60, 0.0118)
-    assert not State(99, 270, 50, 60, 0.0117).improved_on(before)      # 1 % shallower, a pair lost
-    assert State(100, 270, 50, 60, 0.0100).improved_on(before)         # 15 % shallower
-    assert State(104, 270, 50, 60, 0.0118).improved_on(before)         # 4 more of 330 within
-    assert not State(103, 270, 50, 60, 0.0118).improved_on(before)     # 3 of 330: under 1 %
-    assert State(1, 2, 0, 0, 0.0).improved_on(State(0, 2, 0, 0, 0.0))  # at least one pair
     assert State(257, 270, 58, 60, 0.0015).met() and not State(255, 270, 58, 60, 0.0015).met()
+    assert not State(257, 270, 56, 60, 0.0015).met()     # the ground's kept vertices count too
     assert not State(270, 270, 60, 60, 0.0021).met()
+
+
+def test_an_iterate_short_of_its_contacts_goes_on_though_it_kept_no_more_pairs():
+    """Average male -> fat male, hand on belly: about 47 % of the 270 pairs within the threshold
+    after each of the first iterations. A rule that also stopped when an iteration brought no
+    more pairs within (session 12) stopped it after 2; on bodies the bench does not have, such
+    stops lost contacts the full budget keeps (a tall heavy male, arms crossed: 93.9 % kept
+    instead of 100 %; docs/solver.md)."""
+    topo = body_data.load_topology()
+    src, tgt = body_data.load_body("average_male"), body_data.load_body("fat_male")
+    posed = body_data.skin(topo, src, body_data.load_pose("average_male", "hand_on_belly"))
+    met = []
+    orig = minimize_fast._contact_state
+
+    def spy(model, V, pen, s):
+        state = orig(model, V, pen, s)
+        met.append(state.met())
+        return state
+
+    minimize_fast._contact_state = spy
+    try:
+        r = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root)
+    finally:
+        minimize_fast._contact_state = orig
+    assert met and not any(met)
+    assert r.iterations > minimize_fast.MIN_ITERATIONS
