@@ -2,7 +2,7 @@
 """Bodies no fixture has: the bench's contact poses onto MakeHuman bodies built here.
 
     python bench/unseen_bodies.py [--bodies a,b] [--sources average_male,fat_male]
-                                  [--set NAME=VALUE,...] [--json out.json]
+                                  [--set NAME=VALUE,...] [--mocap] [--json out.json]
 
 Issue 15 asks that its bounds hold beyond the bodies the bench was tuned and checked on. This
 builds bodies from MakeHuman macro factors that no fixture uses (``BODIES``; the assets come
@@ -14,6 +14,11 @@ needs none, per case: the deepest vertex inside a non-adjacent part and below th
 part volume (within 2 %), and depth and kept share against the skeletal copy (the source's
 rotations on the new body's bones, rooted as ``body_data.skeletal_copy`` roots them). Prints a
 line per case and the cases that miss a bound; the JSON has every row.
+
+``--mocap`` also bakes the CMU walk (as ``bench/run.py --mocap`` makes it on the average male)
+onto each body with ``core.transfer_animation`` and prints the mocap section's row per body:
+median s/frame, worst depth and part volume over every frame, frames over the bounds, foot
+skating and the jitter ratio (issue 16's per-frame bounds).
 """
 
 from __future__ import annotations
@@ -126,11 +131,38 @@ def run(bodies, sources, settings=None, log=print):
     return rows
 
 
+def run_mocap(bodies, log=print):
+    """The CMU walk onto each body: bench/run.py's mocap row (cst-fast only: these bodies have
+    no cmu_mb rig for a skeletal copy)."""
+    sys.path.insert(0, str(HERE.parent))
+    from bench import run as bench_run
+    from contact_shape_transfer.operators.motion import read_clip
+
+    topo = bd.load_topology()
+    source = bd.load_body(bench_run.MOCAP_SOURCE)
+    posed, _ = bench_run.mocap_frames(read_clip(bench_run.MOCAP_CLIP), source, bench_run.MOCAP_FPS)
+    source_jitter = metrics.jitter(posed)
+    rows = []
+    for name, target in build_bodies(bodies).items():
+        ev = metrics.Evaluator(target.rest, topo.polygons, topo.parts, topo.root)
+        res = core.transfer_animation(source.rest, posed, target.rest, topo.polygons, topo.parts, topo.root,
+                                      source_pivots=bd.rig_joints(topo, source),
+                                      target_pivots=bd.rig_joints(topo, target))
+        row = {"target": name, **bench_run._mocap_row(ev, res.frames, source_jitter, float(np.median(res.seconds)))}
+        rows.append(row)
+        log(f"  mocap > {name}: {row['frames']} frames, {row['s_per_frame']:.3f} s/frame, depth "
+            f"{row['max_depth_mm']:.2f} mm, vol {row['volume_error_max_percent']:.2f} %, over "
+            f"{row['frames_over_bounds']}, skate {row['foot_skating_mm_per_frame']:.2f} mm/frame, "
+            f"jitter ratio {row['jitter_ratio']:.2f}")
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bodies", default=",".join(BODIES))
     ap.add_argument("--sources", default="average_male,fat_male")
     ap.add_argument("--set", default="", metavar="NAME=VALUE,...", help="Settings fields (experiments)")
+    ap.add_argument("--mocap", action="store_true", help="also the CMU walk onto each body")
     ap.add_argument("--json", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
     defaults = core.Settings()
@@ -147,8 +179,9 @@ def main(argv=None):
           f"volume max {max(r['volume_percent'] for r in rows):.2f} %")
     for r in missed:
         print(f"  MISSES {r['source']} > {r['target']} {r['pose']}: {', '.join(r['misses'])}")
+    mocap = run_mocap(args.bodies.split(",")) if args.mocap else None
     if args.json:
-        args.json.write_text(json.dumps({"settings": fields, "rows": rows}, indent=1))
+        args.json.write_text(json.dumps({"settings": fields, "rows": rows, "mocap": mocap}, indent=1))
 
 
 if __name__ == "__main__":
