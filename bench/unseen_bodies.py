@@ -67,13 +67,6 @@ def build_bodies(names):
     return out
 
 
-def skeletal_copy(topo, source, target, pose):
-    """``body_data.skeletal_copy`` for a Body that has no files."""
-    T = bd.ground_root_translation(topo, target, pose.rotations)
-    T[:, :2] = pose.root_translation[:, :2] * (bd._leg_length(topo, target) / bd._leg_length(topo, source))
-    return bd.skin(topo, target, bd.Pose(pose.name, target.name, pose.rotations, T, pose.contact))
-
-
 def misses(row):
     """The bounds a row misses (issue 15's, and the skeletal copy's depth and kept share)."""
     out = []
@@ -92,9 +85,10 @@ def misses(row):
 
 
 def run(bodies, sources, settings=None, log=print):
+    """bodies: {name: Body} (``build_bodies``)."""
     topo = bd.load_topology()
     rows = []
-    for tname, target in build_bodies(bodies).items():
+    for tname, target in bodies.items():
         tp = bd.rig_joints(topo, target)
         ev = metrics.Evaluator(target.rest, topo.polygons, topo.parts, topo.root)
         for sname in sources:
@@ -114,7 +108,7 @@ def run(bodies, sources, settings=None, log=print):
                                        settings=settings, contacts=groups, source_pivots=sp, target_pivots=tp)
                 seconds = time.perf_counter() - t0
                 m = ev(r.vertices, None, pairs, r.threshold)
-                k = ev(skeletal_copy(topo, source, target, pose), None, pairs, r.threshold)
+                k = ev(bd.skeletal_pose(topo, source, target, pose), None, pairs, r.threshold)
                 row = {"target": tname, "source": sname, "pose": pname, "seconds": seconds,
                        "iterations": int(r.iterations),
                        "depth_nonadjacent_mm": m["max_depth_nonadjacent_mm"], "ground_mm": m["ground_depth_mm"],
@@ -132,8 +126,8 @@ def run(bodies, sources, settings=None, log=print):
 
 
 def run_mocap(bodies, log=print):
-    """The CMU walk onto each body: bench/run.py's mocap row (cst-fast only: these bodies have
-    no cmu_mb rig for a skeletal copy)."""
+    """The CMU walk onto each body ({name: Body}): bench/run.py's mocap row (cst-fast only:
+    these bodies have no cmu_mb rig for a skeletal copy)."""
     sys.path.insert(0, str(HERE.parent))
     from bench import run as bench_run
     from contact_shape_transfer.operators.motion import read_clip
@@ -143,7 +137,7 @@ def run_mocap(bodies, log=print):
     posed, _ = bench_run.mocap_frames(read_clip(bench_run.MOCAP_CLIP), source, bench_run.MOCAP_FPS)
     source_jitter = metrics.jitter(posed)
     rows = []
-    for name, target in build_bodies(bodies).items():
+    for name, target in bodies.items():
         ev = metrics.Evaluator(target.rest, topo.polygons, topo.parts, topo.root)
         res = core.transfer_animation(source.rest, posed, target.rest, topo.polygons, topo.parts, topo.root,
                                       source_pivots=bd.rig_joints(topo, source),
@@ -170,7 +164,8 @@ def main(argv=None):
     for item in filter(None, args.set.split(",")):
         name, value = item.split("=", 1)
         fields[name] = type(getattr(defaults, name))(value)
-    rows = run(args.bodies.split(","), args.sources.split(","), core.Settings(**fields) if fields else None)
+    bodies = build_bodies(args.bodies.split(","))   # once, for the poses and the clip
+    rows = run(bodies, args.sources.split(","), core.Settings(**fields) if fields else None)
     missed = [r for r in rows if r["misses"]]
     print(f"{len(rows)} cases on {len(args.bodies.split(','))} unseen bodies: {len(missed)} miss a bound; "
           f"median {statistics.median(r['seconds'] for r in rows):.3f} s a pose; "
@@ -179,7 +174,7 @@ def main(argv=None):
           f"volume max {max(r['volume_percent'] for r in rows):.2f} %")
     for r in missed:
         print(f"  MISSES {r['source']} > {r['target']} {r['pose']}: {', '.join(r['misses'])}")
-    mocap = run_mocap(args.bodies.split(",")) if args.mocap else None
+    mocap = run_mocap(bodies) if args.mocap else None
     if args.json:
         args.json.write_text(json.dumps({"settings": fields, "rows": rows, "mocap": mocap}, indent=1))
 

@@ -321,12 +321,17 @@ def skeletal_copy(topology: Topology, source_name: str, target_name: str,
     """Source's rotations on the target's bones (what bone retargeting gives). Root: x, y
     are the source's scaled by the ratio of hip heights; z puts the target's lowest sole
     vertex on z = 0 in every frame."""
-    src = load_pose(source_name, pose_name)
-    source, target = load_body(source_name), load_body(target_name)
-    T = ground_root_translation(topology, target, src.rotations)
-    T[:, :2] = src.root_translation[:, :2] * (_leg_length(topology, target)
-                                              / _leg_length(topology, source))
-    return skin(topology, target, Pose(pose_name, target_name, src.rotations, T, src.contact))
+    return skeletal_pose(topology, load_body(source_name), load_body(target_name),
+                         load_pose(source_name, pose_name))
+
+
+def skeletal_pose(topology: Topology, source: Body, target: Body, pose: Pose) -> np.ndarray:
+    """``skeletal_copy`` of a source ``pose`` for bodies given as data (also bodies with no
+    files, ``bench/unseen_bodies.py``)."""
+    T = ground_root_translation(topology, target, pose.rotations)
+    T[:, :2] = pose.root_translation[:, :2] * (_leg_length(topology, target)
+                                               / _leg_length(topology, source))
+    return skin(topology, target, Pose(pose.name, target.name, pose.rotations, T, pose.contact))
 
 
 # --- Remeshed bodies (other topologies, issue #13) -------------------------------------

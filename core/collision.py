@@ -57,6 +57,11 @@ class Penetrations:
     def energy(self):
         return float(np.sum(self.depth ** 2))
 
+    @classmethod
+    def none(cls):
+        """No vertex inside another part."""
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
+
 
 def body_yaw(vertices):
     """(3, 3) rotation about Z by the direction of sum_i w_i (v_i - mean)_xy, with w_i a
@@ -408,7 +413,7 @@ class CollisionModel:
             ok[at[np.einsum("ij,ij->i", d, d) <= (self.joint_radius_factor * joint_rad[sk[at]]) ** 2]] = False
         qi, vi = qi[ok], vi[ok]
         bounds = np.searchsorted(qi, np.arange(p + 1))
-        out_v, out_p, out_n, out_d = [], [], [], []
+        out_v, out_p, out_pts, out_face = [], [], [], []
         # (the tree builds' vertex lists and the casts' returned tuples are many small objects:
         # no garbage collection in between, ``inside.gc_paused``)
         with gc_paused():
@@ -448,14 +453,14 @@ class CollisionModel:
                     face[k] = f
                 out_v.append(ins)
                 out_p.append(q)
-                out_n.append(P[inside])
-                out_d.append(face + self._tri_starts[q])
+                out_pts.append(P[inside])
+                out_face.append(face + self._tri_starts[q])
         if not out_v:
-            result = Penetrations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
+            result = Penetrations.none()
         else:
             # the exact nearest points of every part's penetrating points at once (in the
             # snapshot's frame), then moved back with their parts
-            near, dist = self._nearest64(snap["SV"], np.concatenate(out_n), np.concatenate(out_d))
+            near, dist = self._nearest64(snap["SV"], np.concatenate(out_pts), np.concatenate(out_face))
             sizes = [len(x) for x in out_v]
             part = np.repeat(np.array(out_p, dtype=np.int64), sizes)
             if transforms is not None:

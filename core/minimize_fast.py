@@ -51,9 +51,6 @@ def _contact_value(model, V, pen, s, no_attract=None, ground_boost=None):
     return float(r @ r)
 
 
-NO_PENETRATIONS = Penetrations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
-
-
 def _refused_without_penetrations(model, Vn, s, no_attract, ground_boost, damping, f0):
     """True if a rigid trial at Vn is refused by its energy (``contact_solve``: value +
     damping >= f0) whatever its penetrations: the rows that do not come from them (pairs,
@@ -62,7 +59,7 @@ def _refused_without_penetrations(model, Vn, s, no_attract, ground_boost, dampin
     frame's 0.90 trials refused by their energy, the CMU walk's first 30 frames). The factor
     keeps the bound below the full sum under the sums' rounding (~1e-12 relative here), so
     the decision is the one the full value makes, bit for bit."""
-    rest = _contact_value(model, Vn, NO_PENETRATIONS, s, no_attract, ground_boost)
+    rest = _contact_value(model, Vn, Penetrations.none(), s, no_attract, ground_boost)
     return rest * (1.0 - 1e-9) + damping >= f0
 
 
@@ -197,6 +194,19 @@ def _apart_along_normals(model, V, crossing, apart, margin):
         d = V[v] - V[j]
         apart.pop(j, None)
         apart[v] = (j, d + max(0.0, margin - float(d @ n)) * n)
+
+
+def _push_targets(V, pen, margin):
+    """Each penetrating vertex once, just outside the surface it is deepest inside: (v (k,)
+    vertices, k (k,) their deepest rows of ``pen``, targets (k, 3) = nearest point + margin
+    along the way out, the way out (k, 3) unit)."""
+    o = np.argsort(-pen.depth, kind="stable")
+    v, first = np.unique(pen.vertex[o], return_index=True)
+    k = o[first]
+    u = pen.nearest[k] - V[v]
+    ln = np.linalg.norm(u, axis=1, keepdims=True)
+    ln = np.where(ln > 0, ln, 1.0)
+    return v, k, pen.nearest[k] + margin * u / ln, u / ln
 
 
 def _set_volumes(model, X, s):
@@ -692,12 +702,7 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
                 tg.append(V[i] - V[j] if repair else t * u)
                 wt.append(np.full(len(i), w))
         if len(pen.vertex):
-            o = np.argsort(-pen.depth, kind="stable")
-            v, first = np.unique(pen.vertex[o], return_index=True)
-            k = o[first]
-            u = pen.nearest[k] - V[v]
-            ln = np.linalg.norm(u, axis=1, keepdims=True)
-            y = pen.nearest[k] + s.repulsion_margin * u / np.where(ln > 0, ln, 1.0)
+            v, k, y, nrm = _push_targets(V, pen, s.repulsion_margin)
             # in the repair rounds, two skins crossing (each part inside the other: thighs
             # pressed together seated) are held apart relative to each other: the vertex at
             # its target offset from the other part's vertex nearest its nearest point, so
@@ -720,7 +725,6 @@ def local_contact_solve(model, V, s, pen=None, heal=None):
             # other: each push-out is kept as a half-space (its target's tangent plane,
             # moving with the anchor vertex of a crossing) and the target is the nearest
             # point outside all of them
-            nrm = u / np.where(ln > 0, ln, 1.0)
             union_trees = {}   # this round's skin trees of two neighbouring parts
             crossing = {}      # this round's crossing push-outs: vertex -> (anchor, push-out (3,))
             for vv, qq, jj, yy, nn in zip(v.tolist(), pen.part[k].tolist(), anchor.tolist(), y, nrm):
@@ -846,13 +850,9 @@ def _polish(model, best, rank, s):
     for _ in range(POLISH_ROUNDS):
         if not len(pen.vertex) or _worst_depth(model, V, pen, s) <= s.touch_depth:
             break
-        o = np.argsort(-pen.depth, kind="stable")
-        v, first = np.unique(pen.vertex[o], return_index=True)
-        k = o[first]
-        u = pen.nearest[k] - V[v]
-        ln = np.linalg.norm(u, axis=1, keepdims=True)
+        v, _, y, _ = _push_targets(V, pen, s.repulsion_margin)
         V = V.copy()
-        V[v] = pen.nearest[k] + s.repulsion_margin * u / np.where(ln > 0, ln, 1.0)
+        V[v] = y
         pen = cm.penetrations(V)
         r = rank(V, pen)
         if r > best[0]:

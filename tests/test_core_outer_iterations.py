@@ -64,7 +64,7 @@ def test_contacts_are_met_with_95_percent_of_the_pairs_within_and_nothing_2_mm_d
     assert not State(270, 270, 60, 60, 0.0021).met()
 
 
-def test_an_iterate_short_of_its_contacts_goes_on_though_it_kept_no_more_pairs():
+def test_an_iterate_short_of_its_contacts_goes_on_though_it_kept_no_more_pairs(monkeypatch):
     """Average male -> fat male, hand on belly: about 47 % of the 270 pairs within the threshold
     after each of the first iterations. A rule that also stopped when an iteration brought no
     more pairs within (session 12) stopped it after 2; on bodies the bench does not have, such
@@ -81,10 +81,7 @@ def test_an_iterate_short_of_its_contacts_goes_on_though_it_kept_no_more_pairs()
         met.append(state.met())
         return state
 
-    minimize_fast._contact_state = spy
-    try:
-        r = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root)
-    finally:
-        minimize_fast._contact_state = orig
+    monkeypatch.setattr(minimize_fast, "_contact_state", spy)
+    r = core.transfer_pose(src.rest, posed, tgt.rest, topo.polygons, topo.parts, topo.root)
     assert met and not any(met)
     assert r.iterations > minimize_fast.MIN_ITERATIONS

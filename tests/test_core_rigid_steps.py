@@ -117,7 +117,6 @@ def test_a_step_that_stops_short_of_the_middle_is_not(u_tube, angle):
     assert not refused
 
 
-
 def test_a_trial_refused_by_its_other_rows_is_refused_without_its_inside_query(monkeypatch):
     """A rigid trial whose rows other than the penetrations' (pairs, ground, pins) already
     refuse it is refused without an inside query (issue #16, docs/mocap.md "Session 13"):
