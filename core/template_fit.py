@@ -74,7 +74,9 @@ class FitSettings:
     max_normal_angle: largest angle between matched normals; landmark_weight:
     weight of landmark constraints (only in the stages where alpha >= landmark_until);
     polish_stiffness: the soft stages run in the character's pose after a fit in the
-    template's pose (``fit_template(..., prepose_space="template")``).
+    template's pose (``fit_template(..., prepose_space="template")``); free_until: the
+    stages with alpha >= it match in any part, nearest in (position, normal_scale x height x
+    unit normal) space (``_free_matches``), the later ones within parts.
     """
 
     stiffness: tuple = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.25)
@@ -89,6 +91,8 @@ class FitSettings:
     landmark_weight: float = 5.0
     landmark_until: float = 5.0
     polish_stiffness: tuple = (1.0, 0.5, 0.25)
+    free_until: float = 10.0
+    normal_scale: float = 0.2 / 1.75
 
 
 @dataclass
@@ -280,6 +284,78 @@ def _point_rows(vertex_ids, weights, rest_h, n):
     cols = (4 * vertex_ids[:, :, None] + np.arange(4)[None, None, :]).reshape(-1)
     vals = (weights[:, :, None] * rest_h[vertex_ids]).reshape(-1)
     return sp.csr_matrix((vals, (rows, cols)), shape=(k, 4 * n))
+
+
+def _part_trees(C, c_tris, c_label, n_parts):
+    """{part: BVHTree of the character's triangles of that part} (labels per vertex)."""
+    c_tri_label = triangle_labels(c_tris, c_label)
+    trees = {}
+    for p in range(n_parts):
+        sel = c_tris[c_tri_label == p]
+        if len(sel):
+            trees[p] = _tree(C, sel)
+    return trees
+
+
+def _part_matches(cur, t_normals, t_tris, labels, c_trees, C, c_normals, back_labels, back, limit, cos_max,
+                  rest_h, n_parts):
+    """Matches within parts: each template vertex to its nearest point of the character's
+    surface of its own part, each back point (character vertex) to its nearest point of the
+    template's surface of its part; a match farther than ``limit`` or whose normals differ
+    by more than the largest angle is dropped. Returns (U (n, 3) targets, w (n,) 0/1
+    weights, B back rows (k, 4n), their (k, 3) targets)."""
+    n = len(cur)
+    U = np.zeros((n, 3))
+    w = np.zeros(n)
+    for p, tree in c_trees.items():
+        ids = np.flatnonzero(labels == p)
+        hit, loc, nor, _, dist = _nearest(tree, cur[ids], limit)
+        ok = hit & (np.einsum("ij,ij->i", nor, t_normals[ids]) >= cos_max)
+        U[ids[ok]] = loc[ok]
+        w[ids[ok]] = 1.0
+    t_tri_label = triangle_labels(t_tris, labels)
+    bv = np.zeros((len(back), 3), dtype=np.int64)
+    bw = np.zeros((len(back), 3))
+    bok = np.zeros(len(back), dtype=bool)
+    for p in range(n_parts):
+        sel_t = np.flatnonzero(t_tri_label == p)
+        ids = np.flatnonzero(back_labels == p)
+        if not len(sel_t) or not len(ids):
+            continue
+        tree = _tree(cur, t_tris[sel_t])
+        hit, loc, nor, tri, dist = _nearest(tree, C[back[ids]], limit)
+        ok = hit & (np.einsum("ij,ij->i", nor, c_normals[back[ids]]) >= cos_max)
+        tri_g = t_tris[sel_t[np.maximum(tri, 0)]]
+        bary = barycentric(loc, cur[tri_g[:, 0]], cur[tri_g[:, 1]], cur[tri_g[:, 2]])
+        bv[ids] = tri_g
+        bw[ids] = np.clip(bary, 0.0, 1.0) / np.maximum(np.clip(bary, 0.0, 1.0).sum(1, keepdims=True), 1e-12)
+        bok[ids] = ok
+    return U, w, _point_rows(bv[bok], bw[bok], rest_h, n), C[back[bok]]
+
+
+def _free_matches(cur, t_normals, C, c_normals, back, limit, cos_max, normal_scale, rest_h):
+    """Matches of a free stage, in any part: each template vertex to the character vertex
+    nearest in (position, ``normal_scale`` x unit normal) space, each back point to the
+    template vertex nearest in that space; limits and normals as ``_part_matches``.
+
+    Why: the stiff stages must be able to move the template's part boundaries. A body of
+    other proportions (shorter legs, a lower crotch) had its template thighs 5-7 cm too high
+    after the similarity alignment; matched within parts labelled from that start, every
+    stage kept the error (the crotch's own vertices, whose normals point down, found no
+    partner in their own part), and a nearest point alone ignores such a feature: the
+    normal term lets the crotch find the character's crotch and the fingers their fingers."""
+    n = len(cur)
+    c_feat = np.hstack([C, normal_scale * c_normals])
+    t_feat = np.hstack([cur, normal_scale * t_normals])
+    j = cKDTree(c_feat).query(t_feat)[1]
+    ok = (np.linalg.norm(C[j] - cur, axis=1) < limit) & (np.einsum("ij,ij->i", c_normals[j], t_normals) >= cos_max)
+    U = np.zeros((n, 3))
+    U[ok] = C[j[ok]]
+    i = cKDTree(t_feat).query(c_feat[back])[1]
+    bok = (np.linalg.norm(cur[i] - C[back], axis=1) < limit) & (
+        np.einsum("ij,ij->i", c_normals[back], t_normals[i]) >= cos_max)
+    B = _point_rows(i[bok][:, None], np.ones((int(bok.sum()), 1)), rest_h, n)
+    return U, ok.astype(np.float64), B, C[back[bok]]
 
 
 def _labels_from_template(template_pts, template_labels, character):
@@ -504,13 +580,9 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     for k, alpha in enumerate(s.stiffness):
         frac = k / max(n_stage - 1, 1)
         limit = (s.max_distance * height) ** (1 - frac) * s.min_distance ** frac
+        free = alpha >= s.free_until
         # per-part character surfaces (labels from the current template)
-        c_tri_label = triangle_labels(c_tris, c_label)
-        c_trees = {}
-        for p in range(n_parts):
-            sel = c_tris[c_tri_label == p]
-            if len(sel):
-                c_trees[p] = _tree(C, sel)
+        c_trees = {} if free else _part_trees(C, c_tris, c_label, n_parts)
         it_done = 0
         for it in range(s.iterations):
             if should_stop is not None and should_stop():
@@ -518,39 +590,17 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
             if progress is not None and progress(k * s.iterations + it, n_stage * s.iterations):
                 raise Cancelled("template fit cancelled")
             t_normals = vertex_normals(cur, t_tris)
-            # template -> character, within parts
-            U = np.zeros((n, 3))
-            w = np.zeros(n)
-            for p, tree in c_trees.items():
-                ids = np.flatnonzero(labels == p)
-                hit, loc, nor, _, dist = _nearest(tree, cur[ids], limit)
-                ok = hit & (np.einsum("ij,ij->i", nor, t_normals[ids]) >= cos_max)
-                U[ids[ok]] = loc[ok]
-                w[ids[ok]] = 1.0
-            # character -> template, within parts
-            t_tri_label = triangle_labels(t_tris, labels)
-            bv = np.zeros((len(back), 3), dtype=np.int64)
-            bw = np.zeros((len(back), 3))
-            bok = np.zeros(len(back), dtype=bool)
-            for p in range(n_parts):
-                sel_t = np.flatnonzero(t_tri_label == p)
-                ids = np.flatnonzero(c_label[back] == p)
-                if not len(sel_t) or not len(ids):
-                    continue
-                tree = _tree(cur, t_tris[sel_t])
-                hit, loc, nor, tri, dist = _nearest(tree, C[back[ids]], limit)
-                ok = hit & (np.einsum("ij,ij->i", nor, c_normals[back[ids]]) >= cos_max)
-                tri_g = t_tris[sel_t[np.maximum(tri, 0)]]
-                bary = barycentric(loc, cur[tri_g[:, 0]], cur[tri_g[:, 1]], cur[tri_g[:, 2]])
-                bv[ids] = tri_g
-                bw[ids] = np.clip(bary, 0.0, 1.0) / np.maximum(np.clip(bary, 0.0, 1.0).sum(1, keepdims=True), 1e-12)
-                bok[ids] = ok
-            B = _point_rows(bv[bok], bw[bok], rest_h, n)
+            if free:
+                U, w, B, b_targets = _free_matches(cur, t_normals, C, c_normals, back, limit, cos_max,
+                                                   s.normal_scale * height, rest_h)
+            else:
+                U, w, B, b_targets = _part_matches(cur, t_normals, t_tris, labels, c_trees, C, c_normals,
+                                                   c_label[back], back, limit, cos_max, rest_h, n_parts)
             Wd = sp.diags(w)
             # back weights scaled to the template's vertex count, so both terms weigh alike
             wb = s.back_weight * n / max(len(back), 1)
             A = alpha ** 2 * K_stiff + (D.T @ Wd @ D) + wb * (B.T @ B)
-            rhs = D.T @ (w[:, None] * U) + wb * (B.T @ C[back[bok]])
+            rhs = D.T @ (w[:, None] * U) + wb * (B.T @ b_targets)
             if lm_rows is not None and alpha >= s.landmark_until:
                 A = A + s.landmark_weight * (lm_rows.T @ lm_rows)
                 rhs = rhs + s.landmark_weight * (lm_rows.T @ lm_targets)

@@ -7,6 +7,7 @@ import importlib
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 from conftest import PACKAGE
 
@@ -452,3 +453,30 @@ def test_prepose_transforms_put_the_bones_on_the_characters_and_unpose_inverts(t
     print(f"rest vs T-pose {before * MM:.1f} mm, pre-posed vs T-pose {after * MM:.1f} mm")
     assert after < 0.25 * before
     assert np.abs(tf.unpose(pre, blended) - body.rest).max() < 1e-6
+
+
+def test_a_body_of_other_proportions_gets_its_parts_where_they_are(topo, source):
+    """A character whose legs are shorter than the template's (the decimated child with
+    everything below 47 % of the height squeezed to 85 %, the rest lowered with it: the
+    crotch 3 cm lower than the scaled template's). The similarity alignment leaves the
+    template's thighs too high; matched within parts from that start the fit kept them
+    there (thighs 53 mm, body 15.7 mm mean off). The stiff stages now match in any part,
+    by position and normal (``template_fit._free_matches``): measured 24 mm and 5.6 mm."""
+    ch = bd.load_remeshed("child_subdiv_decimate")
+    original = bd.load_body(ch.body).rest
+
+    def shorter_legs(v):
+        v = np.array(v, dtype=np.float64)
+        z0 = original[:, 2].min()
+        crotch = z0 + 0.47 * np.ptp(original[:, 2])
+        v[:, 2] = np.where(v[:, 2] < crotch, z0 + (v[:, 2] - z0) * 0.85, v[:, 2] - 0.15 * (crotch - z0))
+        return v
+
+    character, truth = shorter_legs(ch.vertices), shorter_legs(original)
+    fit = tf.fit_template(source.rest, topo.polygons, topo.labels(), character, ch.polygons)
+    err = tf.correspondence_error(fit.vertices, topo.polygons, truth, character) * MM
+    part = topo.labels()[cKDTree(truth).query(character)[1]]
+    thighs = np.isin(part, [topo.part_names.index("thigh.L"), topo.part_names.index("thigh.R")])
+    print(f"shorter legs: correspondence {err.mean():.1f} mm, thighs {err[thighs].mean():.1f} mm")
+    assert err.mean() <= 10.0
+    assert err[thighs].mean() <= 35.0
