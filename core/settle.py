@@ -19,6 +19,17 @@ after ``binding.evaluate``:
    them fixed -- the faces bridging a crease the solver crushed (groin, armpit, palm, back
    of the knee) end on the template's side of it. (``Settler.unfold``, the earlier harmonic
    fill, is kept as ``method="relax"``: it left 1-9 faces folded per pose.)
+   **Contacts** (``drive(..., keep_contacts=True)``, before the pushes): where the solved
+   template's surface is within ``contact_reach`` of a part it is not adjacent to (a hand on
+   the belly, palm on palm), each template vertex there should have the point of the
+   character's surface where it sat at rest (``binding.surface_points``) follow it. The
+   binding alone need not: a character whose fingers are fused (a voxel remesh, a mitten
+   hand) binds its palm between two fingers to one of them, and when the solve moves the
+   fingers apart that point stays with the other finger (clapping onto a 7 mm voxel remesh:
+   the character's palm points 7 mm off the template's, 218 of 1560 pairs lost while the
+   template kept all). Such points (``snap``: more than ``contact_tolerance`` off) are moved
+   onto the template's vertex (plus the rest offset), the displacement carried to the
+   corners of their triangles and spread over ``rings`` rings like a push.
 2. **Penetrations**: the character's vertices inside another part's closed surface
    (``core.collision`` on the character's own ``PartLayout``, the part labels carried
    through the binding; overlaps already present in the character's rest shape are
@@ -73,6 +84,7 @@ class SettleReport:
     folds_left: int = 0
     rounds_detail: list = field(default_factory=list)
     volume_parts: list = field(default_factory=list)
+    snapped: int = 0             # template contact points the character's surface was moved onto
 
 
 def _adjacency(n, polygons):
@@ -168,6 +180,7 @@ class Settler:
         self._polygons = polygons
         self._blend = None          # (m, p) part blend weights (``keep_volumes``, on first use)
         self._template_layouts = {}  # binding id -> (binding, template PartLayout, its bound volumes)
+        self._contact_points = {}    # binding id -> (binding, SurfacePoints, rest offsets)
 
     def unfold(self, vertices, flipped, rings=None):
         """Relax the vertices of the flipped faces ((f,) bool over the character's
@@ -376,6 +389,47 @@ class Settler:
         rep.seconds = time.perf_counter() - t0
         return V, rep
 
+    def contact_snap(self, vertices, template_posed, template_triangles, points, offsets, template_layout, reach,
+                     tolerance):
+        """(vertices, (m,) moved, count): the character's surface moved onto the solved
+        template where the template touches a non-adjacent part (see the module docstring).
+        vertices (m, 3) and template_posed (n, 3) in one space (the binding's); points: the
+        template vertices' ``binding.SurfacePoints`` on the character's rest (only those
+        within ``tolerance`` x 2 of it take part: a template vertex inside a fused region
+        has no surface of its own); offsets: (n,) where each such point sat from its
+        template vertex at rest, along the template's vertex normal (its triangles:
+        ``template_triangles``); template_layout: the template's ``PartLayout``."""
+        from scipy.spatial import cKDTree
+
+        from .mesh import vertex_normals
+        V = np.asarray(vertices, dtype=np.float64)
+        T = np.asarray(template_posed, dtype=np.float64)
+        dev = T + offsets[:, None] * vertex_normals(T, template_triangles) - points.evaluate(V)
+        off = np.flatnonzero((np.einsum("ij,ij->i", dev, dev) > tolerance ** 2)
+                             & (points.distance <= 2.0 * tolerance))
+        moved = np.zeros(len(V), dtype=bool)
+        if not len(off):
+            return V, moved, 0
+        lab, adj = template_layout.label, template_layout.adjacent
+        near = cKDTree(T).query_ball_point(T[off], reach)
+        touching = np.array([any(lab[j] != lab[v] and not adj[lab[v], lab[j]] for j in js)
+                             for v, js in zip(off, near)], dtype=bool)
+        snap = off[touching]
+        if not len(snap):
+            return V, moved, 0
+        corners, w = points.triangles[snap].ravel(), points.weights[snap].ravel()
+        wsum = np.bincount(corners, weights=w, minlength=len(V))
+        D = np.zeros_like(V)
+        for c in range(3):
+            D[:, c] = np.bincount(corners, weights=w * np.repeat(dev[snap, c], 3), minlength=len(V))
+        fixed = np.flatnonzero(wsum > 0)
+        D[fixed] /= wsum[fixed, None]
+        moved[fixed] = True
+        region = _grow(self.A, moved, self.rings)
+        free = np.flatnonzero(region & ~moved)
+        D[free] = _harmonic(self.A, D[fixed], fixed, free)
+        return V + D, region, int(len(snap))
+
     def _push_rounds(self, V, rep, rounds, candidates=None):
         """Up to ``rounds`` rounds of pushes (see the module docstring); (vertices, (m,) bool
         pushed). ``rep`` gets the rounds' details."""
@@ -411,6 +465,14 @@ def volume_targets(settler: Settler, binding, template_posed, template_polygons=
     rest volumes."""
     if template_polygons is None:
         return settler.rest_volumes.copy()
+    from .volume import part_volumes
+    _, tl, bound = _template_layout(settler, binding, template_polygons)
+    return settler.rest_volumes * part_volumes(tl, np.asarray(template_posed, dtype=np.float64)) / bound
+
+
+def _template_layout(settler, binding, template_polygons):
+    """(binding, the template's PartLayout with the character's part names, its part volumes
+    as bound), built once per binding."""
     from .parts import part_layout
     from .volume import part_volumes
     cached = settler._template_layouts.get(id(binding))
@@ -420,13 +482,29 @@ def volume_targets(settler: Settler, binding, template_posed, template_polygons=
         parts = {lay.names[q]: np.flatnonzero(binding.template_labels == k) for q, k in enumerate(carried)}
         tl = part_layout(template_polygons, parts, lay.names[lay.root])
         cached = settler._template_layouts[id(binding)] = (binding, tl, part_volumes(tl, binding.template_rest))
-    _, tl, bound = cached
-    return settler.rest_volumes * part_volumes(tl, np.asarray(template_posed, dtype=np.float64)) / bound
+    return cached
+
+
+def _contact_points(settler, binding, character_rest, character_polygons):
+    """(SurfacePoints of the bound template's vertices on the character's rest, their (n,)
+    offsets from the template vertices along its vertex normals), built once per binding."""
+    cached = settler._contact_points.get(id(binding))
+    if cached is None or cached[0] is not binding:
+        from .binding import surface_points
+        from .mesh import vertex_normals
+        pts = surface_points(binding.template_rest, character_rest, character_polygons)
+        # along the template's normal (a turned part turns it): the nearest surface point lies
+        # along the surface's normal, nearly the template's where they are this close
+        normals = vertex_normals(binding.template_rest, binding.template_triangles)
+        offsets = np.einsum("ij,ij->i", pts.evaluate(character_rest) - binding.template_rest, normals)
+        cached = settler._contact_points[id(binding)] = (binding, pts, offsets)
+    return cached[1], cached[2]
 
 
 def drive(binding, template_posed, settler: Settler | None, character_rest, character_polygons,
           template_polygons=None, unfold_passes: int = 3, method: str = "untangle", matrix=None,
-          keep_volumes: bool = True):
+          keep_volumes: bool = True, keep_contacts: bool = True, contact_reach: float | None = None,
+          contact_tolerance: float = 1e-3):
     """The character's vertices (m, 3) for a solved template (n, 3): the binding
     evaluated, then (with a ``settler``) the folds the binding introduced repaired
     (``fold_repair``: ``Settler.untangle``, or the harmonic fill with ``method`` "relax"),
@@ -434,6 +512,10 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
     more. ``character_rest`` and ``template_posed`` are in the binding's space;
     ``matrix``: optional 4x4 from that space to the settler's (the character's local space
     to world: the ground is the scene's), the result is then in the settler's space.
+    keep_contacts (with ``template_polygons``): the character's surface follows the template
+    where it touches a non-adjacent part, within ``contact_reach`` metres (default: the
+    solver's contact threshold for the character's height), points more than
+    ``contact_tolerance`` off moved (module docstring).
     Returns (vertices, SettleReport or None)."""
     from . import binding as bn
     out = bn.evaluate(binding, template_posed)
@@ -457,6 +539,24 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
     folds = int(bad.sum())
     # (each later flip check measures again only the faces around the vertices that moved)
     out, relaxed, left = fold_repair(out, template_posed, settler, check, unfold_passes, method, pose=pose, bad=bad)
+    snapped = 0
+    if keep_contacts and template_polygons is not None:
+        # metres in the settler's space (world, Z up); the snap runs in the binding's
+        scale = 1.0 if matrix is None else float(np.cbrt(abs(np.linalg.det(np.asarray(matrix)[:3, :3]))))
+        if contact_reach is None:
+            from .settings import Settings
+            contact_reach = Settings().threshold(float(np.ptp(to_settler(np.asarray(character_rest))[:, 2])))
+        points, offsets = _contact_points(settler, binding, character_rest, character_polygons)
+        _, tl, _ = _template_layout(settler, binding, template_polygons)
+        before = out
+        out, region, snapped = settler.contact_snap(out, template_posed, binding.template_triangles, points,
+                                                    offsets, tl, contact_reach / scale, contact_tolerance / scale)
+        if snapped:                    # a snap can fold a face: repaired as the binding's folds
+            bad = check.update(out, before, left, pose) & ~pose[1]
+            if bad.any():
+                out, more, left = fold_repair(out, template_posed, settler, check, unfold_passes, method,
+                                              pose=pose, bad=bad)
+                relaxed += more
     volumes = volume_targets(settler, binding, template_posed, template_polygons) if keep_volumes else None
     start = to_settler(out)
     pushed, rep = settler(start, volumes=volumes)
@@ -491,6 +591,7 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
                 # (a face this push folds is reported as left: repairing it again moved the
                 # hand vertex back inside, 2.3 mm, on the core run of that case)
     rep.folds = folds
+    rep.snapped = snapped
     rep.folds_left = int(left.sum())
     rep.unfolded = relaxed
     rep.moved = int(np.any(out != raw, axis=1).sum()) if matrix is None else \

@@ -76,7 +76,8 @@ class FitSettings:
     polish_stiffness: the soft stages run in the character's pose after a fit in the
     template's pose (``fit_template(..., prepose_space="template")``); free_until: the
     stages with alpha >= it match in any part, nearest in (position, normal_scale x height x
-    unit normal) space (``_free_matches``), the later ones within parts.
+    unit normal) space (``_free_matches``), the later ones within parts; not with landmarks
+    that pull (``landmark_weight`` > 0): the joints place the parts then.
     """
 
     stiffness: tuple = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.25)
@@ -580,7 +581,10 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     for k, alpha in enumerate(s.stiffness):
         frac = k / max(n_stage - 1, 1)
         limit = (s.max_distance * height) ** (1 - frac) * s.min_distance ** frac
-        free = alpha >= s.free_until
+        # free matching moves the part boundaries where nothing else sets them: the joints of a
+        # rig (landmarks pulling the template's joints onto the character's) set them better
+        # (with them, free stages left folds on the T-pose fits: docs/topology.md)
+        free = alpha >= s.free_until and (lm_rows is None or s.landmark_weight == 0)
         # per-part character surfaces (labels from the current template)
         c_trees = {} if free else _part_trees(C, c_tris, c_label, n_parts)
         it_done = 0

@@ -480,3 +480,37 @@ def test_a_body_of_other_proportions_gets_its_parts_where_they_are(topo, source)
     print(f"shorter legs: correspondence {err.mean():.1f} mm, thighs {err[thighs].mean():.1f} mm")
     assert err.mean() <= 10.0
     assert err[thighs].mean() <= 35.0
+
+
+def test_a_mitten_hand_keeps_its_contacts_on_its_own_mesh(topo, source):
+    """A voxel remesh (7 mm, decimated: the fingers fused into a mitten) sitting with the
+    hands clasped on the lap. The binding ties the mitten's palm between two fingers to one
+    of them, so when the solve moves the fingers apart the character's palm points stay
+    with the other finger: 86.4 % of the pairs kept on her mesh while the template kept
+    99.9 %. The settle step now moves the character's surface onto the template where it
+    touches a non-adjacent part (``Settler.contact_snap``): 97.5 % measured; the bounds of
+    issue 13 on her own mesh."""
+    ch = bd.load_remeshed("fat_female_voxel")
+    fit = tf.fit_template(source.rest, topo.polygons, topo.labels(), ch.vertices, ch.polygons)
+    b = bn.bind(ch.vertices, fit.vertices, topo.polygons, topo.labels(), character_polygons=ch.polygons)
+    layout = parts_mod.part_layout(ch.polygons, bn.parts_of(b, topo.part_names), topo.root)
+    settler = settle.Settler(layout, ch.vertices, ch.polygons)
+    posed = bd.skin(topo, source, bd.load_pose("average_male", "sitting"))
+    groups = core.detect_contacts(source.rest, posed, topo.polygons, topo.parts, topo.root)
+    pairs = np.concatenate([np.asarray(g.pairs).reshape(-1, 2) for g in groups if g.pose_driven and not g.is_ground])
+    result = core.transfer_pose(source.rest, posed, fit.vertices, topo.polygons, topo.parts, topo.root,
+                                contacts=groups)
+    points = bn.surface_points(fit.vertices, ch.vertices, ch.polygons)
+    kept = {}
+    for keep in (False, True):
+        out, rep = settle.drive(b, result.vertices, settler, ch.vertices, ch.polygons, topo.polygons,
+                                keep_contacts=keep)
+        kept[keep] = metrics.mapped_contacts(points, out, pairs, result.threshold)["kept_percent"]
+    print(f"mitten hands, sitting: kept {kept[False]:.1f} -> {kept[True]:.1f} % ({rep.snapped} points snapped)")
+    assert rep.snapped > 0
+    assert kept[True] >= 95.0
+    pen = metrics.penetration(layout, out)
+    assert pen["max_depth_nonadjacent_mm"] <= 2.0 and pen["ground_depth_mm"] <= 2.0
+    assert metrics.volume_error(layout, out, ch.vertices)["max_abs_percent"] <= 3.0
+    assert rep.folds_left == 0
+    assert bn.flipped_faces(ch.polygons, ch.vertices, out, b, result.vertices, topo.polygons)["introduced"] == 0

@@ -49,6 +49,10 @@ VARIANTS = {
                                         ("DECIMATE", dict(decimate_type="COLLAPSE", ratio=0.33))]),
     # decimate only, to about half the vertices (~6.7k, triangles and quads)
     "fat_female_decimate": ("fat_female", [("DECIMATE", dict(decimate_type="COLLAPSE", ratio=0.5))]),
+    # a voxel remesh (7 mm: the fingers fused into a mitten, no hm08 vertex kept), decimated
+    # to keep the file small
+    "fat_female_voxel": ("fat_female", [("REMESH", dict(mode="VOXEL", voxel_size=0.007, adaptivity=0.0)),
+                                        ("DECIMATE", dict(decimate_type="COLLAPSE", ratio=0.3))]),
 }
 
 
@@ -87,10 +91,12 @@ def remesh(vertices, polygons, stack):
     return co.reshape(-1, 3), corners, sizes
 
 
-def main():
+def main(names=None):
     topo = bd.load_topology()
     out_dir = ROOT / "tests" / "data"
     for name, (body_name, stack) in VARIANTS.items():
+        if names and name not in names:
+            continue
         body = bd.load_body(body_name)
         v, corners, sizes = remesh(body.rest, topo.polygons, stack)
         path = out_dir / f"remesh_{name}.npz"
@@ -102,4 +108,4 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])     # names of variants, or none for all
