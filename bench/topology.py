@@ -60,7 +60,7 @@ from contact_shape_transfer.core.parts import part_layout  # noqa: E402
 HERE = pathlib.Path(__file__).resolve().parent
 MM = 1000.0
 TEMPLATE = "average_male"
-REMESHED = ("fat_male_subdiv", "child_subdiv_decimate")
+REMESHED = ("fat_male_subdiv", "child_subdiv_decimate", "fat_female_voxel")
 POSES = ("hand_on_belly", "hand_on_shoulder", "sitting")
 SOURCES = ("fat_female_decimate",)
 SOURCE_TARGET = "muscular_male"

@@ -554,8 +554,18 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
         if snapped:                    # a snap can fold a face: repaired as the binding's folds
             bad = check.update(out, before, left, pose) & ~pose[1]
             if bad.any():
-                out, more, left = fold_repair(out, template_posed, settler, check, unfold_passes, method,
-                                              pose=pose, bad=bad)
+                fixed, more, after = fold_repair(out, template_posed, settler, check, unfold_passes, method,
+                                                 pose=pose, bad=bad)
+                new = after & ~left
+                if new.any():          # folds the repair could not untangle: there the snap is undone
+                    undo = np.zeros(len(out), dtype=bool)
+                    undo[settler._corners[np.isin(settler._poly, np.flatnonzero(new))]] = True
+                    undo = _grow(settler.A, undo, settler.rings) & region
+                    restored = fixed.copy()
+                    restored[undo] = before[undo]
+                    after = check.update(restored, fixed, after, pose) & ~pose[1]
+                    fixed = restored
+                out, left = fixed, after
                 relaxed += more
     volumes = volume_targets(settler, binding, template_posed, template_polygons) if keep_volumes else None
     start = to_settler(out)
@@ -588,8 +598,19 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
                     out = again.copy()
                     out[changed] = to_binding(pushed[changed])
                 left = check.update(out, again, left, pose) & ~pose[1]
-                # (a face this push folds is reported as left: repairing it again moved the
-                # hand vertex back inside, 2.3 mm, on the core run of that case)
+                # a face this push folds is repaired once more, kept only if the repair puts
+                # no vertex back inside a part (it moved the T-pose fat female's hand vertex
+                # 2.3 mm back inside on the core run of that case: then it is reported as left)
+                if left.any():
+                    trial, more, trial_left = fold_repair(out, template_posed, settler, check, unfold_passes,
+                                                          method, pose=pose, bad=left)
+                    moved = np.any(trial != out, axis=1)
+                    if trial_left.sum() < left.sum() and moved.any():
+                        probe = pushed.copy()
+                        probe[moved] = to_settler(trial[moved])
+                        if settler.pushes(probe, _grow(settler.A, moved, 1))[1].max() <= settler.tolerance:
+                            out, pushed, left = trial, probe, trial_left
+                            relaxed += more
     rep.folds = folds
     rep.snapped = snapped
     rep.folds_left = int(left.sum())
