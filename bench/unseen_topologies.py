@@ -18,6 +18,13 @@ the ground (<= 2 mm), the source's pose-driven pairs kept (mapped, >= 95 %), the
 volume against the character's rest (<= 3 %), faces the binding flipped and left flipped (0),
 and the per-frame cost of the character (binding + settle) beside the template's solve.
 Prints a line per case and the cases and fits that miss a bound; ``--json`` keeps every row.
+
+``--mocap`` also bakes the CMU walk (as ``bench/run.py --mocap`` makes it on the average male)
+onto each fitted template (``core.transfer_animation``) and drives every frame onto the
+character's own mesh, with the contact step of the settle (``keep_contacts``) and without:
+median CPU s/frame of the template's bake and of the character's drive, the worst depth and
+part volume on the character over every frame, and the jitter (mean second difference) of
+the character's frames against the template's.
 """
 
 from __future__ import annotations
@@ -153,6 +160,54 @@ def run(characters, poses, log=print):
     return rows
 
 
+def run_mocap(characters, log=print):
+    """The CMU walk baked onto each fitted template and driven onto the character's mesh."""
+    from bench import run as bench_run
+    from contact_shape_transfer.operators.motion import read_clip
+
+    topo = bd.load_topology()
+    source = bd.load_body(bench_run.MOCAP_SOURCE)
+    posed, _ = bench_run.mocap_frames(read_clip(bench_run.MOCAP_CLIP), source, bench_run.MOCAP_FPS)
+    rows = []
+    for name, (ch, _original) in characters.items():
+        fit = bt.tf.fit_template(source.rest, topo.polygons, topo.labels(), ch.vertices, ch.polygons)
+        b = bn.bind(ch.vertices, fit.vertices, topo.polygons, topo.labels(), character_polygons=ch.polygons)
+        layout = bt.part_layout(ch.polygons, bn.parts_of(b, topo.part_names), topo.root)
+        rest_volumes = bt.core.part_volumes(layout, ch.vertices)
+        res = bt.core.transfer_animation(source.rest, posed, fit.vertices, topo.polygons, topo.parts, topo.root)
+        row = {"character": name, "vertices": len(ch.vertices), "frames": len(res.frames),
+               "template_s_per_frame": float(np.median(res.seconds)),
+               "template_jitter": bt.metrics.jitter(res.frames)}
+        for keep in (True, False):
+            settler = bt.st.Settler(layout, ch.vertices, ch.polygons)
+            bt.st.drive(b, fit.vertices, settler, ch.vertices, ch.polygons, topo.polygons)   # its one-time set-up
+            out = np.empty((len(res.frames), len(ch.vertices), 3))
+            cpu, depth, ground, volume, left = [], 0.0, 0.0, 0.0, 0
+            for i, frame in enumerate(res.frames):
+                c0 = time.process_time()
+                out[i], rep = bt.st.drive(b, frame, settler, ch.vertices, ch.polygons, topo.polygons,
+                                          keep_contacts=keep)
+                cpu.append(time.process_time() - c0)
+                pen = bt.metrics.penetration(layout, out[i])
+                depth = max(depth, pen["max_depth_nonadjacent_mm"])
+                ground = max(ground, pen["ground_depth_mm"])
+                volume = max(volume, bt.metrics.volume_error(layout, out[i], ch.vertices, rest_volumes)["max_abs_percent"])
+                left = max(left, rep.folds_left)
+            key = "contacts" if keep else "no_contacts"
+            row[key] = {"s_per_frame": float(np.median(cpu)), "depth_nonadjacent_mm": depth, "ground_mm": ground,
+                        "volume_percent": volume, "folds_left_max": int(left),
+                        "jitter_ratio": bt.metrics.jitter(out) / row["template_jitter"]}
+            del out
+        rows.append(row)
+        c, n = row["contacts"], row["no_contacts"]
+        log(f"  mocap > {name} ({len(ch.vertices)} v): {row['frames']} frames, template {row['template_s_per_frame']:.3f}"
+            f" s/frame, character drive {c['s_per_frame']:.3f} (without the contact step {n['s_per_frame']:.3f}); "
+            f"depth {c['depth_nonadjacent_mm']:.2f} mm, ground {c['ground_mm']:.2f}, vol {c['volume_percent']:.2f} %, "
+            f"folds left {c['folds_left_max']}, jitter vs template {c['jitter_ratio']:.2f} "
+            f"({n['jitter_ratio']:.2f} without)")
+    return rows
+
+
 def summary(rows):
     cases = [p for r in rows for p in r["poses"]]
     lines = [f"{len(rows)} unseen characters, {len(cases)} contact cases: "
@@ -183,20 +238,24 @@ def summary(rows):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--characters", default=",".join(CHARACTERS))
-    ap.add_argument("--poses", default="", help="contact poses of the average male (default: every one)")
+    ap.add_argument("--poses", default="", help="contact poses of the average male (default: every one; "
+                    "'none' for none)")
+    ap.add_argument("--mocap", action="store_true", help="also the CMU walk onto each character")
     ap.add_argument("--json", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
     poses = [p for p in args.poses.split(",") if p] or [
         p for p in bd.list_poses(bt.TEMPLATE)
         if bd.load_pose(bt.TEMPLATE, p).contact and bd.load_pose(bt.TEMPLATE, p).frame_count == 1]
     characters = build_characters(args.characters.split(","))
-    rows = run(characters, poses, log=lambda s: print(s, flush=True))
+    rows = run(characters, poses, log=lambda s: print(s, flush=True)) if poses != ["none"] else []
     print(summary(rows))
+    mocap = run_mocap(characters, log=lambda s: print(s, flush=True)) if args.mocap else None
     if args.json:
         for r in rows:      # the settle rounds' detail is long and not needed to compare runs
             for p in r["poses"]:
                 p["settle"].pop("detail", None)
-        args.json.write_text(json.dumps({"load_average": list(os.getloadavg()), "rows": rows}, indent=1))
+        args.json.write_text(json.dumps({"load_average": list(os.getloadavg()), "rows": rows, "mocap": mocap},
+                                        indent=1))
 
 
 if __name__ == "__main__":
