@@ -74,7 +74,9 @@ class FitSettings:
     max_normal_angle: largest angle between matched normals; landmark_weight:
     weight of landmark constraints (only in the stages where alpha >= landmark_until);
     polish_stiffness: the soft stages run in the character's pose after a fit in the
-    template's pose (``fit_template(..., prepose_space="template")``).
+    template's pose (``fit_template(..., prepose_space="template")``); guide_until: the
+    stages where alpha >= it take the ``guides``' registered positions as their template
+    vertices' correspondences.
     """
 
     stiffness: tuple = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.25)
@@ -89,6 +91,7 @@ class FitSettings:
     landmark_weight: float = 5.0
     landmark_until: float = 5.0
     polish_stiffness: tuple = (1.0, 0.5, 0.25)
+    guide_until: float = 5.0
 
 
 @dataclass
@@ -394,7 +397,7 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
                  character_polygons, settings: FitSettings | None = None,
                  template_landmarks=None, character_landmarks=None, on_stage=None,
                  should_stop=None, progress=None, prepose=None, prepose_space: str = "template",
-                 start=None) -> FitResult:
+                 start=None, hands=(), guides=()) -> FitResult:
     """Fit the template (n vertices, its polygons and (n,) part labels) onto the
     character (m vertices, its polygons). Optional landmarks: (k, 3) template and
     character positions of the same joints (metres). prepose: optional (weights (n, b)
@@ -407,7 +410,15 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     through the inverse of the unposing at each vertex: ``character_space``) or
     "character" (the skinned template fitted in the character's pose, the earlier way).
     start: optional (n, 3) template already in place on the character (no alignment,
-    landmarks or pre-pose: the ICP starts there). on_stage(index, count, info):
+    landmarks or pre-pose: the ICP starts there). hands: the pre-pose's bones of the hands
+    (indices into its b bones; ``prepose_space="template"`` only): each hand of the skinned
+    template registered onto the character's by a similarity tried from several twists
+    (``register_hand``) before the character is unposed, so that her fingers meet the
+    template's finger by finger; the registered hands are the inner fit's ``guides``.
+    guides: optional pairs (template vertex ids, character vertex ids) of one region each (a
+    hand): the template's region is registered onto the character's by a similarity
+    (``register_hand``) after the alignment, and the stiff stages (alpha >= ``guide_until``)
+    pull it to those positions instead of its nearest points. on_stage(index, count, info):
     progress hook; should_stop(): returns True to cancel (raises FitError).
     progress(done, total): called before each ICP iteration (``done`` of at most
     ``total`` = stages x iterations; a stage may stop early) and once at the end;
@@ -468,7 +479,8 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
         if prepose_space == "template":
             return _fit_in_template_pose(T0, template_polygons, labels, C, character_polygons, s,
                                          np.asarray(template_landmarks, dtype=np.float64), tl, cl, rest,
-                                         weights, parents, on_stage, should_stop, progress, t0, c0)
+                                         weights, parents, on_stage, should_stop, progress, t0, c0,
+                                         hands=hands)
         if prepose_space != "character":
             raise FitError(f"prepose_space must be 'template' or 'character', got {prepose_space!r}")
         # the aligned template's bones turned onto the character's: a skinned pre-pose
@@ -493,6 +505,8 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
         w /= w.sum(1, keepdims=True)
         lm_rows = _point_rows(nb, w, rest_h, n)
         lm_targets = cl - tl + (w[:, :, None] * rest[nb]).sum(1)   # the ring moves by the joint's offset
+
+    guide = _guide_targets(rest, t_tris, C, c_tris, guides) if len(guides) else None
 
     X = np.zeros((4 * n, 3))
     X[0::4, 0] = X[1::4, 1] = X[2::4, 2] = 1.0                 # identity transforms
@@ -527,6 +541,11 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
                 ok = hit & (np.einsum("ij,ij->i", nor, t_normals[ids]) >= cos_max)
                 U[ids[ok]] = loc[ok]
                 w[ids[ok]] = 1.0
+            if guide is not None and alpha >= s.guide_until:
+                # a hand far from the character's matched on its nearest points lands a finger
+                # off; while stiff it goes where its registration as a whole puts it
+                g = np.isfinite(guide[:, 0])
+                U[g], w[g] = guide[g], 1.0
             # character -> template, within parts
             t_tri_label = triangle_labels(t_tris, labels)
             bv = np.zeros((len(back), 3), dtype=np.int64)
@@ -626,8 +645,121 @@ def character_joints_in_template_pose(bone_parents, rotations, character_heads):
     return out
 
 
+def _umeyama(P, Q, w):
+    """Weighted similarity (s, R (3, 3), t) taking points P (k, 3) onto Q (k, 3): s R p + t."""
+    w = w / max(w.sum(), 1e-12)
+    mp, mq = w @ P, w @ Q
+    A, B = P - mp, Q - mq
+    U, S, Vt = np.linalg.svd((w[:, None] * B).T @ A)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.diag([1.0, 1.0, d])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / max(w @ (A * A).sum(1), 1e-18))
+    return s, R, mq - s * R @ mp
+
+
+def register_hand(template_hand, template_normals, character_hand, character_normals, wrist, axis,
+                  twists: int = 12, iterations: int = 20, cap: float = 0.02, scale_range=(0.8, 1.25),
+                  start=None):
+    """Similarity (s, R, t) putting a template hand (k, 3 points and unit normals) onto the
+    character's hand region (l, 3 points and normals), metres: x -> s R x + t. From each of
+    ``twists`` turns about ``axis`` through ``wrist`` (the forearm-to-hand direction; after
+    the similarity ``start`` (s, R, t) when given), an ICP
+    of the similarity on the pairs both ways (each point at its nearest of the other set,
+    normals within 60 degrees, distances capped at ``cap`` metres), scale clamped to
+    ``scale_range``; the start whose end has the smallest two-way mean distance (a pair with
+    opposite normals counting as ``cap``) wins. A hand turned by a finger's width matches
+    fingers to their neighbours; the thumb and the palm's side make the right turn the
+    closest as a whole. Returns (s, R, t, score metres)."""
+    from .shape_prepose import _about
+
+    P, NP = np.asarray(template_hand, dtype=np.float64), np.asarray(template_normals, dtype=np.float64)
+    Q, NQ = np.asarray(character_hand, dtype=np.float64), np.asarray(character_normals, dtype=np.float64)
+    tree_q = cKDTree(Q)
+    best = None
+    for k in range(int(twists)):
+        Rs = _about(axis, 360.0 * k / twists)
+        s0, R0, t0 = (1.0, np.eye(3), np.zeros(3)) if start is None else start
+        s, R, t = s0, Rs @ R0, Rs @ (t0 - wrist) + wrist
+        for it in range(iterations + 1):
+            X, NX = s * P @ R.T + t, NP @ R.T
+            df, jf = tree_q.query(X)
+            db, jb = cKDTree(X).query(Q)
+            okf = np.einsum("ij,ij->i", NX, NQ[jf]) > 0.5
+            okb = np.einsum("ij,ij->i", NQ, NX[jb]) > 0.5
+            score = 0.5 * (np.where(okf, np.minimum(df, cap), cap).mean()
+                           + np.where(okb, np.minimum(db, cap), cap).mean())
+            if it == iterations:
+                break
+            src = np.vstack([P[okf], P[jb[okb]]])
+            dst = np.vstack([Q[jf[okf]], Q[okb]])
+            d = np.concatenate([df[okf], db[okb]])
+            if len(src) < 10:
+                break
+            w = (d < cap).astype(np.float64) + 1e-3
+            s, R, t = _umeyama(src, dst, w)
+            s = float(np.clip(s, *scale_range))
+            t = (w @ dst) / w.sum() - s * R @ ((w @ src) / w.sum())
+        if best is None or score < best[3]:
+            best = (s, R, t, score)
+    return best
+
+
+def _guide_targets(rest, t_tris, C, c_tris, guides):
+    """(n, 3) positions of the ``guides``' template vertices registered onto their character
+    regions (``register_hand``: from the centroids matched, twisted about the region's long
+    axis), NaN elsewhere; metres."""
+    out = np.full(rest.shape, np.nan)
+    t_nor, c_nor = vertex_normals(rest, t_tris), vertex_normals(C, c_tris)
+    for tids, cids in guides:
+        tids, cids = np.asarray(tids, dtype=np.int64), np.asarray(cids, dtype=np.int64)
+        if len(tids) < 20 or len(cids) < 20:
+            continue
+        ts, cs = tids[:: max(1, len(tids) // 2000)], cids[:: max(1, len(cids) // 3000)]
+        P, Q = rest[ts], C[cs]
+        _, vec = np.linalg.eigh(np.cov((P - P.mean(0)).T))
+        sc, R, t, _ = register_hand(P, t_nor[ts], Q, c_nor[cs], Q.mean(0), vec[:, -1],
+                                    start=(1.0, np.eye(3), Q.mean(0) - P.mean(0)))
+        out[tids] = sc * rest[tids] @ R.T + t
+    return out
+
+
+def _register_hands(G, hands, weights, parents, rest, C, t_tris, c_tris, joints):
+    """The pre-pose's bone transforms (b, 3, 4) with each hand's subtree (``hands``: bone
+    indices) moved by ``register_hand`` of the skinned template's hand onto the character's
+    (her vertices nearest the skinned template's hand), twisted about the line from the
+    hand's joint (``joints`` (b, 3): the character's heads) to the hand's centre; and the
+    similarities {bone: (s, R, t)}. A hand's twist along a one-child bone is not in the
+    joints (a Mixamo rig: 46 degrees off on the T-pose fat female; 14 from her shape): the fit
+    then registered her fingers one finger off (docs/topology.md)."""
+    from .shape_prepose import _subtree
+
+    G = np.array(G)
+    skinned = _apply(_blend(weights, G), rest)
+    nearest = cKDTree(skinned).query(C)[1]
+    t_normals = vertex_normals(skinned, t_tris)
+    c_normals = vertex_normals(C, c_tris)
+    fixes = {}
+    for j in hands:
+        inside = _subtree(parents, j)
+        hand = np.asarray(weights[:, inside].sum(1)).ravel() > 0.5
+        region = hand[nearest]
+        if hand.sum() < 20 or region.sum() < 20:
+            continue
+        ids, cids = np.flatnonzero(hand), np.flatnonzero(region)
+        ids, cids = ids[:: max(1, len(ids) // 2000)], cids[:: max(1, len(cids) // 3000)]
+        wrist = np.asarray(joints[j], dtype=np.float64)
+        s, R, t, _ = register_hand(skinned[ids], t_normals[ids], C[cids], c_normals[cids], wrist,
+                                   skinned[ids].mean(0) - wrist)
+        fixes[int(j)] = (s, R, t)
+        M = s * R
+        G[inside, :, :3] = np.einsum("ij,bjk->bik", M, G[inside, :, :3])
+        G[inside, :, 3] = G[inside, :, 3] @ M.T + t
+    return G, fixes
+
+
 def _fit_in_template_pose(T0, template_polygons, labels, C, character_polygons, settings, heads, tl, cl, rest,
-                          weights, parents, on_stage, should_stop, progress, t0, c0):
+                          weights, parents, on_stage, should_stop, progress, t0, c0, hands=()):
     """``fit_template`` with ``prepose_space="template"``: the character (in another pose)
     unposed by linear blending into the template's pose (its skin weights: the template's
     at the nearest point of the skinned pre-pose; each bone turned back by its pre-pose
@@ -635,7 +767,9 @@ def _fit_in_template_pose(T0, template_polygons, labels, C, character_polygons, 
     character in its own pose (the joints as landmarks), then each fitted vertex taken back
     through the inverse of the unposing interpolated at its nearest point of the unposed
     character (``FitResult.prepose``: those inverses, so ``unpose`` gives the fit in the
-    template's pose)."""
+    template's pose). hands: see ``fit_template``."""
+    from .shape_prepose import _subtree
+
     n = len(T0)
     G = prepose_transforms(parents, tl, cl)                    # aligned template -> character
     Rb = G[:, :, :3]
@@ -645,13 +779,30 @@ def _fit_in_template_pose(T0, template_polygons, labels, C, character_polygons, 
                         (joints - np.einsum("bji,bj->bi", Rb, cl))[:, :, None]], axis=2)
     c_tris = triangulate(character_polygons)
     t_tris = triangulate(template_polygons)
+    if len(hands):
+        # each hand registered on the character's: its bones' pre-pose moved by a similarity,
+        # the unposing of those bones undoing it first, their joints where it puts hers
+        G, fixes = _register_hands(G, hands, weights, parents, rest, C, t_tris, c_tris, cl)
+        for j, (sc, Rc, tc) in fixes.items():
+            inside = np.flatnonzero(_subtree(parents, j))
+            Mi = Rc.T / sc                                     # the similarity's inverse: x -> Mi (x - tc)
+            U[inside, :, 3] = U[inside, :, 3] - np.einsum("bij,j->bi", U[inside, :, :3] @ Mi, tc)
+            U[inside, :, :3] = U[inside, :, :3] @ Mi
+            joints[inside] = _apply(U[inside], cl[inside])
     skinned = _apply(_blend(weights, G), rest)                 # the template skinned onto the character
     Wc = _surface_matrix(C, skinned, t_tris) @ weights        # character skin weights (m, b)
     Uc = _blend(Wc, U)
     unposed = _apply(Uc, C)
+    # each hand of the template registered onto her unposed hand guides the stiff stages
+    # (from 65 mm away, matched on nearest points, the fingers landed one finger off)
+    guides = []
+    for j in hands:
+        inside = _subtree(parents, j)
+        guides.append((np.flatnonzero(np.asarray(weights[:, inside].sum(1)).ravel() > 0.5),
+                       np.flatnonzero(np.asarray(Wc[:, inside].sum(1)).ravel() > 0.5)))
     inner = fit_template(T0, template_polygons, labels, unposed, character_polygons, settings,
                          template_landmarks=heads, character_landmarks=joints, on_stage=on_stage,
-                         should_stop=should_stop, progress=progress)
+                         should_stop=should_stop, progress=progress, guides=guides)
     # back into the character's pose: the inverse of the unposing where each vertex sits
     back = _invert(np.asarray(_surface_matrix(inner.vertices, unposed, c_tris) @ Uc.reshape(len(C), 12))
                    .reshape(n, 3, 4))

@@ -79,6 +79,12 @@ def shape_landmarks(landmarks, template_rest, character_rest):
             f"{landmarks.note}: pre-posed from its shape ({shape.text()})", shape)
 
 
+def hand_bones(landmarks):
+    """The pre-pose's bones of the hands (indices into ``landmarks``): each hand is registered
+    onto the character's in the fit (``core.template_fit.register_hand``)."""
+    return [k for k, name in enumerate(landmarks.canonical) if name in ("LeftHand", "RightHand")]
+
+
 def compute_fit(template_rest, template_polygons, labels, part_names, character_rest, character_polygons,
                 matrix, progress=None, landmarks=None, root=None):
     """Fit, bind and measure (no Blender data: runs in a worker thread, used by the batch too).
@@ -107,7 +113,7 @@ def compute_fit(template_rest, template_polygons, labels, part_names, character_
             extra["settings"] = dataclasses.replace(template_fit.FitSettings(), landmark_weight=0.0)
     if landmarks is not None:
         extra.update(template_landmarks=landmarks.template_heads, character_landmarks=landmarks.character_heads,
-                     prepose=(landmarks.weights, landmarks.parents))
+                     prepose=(landmarks.weights, landmarks.parents), hands=hand_bones(landmarks))
     fit = template_fit.fit_template(template_rest, template_polygons, labels, character_rest,
                                     character_polygons, progress=progress, **extra)
     # stored in the character's local space (moving or scaling it keeps the fit)
