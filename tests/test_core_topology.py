@@ -433,6 +433,84 @@ def test_prepose_fits_a_t_pose_character_with_an_a_pose_template(topo, source, t
     assert back["mean_mm"] <= 0.5 * posed["mean_mm"]
 
 
+def wrong_fingers(topo, fitted, character, polygons, character_weights, side):
+    """(her vertices of one hand ("L", "R"), those bound to a template finger or the palm other
+    than their own): the group (palm = wrist and metacarpals, finger1..finger5) of largest
+    summed skin weight, hers by her own hm08 weights, the template's at the bound
+    triangle's corner of largest weight (bench/finger_registration.py)."""
+    names = list(topo.bone_names)
+    groups = np.zeros((len(names), 6))
+    for j, b in enumerate(names):
+        if b.endswith(f".{side}") and (b.startswith("wrist") or b.startswith("metacarpal")):
+            groups[j, 0] = 1.0
+        elif b.endswith(f".{side}") and b.startswith("finger"):
+            groups[j, int(b[6])] = 1.0
+    own = np.asarray(character_weights @ groups)
+    hand = own.sum(1) > 0.5
+    b = bn.bind(character, fitted, topo.polygons, topo.labels(), character_polygons=polygons)
+    corner = b.triangles[np.arange(len(character)), np.argmax(b.weights, axis=1)]
+    theirs = np.asarray(topo.weights @ groups)[corner]
+    return int(hand.sum()), int((own[hand].argmax(1) != theirs[hand].argmax(1)).sum())
+
+
+@pytest.mark.parametrize("joints", ["all_bones", "from_shape"])
+def test_prepose_fit_registers_the_fingers_finger_by_finger(topo, source, t_pose_character, joints):
+    """The T-pose character's hands, each registered onto the template's by a similarity tried
+    from 12 twists (``hands``: in her pose before the unposing, then as the inner fit's guides):
+    her fingers are bound to the template's own fingers. Measured (docs/topology.md, "Fingers
+    registered finger by finger"): of her ~600 vertices per hand, 12-15 (all bones, exact
+    joints) and 22-37 (joints from her shape) on another finger or the palm; 183-187 and
+    323-329 without (the fingers one finger off); 24-34 in her A-pose fit."""
+    spp = importlib.import_module(PACKAGE + ".core.shape_prepose")
+    rl = importlib.import_module(PACKAGE + ".core.rig_landmarks")
+    import dataclasses
+
+    ch, verts, heads, truth, body = t_pose_character
+    names = list(topo.bone_names)
+    # the MPFB rig onto hers (her T-pose heads), or onto itself for the estimate from her shape
+    marks, _ = rl.rig_landmarks(names, topo.bone_parents, source.bone_heads, names,
+                                heads if joints == "all_bones" else source.bone_heads, names,
+                                topo.weights.toarray(), source.rest)
+    settings = tf.FitSettings()
+    character_heads = marks.character_heads
+    if joints == "from_shape":   # as Fit Template without an armature (operators.fit.compute_fit)
+        limbs = {n: k for k, n in enumerate(marks.canonical) if n in spp.LIMBS}
+        character_heads = spp.estimate(source.rest, marks.template_heads, marks.parents, marks.weights, limbs,
+                                       verts).character_heads
+        settings = dataclasses.replace(settings, landmark_weight=0.0)
+    hands = [k for k, n in enumerate(marks.canonical) if n in ("LeftHand", "RightHand")]
+    assert len(hands) == 2
+    fit = tf.fit_template(source.rest, topo.polygons, topo.labels(), verts, ch.polygons, settings,
+                          template_landmarks=marks.template_heads, character_landmarks=character_heads,
+                          prepose=(marks.weights, marks.parents), hands=hands)
+    weights = bd.remeshed_weights(topo, ch)
+    counts = {side: wrong_fingers(topo, fit.vertices, verts, ch.polygons, weights, side) for side in "RL"}
+    d = tf.fit_distance(fit.vertices, mesh.triangulate(topo.polygons), verts, mesh.triangulate(ch.polygons))
+    print(f"{joints}: wrong finger {counts}, surface {d['mean_mm']:.2f} mm, fit {fit.cpu_seconds:.1f} s CPU")
+    for side, (count, wrong) in counts.items():
+        assert count > 500
+        assert wrong <= 0.1 * count, (side, wrong, count)
+    assert d["mean_mm"] <= 1.5
+
+
+def test_register_hand_finds_the_twist(topo, source):
+    """A template hand turned by 100 degrees about its long axis and moved 3 cm: the
+    registration from 12 twists turns it back (the fingers on their own fingers)."""
+    sh = importlib.import_module(PACKAGE + ".core.shape_prepose")
+    hand = np.flatnonzero(np.asarray(topo.labels()) == list(topo.part_names).index("hand.R"))
+    tris = mesh.triangulate(topo.polygons)
+    normals = mesh.vertex_normals(source.rest, tris)
+    P = source.rest[hand]
+    _, vec = np.linalg.eigh(np.cov((P - P.mean(0)).T))
+    Q0 = sh._about(vec[:, -1], 100.0)
+    Q = (P - P.mean(0)) @ Q0.T + P.mean(0) + [0.0, 0.03, 0.0]
+    s, R, t, score = tf.register_hand(P, normals[hand], Q, normals[hand] @ Q0.T, Q.mean(0), vec[:, -1],
+                                      start=(1.0, np.eye(3), Q.mean(0) - P.mean(0)))
+    moved = s * P @ R.T + t
+    print(f"scale {s:.3f}, score {score * MM:.2f} mm, vertex error {np.abs(moved - Q).max() * MM:.2f} mm")
+    assert np.linalg.norm(moved - Q, axis=1).max() < 1e-3
+
+
 def test_prepose_transforms_put_the_bones_on_the_characters_and_unpose_inverts(topo, source):
     """Heads of a posed body: every bone's transform takes its template head to the
     character's; the skinned pre-pose of the body's own rest lands near its posed mesh, and
