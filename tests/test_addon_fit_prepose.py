@@ -117,15 +117,17 @@ def test_fit_template_pre_poses_a_t_pose_target_from_its_armature(rig_style):
         assert summary["prepose_from"] == "shape" and summary["prepose_bones"] > 100
         assert d["mean_mm"] <= 1.5
         assert d["character_to_template_mm"] <= 1.5 and d["template_to_character_mm"] <= 1.5
-        assert err_mm <= 25.0        # core, measured 19.9 mm (the rigs' 15.7-17.7; docs/topology.md)
+        assert err_mm <= 25.0        # 14.6 mm since the hands are registered (19.9 mm before; docs/topology.md)
     assert summary["surface_mm"] == pytest.approx(d["mean_mm"], rel=1e-3)
     # Transfer Pose onto the T-pose fit: solved in the template's pose, her own mesh driven
     # and judged (issue #13's bounds) whichever way the pre-pose came
     judged = transfer_and_judge(settings)
-    # (session 9: every pre-pose meets them, the rig-less one too: 97.8 % of 270 mapped pairs,
-    # 0.37 % volume on 5.0.1, with the local step pushing out to touch_depth; the margins are
-    # small, the fingers are registered one finger off: docs/topology.md)
+    # (session 9: every pre-pose met them with small margins, 96.3-97.8 % of 270 mapped pairs,
+    # her fingers registered one finger off; since the fit registers each hand onto hers,
+    # 99.6 % with all three pre-poses on 5.0.1: docs/topology.md, "Fingers registered finger
+    # by finger")
     assert_bounds(judged)
+    assert judged["kept"] >= 98.0
     if rig_style == "mixamo":
         changed_rig_needs_a_new_fit(settings)
 
