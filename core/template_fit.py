@@ -15,7 +15,9 @@ feet, in a pose close to the template's). Three steps:
    weights and bone parents, the landmarks the heads of all its bones) the template is
    first skinned onto the character's joints (``prepose_transforms``): a character in
    another pose than the template's (measured in docs/topology.md: it does not reach the
-   fit's bounds for a T-pose character and an A-pose template).
+   fit's bounds for a T-pose character and an A-pose template). With ``hands`` each hand
+   is registered onto the character's as a whole (``register_hand``), so that her fingers
+   are matched finger by finger.
 3. Non-rigid ICP with a stiffness schedule (Amberg, Romdhani, Vetter 2007, "Optimal
    step nonrigid ICP"): one affine transform X_i (4 x 3) per template vertex; the
    energy is  alpha^2 ||(M (x) G) X||^2  (neighbouring transforms alike; M the edge
