@@ -55,6 +55,7 @@ keep exactly the binding's positions. Units: metres.
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass, field
 
@@ -412,8 +413,11 @@ class Settler:
             return V, moved, 0
         lab, adj = template_layout.label, template_layout.adjacent
         near = cKDTree(T).query_ball_point(T[off], reach)
-        touching = np.array([any(lab[j] != lab[v] and not adj[lab[v], lab[j]] for j in js)
-                             for v, js in zip(off, near)], dtype=bool)
+        counts = np.fromiter(map(len, near), dtype=np.int64, count=len(near))
+        js = np.fromiter(itertools.chain.from_iterable(near), dtype=np.int64, count=int(counts.sum()))
+        vs = np.repeat(off, counts)
+        other = (lab[js] != lab[vs]) & ~adj[lab[vs], lab[js]]
+        touching = np.bincount(np.repeat(np.arange(len(off)), counts), weights=other, minlength=len(off)) > 0
         snap = off[touching]
         if not len(snap):
             return V, moved, 0
