@@ -79,9 +79,11 @@ def landmarks(topo, source, rig, heads):
     return marks
 
 
-def fitted(topo, source, name, rig, folder):
-    """(character rest, polygons, template in her pose, the fit in the template's pose, summary)."""
-    vertices, polygons, heads = t_pose_character(topo, name)
+def fitted(topo, source, name, rig, folder, character=None):
+    """(character rest, polygons, template in her pose, the fit in the template's pose, summary).
+    ``character``: (vertices, polygons, heads) instead of the remeshed fixture ``name``
+    skinned into her T-pose."""
+    vertices, polygons, heads = character if character is not None else t_pose_character(topo, name)
     path = pathlib.Path(folder) / f"cst-prepose-fit-{name}-{rig}.npz"
     if path.exists():
         z = np.load(path, allow_pickle=False)
@@ -96,8 +98,8 @@ def fitted(topo, source, name, rig, folder):
     return vertices, polygons, template, pose, summary
 
 
-def run_case(topo, source, name, rig, pose_name, folder, keep_volumes=True):
-    rest, polygons, template, pose_fit, summary = fitted(topo, source, name, rig, folder)
+def run_case(topo, source, name, rig, pose_name, folder, keep_volumes=True, character=None):
+    rest, polygons, template, pose_fit, summary = fitted(topo, source, name, rig, folder, character)
     b = bn.bind(rest, template, topo.polygons, topo.labels(), character_polygons=polygons)
     layout = part_layout(polygons, bn.parts_of(b, list(topo.part_names)), topo.root)
     settler = st.Settler(layout, rest, polygons, ground=0.0)

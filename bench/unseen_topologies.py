@@ -19,6 +19,13 @@ volume against the character's rest (<= 3 %), faces the binding flipped and left
 and the per-frame cost of the character (binding + settle) beside the template's solve.
 Prints a line per case and the cases and fits that miss a bound; ``--json`` keeps every row.
 
+``--t-pose``: each body is first skinned into the T-pose (the average male's T-pose rotations
+on its own bones), then remeshed: a character modelled or scanned in a T-pose, with no
+armature. It is fitted as *Fit Template* fits a Target without an armature
+(``operators.fit.compute_fit`` with the pre-pose from its shape: ``bench/prepose_transfer.py``'s
+path), solved on the fit in the template's pose and driven onto its mesh; judged on the same
+bounds (depth, mapped kept, part volume, folds left).
+
 ``--mocap`` also bakes the CMU walk (as ``bench/run.py --mocap`` makes it on the average male)
 onto each fitted template (``core.transfer_animation``) and drives every frame onto the
 character's own mesh, with the contact step of the settle (``keep_contacts``) and without:
@@ -70,14 +77,19 @@ BOUNDS = dict(surface_mm=1.5, correspondence_mm=10.0, fit_s=60.0, depth_mm=2.0, 
               volume_percent=3.0, bind_ms=20.0)
 
 
-def build_characters(names):
-    """{name: (bd.Remeshed, original hm08 rest)} remeshed here from the unseen bodies."""
+def build_characters(names, pose=None):
+    """{name: (bd.Remeshed, original hm08 rest)} remeshed here from the unseen bodies; with
+    ``pose`` (a pose name of the average male) each body skinned into it first (the original
+    then in that pose too)."""
     topo = bd.load_topology()
     bodies = ub.build_bodies(sorted({CHARACTERS[n][0] for n in names}))
     out = {}
     for name in names:
         body_name, stack = CHARACTERS[name]
         body = bodies[body_name]
+        if pose is not None:
+            body = bd.Body(body.name, bd.skin(topo, body, bd.load_pose(bt.TEMPLATE, pose)), body.bone_heads,
+                           body.bone_tails, body.height, body.params)
         v, corners, sizes = mtf.remesh(body.rest, topo.polygons, stack)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         polys = [corners[a:a + k].astype(np.int64) for a, k in zip(starts, sizes)]
@@ -208,6 +220,35 @@ def run_mocap(characters, log=print):
     return rows
 
 
+def run_t_pose(characters, poses, log=print):
+    """Characters in a T-pose without an armature (``--t-pose``): one row per case."""
+    import tempfile
+
+    from bench import prepose_transfer as pt
+
+    topo = bd.load_topology()
+    source = bd.load_body(bt.TEMPLATE)
+    folder = tempfile.mkdtemp(prefix="cst-unseen-t-")
+    rows = []
+    for name, (ch, _posed_original) in characters.items():
+        for pose in poses:
+            r = pt.run_case(topo, source, name, "shape", pose, folder,
+                            character=(ch.vertices, ch.polygons, {}))
+            r["misses"] = [k for k, bad in (
+                ("depth", r["depth_mm"] > BOUNDS["depth_mm"] or r["ground_mm"] > BOUNDS["depth_mm"]),
+                ("kept", r["kept_mapped"] < BOUNDS["kept_percent"]),
+                ("volume", r["volume"][0] > BOUNDS["volume_percent"]),
+                ("folds", r["folds_left"] > 0),
+                ("surface", r["fit"]["surface_mm"] > BOUNDS["surface_mm"])) if bad]
+            r.pop("lost", None)
+            rows.append(r)
+            log(f"  T-pose {name} {pose}: {r['fit'].get('prepose', '')[:60]}..., surface {r['fit']['surface_mm']:.2f} "
+                f"mm, depth {r['depth_mm']:.2f} mm, ground {r['ground_mm']:.2f}, mapped kept {r['kept_mapped']:.1f} % "
+                f"(template {r['kept_template']:.1f}) of {r['pairs']}, vol {r['volume'][0]:.2f} % {r['volume'][1]}, "
+                f"folds left {r['folds_left']}" + (f"  MISSES {', '.join(r['misses'])}" if r["misses"] else ""))
+    return rows
+
+
 def summary(rows):
     cases = [p for r in rows for p in r["poses"]]
     lines = [f"{len(rows)} unseen characters, {len(cases)} contact cases: "
@@ -241,11 +282,23 @@ def main(argv=None):
     ap.add_argument("--poses", default="", help="contact poses of the average male (default: every one; "
                     "'none' for none)")
     ap.add_argument("--mocap", action="store_true", help="also the CMU walk onto each character")
+    ap.add_argument("--t-pose", action="store_true",
+                    help="the characters in a T-pose without an armature (fitted with the shape pre-pose)")
     ap.add_argument("--json", type=pathlib.Path, default=None)
     args = ap.parse_args(argv)
     poses = [p for p in args.poses.split(",") if p] or [
         p for p in bd.list_poses(bt.TEMPLATE)
         if bd.load_pose(bt.TEMPLATE, p).contact and bd.load_pose(bt.TEMPLATE, p).frame_count == 1]
+    if args.t_pose:
+        characters = build_characters(args.characters.split(","), pose="t_pose")
+        rows = run_t_pose(characters, poses, log=lambda s: print(s, flush=True))
+        missed = [r for r in rows if r["misses"]]
+        print(f"{len(rows)} T-pose cases: {len(missed)} miss a bound")
+        for r in missed:
+            print(f"  MISSES {r['character']} {r['pose']}: {', '.join(r['misses'])}")
+        if args.json:
+            args.json.write_text(json.dumps({"load_average": list(os.getloadavg()), "t_pose": rows}, indent=1))
+        return
     characters = build_characters(args.characters.split(","))
     rows = run(characters, poses, log=lambda s: print(s, flush=True)) if poses != ["none"] else []
     print(summary(rows))

@@ -79,7 +79,8 @@ class FitSettings:
     template's pose (``fit_template(..., prepose_space="template")``); free_until: the
     stages with alpha >= it match in any part, nearest in (position, normal_scale x height x
     unit normal) space (``_free_matches``), the later ones within parts; not with landmarks
-    that pull (``landmark_weight`` > 0): the joints place the parts then; guide_until: the
+    that pull (``landmark_weight`` > 0) nor with ``guides``: those place the parts then;
+    guide_until: the
     stages where alpha >= it take the ``guides``' registered positions as their template
     vertices' correspondences.
     """
@@ -599,8 +600,10 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
         limit = (s.max_distance * height) ** (1 - frac) * s.min_distance ** frac
         # free matching moves the part boundaries where nothing else sets them: the joints of a
         # rig (landmarks pulling the template's joints onto the character's) set them better
-        # (with them, free stages left folds on the T-pose fits: docs/topology.md)
-        free = alpha >= s.free_until and (lm_rows is None or s.landmark_weight == 0)
+        # (with them, free stages left folds on the T-pose fits), and so do the hands' guides
+        # of a pre-posed fit (with both, an unseen T-pose character's hands clasped: the
+        # template kept 88.4 % of the pairs, 98.6 % without; docs/topology.md)
+        free = alpha >= s.free_until and (lm_rows is None or s.landmark_weight == 0) and guide is None
         # per-part character surfaces (labels from the current template)
         c_trees = {} if free else _part_trees(C, c_tris, c_label, n_parts)
         it_done = 0
