@@ -126,17 +126,26 @@ def pose_misses(p):
     return out
 
 
+def fitted(topo, source, ch):
+    """(fit, binding, the character's PartLayout, its rest part volumes): the template fitted
+    and bound as ``bench/topology.py`` does it."""
+    fit = bt.tf.fit_template(source.rest, topo.polygons, topo.labels(), ch.vertices, ch.polygons)
+    b = bn.bind(ch.vertices, fit.vertices, topo.polygons, topo.labels(), character_polygons=ch.polygons)
+    layout = bt.part_layout(ch.polygons, bn.parts_of(b, topo.part_names), topo.root)
+    return fit, b, layout, bt.core.part_volumes(layout, ch.vertices)
+
+
 def run(characters, poses, log=print):
     """characters: {name: (Remeshed, original rest)}; one row per character with its poses."""
     topo = bd.load_topology()
     source = bd.load_body(bt.TEMPLATE)
     rows = []
     for name, (ch, original) in characters.items():
-        fit = bt.tf.fit_template(source.rest, topo.polygons, topo.labels(), ch.vertices, ch.polygons)
+        fit, b, layout, rest_volumes = fitted(topo, source, ch)
         dist = bt.tf.fit_distance(fit.vertices, bt.triangulate(topo.polygons), ch.vertices,
                                   bt.triangulate(ch.polygons))
         err = bt.tf.correspondence_error(fit.vertices, topo.polygons, original, ch.vertices)
-        finger = np.array(["finger" in b for b in topo.bone_names])[np.asarray(topo.weights.argmax(axis=1)).ravel()]
+        finger = np.array(["finger" in bone for bone in topo.bone_names])[np.asarray(topo.weights.argmax(axis=1)).ravel()]
         ch_finger = finger[bt.cKDTree(original).query(ch.vertices)[1]]
         row = {"character": name, "body": ch.body, "modifiers": ch.modifiers, "vertices": len(ch.vertices),
                "fit_s": fit.seconds, "fit_cpu_s": fit.cpu_seconds, **dist,
@@ -144,9 +153,6 @@ def run(characters, poses, log=print):
                "correspondence_fingers_mm": float(err[ch_finger].mean() * bt.MM)}
         exact = "SUBSURF" in ch.modifiers and "DECIMATE" not in ch.modifiers
         row["misses"] = fit_misses(row, exact)
-        b = bn.bind(ch.vertices, fit.vertices, topo.polygons, topo.labels(), character_polygons=ch.polygons)
-        layout = bt.part_layout(ch.polygons, bn.parts_of(b, topo.part_names), topo.root)
-        rest_volumes = bt.core.part_volumes(layout, ch.vertices)
         near = bt.cKDTree(ch.vertices).query(fit.vertices)[1]
         points = bn.surface_points(fit.vertices, ch.vertices, ch.polygons)
         evaluator = bt.metrics.Evaluator(fit.vertices, topo.polygons, topo.parts, topo.root)
@@ -182,10 +188,7 @@ def run_mocap(characters, log=print):
     posed, _ = bench_run.mocap_frames(read_clip(bench_run.MOCAP_CLIP), source, bench_run.MOCAP_FPS)
     rows = []
     for name, (ch, _original) in characters.items():
-        fit = bt.tf.fit_template(source.rest, topo.polygons, topo.labels(), ch.vertices, ch.polygons)
-        b = bn.bind(ch.vertices, fit.vertices, topo.polygons, topo.labels(), character_polygons=ch.polygons)
-        layout = bt.part_layout(ch.polygons, bn.parts_of(b, topo.part_names), topo.root)
-        rest_volumes = bt.core.part_volumes(layout, ch.vertices)
+        fit, b, layout, rest_volumes = fitted(topo, source, ch)
         res = bt.core.transfer_animation(source.rest, posed, fit.vertices, topo.polygons, topo.parts, topo.root)
         row = {"character": name, "vertices": len(ch.vertices), "frames": len(res.frames),
                "template_s_per_frame": float(np.median(res.seconds)),

@@ -340,10 +340,11 @@ def _part_matches(cur, t_normals, t_tris, labels, c_trees, C, c_normals, back_la
     return U, w, _point_rows(bv[bok], bw[bok], rest_h, n), C[back[bok]]
 
 
-def _free_matches(cur, t_normals, C, c_normals, back, limit, cos_max, normal_scale, rest_h):
+def _free_matches(cur, t_normals, C, c_normals, c_tree, back, limit, cos_max, normal_scale, rest_h):
     """Matches of a free stage, in any part: each template vertex to the character vertex
     nearest in (position, ``normal_scale`` x unit normal) space, each back point to the
     template vertex nearest in that space; limits and normals as ``_part_matches``.
+    ``c_tree``: the k-d tree of the character's (C, ``normal_scale`` x its normals) rows.
 
     Why: the stiff stages must be able to move the template's part boundaries. A body of
     other proportions (shorter legs, a lower crotch) had its template thighs 5-7 cm too high
@@ -352,13 +353,12 @@ def _free_matches(cur, t_normals, C, c_normals, back, limit, cos_max, normal_sca
     partner in their own part), and a nearest point alone ignores such a feature: the
     normal term lets the crotch find the character's crotch and the fingers their fingers."""
     n = len(cur)
-    c_feat = np.hstack([C, normal_scale * c_normals])
     t_feat = np.hstack([cur, normal_scale * t_normals])
-    j = cKDTree(c_feat).query(t_feat)[1]
+    j = c_tree.query(t_feat)[1]
     ok = (np.linalg.norm(C[j] - cur, axis=1) < limit) & (np.einsum("ij,ij->i", c_normals[j], t_normals) >= cos_max)
     U = np.zeros((n, 3))
     U[ok] = C[j[ok]]
-    i = cKDTree(t_feat).query(c_feat[back])[1]
+    i = cKDTree(t_feat).query(c_tree.data[back])[1]
     bok = (np.linalg.norm(cur[i] - C[back], axis=1) < limit) & (
         np.einsum("ij,ij->i", c_normals[back], t_normals[i]) >= cos_max)
     B = _point_rows(i[bok][:, None], np.ones((int(bok.sum()), 1)), rest_h, n)
@@ -595,6 +595,7 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
     stages = []
     cos_max = np.cos(s.max_normal_angle)
     n_stage = len(s.stiffness)
+    c_feature_tree = None
     for k, alpha in enumerate(s.stiffness):
         frac = k / max(n_stage - 1, 1)
         limit = (s.max_distance * height) ** (1 - frac) * s.min_distance ** frac
@@ -614,8 +615,10 @@ def fit_template(template_rest, template_polygons, template_labels, character_re
                 raise Cancelled("template fit cancelled")
             t_normals = vertex_normals(cur, t_tris)
             if free:
-                U, w, B, b_targets = _free_matches(cur, t_normals, C, c_normals, back, limit, cos_max,
-                                                   s.normal_scale * height, rest_h)
+                if c_feature_tree is None:     # the character does not move: one tree per fit
+                    c_feature_tree = cKDTree(np.hstack([C, s.normal_scale * height * c_normals]))
+                U, w, B, b_targets = _free_matches(cur, t_normals, C, c_normals, c_feature_tree, back, limit,
+                                                   cos_max, s.normal_scale * height, rest_h)
             else:
                 U, w, B, b_targets = _part_matches(cur, t_normals, t_tris, labels, c_trees, C, c_normals,
                                                    c_label[back], back, limit, cos_max, rest_h, n_parts)
