@@ -21,8 +21,16 @@ character's limb:
   shoulder sideways and above the hips for an arm; on the leg's side and below the hands'
   reach for a leg) to the template's whole limb, each distance capped at ``CAP`` of the
   height (a vertex of another limb in the region costs the same wherever the limb is);
+- an arm the search raised clear of the torso (``RAISED_DEGREES``: a T-pose) is also put on
+  its centreline (``_centreline_turns``: the centres of shells about the shoulder at the
+  elbow's and the wrist's distance, the template's onto the character's), then searched near
+  there; kept when it scores better with the template's arm scaled to the character's reach,
+  and then its joints are at her reach (the search alone settles on the upper arm raised too
+  far and the forearm lowered onto the hand: the straight elbow of a T-pose against the
+  A-pose's bent one);
 - the character's joints are the template's joints carried by those turns (the template's
-  proportions: the heads only set the pre-pose's rotations, not landmark positions).
+  proportions but for that reach: the heads only set the pre-pose's rotations, not landmark
+  positions).
 
 The result is the character's joints in world space, for ``fit_template``'s
 ``character_landmarks`` with ``prepose``; ``turned_degrees`` says how far each limb was
@@ -49,6 +57,12 @@ LIMBS = ("Hips", "LeftArm", "LeftForeArm", "LeftHand", "RightArm", "RightForeArm
          "LeftLeg", "RightUpLeg", "RightLeg")
 #: Points per side of the search's distance terms (regular subsamples beyond it).
 SAMPLE = 1500
+#: An upper arm the search turned at least this far (degrees) is raised clear of the torso (a
+#: T-pose: 50-69; an A-pose: 2-6): its centreline is then also tried (``_centreline_turns``).
+RAISED_DEGREES = 20.0
+#: Half the thickness (fraction of the height) of the shells whose centres trace a limb's
+#: centreline (1.5 cm at 1.75 m).
+SHELL = 0.0086
 
 
 @dataclass
@@ -130,6 +144,62 @@ def _subtree(parents, j):
         if parents[k] >= 0 and inside[parents[k]]:
             inside[k] = True
     return inside
+
+
+def _between(a, b):
+    """The smallest rotation (3, 3) turning direction ``a`` onto direction ``b``."""
+    a = np.asarray(a, dtype=np.float64) / max(np.linalg.norm(a), 1e-12)
+    b = np.asarray(b, dtype=np.float64) / max(np.linalg.norm(b), 1e-12)
+    axis = np.cross(a, b)
+    sin = np.linalg.norm(axis)
+    if sin < 1e-9:
+        return np.eye(3)
+    return _about(axis / sin, np.degrees(np.arctan2(sin, float(a @ b))))
+
+
+def _shell_centre(points, pivot, distance, half):
+    """Centroid of the ``points`` between ``distance`` - ``half`` and + ``half`` from
+    ``pivot`` (a shell across a limb hanging from it: its centre lies on the limb's
+    centreline), or None with fewer than 10 points there."""
+    r = np.linalg.norm(points - pivot, axis=1)
+    inside = np.abs(r - distance) < half
+    return points[inside].mean(0) if inside.sum() >= 10 else None
+
+
+def _centreline_turns(arm_points, on_forearm, region, shoulder, elbow, wrist, half):
+    """(upper arm turn, forearm turn) (3, 3) each that put the template's arm on the
+    character's by their centrelines, and the character's reach over the template's; or
+    None. The template's arm (``arm_points``, hanging from ``shoulder``, its ``elbow`` and
+    ``wrist`` joints; ``on_forearm``: the points from the elbow on) and the character's
+    (``region``) are cut by shells about the shoulder at the elbow's and the wrist's distance
+    (the character's scaled by the ratio of the two arms' reach): the upper arm turns the
+    template's elbow centre onto the character's, then the forearm turns about the elbow so
+    the wrist centre follows. Twice: the reach of the template's arm is measured again once it
+    is turned (straightening an A-pose's bent elbow lengthens it by about 7 %). A straight
+    T-pose elbow and an A-pose template's bent one: the search's two angles per bone settle on
+    the upper arm raised too far and the forearm lowered onto the hand (elbows 60-125 mm off);
+    the centres put them within 10-30 mm (docs/topology.md)."""
+    d_e, d_w = np.linalg.norm(elbow - shoulder), np.linalg.norm(wrist - shoulder)
+    t_e, t_w = (_shell_centre(arm_points, shoulder, d, half) for d in (d_e, d_w))
+    reach_c = np.linalg.norm(region - shoulder, axis=1).max()
+    turned = arm_points
+    out = None
+    for _ in range(2):
+        k = reach_c / max(np.linalg.norm(turned - shoulder, axis=1).max(), 1e-9)
+        c_e, c_w = (_shell_centre(region, shoulder, k * d, k * half) for d in (d_e, d_w))
+        if any(c is None for c in (t_e, t_w, c_e, c_w)):
+            return out
+        upper = _between(t_e - shoulder, c_e - shoulder)
+        turned_elbow = (elbow - shoulder) @ upper.T + shoulder
+        turned_wrist = (t_w - shoulder) @ upper.T + shoulder
+        lower = _between(turned_wrist - turned_elbow, c_w - turned_elbow)
+        turned = (arm_points - shoulder) @ upper.T + shoulder
+        turned[on_forearm] = (turned[on_forearm] - turned_elbow) @ lower.T + turned_elbow
+        # an arm 20 % longer or shorter than the template's scaled to her height is no arm's
+        # proportion: something else reaches out there (a prop), and the reach is not scaled
+        k = reach_c / max(np.linalg.norm(turned - shoulder, axis=1).max(), 1e-9)
+        out = upper, lower, (k if 0.8 <= k <= 1.25 else 1.0)
+    return out
 
 
 def align_by_legs(template, character):
@@ -257,23 +327,63 @@ def estimate(template_rest, template_heads, bone_parents, weights, limbs, charac
         before = {f"{side_name}Arm": (H[fore] if fore is not None else V[ids].mean(0)) - H[arm]}
         if fore is not None:
             before[f"{side_name}ForeArm"] = (H[hand] if hand is not None else V[f_ids].mean(0)) - H[fore]
+        arm_key, fore_key = f"{side_name}Arm", f"{side_name}ForeArm"
+
+        def turn_rounds(reaches):
+            for upper_reach, fore_reach in reaches:
+                direction = (H[fore] if fore is not None else V[ids].mean(0)) - H[arm]
+                _a, _b, Q = search(V[_sample(ids)], None, H[arm].copy(), region, side, upper_reach, direction)
+                apply(arm, H[arm].copy(), Q)                          # sideways: lowered .. raised
+                total[arm_key] = Q @ total[arm_key]
+                if fore is None:
+                    break
+                elbow = H[fore].copy()
+                direction = (H[hand] if hand is not None else V[f_ids].mean(0)) - elbow
+                _a, _b, Q = search(V[_sample(f_ids)], V[_sample(rest_ids)], elbow, region, side, fore_reach,
+                                   direction)
+                apply(fore, elbow, Q)
+                total[fore_key] = Q @ total[fore_key]
+
+        near = ((-20.0, 20.0), (-20.0, 20.0))
+        start = V[ids].copy(), H.copy()
         # twice: the first upper-arm turn also lines up the template's bent forearm, which the
         # forearm's turn then straightens; the second corrects the upper arm for it (the
         # elbows of the T-pose average male: 68 mm off after one pass)
-        for rounds in range(2):
-            direction = (H[fore] if fore is not None else V[ids].mean(0)) - H[arm]
-            reach = ((-60.0, 90.0), (-45.0, 45.0)) if rounds == 0 else ((-20.0, 20.0), (-20.0, 20.0))
-            a, b, Q = search(V[_sample(ids)], None, H[arm].copy(), region, side, reach, direction)
-            apply(arm, H[arm].copy(), Q)                              # sideways: lowered .. raised
-            total[f"{side_name}Arm"] = Q @ total[f"{side_name}Arm"]
-            if fore is None:
-                break
-            elbow = H[fore].copy()
-            direction = (H[hand] if hand is not None else V[f_ids].mean(0)) - elbow
-            reach = ((-45.0, 45.0), (-60.0, 60.0)) if rounds == 0 else ((-20.0, 20.0), (-20.0, 20.0))
-            a, b, Q = search(V[_sample(f_ids)], V[_sample(rest_ids)], elbow, region, side, reach, direction)
-            apply(fore, elbow, Q)
-            total[f"{side_name}ForeArm"] = Q @ total[f"{side_name}ForeArm"]
+        turn_rounds([(((-60.0, 90.0), (-45.0, 45.0)), ((-45.0, 45.0), (-60.0, 60.0))), (near, near)])
+        raised = np.degrees(np.arccos(np.clip((np.trace(total[arm_key]) - 1) / 2, -1, 1))) >= RAISED_DEGREES
+        turns = None
+        if raised and fore is not None and hand is not None and len(region) >= 50:
+            turns = _centreline_turns(start[0], np.isin(ids, f_ids), region, start[1][arm], start[1][fore],
+                                      start[1][hand], SHELL * height)
+        if turns is not None:
+            # the arm put on its centreline, then one near round of the search: kept when it
+            # scores better, both scored with the template's arm scaled to the character's
+            # reach (a shorter arm than the template's scaled one is otherwise matched by
+            # bending the elbow until the hand meets hers: the old thin man's elbows 71 mm off)
+            upper, lower, k = turns
+
+            def reach_score():
+                shoulder = H[arm].copy()
+                scaled = shoulder + k * (V[_sample(ids)] - shoulder)
+                return score(scaled, None, shoulder, np.eye(3), region)
+
+            searched = V[ids].copy(), H.copy(), dict(total), reach_score()
+            V[ids], H[:] = start
+            apply(arm, H[arm].copy(), upper)
+            apply(fore, H[fore].copy(), lower)
+            total[arm_key], total[fore_key] = upper, lower
+            turn_rounds([(near, near)])
+            if reach_score() >= searched[3]:
+                V[ids], H[:] = searched[0], searched[1]
+                total.update(searched[2])
+            else:
+                # the arm's joints at her reach: the pre-pose puts each bone's head on the
+                # character's joint, so the skinned template's hand lands on hers (and her hand
+                # is registered from there)
+                shoulder = H[arm].copy()
+                below = _subtree(parents, fore)
+                H[below] = shoulder + k * (H[below] - shoulder)
+                V[ids] = shoulder + k * (V[ids] - shoulder)
         for key, Q in total.items():
             if key.endswith("ForeArm") and fore is None:
                 continue

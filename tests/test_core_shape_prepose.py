@@ -66,11 +66,31 @@ def test_t_pose_arms_are_found_from_the_mesh(template, name, remeshed):
         raised, _forward = shape.angles[f"{side}Arm"]
         assert 40.0 <= raised <= 70.0             # the upper arm from the A-pose's slope to level
         assert shape.turned_degrees[f"{side}UpLeg"] < 10.0
-    # measured: elbows 62 / 74 mm, wrists 29 / 16 mm, knees 0 / 17 mm (same body / fat female):
-    # the upper arm is raised ~10 degrees too far and the forearm lowered to the hand
-    assert max(err[k] for k in ("LeftForeArm", "RightForeArm")) <= 90.0
-    assert max(err[k] for k in ("LeftHand", "RightHand")) <= 50.0
+    # measured: elbows 6 / 23 mm, wrists 3 / 11 mm, knees 0 / 18 mm (same body / fat female);
+    # before the arms' centrelines (session 15) elbows 62 / 68 mm: the upper arm raised ~10
+    # degrees too far and the forearm lowered onto the hand
+    assert max(err[k] for k in ("LeftForeArm", "RightForeArm")) <= 40.0
+    assert max(err[k] for k in ("LeftHand", "RightHand")) <= 30.0
     assert max(err[k] for k in ("LeftLeg", "RightLeg")) <= 30.0
+    for side in ("Left", "Right"):
+        assert shape.turned_degrees[f"{side}ForeArm"] >= 15.0   # the T-pose straightens the elbow (30)
+
+
+@pytest.mark.parametrize("name", ["tall_thin_female", "obese_female", "short_stocky_male", "old_thin_female"])
+def test_t_pose_elbows_of_other_proportions_are_found(template, name):
+    """Bodies of other proportions than the template's in their T-pose (the pose straightens
+    the A-pose's bent elbow by 30 degrees): the elbows and wrists land near the true joints.
+    Measured (session 15): elbows 32 / 15 / 16 / 9 mm, wrists 19 / 10 / 12 / 11 mm; before
+    the arms' centrelines 107 / 80 / 51 / 75 and 4 / 15 / 36 / 23 mm (the search alone bends
+    the template's elbow until its hand meets hers)."""
+    topo, body, marks, limbs = template
+    vertices, heads = posed(topo, name, "t_pose")
+    shape = spp.estimate(body.rest, marks.template_heads, marks.parents, marks.weights, limbs, vertices)
+    err = joint_errors(topo, marks, shape.character_heads, heads,
+                       ("LeftForeArm", "RightForeArm", "LeftHand", "RightHand"))
+    print(name, shape.text(), {k: round(v) for k, v in err.items()})
+    assert max(err[k] for k in ("LeftForeArm", "RightForeArm")) <= 40.0
+    assert max(err[k] for k in ("LeftHand", "RightHand")) <= 30.0
 
 
 def test_a_character_in_the_templates_pose_is_still(template):
