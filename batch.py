@@ -801,9 +801,6 @@ class Batch:
         a = self.args
         if a.write_job:
             return self.write_job()
-        if a.fit and (a.merge or a.merge_manifest):
-            raise BatchError("--fit with --merge: merging chunks of a fitted target is not supported yet",
-                             EXIT_USAGE)
         if a.template and not (a.fit and a.fit_source):
             raise BatchError("--template is for a source and a target both of other topologies: give it with "
                              "--fit and --fit-source", EXIT_USAGE)
@@ -1210,6 +1207,14 @@ class Batch:
             raise BatchError("--write-job needs a saved scene .blend", EXIT_USAGE)
         self.settings()
         source, posed, target = self.objects()
+        if a.fit:
+            # every chunk reuses the scene's fit and the merge drives the target through it: a
+            # scene without one would be fitted again on each worker (a minute each)
+            fit_store = importlib.import_module(self.pkg.__name__ + ".operators.fit_store")
+            if fit_store.find_fit_object(scene, target) is None:
+                raise BatchError(f"--write-job --fit: the scene holds no template fit of '{target.name}': fit once "
+                                 "(Fit Template, or batch.py --fit on one frame, whose output .blend holds the fit) "
+                                 "and write the job from that scene", EXIT_USAGE)
         if a.motion:  # the clip sets the scene's frame range, as on every worker
             self.load_motion(posed)
         self.parts(source)  # bad parts fail here, not on every farm machine
@@ -1255,7 +1260,11 @@ class Batch:
                 # of one merge must share them (compared by run_merge)
                 "fits": {"source": None if getattr(self, "source_fit", None) is None else
                          fc.coordinates_hash(self.source_fit.solve_world()),
-                         "target": getattr(self, "fit", None) is not None}}
+                         "target": None if getattr(self, "fit", None) is None else
+                         fc.coordinates_hash(self.fit.template_local),
+                         # the mesh the target's fit is of (the source, or with --fit-source the template)
+                         "template": None if getattr(self, "fit", None) is None else
+                         (getattr(self, "template", None) or source).name}}
 
     def run_merge(self):
         a = self.args
@@ -1300,9 +1309,19 @@ class Batch:
             loaded[id(chunks[-1])] = data
         # Everything is checked before anything is written (exit 2 with the reason).
         fits = [(c.fingerprint or {}).get("fits") or {} for c in chunks]
-        if any(f.get("target") for f in fits):
-            raise BatchError("--merge: these chunks were solved through a template fit of the target (--fit): "
-                             "merging them is not supported yet", EXIT_USAGE)
+        target_fits = {f.get("target") or None for f in fits}
+        names = ", ".join(os.path.basename(str(c.path)) for c in chunks)
+        if True in target_fits:
+            raise BatchError("--merge: these chunks were solved through a template fit of the target by an older "
+                             f"version ({names}), which did not record the fit: solve them again", EXIT_USAGE)
+        if len(target_fits) > 1:
+            raise BatchError("--merge: the chunks were solved through different template fits of the target, or "
+                             f"some without --fit ({names}): fit once, save the scene, and run every chunk from it",
+                             EXIT_USAGE)
+        target_fit = target_fits.pop()
+        if a.fit and target_fit is None:
+            raise BatchError(f"--merge --fit: the chunks ({names}) were not solved through a template fit of the "
+                             "target: drop --fit", EXIT_USAGE)
         if len({f.get("source") for f in fits}) > 1:
             raise BatchError("--merge: the chunks were solved through different template fits of the source "
                              f"(--fit-source; {', '.join(os.path.basename(str(c.path)) for c in chunks)}): fit once, "
@@ -1310,11 +1329,18 @@ class Batch:
         mine = {"target": target.name, "vertices": len(target.data.vertices),
                 "topology": fc.topology_hash(self.mesh_io.polygons(target)),
                 "target_rest": fc.coordinates_hash(self.mesh_io.rest_vertices(target))}
+        if target_fit is not None:
+            # solved on the scene's fit: the solve's topology is the template's, its target the
+            # fitted template (in the template's pose), as the chunks recorded them
+            self.merge_fit(target, (chunks[0].fingerprint or {}), target_fit, names)
+            mine.update(topology=fc.topology_hash(self.mesh_io.polygons(self.merge_template)),
+                        target_rest=fc.coordinates_hash(self.fit.solve_world(target)))
         try:
             order = fc.check(chunks, target=mine, frames=want)
         except fc.ChunkMismatch as exc:
             raise BatchError(str(exc), EXIT_USAGE)
         paths = [c.path for c in order]
+        fingerprint = order[0].fingerprint or {}
         chunks = [loaded[id(c)] for c in order]
         frames = np.concatenate([c["frames"] for c in chunks]).tolist()
         vertices, boundaries = stitch(chunks)
@@ -1338,8 +1364,43 @@ class Batch:
         inputs = reports[0].get("inputs") or {}
         setup = "ANIMATION:" + "|".join(str(inputs.get(k, "")) for k in ("source", "posed_source", "target"))
         self._rules = []
+        if target_fit is not None:
+            # the stitched templates (the chunks' solved frames, in the template's topology)
+            # driven onto the target's own mesh through the scene's fit, as each chunk drove its own
+            values = {k: v for k, v in (report["settings"] or {}).items()
+                      if k in {f.name for f in dataclasses.fields(self.core.Settings)}}
+            vertices = self.drive_character(target, vertices, fingerprint.get("root"), self.core.Settings(**values),
+                                            report, self.mesh_io.polygons(self.merge_template))
         self.write_outputs(target, frames, vertices, report, None, setup)
+        if isinstance(vertices, self.core.frame_store.FrameFile):
+            vertices.close()
         return EXIT_OK
+
+    def merge_fit(self, target, fingerprint, fit_hash, names):
+        """--merge of --fit chunks: the target's template fit from the scene, which must be the
+        one the chunks were solved through (its fitted template's hash, ``chunk_fingerprint``).
+        Sets ``self.fit``, ``self.fit_info`` and ``self.merge_template`` (the mesh the fit is
+        of: the chunks' source, or with --fit-source their template)."""
+        fit_store = importlib.import_module(self.pkg.__name__ + ".operators.fit_store")
+        template_name = (fingerprint.get("fits") or {}).get("template") or ""
+        template = bpy.data.objects.get(template_name)
+        if template is None or template.type != 'MESH':
+            raise BatchError(f"--merge: '{template_name}', the mesh the chunks' template fit of '{target.name}' is "
+                             "of, is not a mesh in the scene", EXIT_USAGE)
+        obj = fit_store.find_fit_object(bpy.context.scene, target)
+        if obj is None:
+            raise BatchError(f"--merge: the chunks ({names}) were solved through a template fit of '{target.name}' "
+                             "(--fit), and the scene holds none: fit once (Fit Template, or batch.py --fit on one "
+                             "frame, whose output .blend holds the fit), then run every chunk and the merge from "
+                             "that scene", EXIT_USAGE)
+        stored = fit_store.load_fit(obj, self.mesh_io.polygons(template))
+        if self.farm_chunks.coordinates_hash(stored.template_local) != fit_hash:
+            raise BatchError(f"--merge: the scene's template fit of '{target.name}' ('{obj.name}') is not the one "
+                             f"the chunks ({names}) were solved through: run every chunk and the merge from the "
+                             "scene that holds the fit they used", EXIT_USAGE)
+        self.fit, self.merge_template = stored, template
+        self.fit_info = {"object": obj.name, "reused": True, **stored.report}
+        self.log(f"fit: the chunks' template fit of '{target.name}' ('{obj.name}' in the scene)")
 
 
 def stitch(chunks):

@@ -286,7 +286,8 @@ def test_batch_fit_source(fitted, tmp_path):
 def test_batch_merges_fit_source_chunks(fitted, tmp_path):
     """``--merge`` of ``--fit-source`` chunks (their frames are in the Target's topology, the
     template's): two chunks of the walk (the Source driven by its armature) from the scene
-    holding the fit, merged into one result; chunks of a fitted target are still refused."""
+    holding the fit, merged into one result; ``--fit`` on their merge is refused (they were not
+    solved through a target's fit)."""
     import json
 
     from test_batch import batch
@@ -308,7 +309,7 @@ def test_batch_merges_fit_source_chunks(fitted, tmp_path):
     report = json.loads(merged.with_suffix(".json").read_text())
     assert report["summary"]["frames"] == 4 and report["frames"]["written"] == [1, 4]
     run = batch([path, "--target", TARGET, "--fit", "--merge", *chunks, "--output", tmp_path / "x.blend"], tmp_path)
-    assert run.returncode == 2 and "--fit with --merge" in run.stderr
+    assert run.returncode == 2 and "were not solved through a template fit of the target: drop --fit" in run.stderr
 
 
 def test_a_t_pose_source_is_fitted_with_a_pre_pose_from_its_shape():

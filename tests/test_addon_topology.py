@@ -378,6 +378,70 @@ def test_batch_fit_reuses_the_stored_fit_and_writes_on_the_character(fitted, tmp
     assert fit_store.find_fit_object(bpy.context.scene, bpy.data.objects["remeshed_character"]) is not None
 
 
+def test_batch_merges_fitted_target_chunks(fitted, tmp_path):
+    """``--merge`` of ``--fit`` chunks (a farm's chunks of a fitted character): two chunks of the
+    walk from the scene holding the fit, each recording the fit it was solved through; the
+    merge stitches their solved templates and drives them onto the character's own mesh
+    through the scene's fit. Frame 1 (before any seam) is the first chunk's own. A scene
+    without the fit is refused, and so is writing a farm job from it."""
+    import json
+
+    from test_batch import batch
+
+    path = fitted[0]
+    common = ["--source", "average_male", "--target", "remeshed_character", "--fit", "--max-iterations", "2"]
+    chunks = []
+    for lo, hi in ((1, 2), (3, 4)):
+        chunk = tmp_path / f"chunk{lo}.npz"
+        run = batch([path, *common, "--frames", f"{lo}-{hi}", "--overlap", "1", "--chunk", chunk,
+                     "--output", tmp_path / f"chunk{lo}.blend"], tmp_path)
+        assert run.returncode == 0, run.stderr[-2000:]
+        chunks.append(chunk)
+    fits = json.loads(str(np.load(chunks[0])["fingerprint"]))["fits"]
+    assert fits["target"] is not None and fits["template"] == "average_male" and fits["source"] is None
+    merged = tmp_path / "merged.blend"
+    run = batch([path, "--target", "remeshed_character", "--merge", *chunks, "--output", merged], tmp_path)
+    assert run.returncode == 0, run.stderr[-2000:]
+    report = json.loads(merged.with_suffix(".json").read_text())
+    n = len(bd.load_remeshed(CHARACTER).vertices)
+    assert report["summary"]["frames"] == 4 and report["frames"]["written"] == [1, 4]
+    assert report["character"]["vertices"] == n and report["character"]["folded_faces_left"] == 0
+    assert report["character"]["max_depth_nonadjacent_mm"] is not None
+
+    def keys_of(blend, name):
+        bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False)
+        result = bpy.data.objects[name]
+        assert len(result.data.vertices) == n
+        out = {}
+        for key in result.data.shape_keys.key_blocks[1:]:
+            co = np.empty(n * 3, dtype=np.float32)
+            key.data.foreach_get("co", co)
+            out[key.name] = co.reshape(-1, 3)
+        return out
+
+    merged_keys = keys_of(merged, report["result_object"])
+    first = json.loads(tmp_path.joinpath("chunk1.json").read_text())["result_object"]
+    first_keys = keys_of(tmp_path / "chunk1.blend", first)
+    assert sorted(merged_keys) == ["frame 0001", "frame 0002", "frame 0003", "frame 0004"]
+    assert np.abs(merged_keys["frame 0001"] - first_keys["frame 0001"]).max() < 1e-5
+    assert np.abs(merged_keys["frame 0004"] - merged_keys["frame 0001"]).max() > 0.01   # it walks
+    # the same chunks from a scene without the fit: refused, naming the character
+    bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+    bpy.data.objects.remove(fit_store.find_fit_object(bpy.context.scene, bpy.data.objects["remeshed_character"]))
+    bare = tmp_path / "no_fit.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(bare), copy=True)
+    run = batch([bare, "--target", "remeshed_character", "--merge", *chunks, "--output", tmp_path / "x.blend"],
+                tmp_path)
+    assert run.returncode == 2 and "the scene holds none" in run.stderr and "remeshed_character" in run.stderr
+    assert "Traceback" not in run.stderr and not (tmp_path / "x.blend").exists()
+    run = batch([bare, *common, "--frames", "1-4", "--write-job", "openjd", tmp_path / "job",
+                 "--output", tmp_path / "x.blend"], tmp_path)
+    assert run.returncode == 2 and "holds no template fit of 'remeshed_character'" in run.stderr
+    run = batch([path, *common, "--frames", "1-4", "--write-job", "openjd", tmp_path / "job",
+                 "--output", tmp_path / "x.blend"], tmp_path)
+    assert run.returncode == 0, run.stderr[-2000:]
+
+
 def test_the_panel_offers_the_fit_then_shows_its_report(fitted, capfd):
     from test_addon_panels import _has, _shown
 
