@@ -178,24 +178,41 @@ def run(characters, poses, log=print):
     return rows
 
 
-def run_mocap(characters, log=print):
-    """The CMU walk baked onto each fitted template and driven onto the character's mesh."""
+def run_mocap(characters, log=print, t_pose=False):
+    """The CMU walk baked onto each fitted template and driven onto the character's mesh.
+    ``t_pose``: the characters stand in a T-pose without an armature (``--t-pose``): fitted as
+    *Fit Template* fits them (the pre-pose from the shape), the walk solved on the fit in the
+    template's pose and driven through the binding made in her own pose."""
+    import tempfile
+
+    from bench import prepose_transfer as pt
     from bench import run as bench_run
     from contact_shape_transfer.operators.motion import read_clip
 
     topo = bd.load_topology()
     source = bd.load_body(bench_run.MOCAP_SOURCE)
     posed, _ = bench_run.mocap_frames(read_clip(bench_run.MOCAP_CLIP), source, bench_run.MOCAP_FPS)
+    folder = tempfile.mkdtemp(prefix="cst-unseen-mocap-")
     rows = []
     for name, (ch, _original) in characters.items():
-        fit, b, layout, rest_volumes = fitted(topo, source, ch)
-        res = bt.core.transfer_animation(source.rest, posed, fit.vertices, topo.polygons, topo.parts, topo.root)
+        if t_pose:
+            rest, polygons, bound, solve_on, _summary = pt.fitted(topo, source, name, "shape", folder,
+                                                                  character=(ch.vertices, ch.polygons, {}))
+            if solve_on is None:        # its limbs stood as the template's: fitted without pre-pose
+                solve_on = bound
+            b = bn.bind(rest, bound, topo.polygons, topo.labels(), character_polygons=polygons)
+            layout = bt.part_layout(polygons, bn.parts_of(b, topo.part_names), topo.root)
+            rest_volumes = bt.core.part_volumes(layout, rest)
+        else:
+            fit, b, layout, rest_volumes = fitted(topo, source, ch)
+            bound = solve_on = fit.vertices
+        res = bt.core.transfer_animation(source.rest, posed, solve_on, topo.polygons, topo.parts, topo.root)
         row = {"character": name, "vertices": len(ch.vertices), "frames": len(res.frames),
                "template_s_per_frame": float(np.median(res.seconds)),
                "template_jitter": bt.metrics.jitter(res.frames)}
         for keep in (True, False):
             settler = bt.st.Settler(layout, ch.vertices, ch.polygons)
-            bt.st.drive(b, fit.vertices, settler, ch.vertices, ch.polygons, topo.polygons)   # its one-time set-up
+            bt.st.drive(b, bound, settler, ch.vertices, ch.polygons, topo.polygons)   # its one-time set-up
             out = np.empty((len(res.frames), len(ch.vertices), 3))
             cpu, depth, ground, volume, left = [], 0.0, 0.0, 0.0, 0
             for i, frame in enumerate(res.frames):
@@ -215,7 +232,8 @@ def run_mocap(characters, log=print):
             del out
         rows.append(row)
         c, n = row["contacts"], row["no_contacts"]
-        log(f"  mocap > {name} ({len(ch.vertices)} v): {row['frames']} frames, template {row['template_s_per_frame']:.3f}"
+        log(f"  mocap > {name}{' (T-pose)' if t_pose else ''} ({len(ch.vertices)} v): {row['frames']} frames, "
+            f"template {row['template_s_per_frame']:.3f}"
             f" s/frame, character drive {c['s_per_frame']:.3f} (without the contact step {n['s_per_frame']:.3f}); "
             f"depth {c['depth_nonadjacent_mm']:.2f} mm, ground {c['ground_mm']:.2f}, vol {c['volume_percent']:.2f} %, "
             f"folds left {c['folds_left_max']}, jitter vs template {c['jitter_ratio']:.2f} "
@@ -294,13 +312,15 @@ def main(argv=None):
         if bd.load_pose(bt.TEMPLATE, p).contact and bd.load_pose(bt.TEMPLATE, p).frame_count == 1]
     if args.t_pose:
         characters = build_characters(args.characters.split(","), pose="t_pose")
-        rows = run_t_pose(characters, poses, log=lambda s: print(s, flush=True))
+        rows = run_t_pose(characters, poses, log=lambda s: print(s, flush=True)) if poses != ["none"] else []
         missed = [r for r in rows if r["misses"]]
         print(f"{len(rows)} T-pose cases: {len(missed)} miss a bound")
         for r in missed:
             print(f"  MISSES {r['character']} {r['pose']}: {', '.join(r['misses'])}")
+        mocap = run_mocap(characters, log=lambda s: print(s, flush=True), t_pose=True) if args.mocap else None
         if args.json:
-            args.json.write_text(json.dumps({"load_average": list(os.getloadavg()), "t_pose": rows}, indent=1))
+            args.json.write_text(json.dumps({"load_average": list(os.getloadavg()), "t_pose": rows, "mocap": mocap},
+                                            indent=1))
         return
     characters = build_characters(args.characters.split(","))
     rows = run(characters, poses, log=lambda s: print(s, flush=True)) if poses != ["none"] else []

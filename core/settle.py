@@ -67,6 +67,13 @@ from .collision import CollisionModel
 from .mesh import cross, unique_edges
 
 
+#: Metres a vertex may stay inside a part where pushing it all the way out folds a face (the
+#: last repair of ``drive``; a quarter of issue #13's 2 mm).
+FOLD_DEPTH = 5e-4
+#: Rounds of that last repair.
+FINAL_ROUNDS = 3
+
+
 @dataclass
 class SettleReport:
     """What a ``Settler`` call did: pushed (vertices pushed out of a part or above the
@@ -102,6 +109,41 @@ def _grow(A, mask, rings):
     for _ in range(rings):
         m = m | (A @ m.astype(np.float64) > 0)
     return m
+
+
+def _near_moved(settler, before, after, moved):
+    """(m,) bool: the vertices that can be inside a part after ``moved`` vertices went from
+    ``before`` to ``after`` (both (m, 3)): those moved and their ring, and every vertex within
+    the spheres around the faces at the moved vertices, at both positions (moving a vertex
+    moves its faces: on a coarse mesh they sweep over vertices several rings away, which end
+    inside the part although none of them moved -- a thigh vertex 8 mm inside the other on a
+    4,015-vertex mesh, unseen by a test of the moved vertices' ring)."""
+    from scipy.spatial import cKDTree
+
+    near = _grow(settler.A, moved, 1)
+    if not moved.any():
+        return near
+    faces = np.unique(settler._poly[moved[settler._corners]])
+    corner = np.isin(settler._poly, faces)
+    ids, fid = settler._corners[corner], settler._poly[corner]
+    order = np.searchsorted(faces, fid)
+    count = np.bincount(order, minlength=len(faces))[:, None]
+    centres, radii = [], []
+    for X in (before, after):
+        P = X[ids]
+        centre = np.stack([np.bincount(order, weights=P[:, c], minlength=len(faces)) for c in range(3)], 1) / count
+        radius = np.zeros(len(faces))
+        np.maximum.at(radius, order, np.linalg.norm(P - centre[order], axis=1))
+        centres.append(centre)
+        radii.append(radius + settler.margin)
+    centre, radius = np.vstack(centres), np.concatenate(radii)
+    # the vertices in the spheres' box first (one pass over the mesh), a tree of those only
+    lo, hi = (centre - radius[:, None]).min(0), (centre + radius[:, None]).max(0)
+    box = np.flatnonzero(np.all((after >= lo) & (after <= hi), axis=1))
+    if len(box):
+        for hits in cKDTree(after[box]).query_ball_point(centre, radius):
+            near[box[hits]] = True
+    return near
 
 
 def _vertex_normals_at(V, triangles, at):
@@ -593,7 +635,7 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
             moved = np.linalg.norm(again - back, axis=1) > 0.0
             before = pushed
             pushed, last = settler._push_rounds(pushed, SettleReport(), settler.rounds,
-                                                candidates=_grow(settler.A, moved, 1))
+                                                candidates=_near_moved(settler, to_settler(back), pushed, moved))
             if last.any():
                 if matrix is None:
                     out = pushed
@@ -602,19 +644,37 @@ def drive(binding, template_posed, settler: Settler | None, character_rest, char
                     out = again.copy()
                     out[changed] = to_binding(pushed[changed])
                 left = check.update(out, again, left, pose) & ~pose[1]
-                # a face this push folds is repaired once more, kept only if the repair puts
-                # no vertex back inside a part (it moved the T-pose fat female's hand vertex
-                # 2.3 mm back inside on the core run of that case: then it is reported as left)
-                if left.any():
+                # a face this push folds is repaired once more, kept if the repair puts no vertex
+                # back inside a part (it moved the T-pose fat female's hand vertex 2.3 mm back
+                # inside on the core run of that case). Where it does, those vertices are pushed
+                # only to within ``FOLD_DEPTH`` of the surface, kept if that folds fewer faces
+                # (a T-pose mitten hand tucked under the other arm: 9 faces left folded, the
+                # repair 1.85 mm inside; partly pushed, none folded, 0.49 mm inside). Up to
+                # ``FINAL_ROUNDS`` rounds; what remains is reported as left
+                for _ in range(FINAL_ROUNDS):
+                    if not left.any():
+                        break
                     trial, more, trial_left = fold_repair(out, template_posed, settler, check, unfold_passes,
                                                           method, pose=pose, bad=left)
                     moved = np.any(trial != out, axis=1)
-                    if trial_left.sum() < left.sum() and moved.any():
-                        probe = pushed.copy()
-                        probe[moved] = to_settler(trial[moved])
-                        if settler.pushes(probe, _grow(settler.A, moved, 1))[1].max() <= settler.tolerance:
-                            out, pushed, left = trial, probe, trial_left
-                            relaxed += more
+                    if trial_left.sum() >= left.sum() or not moved.any():
+                        break
+                    probe = pushed.copy()
+                    probe[moved] = to_settler(trial[moved])
+                    push, depth = settler.pushes(probe, _near_moved(settler, pushed, probe, moved))
+                    if depth.max() > settler.tolerance:
+                        deep = depth > FOLD_DEPTH
+                        probe[deep] += push[deep] * ((depth[deep] - FOLD_DEPTH) / depth[deep])[:, None]
+                        trial = trial.copy()
+                        trial[deep] = to_binding(probe[deep]) if matrix is not None else probe[deep]
+                        trial_left = check.update(trial, out, left, pose) & ~pose[1]
+                        moved |= deep
+                        if trial_left.sum() >= left.sum() or \
+                                settler.pushes(probe, _near_moved(settler, pushed, probe, moved))[1].max() > \
+                                FOLD_DEPTH + settler.tolerance:
+                            break
+                    out, pushed, left = trial, probe, trial_left
+                    relaxed += more
     rep.folds = folds
     rep.snapped = snapped
     rep.folds_left = int(left.sum())
