@@ -265,3 +265,29 @@ def test_the_slab_filter_drops_only_points_outside_the_part():
     assert len(a.vertex) > 0 and tested[True] < 0.8 * tested[False]
     for x, y in ((a.vertex, b.vertex), (a.part, b.part), (a.nearest, b.nearest), (a.depth, b.depth)):
         assert np.array_equal(x, y)
+
+
+def test_a_moved_face_that_sweeps_over_a_far_vertex_gets_it_tested():
+    """``_near_moved``: the vertices the re-pushes test after a repair moved some. Moving one
+    corner of a big face (a coarse mesh) sweeps the face over a vertex of another part that is
+    no ring of the moved one: it is tested (a thigh vertex 8 mm inside the other, unseen by the
+    ring alone, on a 4,015-vertex character walking; docs/topology.md); a vertex far from every
+    moved face is not."""
+    from types import SimpleNamespace
+
+    # a big triangle (10 cm) of one part, a small one 5 mm above its middle, one far away
+    V = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0],
+                  [0.03, 0.03, 0.005], [0.035, 0.03, 0.005], [0.03, 0.035, 0.005],
+                  [0.5, 0.5, 0.0], [0.51, 0.5, 0.0], [0.5, 0.51, 0.0]])
+    polygons = [[0, 1, 2], [3, 4, 5], [6, 7, 8]]
+    corners, _, sizes = mesh._polygon_arrays(polygons)
+    fake = SimpleNamespace(A=settle._adjacency(len(V), polygons), _corners=corners,
+                           _poly=np.repeat(np.arange(len(sizes)), sizes), margin=2e-4)
+    after = V.copy()
+    after[0, 2] = 0.02                   # the corner lifted 2 cm: the face passes through 3..5
+    moved = np.zeros(len(V), dtype=bool)
+    moved[0] = True
+    ring = settle._grow(fake.A, moved, 1)
+    near = settle._near_moved(fake, V, after, moved)
+    assert not ring[3:].any()            # the small triangle is no ring of the moved corner
+    assert near[:6].all() and not near[6:].any()
