@@ -1324,7 +1324,7 @@ class Batch:
                              "target: drop --fit", EXIT_USAGE)
         if len({f.get("source") for f in fits}) > 1:
             raise BatchError("--merge: the chunks were solved through different template fits of the source "
-                             f"(--fit-source; {', '.join(os.path.basename(str(c.path)) for c in chunks)}): fit once, "
+                             f"(--fit-source; {names}): fit once, "
                              "save the scene, and run every chunk from it", EXIT_USAGE)
         mine = {"target": target.name, "vertices": len(target.data.vertices),
                 "topology": fc.topology_hash(self.mesh_io.polygons(target)),
@@ -1367,10 +1367,11 @@ class Batch:
         if target_fit is not None:
             # the stitched templates (the chunks' solved frames, in the template's topology)
             # driven onto the target's own mesh through the scene's fit, as each chunk drove its own
-            values = {k: v for k, v in (report["settings"] or {}).items()
-                      if k in {f.name for f in dataclasses.fields(self.core.Settings)}}
-            vertices = self.drive_character(target, vertices, fingerprint.get("root"), self.core.Settings(**values),
-                                            report, self.mesh_io.polygons(self.merge_template))
+            known = self.core.settings.field_names()
+            settings = self.core.settings.as_settings({k: v for k, v in (report["settings"] or {}).items()
+                                                       if k in known})
+            vertices = self.drive_character(target, vertices, fingerprint.get("root"), settings, report,
+                                            self.mesh_io.polygons(self.merge_template))
         self.write_outputs(target, frames, vertices, report, None, setup)
         if isinstance(vertices, self.core.frame_store.FrameFile):
             vertices.close()

@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .template_fit import _rot_z, _yaw
+from .template_fit import _rot_z, _rotation_between, _yaw
 
 #: Distances in the limb search are capped at this fraction of the height (5 cm at 1.7 m).
 CAP = 0.03
@@ -146,15 +146,9 @@ def _subtree(parents, j):
     return inside
 
 
-def _between(a, b):
-    """The smallest rotation (3, 3) turning direction ``a`` onto direction ``b``."""
-    a = np.asarray(a, dtype=np.float64) / max(np.linalg.norm(a), 1e-12)
-    b = np.asarray(b, dtype=np.float64) / max(np.linalg.norm(b), 1e-12)
-    axis = np.cross(a, b)
-    sin = np.linalg.norm(axis)
-    if sin < 1e-9:
-        return np.eye(3)
-    return _about(axis / sin, np.degrees(np.arctan2(sin, float(a @ b))))
+def _angle(Q):
+    """Degrees a rotation (3, 3) turns by."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
 
 
 def _shell_centre(points, pivot, distance, half):
@@ -189,10 +183,10 @@ def _centreline_turns(arm_points, on_forearm, region, shoulder, elbow, wrist, ha
         c_e, c_w = (_shell_centre(region, shoulder, k * d, k * half) for d in (d_e, d_w))
         if any(c is None for c in (t_e, t_w, c_e, c_w)):
             return out
-        upper = _between(t_e - shoulder, c_e - shoulder)
+        upper = _rotation_between((t_e - shoulder)[None], (c_e - shoulder)[None])
         turned_elbow = (elbow - shoulder) @ upper.T + shoulder
         turned_wrist = (t_w - shoulder) @ upper.T + shoulder
-        lower = _between(turned_wrist - turned_elbow, c_w - turned_elbow)
+        lower = _rotation_between((turned_wrist - turned_elbow)[None], (c_w - turned_elbow)[None])
         turned = (arm_points - shoulder) @ upper.T + shoulder
         turned[on_forearm] = (turned[on_forearm] - turned_elbow) @ lower.T + turned_elbow
         # an arm 20 % longer or shorter than the template's scaled to her height is no arm's
@@ -350,7 +344,7 @@ def estimate(template_rest, template_heads, bone_parents, weights, limbs, charac
         # forearm's turn then straightens; the second corrects the upper arm for it (the
         # elbows of the T-pose average male: 68 mm off after one pass)
         turn_rounds([(((-60.0, 90.0), (-45.0, 45.0)), ((-45.0, 45.0), (-60.0, 60.0))), (near, near)])
-        raised = np.degrees(np.arccos(np.clip((np.trace(total[arm_key]) - 1) / 2, -1, 1))) >= RAISED_DEGREES
+        raised = _angle(total[arm_key]) >= RAISED_DEGREES
         turns = None
         if raised and fore is not None and hand is not None and len(region) >= 50:
             turns = _centreline_turns(start[0], np.isin(ids, f_ids), region, start[1][arm], start[1][fore],
@@ -387,7 +381,7 @@ def estimate(template_rest, template_heads, bone_parents, weights, limbs, charac
         for key, Q in total.items():
             if key.endswith("ForeArm") and fore is None:
                 continue
-            turned[key] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
+            turned[key] = _angle(Q)
             angles[key] = _rise(before[key], Q @ before[key], side)
         if fore is None:
             continue
@@ -425,7 +419,7 @@ def estimate(template_rest, template_heads, bone_parents, weights, limbs, charac
                          direction)                                   # sideways: in .. spread
         apply(leg, hip, Q)
         angles[f"{side_name}UpLeg"] = _rise(direction, Q @ direction, side)
-        turned[f"{side_name}UpLeg"] = float(np.degrees(np.arccos(np.clip((np.trace(Q) - 1) / 2, -1, 1))))
+        turned[f"{side_name}UpLeg"] = _angle(Q)
     heads = scale * (H @ B.T) @ R.T + t
     return ShapePrePose(character_heads=heads, turned_degrees=turned, angles=angles, alignment=(scale, R, t),
                         seconds=time.process_time() - c0)
